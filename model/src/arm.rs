@@ -1,0 +1,140 @@
+//! Plant 2: the two-link planar arm of chapter eq. 27 / Table 10, with the typo fixes of
+//! `shared/spec/plants.md` (C2 = +β6 θ̇² sin φ, β5 with l1²).
+
+use nalgebra::{Matrix2, Vector2};
+
+use crate::Model;
+
+/// Physical parameters of plant 2 (SI). Defaults are Table 10.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ArmParams {
+    /// Link 1 length (m).
+    pub l1: f64,
+    /// Link 2 length (m).
+    pub l2: f64,
+    /// Distance of link 2's centre of mass from joint 2 (m); the chapter's a2.
+    pub b2: f64,
+    /// Link 1 inertia about its centre of gravity (kg·m²).
+    pub i1: f64,
+    /// Link 2 inertia about its centre of gravity (kg·m²).
+    pub i2: f64,
+    /// Hand inertia (kg·m²).
+    pub i3: f64,
+    /// Link 2 mass (kg).
+    pub m2: f64,
+    /// Load mass (kg).
+    pub m3: f64,
+}
+
+impl Default for ArmParams {
+    fn default() -> Self {
+        ArmParams {
+            l1: 0.4,
+            l2: 0.25,
+            b2: 0.125,
+            i1: 1.6,
+            i2: 0.43,
+            i3: 0.01,
+            m2: 15.0,
+            m3: 6.0,
+        }
+    }
+}
+
+impl ArmParams {
+    /// The lumped coefficients (β4, β5, β6, β7).
+    pub fn betas(&self) -> (f64, f64, f64, f64) {
+        let b4 = self.i2 + self.m3 * self.l2 * self.l2;
+        let b5 = self.i1 + self.l1 * self.l1 * (self.m2 + self.m3);
+        let b6 = self.l1 * (self.b2 * self.m2 + self.l2 * self.m3);
+        let b7 = self.i3 + b4;
+        (b4, b5, b6, b7)
+    }
+
+    /// Inertia matrix M(φ).
+    pub fn mass_matrix(&self, phi: f64) -> Matrix2<f64> {
+        let (_, b5, b6, b7) = self.betas();
+        let c = phi.cos();
+        Matrix2::new(b5 + 2.0 * b6 * c + b7, b6 * c + b7, b6 * c + b7, b7)
+    }
+
+    /// Tip position (x, y) for joint angles (θ, φ).
+    pub fn forward_kinematics(&self, theta: f64, phi: f64) -> (f64, f64) {
+        let x = self.l1 * theta.cos() + self.l2 * (theta + phi).cos();
+        let y = self.l1 * theta.sin() + self.l2 * (theta + phi).sin();
+        (x, y)
+    }
+
+    /// Joint angles reaching tip (x, y) with the elbow at φ > 0, or `None` if unreachable.
+    pub fn inverse_kinematics(&self, x: f64, y: f64) -> Option<(f64, f64)> {
+        let r2 = x * x + y * y;
+        let c = (r2 - self.l1 * self.l1 - self.l2 * self.l2) / (2.0 * self.l1 * self.l2);
+        if !(-1.0..=1.0).contains(&c) {
+            return None;
+        }
+        let phi = c.acos();
+        let theta = y.atan2(x) - (self.l2 * phi.sin()).atan2(self.l1 + self.l2 * phi.cos());
+        Some((theta, phi))
+    }
+}
+
+/// The two-link arm, state `[θ, φ, θ̇, φ̇]`, inputs the joint torques `u1, u2` (N·m).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct TwoLinkArm {
+    /// Parameters of this instance.
+    pub params: ArmParams,
+}
+
+impl TwoLinkArm {
+    /// An arm with the given parameters.
+    pub fn new(params: ArmParams) -> Self {
+        TwoLinkArm { params }
+    }
+}
+
+impl Model for TwoLinkArm {
+    fn name(&self) -> &str {
+        "arm"
+    }
+    fn state_names(&self) -> &[&'static str] {
+        &["theta", "phi", "theta_dot", "phi_dot"]
+    }
+    fn input_names(&self) -> &[&'static str] {
+        &["u1", "u2"]
+    }
+    fn dof(&self) -> usize {
+        2
+    }
+    fn derivative(&self, x: &[f64], u: &[f64], dx: &mut [f64]) {
+        let (_, b5, b6, b7) = self.params.betas();
+        let (phi, thd, phd) = (x[1], x[2], x[3]);
+        let (s, c) = phi.sin_cos();
+        let m11 = b5 + 2.0 * b6 * c + b7;
+        let m12 = b6 * c + b7;
+        let m22 = b7;
+        let c1 = -b6 * phd * (2.0 * thd + phd) * s;
+        let c2 = b6 * thd * thd * s;
+        let (r1, r2) = (u[0] - c1, u[1] - c2);
+        let det = m11 * m22 - m12 * m12;
+        dx[0] = thd;
+        dx[1] = phd;
+        dx[2] = (m22 * r1 - m12 * r2) / det;
+        dx[3] = (m11 * r2 - m12 * r1) / det;
+    }
+    fn output_names(&self) -> &[&'static str] {
+        &["x", "y"]
+    }
+    fn outputs(&self, x: &[f64], out: &mut [f64]) {
+        let (px, py) = self.params.forward_kinematics(x[0], x[1]);
+        out[0] = px;
+        out[1] = py;
+    }
+    fn energy(&self, x: &[f64]) -> Option<f64> {
+        let m = self.params.mass_matrix(x[1]);
+        let qd = Vector2::new(x[2], x[3]);
+        Some(0.5 * qd.dot(&(m * qd)))
+    }
+    fn boxed_clone(&self) -> Box<dyn Model> {
+        Box::new(*self)
+    }
+}

@@ -1,0 +1,97 @@
+//! Classic fourth-order Runge-Kutta with fixed sub-steps and buffers allocated once.
+//!
+//! The invariant: after [`Rk4::new`] no call allocates, so the integrator may run inside
+//! the servo tick (simulated driver) and inside every optimizer rollout.
+
+use crate::Model;
+
+/// RK4 scratch space for one model's state and input dimension.
+#[derive(Debug, Clone)]
+pub struct Rk4 {
+    k1: Vec<f64>,
+    k2: Vec<f64>,
+    k3: Vec<f64>,
+    k4: Vec<f64>,
+    tmp: Vec<f64>,
+}
+
+impl Rk4 {
+    /// Scratch for a state of dimension `n`.
+    pub fn new(n: usize) -> Self {
+        Rk4 {
+            k1: vec![0.0; n],
+            k2: vec![0.0; n],
+            k3: vec![0.0; n],
+            k4: vec![0.0; n],
+            tmp: vec![0.0; n],
+        }
+    }
+
+    /// Scratch sized for `model`.
+    pub fn for_model(model: &dyn Model) -> Self {
+        Self::new(model.state_dim())
+    }
+
+    /// The state dimension this scratch serves.
+    pub fn dim(&self) -> usize {
+        self.k1.len()
+    }
+
+    /// One RK4 step of length `h` with the input held constant.
+    pub fn step(&mut self, model: &dyn Model, x: &mut [f64], u: &[f64], h: f64) {
+        let n = self.k1.len();
+        debug_assert_eq!(x.len(), n);
+        model.derivative(x, u, &mut self.k1);
+        for i in 0..n {
+            self.tmp[i] = x[i] + 0.5 * h * self.k1[i];
+        }
+        model.derivative(&self.tmp, u, &mut self.k2);
+        for i in 0..n {
+            self.tmp[i] = x[i] + 0.5 * h * self.k2[i];
+        }
+        model.derivative(&self.tmp, u, &mut self.k3);
+        for i in 0..n {
+            self.tmp[i] = x[i] + h * self.k3[i];
+        }
+        model.derivative(&self.tmp, u, &mut self.k4);
+        let h6 = h / 6.0;
+        for i in 0..n {
+            x[i] += h6 * (self.k1[i] + 2.0 * self.k2[i] + 2.0 * self.k3[i] + self.k4[i]);
+        }
+    }
+
+    /// Advances `x` by `dt` with the input held (zero-order hold), in equal sub-steps of
+    /// at most `max_substep`. Returns the number of sub-steps taken.
+    pub fn advance(
+        &mut self,
+        model: &dyn Model,
+        x: &mut [f64],
+        u: &[f64],
+        dt: f64,
+        max_substep: f64,
+    ) -> usize {
+        let n = substeps(dt, max_substep);
+        if n == 0 {
+            return 0;
+        }
+        let h = dt / n as f64;
+        for _ in 0..n {
+            self.step(model, x, u, h);
+        }
+        n
+    }
+}
+
+/// How many equal sub-steps of at most `max_substep` cover `dt`.
+///
+/// The small tolerance keeps `0.04 / 0.001` at 40 sub-steps instead of 41 through
+/// floating-point noise.
+pub fn substeps(dt: f64, max_substep: f64) -> usize {
+    if dt <= 0.0 {
+        return 0;
+    }
+    if max_substep <= 0.0 || !max_substep.is_finite() {
+        return 1;
+    }
+    ((dt / max_substep) - 1e-9).ceil().max(1.0) as usize
+}

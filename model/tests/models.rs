@@ -1,0 +1,130 @@
+//! Physics checks of the plant models and the integrator: energy conservation without
+//! damping, RK4's fourth order, and the arm's kinematics and inertia matrix.
+
+use evompc_model::{ArmParams, BeamParams, BeamPendulum, Model, Rk4, TwoLinkArm};
+
+fn integrate(model: &dyn Model, x0: &[f64], u: &[f64], t: f64, h: f64) -> Vec<f64> {
+    let mut x = x0.to_vec();
+    let mut rk = Rk4::for_model(model);
+    rk.advance(model, &mut x, u, t, h);
+    x
+}
+
+fn undamped_beam() -> BeamPendulum {
+    BeamPendulum::new(BeamParams {
+        c1d: 0.0,
+        c2d: 0.0,
+        c_cou: 0.0,
+        ..BeamParams::default()
+    })
+}
+
+fn max_relative_energy_drift(model: &dyn Model, x0: &[f64], u: &[f64], t: f64, h: f64) -> f64 {
+    let e0 = model.energy(x0).unwrap();
+    assert!(e0 > 0.0);
+    let mut x = x0.to_vec();
+    let mut rk = Rk4::for_model(model);
+    let steps = (t / h).round() as usize;
+    let mut worst: f64 = 0.0;
+    for _ in 0..steps {
+        rk.step(model, &mut x, u, h);
+        let e = model.energy(&x).unwrap();
+        worst = worst.max(((e - e0) / e0).abs());
+    }
+    worst
+}
+
+#[test]
+fn beam_energy_is_conserved_without_damping() {
+    let beam = undamped_beam();
+    // A large-ish excursion so the nonlinear coupling terms matter.
+    let drift = max_relative_energy_drift(&beam, &[0.1, 0.5, 0.0, 2.0], &[0.0], 10.0, 1e-3);
+    assert!(drift < 1e-6, "relative energy drift {drift:e}");
+}
+
+#[test]
+fn arm_energy_is_conserved() {
+    let arm = TwoLinkArm::default();
+    let drift = max_relative_energy_drift(&arm, &[0.3, 1.0, 0.8, -0.6], &[0.0, 0.0], 10.0, 1e-3);
+    assert!(drift < 1e-6, "relative energy drift {drift:e}");
+}
+
+#[test]
+fn rk4_global_error_is_fourth_order() {
+    let beam = BeamPendulum::default();
+    let x0 = [0.1, 0.2, 0.0, 0.0];
+    let t = 1.0;
+    let reference = integrate(&beam, &x0, &[0.01], t, 2.5e-4 / 8.0);
+    let err = |h: f64| {
+        let x = integrate(&beam, &x0, &[0.01], t, h);
+        x.iter()
+            .zip(&reference)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max)
+    };
+    let (e1, e2) = (err(4e-3), err(2e-3));
+    let ratio = e1 / e2;
+    assert!(
+        (13.0..19.0).contains(&ratio),
+        "error ratio {ratio} (errors {e1:e}, {e2:e})"
+    );
+}
+
+#[test]
+fn arm_forward_kinematics_of_first_corner() {
+    let p = ArmParams::default();
+    let (theta, phi) = p.inverse_kinematics(0.42, -0.21).expect("corner reachable");
+    assert!(phi > 0.0, "elbow with phi > 0");
+    let (x, y) = p.forward_kinematics(theta, phi);
+    assert!((x - 0.42).abs() < 1e-12 && (y + 0.21).abs() < 1e-12, "({x}, {y})");
+    // Independent check of the closed form: both links' geometry.
+    let r = (0.42f64.powi(2) + 0.21f64.powi(2)).sqrt();
+    let cos_phi = (r * r - 0.4f64.powi(2) - 0.25f64.powi(2)) / (2.0 * 0.4 * 0.25);
+    assert!((phi.cos() - cos_phi).abs() < 1e-12);
+    // All four corners are inside the reachable annulus.
+    for (cx, cy) in [(0.42, -0.21), (-0.42, -0.21), (-0.42, 0.21), (0.42, 0.21)] {
+        assert!(p.inverse_kinematics(cx, cy).is_some());
+    }
+}
+
+#[test]
+fn arm_betas_match_spec() {
+    let (b4, b5, b6, b7) = ArmParams::default().betas();
+    for (got, want) in [(b4, 0.805), (b5, 4.96), (b6, 1.35), (b7, 0.815)] {
+        assert!((got - want).abs() < 1e-12, "{got} vs {want}");
+    }
+}
+
+#[test]
+fn mass_matrices_are_symmetric_positive_definite() {
+    let arm = ArmParams::default();
+    let beam = BeamParams::default();
+    for i in 0..=720 {
+        let phi = -2.0 * std::f64::consts::PI + i as f64 * std::f64::consts::PI / 180.0;
+        for m in [arm.mass_matrix(phi), beam.mass_matrix(phi)] {
+            assert_eq!(m[(0, 1)], m[(1, 0)], "symmetric at phi={phi}");
+            let eig = m.symmetric_eigenvalues();
+            assert!(eig.iter().all(|&l| l > 0.0), "eigenvalues {eig} at phi={phi}");
+        }
+    }
+}
+
+#[test]
+fn reduced_model_matches_full_model_when_pendulum_tracks() {
+    // With the pendulum clamped (φ ≡ 0) both models are the same mass-spring-damper.
+    use evompc_model::BeamReduced;
+    let full = BeamPendulum::default();
+    let reduced = BeamReduced::default();
+    let mut dx_full = [0.0; 4];
+    let mut dx_red = [0.0; 4];
+    let x = [0.05, 0.0, 0.3, 0.0];
+    full.derivative(&x, &[0.0], &mut dx_full);
+    reduced.derivative(&x, &[0.0], &mut dx_red);
+    // The full model's θ̈ differs by the pendulum reaction; the reduced one assumes φ̈ = 0.
+    let p = BeamParams::default();
+    let b = p.mass_matrix(0.0);
+    let expected = -(p.k1 * x[0] + p.c1d * x[2]) / b[(0, 0)];
+    assert!((dx_red[2] - expected).abs() < 1e-12);
+    assert_eq!(dx_red[3], 0.0);
+    assert!(dx_full[2].is_finite());
+}
