@@ -1,1 +1,15 @@
-//! x
+//! evompc: evolutionary model-predictive control for lab rigs.
+//!
+//! The library holds everything the `evompc` binary runs; `main.rs` only parses the
+//! command line and reports errors. See `docs/ARCHITECTURE.md` for the map.
+
+pub mod config;
+
+pub use evompc_drivers as drivers;
+pub use evompc_model as model;
+pub mod cli;
+pub mod outer;
+pub mod servo;
+pub mod sim;
+pub mod task;
+pub mod telemetry;

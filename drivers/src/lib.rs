@@ -1,1 +1,176 @@
-//! x
+//! The hardware abstraction of evompc and every driver behind it.
+//!
+//! The servo loop sees only [`Driver`]: arm, read timestamped measurements, write torque
+//! commands, safe-stop, report health. Errors carry an [`ErrorKind`] the loop acts on
+//! without parsing text. Only this crate knows about serial ports; the simulated driver
+//! ([`sim::SimDriver`]) is a first-class backend that integrates a plant [`Model`] in step
+//! with the caller's clock, so the whole daemon runs without hardware.
+//!
+//! Invariant: `read`, `write` and `safe_stop` never allocate on their success path, so
+//! they may run inside the real-time servo tick.
+
+pub mod sim;
+
+use std::borrow::Cow;
+
+pub use evompc_model::Model;
+
+/// The most coordinates or actuators a driver exchanges per tick. Fixed so that
+/// measurements and commands are plain `Copy` values the servo tick never allocates for.
+pub const MAX_AXES: usize = 4;
+
+/// One timestamped sample of the rig: positions of the generalised coordinates and, where
+/// the source provides them, their rates.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Measurement {
+    /// Time of the sample on the caller's clock (s).
+    pub t: f64,
+    /// Number of valid coordinates in `pos` / `vel`.
+    pub dof: usize,
+    /// Positions (rad).
+    pub pos: [f64; MAX_AXES],
+    /// Rates (rad/s), valid only where `vel_valid`.
+    pub vel: [f64; MAX_AXES],
+    /// Whether the source measured or estimated the rates itself (a board's estimate, or
+    /// the simulated plant's true rates).
+    pub vel_valid: bool,
+}
+
+impl Default for Measurement {
+    fn default() -> Self {
+        Measurement {
+            t: 0.0,
+            dof: 0,
+            pos: [0.0; MAX_AXES],
+            vel: [0.0; MAX_AXES],
+            vel_valid: false,
+        }
+    }
+}
+
+impl Measurement {
+    /// True when every valid position (and rate, if valid) is a finite number.
+    pub fn is_finite(&self) -> bool {
+        let n = self.dof.min(MAX_AXES);
+        self.pos[..n].iter().all(|v| v.is_finite())
+            && (!self.vel_valid || self.vel[..n].iter().all(|v| v.is_finite()))
+    }
+}
+
+/// A torque command for every actuator (N·m).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Command {
+    /// Number of valid actuators in `torque`.
+    pub n: usize,
+    /// Torques (N·m).
+    pub torque: [f64; MAX_AXES],
+}
+
+impl Command {
+    /// Zero torque on `n` actuators: the safe command.
+    pub fn zero(n: usize) -> Self {
+        Command {
+            n,
+            torque: [0.0; MAX_AXES],
+        }
+    }
+}
+
+/// What went wrong, in the terms the servo loop acts on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum ErrorKind {
+    /// A reply did not come in time; the link may recover.
+    Timeout,
+    /// The device is gone (unplugged, EIO, closed).
+    Lost,
+    /// The board reports a fault of its own (error flags, watchdog expiry).
+    BoardFault,
+    /// The data read is malformed, not a number, or out of range.
+    BadData,
+    /// The driver cannot be set up as configured (missing device, permission, bad mapping).
+    Setup,
+    /// The driver was used out of order (e.g. a write before arming).
+    NotArmed,
+}
+
+impl ErrorKind {
+    /// Whether retrying the same operation may succeed without re-arming.
+    pub fn is_transient(self) -> bool {
+        matches!(self, ErrorKind::Timeout)
+    }
+}
+
+/// A driver failure: its kind and a human-readable cause.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{kind:?}: {detail}")]
+pub struct DriverError {
+    kind: ErrorKind,
+    detail: Cow<'static, str>,
+}
+
+impl DriverError {
+    /// An error with a static cause (no allocation: usable on the real-time path).
+    pub const fn new(kind: ErrorKind, detail: &'static str) -> Self {
+        DriverError {
+            kind,
+            detail: Cow::Borrowed(detail),
+        }
+    }
+    /// An error with a formatted cause (set-up and slow paths only).
+    pub fn with_detail(kind: ErrorKind, detail: impl Into<String>) -> Self {
+        DriverError {
+            kind,
+            detail: Cow::Owned(detail.into()),
+        }
+    }
+    /// What kind of failure this is.
+    pub fn kind(&self) -> ErrorKind {
+        self.kind
+    }
+    /// The cause, for logs.
+    pub fn detail(&self) -> &str {
+        &self.detail
+    }
+}
+
+/// Coarse driver state for the daemon's status and watchdog decisions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Health {
+    /// Not armed: actuators idle.
+    Idle,
+    /// Armed and exchanging data normally.
+    Armed,
+    /// Armed, but recent transient errors were seen.
+    Degraded,
+    /// Stopped after a fault; actuators commanded safe.
+    Faulted,
+}
+
+/// A rig: sensors and actuators behind one link.
+///
+/// Times are seconds on the caller's clock (virtual in experiments, monotonic in the
+/// daemon); a driver may use them to integrate a simulated plant or to timestamp samples.
+pub trait Driver: Send {
+    /// Short name for logs ("sim", "odrive /dev/ttyACM0").
+    fn name(&self) -> &str;
+    /// Number of generalised coordinates this driver measures.
+    fn dof(&self) -> usize;
+    /// Number of actuators this driver commands.
+    fn inputs(&self) -> usize;
+    /// Powers the actuators so that writes take effect.
+    fn arm(&mut self, now: f64) -> Result<(), DriverError>;
+    /// Reads the rig at `now` into `out`.
+    fn read(&mut self, now: f64, out: &mut Measurement) -> Result<(), DriverError>;
+    /// Commands torques from `now` on (held until the next write).
+    fn write(&mut self, now: f64, cmd: &Command) -> Result<(), DriverError>;
+    /// Zero torque, then idle. Must be safe to call in any state, repeatedly.
+    fn safe_stop(&mut self, now: f64) -> Result<(), DriverError>;
+    /// Current health.
+    fn health(&self) -> Health;
+    /// The simulated plant's true state, where there is one (telemetry of experiments).
+    fn plant_state(&self) -> Option<&[f64]> {
+        None
+    }
+    /// The last command that actually reached the actuators (for tests and audits).
+    fn last_command(&self) -> Command;
+}

@@ -76,7 +76,10 @@ fn arm_forward_kinematics_of_first_corner() {
     let (theta, phi) = p.inverse_kinematics(0.42, -0.21).expect("corner reachable");
     assert!(phi > 0.0, "elbow with phi > 0");
     let (x, y) = p.forward_kinematics(theta, phi);
-    assert!((x - 0.42).abs() < 1e-12 && (y + 0.21).abs() < 1e-12, "({x}, {y})");
+    assert!(
+        (x - 0.42).abs() < 1e-12 && (y + 0.21).abs() < 1e-12,
+        "({x}, {y})"
+    );
     // Independent check of the closed form: both links' geometry.
     let r = (0.42f64.powi(2) + 0.21f64.powi(2)).sqrt();
     let cos_phi = (r * r - 0.4f64.powi(2) - 0.25f64.powi(2)) / (2.0 * 0.4 * 0.25);
@@ -104,7 +107,10 @@ fn mass_matrices_are_symmetric_positive_definite() {
         for m in [arm.mass_matrix(phi), beam.mass_matrix(phi)] {
             assert_eq!(m[(0, 1)], m[(1, 0)], "symmetric at phi={phi}");
             let eig = m.symmetric_eigenvalues();
-            assert!(eig.iter().all(|&l| l > 0.0), "eigenvalues {eig} at phi={phi}");
+            assert!(
+                eig.iter().all(|&l| l > 0.0),
+                "eigenvalues {eig} at phi={phi}"
+            );
         }
     }
 }

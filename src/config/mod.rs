@@ -1,0 +1,624 @@
+//! Configuration: a TOML file parsed into [`raw::RawConfig`] (what the file says) and
+//! validated into [`Config`] (what the program runs), in the manner of ripgrep's
+//! lowargs → hiargs.
+//!
+//! Invariant: a [`Config`] is internally consistent (periods divide, dimensions match the
+//! model, names resolve), so nothing downstream re-checks it; every rejection names the
+//! file, the line and the key.
+
+pub mod raw;
+
+use std::ops::Range;
+use std::path::{Path, PathBuf};
+
+use evompc_model::{ArmParams, BeamParams, BeamPendulum, BeamReduced, Model, TwoLinkArm};
+use toml::Spanned;
+
+pub use raw::{ControllerKind, DriverKind, LawKind, PlantKind, TaskKind, VelocitySource};
+use raw::{RawConfig, RawPlant};
+
+/// A configuration that could not be loaded.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("{path}: cannot read: {source}")]
+    Io {
+        /// The file.
+        path: String,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// The file says something invalid.
+    #[error("{path}:{line}:{column}: key `{key}`: {message}")]
+    Invalid {
+        /// The file.
+        path: String,
+        /// 1-based line.
+        line: usize,
+        /// 1-based column.
+        column: usize,
+        /// Dotted key path (`servo.pd[0].kp`).
+        key: String,
+        /// What is wrong.
+        message: String,
+    },
+}
+
+impl ConfigError {
+    /// The line the error points at, if it points at one.
+    pub fn line(&self) -> Option<usize> {
+        match self {
+            ConfigError::Invalid { line, .. } => Some(*line),
+            ConfigError::Io { .. } => None,
+        }
+    }
+    /// The key the error names, if any.
+    pub fn key(&self) -> Option<&str> {
+        match self {
+            ConfigError::Invalid { key, .. } => Some(key),
+            ConfigError::Io { .. } => None,
+        }
+    }
+}
+
+/// Source text plus its name, to turn byte spans into `file:line:column` errors.
+struct Source<'a> {
+    name: &'a str,
+    text: &'a str,
+}
+
+impl Source<'_> {
+    fn error(
+        &self,
+        span: Option<Range<usize>>,
+        key: &str,
+        message: impl Into<String>,
+    ) -> ConfigError {
+        let offset = span.map(|s| s.start).unwrap_or(0).min(self.text.len());
+        let before = &self.text[..offset];
+        let line = before.matches('\n').count() + 1;
+        let column = before.rfind('\n').map(|i| offset - i).unwrap_or(offset + 1);
+        ConfigError::Invalid {
+            path: self.name.to_string(),
+            line,
+            column,
+            key: key.to_string(),
+            message: message.into(),
+        }
+    }
+    fn at<T>(&self, spanned: &Spanned<T>, key: &str, message: impl Into<String>) -> ConfigError {
+        self.error(Some(spanned.span()), key, message)
+    }
+}
+
+/// The prediction or simulated plant, fully specified.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlantSpec {
+    /// Which model.
+    pub kind: PlantKind,
+    /// Plant 1 parameters (used by the beam kinds).
+    pub beam: BeamParams,
+    /// Plant 2 parameters (used by the arm).
+    pub arm: ArmParams,
+    /// Longest RK4 sub-step (s).
+    pub substep: f64,
+    /// Initial state, in the model's state order.
+    pub initial: Vec<f64>,
+}
+
+impl PlantSpec {
+    /// The model this spec describes.
+    pub fn build(&self) -> Box<dyn Model> {
+        match self.kind {
+            PlantKind::Beam => Box::new(BeamPendulum::new(self.beam)),
+            PlantKind::BeamReduced => Box::new(BeamReduced::new(self.beam)),
+            PlantKind::Arm => Box::new(TwoLinkArm::new(self.arm)),
+        }
+    }
+}
+
+/// T_servo and T_s.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Timing {
+    /// Servo period T_servo (s).
+    pub servo_period: f64,
+    /// T_s / T_servo, an integer ≥ 1.
+    pub servo_per_sample: u32,
+}
+
+impl Timing {
+    /// The MPC sample period T_s (s).
+    pub fn sample_period(&self) -> f64 {
+        self.servo_period * f64::from(self.servo_per_sample)
+    }
+}
+
+/// One inner PD loop, on actuator `i` for the `i`-th entry.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PdSpec {
+    /// Index of the measured coordinate.
+    pub channel: usize,
+    /// Proportional gain.
+    pub kp: f64,
+    /// Derivative gain.
+    pub kd: f64,
+    /// Where the rate comes from.
+    pub velocity: VelocitySource,
+}
+
+/// The inner law.
+#[derive(Debug, Clone, PartialEq)]
+pub enum LawSpec {
+    /// The setpoint is the torque.
+    Direct,
+    /// One PD per actuator.
+    Pd(Vec<PdSpec>),
+}
+
+/// The dirty-derivative filter coefficients at the servo period.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FilterSpec {
+    /// Pole a.
+    pub a: f64,
+    /// Gain b (1/s).
+    pub b: f64,
+}
+
+impl FilterSpec {
+    /// The filter s/(τ s + 1) discretised at period `t`: a = exp(−T/τ), b = (1 − a)/T.
+    pub fn from_tau(tau: f64, t: f64) -> Self {
+        let a = (-t / tau).exp();
+        FilterSpec {
+            a,
+            b: (1.0 - a) / t,
+        }
+    }
+}
+
+/// Servo loop settings.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ServoSpec {
+    /// The inner law.
+    pub law: LawSpec,
+    /// Velocity filter.
+    pub filter: FilterSpec,
+    /// Default velocity source.
+    pub velocity: VelocitySource,
+    /// |u_i| bounds (N·m), one per actuator.
+    pub torque_limit: Vec<Option<f64>>,
+    /// |du_i/dt| bounds (N·m/s), one per actuator.
+    pub rate_limit: Vec<Option<f64>>,
+}
+
+/// The outer controller.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ControllerSpec {
+    /// Zero torque throughout.
+    Free,
+    /// The inner PD loops with constant references (rad), one per loop.
+    Pd {
+        /// References.
+        reference: Vec<f64>,
+    },
+}
+
+/// What the control error is measured against.
+#[derive(Debug, Clone, PartialEq)]
+pub enum TaskSpec {
+    /// |x[channel] − target|.
+    Regulate {
+        /// State index.
+        channel: usize,
+        /// Target value.
+        target: f64,
+    },
+    /// Plant 2's rectangular tip reference; the error is the Euclidean tip error.
+    Rectangle,
+}
+
+/// The driver to run against.
+#[derive(Debug, Clone, PartialEq)]
+pub enum DriverSpec {
+    /// The simulated driver playing `Config::plant`.
+    Sim,
+}
+
+/// A validated configuration.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Config {
+    /// Where it was read from.
+    pub path: PathBuf,
+    /// The simulated plant.
+    pub plant: PlantSpec,
+    /// The prediction model (MPC).
+    pub model: Option<PlantSpec>,
+    /// Periods.
+    pub timing: Timing,
+    /// Inner loop.
+    pub servo: ServoSpec,
+    /// Outer controller.
+    pub controller: ControllerSpec,
+    /// Control task.
+    pub task: TaskSpec,
+    /// Driver.
+    pub driver: DriverSpec,
+    /// Telemetry CSV path from the file.
+    pub telemetry: Option<PathBuf>,
+    /// Default run length (s).
+    pub duration: Option<f64>,
+    /// Seed.
+    pub seed: u64,
+}
+
+impl Config {
+    /// Reads and validates a configuration file.
+    pub fn load(path: impl AsRef<Path>) -> Result<Config, ConfigError> {
+        let path = path.as_ref();
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+            path: path.display().to_string(),
+            source,
+        })?;
+        Self::parse(&text, path)
+    }
+
+    /// Validates configuration text; `path` names it in errors.
+    pub fn parse(text: &str, path: &Path) -> Result<Config, ConfigError> {
+        let name = path.display().to_string();
+        let src = Source { name: &name, text };
+        let raw = parse_raw(&src)?;
+        Self::from_raw(raw, &src, path)
+    }
+
+    fn from_raw(raw: RawConfig, src: &Source<'_>, path: &Path) -> Result<Config, ConfigError> {
+        let plant = plant_spec(&raw.plant, src, "plant")?;
+        let model = raw
+            .model
+            .as_ref()
+            .map(|m| plant_spec(m, src, "model"))
+            .transpose()?;
+        let plant_model = plant.build();
+
+        let servo_period = raw.timing.servo_period.0;
+        let servo_per_sample = match &raw.timing.sample_period {
+            None => 1,
+            Some(ts) => {
+                let ratio = ts.get_ref().0 / servo_period;
+                let n = ratio.round();
+                if n < 1.0 || (ratio - n).abs() > 1e-6 * n {
+                    return Err(src.at(
+                        ts,
+                        "timing.sample_period",
+                        format!(
+                            "must be an integer multiple of timing.servo_period ({servo_period} s), got {} s",
+                            ts.get_ref().0
+                        ),
+                    ));
+                }
+                n as u32
+            }
+        };
+        let timing = Timing {
+            servo_period,
+            servo_per_sample,
+        };
+
+        let servo = servo_spec(&raw, src, plant_model.as_ref(), servo_period)?;
+
+        let controller = match raw.controller.kind.get_ref() {
+            ControllerKind::Free => ControllerSpec::Free,
+            ControllerKind::Pd => {
+                let loops = match &servo.law {
+                    LawSpec::Pd(l) => l.len(),
+                    LawSpec::Direct => {
+                        return Err(src.at(
+                            &raw.controller.kind,
+                            "controller.kind",
+                            "\"pd\" needs servo.law = \"pd\" with [[servo.pd]] loops",
+                        ))
+                    }
+                };
+                let reference = match &raw.controller.reference {
+                    None => vec![0.0; loops],
+                    Some(r) if r.get_ref().len() == loops => {
+                        r.get_ref().iter().map(|v| v.0).collect()
+                    }
+                    Some(r) => {
+                        return Err(src.at(
+                            r,
+                            "controller.reference",
+                            format!(
+                                "needs {loops} entries (one per [[servo.pd]]), got {}",
+                                r.get_ref().len()
+                            ),
+                        ))
+                    }
+                };
+                ControllerSpec::Pd { reference }
+            }
+            ControllerKind::Mpc => {
+                return Err(src.at(
+                    &raw.controller.kind,
+                    "controller.kind",
+                    "\"mpc\" is not available in this build",
+                ))
+            }
+        };
+
+        let task = task_spec(&raw, src, plant_model.as_ref())?;
+        let mut plant = plant;
+        if plant.kind == PlantKind::Arm
+            && raw.plant.initial.is_none()
+            && task == TaskSpec::Rectangle
+        {
+            // Start at rest on the first corner, elbow φ > 0 (plants.md).
+            let (x0, y0) = crate::task::rectangle(0.0);
+            if let Some((th, ph)) = plant.arm.inverse_kinematics(x0, y0) {
+                plant.initial = vec![th, ph, 0.0, 0.0];
+            }
+        }
+        let driver = match raw.driver.kind {
+            DriverKind::Sim => DriverSpec::Sim,
+        };
+
+        Ok(Config {
+            path: path.to_path_buf(),
+            plant,
+            model,
+            timing,
+            servo,
+            controller,
+            task,
+            driver,
+            telemetry: raw.logging.telemetry.map(PathBuf::from),
+            duration: raw.run.duration.map(|d| d.0),
+            seed: raw.run.seed.unwrap_or(1),
+        })
+    }
+}
+
+fn parse_raw(src: &Source<'_>) -> Result<RawConfig, ConfigError> {
+    let de = toml::Deserializer::parse(src.text)
+        .map_err(|e| src.error(e.span(), "(syntax)", e.message().to_string()))?;
+    serde_path_to_error::deserialize(de).map_err(|e| {
+        let path = e.path().to_string();
+        let inner = e.into_inner();
+        let message = inner.message().to_string();
+        // serde reports a missing key against its parent table: name the key itself.
+        let key = match message.strip_prefix("missing field `") {
+            Some(rest) => {
+                let field = rest.split('`').next().unwrap_or(rest);
+                if path == "." || path.is_empty() {
+                    field.to_string()
+                } else {
+                    format!("{path}.{field}")
+                }
+            }
+            None => path,
+        };
+        src.error(inner.span(), &key, message)
+    })
+}
+
+fn plant_spec(raw: &RawPlant, src: &Source<'_>, table: &str) -> Result<PlantSpec, ConfigError> {
+    let mut beam = BeamParams::default();
+    let mut arm = ArmParams::default();
+    let is_beam = matches!(raw.kind, PlantKind::Beam | PlantKind::BeamReduced);
+    if let Some(b) = &raw.beam {
+        if !is_beam {
+            return Err(src.at(
+                b,
+                &format!("{table}.beam"),
+                format!("given, but {table}.kind is not a beam"),
+            ));
+        }
+        let p = b.get_ref();
+        let set = |dst: &mut f64, v: Option<f64>| {
+            if let Some(v) = v {
+                *dst = v;
+            }
+        };
+        set(&mut beam.big_m, p.M.map(|v| v.0));
+        set(&mut beam.m, p.m.map(|v| v.0));
+        set(&mut beam.big_l, p.L.map(|v| v.0));
+        set(&mut beam.l, p.l.map(|v| v.0));
+        set(&mut beam.k1, p.K1.map(|v| v.0));
+        set(&mut beam.c1d, p.C1d.map(|v| v.0));
+        set(&mut beam.c2d, p.C2d.map(|v| v.0));
+        set(&mut beam.c_cou, p.Ccou.map(|v| v.0));
+    }
+    if let Some(a) = &raw.arm {
+        if raw.kind != PlantKind::Arm {
+            return Err(src.at(
+                a,
+                &format!("{table}.arm"),
+                format!("given, but {table}.kind is not \"arm\""),
+            ));
+        }
+        let p = a.get_ref();
+        let set = |dst: &mut f64, v: Option<f64>| {
+            if let Some(v) = v {
+                *dst = v;
+            }
+        };
+        set(&mut arm.l1, p.l1.map(|v| v.0));
+        set(&mut arm.l2, p.l2.map(|v| v.0));
+        set(&mut arm.b2, p.b2.map(|v| v.0));
+        set(&mut arm.i1, p.i1.map(|v| v.0));
+        set(&mut arm.i2, p.i2.map(|v| v.0));
+        set(&mut arm.i3, p.i3.map(|v| v.0));
+        set(&mut arm.m2, p.m2.map(|v| v.0));
+        set(&mut arm.m3, p.m3.map(|v| v.0));
+    }
+    let mut spec = PlantSpec {
+        kind: raw.kind,
+        beam,
+        arm,
+        substep: raw.substep.map(|s| s.0).unwrap_or(1e-3),
+        initial: Vec::new(),
+    };
+    let model = spec.build();
+    let names = model.state_names();
+    let mut initial = vec![0.0; names.len()];
+    if let Some(init) = &raw.initial {
+        for (name, value) in init.get_ref() {
+            match names.iter().position(|n| n == name) {
+                Some(i) => initial[i] = value.0,
+                None => {
+                    return Err(src.at(
+                        init,
+                        &format!("{table}.initial.{name}"),
+                        format!("unknown state; {} has {}", model.name(), names.join(", ")),
+                    ))
+                }
+            }
+        }
+    }
+    spec.initial = initial;
+    Ok(spec)
+}
+
+fn servo_spec(
+    raw: &RawConfig,
+    src: &Source<'_>,
+    model: &dyn Model,
+    servo_period: f64,
+) -> Result<ServoSpec, ConfigError> {
+    let inputs = model.input_dim();
+    let dof = model.dof();
+    let names = model.state_names();
+    let (velocity, filter) = match &raw.servo.velocity {
+        None => (
+            VelocitySource::Filter,
+            FilterSpec::from_tau(0.1, servo_period),
+        ),
+        Some(v) => {
+            let source = v.source.unwrap_or(VelocitySource::Filter);
+            let filter = match (&v.a, &v.b, v.tau) {
+                (Some(a), Some(b), None) => FilterSpec {
+                    a: a.get_ref().0,
+                    b: b.get_ref().0,
+                },
+                (None, None, tau) => {
+                    FilterSpec::from_tau(tau.map(|t| t.0).unwrap_or(0.1), servo_period)
+                }
+                (Some(a), _, _) => {
+                    return Err(src.at(a, "servo.velocity.a", "give either tau, or both a and b"))
+                }
+                (None, Some(b), _) => {
+                    return Err(src.at(b, "servo.velocity.b", "give either tau, or both a and b"))
+                }
+            };
+            (source, filter)
+        }
+    };
+    let law = match raw.servo.law {
+        LawKind::None => LawSpec::Direct,
+        LawKind::Pd => {
+            if raw.servo.pd.len() != inputs {
+                let msg = format!(
+                    "servo.law = \"pd\" needs one [[servo.pd]] per actuator ({inputs} for {}), got {}",
+                    model.name(),
+                    raw.servo.pd.len()
+                );
+                return Err(match raw.servo.pd.first() {
+                    Some(first) => src.at(first, "servo.pd", msg),
+                    None => src.error(None, "servo.pd", msg),
+                });
+            }
+            let mut loops = Vec::with_capacity(inputs);
+            for (i, pd) in raw.servo.pd.iter().enumerate() {
+                let p = pd.get_ref();
+                let channel = names[..dof]
+                    .iter()
+                    .position(|n| *n == p.channel)
+                    .ok_or_else(|| {
+                        src.at(
+                            pd,
+                            &format!("servo.pd[{i}].channel"),
+                            format!(
+                                "\"{}\" is not a coordinate of {}; use one of {}",
+                                p.channel,
+                                model.name(),
+                                names[..dof].join(", ")
+                            ),
+                        )
+                    })?;
+                loops.push(PdSpec {
+                    channel,
+                    kp: p.kp.0,
+                    kd: p.kd.0,
+                    velocity: p.velocity.unwrap_or(velocity),
+                });
+            }
+            LawSpec::Pd(loops)
+        }
+    };
+    let per_input = |v: &Option<Spanned<Vec<raw::Positive>>>,
+                     key: &str|
+     -> Result<Vec<Option<f64>>, ConfigError> {
+        match v {
+            None => Ok(vec![None; inputs]),
+            Some(s) if s.get_ref().len() == inputs => {
+                Ok(s.get_ref().iter().map(|p| Some(p.0)).collect())
+            }
+            Some(s) => Err(src.at(
+                s,
+                key,
+                format!(
+                    "needs {inputs} entries (one per actuator), got {}",
+                    s.get_ref().len()
+                ),
+            )),
+        }
+    };
+    let (torque_limit, rate_limit) = match &raw.servo.limits {
+        None => (vec![None; inputs], vec![None; inputs]),
+        Some(l) => (
+            per_input(&l.torque, "servo.limits.torque")?,
+            per_input(&l.rate, "servo.limits.rate")?,
+        ),
+    };
+    Ok(ServoSpec {
+        law,
+        filter,
+        velocity,
+        torque_limit,
+        rate_limit,
+    })
+}
+
+fn task_spec(
+    raw: &RawConfig,
+    src: &Source<'_>,
+    model: &dyn Model,
+) -> Result<TaskSpec, ConfigError> {
+    let names = model.state_names();
+    let Some(task) = &raw.task else {
+        return Ok(match raw.plant.kind {
+            PlantKind::Arm => TaskSpec::Rectangle,
+            PlantKind::Beam | PlantKind::BeamReduced => TaskSpec::Regulate {
+                channel: 0,
+                target: 0.0,
+            },
+        });
+    };
+    match task.kind {
+        TaskKind::Regulate => {
+            let channel = match &task.channel {
+                None => 0,
+                Some(c) => names.iter().position(|n| n == c.get_ref()).ok_or_else(|| {
+                    src.at(
+                        c,
+                        "task.channel",
+                        format!("unknown state; use one of {}", names.join(", ")),
+                    )
+                })?,
+            };
+            Ok(TaskSpec::Regulate {
+                channel,
+                target: task.target.map(|t| t.0).unwrap_or(0.0),
+            })
+        }
+        TaskKind::Rectangle => Ok(TaskSpec::Rectangle),
+    }
+}

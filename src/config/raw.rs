@@ -1,0 +1,319 @@
+//! The raw configuration: what the TOML file says, parsed by serde, nothing inferred.
+//!
+//! Every struct denies unknown keys and every leaf that has a range is a checked newtype,
+//! so the TOML deserializer itself reports unknown keys, wrong types and out-of-range
+//! values with the line and key. Checks that relate several keys happen in
+//! [`super::Config::from_raw`], which gets the positions it needs from [`Spanned`].
+
+use std::collections::BTreeMap;
+
+use serde::Deserialize;
+use toml::Spanned;
+
+macro_rules! checked_f64 {
+    ($(#[$doc:meta])* $name:ident, $ok:expr, $what:literal) => {
+        $(#[$doc])*
+        #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+        #[serde(try_from = "f64")]
+        pub struct $name(pub f64);
+
+        impl TryFrom<f64> for $name {
+            type Error = String;
+            fn try_from(v: f64) -> Result<Self, String> {
+                let ok: fn(f64) -> bool = $ok;
+                if v.is_finite() && ok(v) {
+                    Ok($name(v))
+                } else {
+                    Err(format!(concat!("must be ", $what, ", got {}"), v))
+                }
+            }
+        }
+    };
+}
+
+checked_f64!(
+    /// A finite number > 0.
+    Positive, |v| v > 0.0, "a finite number > 0"
+);
+checked_f64!(
+    /// A finite number ≥ 0.
+    NonNegative, |v| v >= 0.0, "a finite number >= 0"
+);
+checked_f64!(
+    /// A probability in [0, 1].
+    Probability, |v| (0.0..=1.0).contains(&v), "in [0, 1]"
+);
+checked_f64!(
+    /// Any finite number.
+    Finite, |_| true, "finite"
+);
+
+/// The whole file.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawConfig {
+    /// The simulated plant (used by `driver = "sim"`).
+    pub plant: RawPlant,
+    /// The prediction model of the MPC.
+    pub model: Option<RawPlant>,
+    /// Servo and sample periods.
+    pub timing: RawTiming,
+    /// The inner loop.
+    #[serde(default)]
+    pub servo: RawServo,
+    /// The outer controller.
+    pub controller: RawController,
+    /// The control task: what the error is measured against.
+    pub task: Option<RawTask>,
+    /// The driver.
+    #[serde(default)]
+    pub driver: RawDriver,
+    /// Log and telemetry paths.
+    #[serde(default)]
+    pub logging: RawLogging,
+    /// Run length and seed.
+    #[serde(default)]
+    pub run: RawRun,
+}
+
+/// Which built-in model.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PlantKind {
+    /// Plant 1, full (eq. 4-5).
+    Beam,
+    /// Plant 1, reduced (eq. 6): input φ̈_d.
+    BeamReduced,
+    /// Plant 2, the two-link arm.
+    Arm,
+}
+
+/// `[plant]` or `[model]`.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawPlant {
+    /// Which model.
+    pub kind: PlantKind,
+    /// Longest RK4 sub-step (s).
+    pub substep: Option<Positive>,
+    /// Initial state by state name; unnamed entries start at 0.
+    pub initial: Option<Spanned<BTreeMap<String, Finite>>>,
+    /// Plant 1 parameter overrides.
+    pub beam: Option<Spanned<RawBeamParams>>,
+    /// Plant 2 parameter overrides.
+    pub arm: Option<Spanned<RawArmParams>>,
+}
+
+/// Plant 1 parameters, named as in Table 1; omitted ones keep the chapter's values.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+#[allow(non_snake_case)]
+pub struct RawBeamParams {
+    /// Beam mass (kg).
+    pub M: Option<Positive>,
+    /// Pendulum mass (kg).
+    pub m: Option<Positive>,
+    /// Beam length (m).
+    pub L: Option<Positive>,
+    /// Pendulum length (m).
+    pub l: Option<Positive>,
+    /// Stiffness (N·m/rad).
+    pub K1: Option<NonNegative>,
+    /// Beam damping (N·m·s/rad).
+    pub C1d: Option<NonNegative>,
+    /// Pendulum damping (N·m·s/rad).
+    pub C2d: Option<NonNegative>,
+    /// Coulomb friction (N·m).
+    pub Ccou: Option<NonNegative>,
+}
+
+/// Plant 2 parameters, named as in Table 10.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawArmParams {
+    /// Link 1 length (m).
+    pub l1: Option<Positive>,
+    /// Link 2 length (m).
+    pub l2: Option<Positive>,
+    /// Link 2 centre of mass from joint 2 (m).
+    pub b2: Option<NonNegative>,
+    /// Link 1 inertia (kg·m²).
+    #[serde(rename = "I1")]
+    pub i1: Option<NonNegative>,
+    /// Link 2 inertia (kg·m²).
+    #[serde(rename = "I2")]
+    pub i2: Option<NonNegative>,
+    /// Hand inertia (kg·m²).
+    #[serde(rename = "I3")]
+    pub i3: Option<NonNegative>,
+    /// Link 2 mass (kg).
+    pub m2: Option<NonNegative>,
+    /// Load mass (kg).
+    pub m3: Option<NonNegative>,
+}
+
+/// `[timing]`.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawTiming {
+    /// T_servo (s).
+    pub servo_period: Positive,
+    /// T_s (s), an integer multiple of T_servo; defaults to T_servo.
+    pub sample_period: Option<Spanned<Positive>>,
+}
+
+/// Where a loop's rate comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum VelocitySource {
+    /// The driver's own rate (the board's estimate; the simulated plant's true rate).
+    #[serde(alias = "plant", alias = "board")]
+    Measured,
+    /// The dirty-derivative filter of eq. 26-27 on the measured position.
+    Filter,
+}
+
+/// The inner law.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum LawKind {
+    /// The setpoint is the torque.
+    #[default]
+    None,
+    /// One PD per actuator on a measured coordinate.
+    Pd,
+}
+
+/// `[servo]`.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawServo {
+    /// The inner law.
+    #[serde(default)]
+    pub law: LawKind,
+    /// `[[servo.pd]]`, one per actuator, in actuator order.
+    #[serde(default)]
+    pub pd: Vec<Spanned<RawPd>>,
+    /// The velocity filters.
+    pub velocity: Option<RawVelocity>,
+    /// Actuator limits.
+    pub limits: Option<RawLimits>,
+}
+
+/// `[[servo.pd]]`: τ = kp (r − y) + kd (ṙ − ẏ).
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawPd {
+    /// The measured coordinate y, by state name ("theta", "phi").
+    pub channel: String,
+    /// Proportional gain (N·m/rad).
+    pub kp: Finite,
+    /// Derivative gain (N·m·s/rad).
+    pub kd: Finite,
+    /// Where ẏ comes from; defaults to `[servo.velocity].source`.
+    pub velocity: Option<VelocitySource>,
+}
+
+/// `[servo.velocity]`: v(k) = a v(k−1) + b (x(k) − x(k−1)).
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawVelocity {
+    /// Default source for the loops.
+    pub source: Option<VelocitySource>,
+    /// Filter time constant τf (s); a = exp(−T/τf), b = (1 − a)/T.
+    pub tau: Option<Positive>,
+    /// Explicit filter pole a (with b).
+    pub a: Option<Spanned<Finite>>,
+    /// Explicit filter gain b (with a).
+    pub b: Option<Spanned<Finite>>,
+}
+
+/// `[servo.limits]`, per actuator.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawLimits {
+    /// |u_i| ≤ torque_i (N·m).
+    pub torque: Option<Spanned<Vec<Positive>>>,
+    /// |du_i/dt| ≤ rate_i (N·m/s).
+    pub rate: Option<Spanned<Vec<Positive>>>,
+}
+
+/// Which outer controller.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ControllerKind {
+    /// Zero torque.
+    Free,
+    /// The inner law with a constant reference.
+    Pd,
+    /// The evolutionary MPC (next milestone).
+    Mpc,
+}
+
+/// `[controller]`.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawController {
+    /// Which controller.
+    pub kind: Spanned<ControllerKind>,
+    /// Constant references of the PD loops (rad), for `kind = "pd"`; default 0.
+    pub reference: Option<Spanned<Vec<Finite>>>,
+}
+
+/// The control task.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TaskKind {
+    /// Drive one coordinate to a target.
+    Regulate,
+    /// Plant 2's rectangle (plants.md, eq. 28 corrected).
+    Rectangle,
+}
+
+/// `[task]`.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawTask {
+    /// Which task.
+    pub kind: TaskKind,
+    /// For `regulate`: the coordinate, by state name.
+    pub channel: Option<Spanned<String>>,
+    /// For `regulate`: the target (rad).
+    pub target: Option<Finite>,
+}
+
+/// Which driver.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum DriverKind {
+    /// The simulated driver playing `[plant]`.
+    #[default]
+    Sim,
+}
+
+/// `[driver]`.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawDriver {
+    /// Which driver.
+    #[serde(default)]
+    pub kind: DriverKind,
+}
+
+/// `[logging]`.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawLogging {
+    /// Telemetry CSV path (the command line's `--telemetry` wins).
+    pub telemetry: Option<String>,
+}
+
+/// `[run]`.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawRun {
+    /// Run length (s) when the command line gives none.
+    pub duration: Option<Positive>,
+    /// Seed of every random choice (EA, sensor noise).
+    pub seed: Option<u64>,
+}

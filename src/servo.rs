@@ -1,0 +1,226 @@
+//! The inner loop that runs every servo period: velocity filters, the setpoint held from
+//! the outer controller (zero-order hold per T_s), the inner law, then amplitude and rate
+//! saturation.
+//!
+//! Invariant: after [`Servo::new`] a [`Servo::tick`] never allocates, blocks, or does I/O;
+//! it is the real-time hot path of the daemon and the same code the simulator runs.
+
+use evompc_drivers::{Command, Measurement, MAX_AXES};
+
+use crate::config::{FilterSpec, LawSpec, PdSpec, ServoSpec, VelocitySource};
+
+/// The dirty-derivative filter v(k) = a·v(k−1) + b·(x(k) − x(k−1)) on every coordinate.
+#[derive(Debug, Clone)]
+pub struct VelocityFilter {
+    a: f64,
+    b: f64,
+    prev: [f64; MAX_AXES],
+    v: [f64; MAX_AXES],
+    primed: bool,
+}
+
+impl VelocityFilter {
+    /// A filter with the given coefficients, at rest.
+    pub fn new(spec: FilterSpec) -> Self {
+        VelocityFilter {
+            a: spec.a,
+            b: spec.b,
+            prev: [0.0; MAX_AXES],
+            v: [0.0; MAX_AXES],
+            primed: false,
+        }
+    }
+
+    /// Feeds one sample of the positions; returns the filtered rates.
+    pub fn update(&mut self, pos: &[f64]) -> &[f64; MAX_AXES] {
+        let n = pos.len().min(MAX_AXES);
+        if !self.primed {
+            // The first sample has no predecessor; starting from it (not from 0) avoids a
+            // spurious velocity kick when the rig is not at the origin.
+            self.prev[..n].copy_from_slice(&pos[..n]);
+            self.primed = true;
+        }
+        for i in 0..n {
+            self.v[i] = self.a * self.v[i] + self.b * (pos[i] - self.prev[i]);
+            self.prev[i] = pos[i];
+        }
+        &self.v
+    }
+
+    /// The current estimates.
+    pub fn rates(&self) -> &[f64; MAX_AXES] {
+        &self.v
+    }
+}
+
+/// How the setpoint of a PD loop evolves between outer samples.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ReferenceMode {
+    /// The setpoint is the reference r, held; ṙ = 0 (the reference shaper, a fixed PD).
+    Hold,
+    /// The setpoint is r̈, held; r and ṙ are integrated at the servo rate (the MBPC's φ̈_d).
+    Acceleration,
+}
+
+/// What the outer controller asks of the servo for the current sample.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Setpoint {
+    /// Zero torque (free response, or a safe state).
+    Off,
+    /// One value per actuator: the torque for a direct law, the reference (or its
+    /// acceleration) for a PD law.
+    Values([f64; MAX_AXES]),
+}
+
+/// What one tick produced, for telemetry.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TickOutput {
+    /// The saturated command sent to the driver.
+    pub command: Command,
+    /// The command before saturation.
+    pub unsaturated: [f64; MAX_AXES],
+    /// The PD references r in force during this tick.
+    pub reference: [f64; MAX_AXES],
+    /// The PD reference rates ṙ in force during this tick.
+    pub reference_rate: [f64; MAX_AXES],
+}
+
+/// The servo loop's state.
+#[derive(Debug, Clone)]
+pub struct Servo {
+    period: f64,
+    inputs: usize,
+    law: LawSpec,
+    mode: ReferenceMode,
+    filter: VelocityFilter,
+    torque_limit: [f64; MAX_AXES],
+    rate_limit: [f64; MAX_AXES],
+    setpoint: Setpoint,
+    r: [f64; MAX_AXES],
+    r_dot: [f64; MAX_AXES],
+    last_u: [f64; MAX_AXES],
+}
+
+impl Servo {
+    /// A servo for `inputs` actuators at `period` seconds.
+    pub fn new(spec: &ServoSpec, period: f64, inputs: usize, mode: ReferenceMode) -> Self {
+        let lim = |v: &[Option<f64>]| {
+            let mut out = [f64::INFINITY; MAX_AXES];
+            for (o, l) in out.iter_mut().zip(v) {
+                *o = l.unwrap_or(f64::INFINITY);
+            }
+            out
+        };
+        Servo {
+            period,
+            inputs,
+            law: spec.law.clone(),
+            mode,
+            filter: VelocityFilter::new(spec.filter),
+            torque_limit: lim(&spec.torque_limit),
+            rate_limit: lim(&spec.rate_limit),
+            setpoint: Setpoint::Off,
+            r: [0.0; MAX_AXES],
+            r_dot: [0.0; MAX_AXES],
+            last_u: [0.0; MAX_AXES],
+        }
+    }
+
+    /// Sets the setpoint held from the next tick on (the zero-order hold of the outer loop).
+    pub fn set_setpoint(&mut self, sp: Setpoint) {
+        self.setpoint = sp;
+    }
+
+    /// The setpoint in force.
+    pub fn setpoint(&self) -> Setpoint {
+        self.setpoint
+    }
+
+    /// Re-initialises the integrated PD references (r, ṙ), e.g. to the measured pendulum
+    /// state when the MBPC starts.
+    pub fn set_reference_state(&mut self, r: &[f64], r_dot: &[f64]) {
+        let n = r.len().min(MAX_AXES);
+        self.r[..n].copy_from_slice(&r[..n]);
+        let n = r_dot.len().min(MAX_AXES);
+        self.r_dot[..n].copy_from_slice(&r_dot[..n]);
+    }
+
+    /// The filtered rates of the last tick.
+    pub fn filtered_rates(&self) -> &[f64; MAX_AXES] {
+        self.filter.rates()
+    }
+
+    /// The servo period (s).
+    pub fn period(&self) -> f64 {
+        self.period
+    }
+
+    /// A coordinate's rate from the configured source; the filter stands in where the
+    /// driver provides no rates of its own.
+    pub fn rate(&self, meas: &Measurement, channel: usize, source: VelocitySource) -> f64 {
+        match source {
+            VelocitySource::Measured if meas.vel_valid => meas.vel[channel],
+            _ => self.filter.rates()[channel],
+        }
+    }
+
+    /// One servo period: filter, law, saturation. Never allocates.
+    pub fn tick(&mut self, meas: &Measurement) -> TickOutput {
+        let dof = meas.dof.min(MAX_AXES);
+        self.filter.update(&meas.pos[..dof]);
+        let n = self.inputs;
+        let mut raw = [0.0; MAX_AXES];
+        let values = match self.setpoint {
+            Setpoint::Off => None,
+            Setpoint::Values(v) => Some(v),
+        };
+        if let Some(v) = values {
+            match &self.law {
+                LawSpec::Direct => raw[..n].copy_from_slice(&v[..n]),
+                LawSpec::Pd(loops) => {
+                    if self.mode == ReferenceMode::Hold {
+                        self.r[..n].copy_from_slice(&v[..n]);
+                        self.r_dot[..n].iter_mut().for_each(|x| *x = 0.0);
+                    }
+                    for (i, pd) in loops.iter().enumerate().take(n) {
+                        raw[i] = self.pd(meas, pd, i);
+                    }
+                }
+            }
+        }
+        let mut command = Command::zero(n);
+        for i in 0..n {
+            let max_step = self.rate_limit[i] * self.period;
+            let stepped = raw[i].clamp(self.last_u[i] - max_step, self.last_u[i] + max_step);
+            let u = stepped.clamp(-self.torque_limit[i], self.torque_limit[i]);
+            command.torque[i] = u;
+        }
+        // A free (Off) servo commands exact zeros: the rate limit must not delay a stop.
+        if values.is_none() {
+            command = Command::zero(n);
+        }
+        self.last_u = command.torque;
+        let out = TickOutput {
+            command,
+            unsaturated: raw,
+            reference: self.r,
+            reference_rate: self.r_dot,
+        };
+        if let (Some(v), ReferenceMode::Acceleration) = (values, self.mode) {
+            // Integrate the reference over this tick with the held acceleration (exact for
+            // a double integrator, so it equals the model's RK4 of φ̈_d).
+            let t = self.period;
+            for i in 0..n {
+                self.r[i] += self.r_dot[i] * t + 0.5 * v[i] * t * t;
+                self.r_dot[i] += v[i] * t;
+            }
+        }
+        out
+    }
+
+    fn pd(&self, meas: &Measurement, pd: &PdSpec, i: usize) -> f64 {
+        let y = meas.pos[pd.channel];
+        let y_dot = self.rate(meas, pd.channel, pd.velocity);
+        pd.kp * (self.r[i] - y) + pd.kd * (self.r_dot[i] - y_dot)
+    }
+}

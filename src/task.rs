@@ -1,0 +1,41 @@
+//! The control task: the reference each output should follow and the error measure the
+//! summaries and the MPC's Ē* use.
+
+use crate::config::TaskSpec;
+
+/// Plant 2's rectangle (plants.md): centred on the base, 0.84 m × 0.42 m, clockwise from
+/// (0.42, −0.21), 4 s a side; it repeats every 16 s.
+pub fn rectangle(t: f64) -> (f64, f64) {
+    let t = t.rem_euclid(16.0);
+    if t < 4.0 {
+        (0.42 - 0.21 * t, -0.21)
+    } else if t < 8.0 {
+        (-0.42, -0.21 + 0.105 * (t - 4.0))
+    } else if t < 12.0 {
+        (-0.42 + 0.21 * (t - 8.0), 0.21)
+    } else {
+        (0.42, 0.21 - 0.105 * (t - 12.0))
+    }
+}
+
+impl TaskSpec {
+    /// The scalar error at time `t` for state `x` with derived outputs `y`
+    /// (`|x_i − target|`, or the Euclidean tip error of the rectangle).
+    pub fn error(&self, t: f64, x: &[f64], y: &[f64]) -> f64 {
+        match *self {
+            TaskSpec::Regulate { channel, target } => (x[channel] - target).abs(),
+            TaskSpec::Rectangle => {
+                let (xr, yr) = rectangle(t);
+                ((y[0] - xr).powi(2) + (y[1] - yr).powi(2)).sqrt()
+            }
+        }
+    }
+
+    /// The reference outputs at `t`, for telemetry (`x_ref, y_ref` of the rectangle).
+    pub fn reference_outputs(&self, t: f64) -> Option<(f64, f64)> {
+        match self {
+            TaskSpec::Rectangle => Some(rectangle(t)),
+            TaskSpec::Regulate { .. } => None,
+        }
+    }
+}
