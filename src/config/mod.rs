@@ -28,6 +28,18 @@ pub enum ConfigError {
         /// Why.
         source: std::io::Error,
     },
+    /// The file is not valid TOML.
+    #[error("{path}:{line}:{column}: TOML syntax: {message}")]
+    Syntax {
+        /// The file.
+        path: String,
+        /// 1-based line.
+        line: usize,
+        /// 1-based column.
+        column: usize,
+        /// What is wrong.
+        message: String,
+    },
     /// The file says something invalid.
     #[error("{path}:{line}:{column}: key `{key}`: {message}")]
     Invalid {
@@ -48,7 +60,7 @@ impl ConfigError {
     /// The line the error points at, if it points at one.
     pub fn line(&self) -> Option<usize> {
         match self {
-            ConfigError::Invalid { line, .. } => Some(*line),
+            ConfigError::Invalid { line, .. } | ConfigError::Syntax { line, .. } => Some(*line),
             ConfigError::Io { .. } => None,
         }
     }
@@ -56,7 +68,7 @@ impl ConfigError {
     pub fn key(&self) -> Option<&str> {
         match self {
             ConfigError::Invalid { key, .. } => Some(key),
-            ConfigError::Io { .. } => None,
+            ConfigError::Io { .. } | ConfigError::Syntax { .. } => None,
         }
     }
 }
@@ -86,8 +98,36 @@ impl Source<'_> {
             message: message.into(),
         }
     }
+    fn syntax(&self, span: Option<Range<usize>>, message: &str) -> ConfigError {
+        match self.error(span, "", message) {
+            ConfigError::Invalid {
+                path,
+                line,
+                column,
+                message,
+                ..
+            } => ConfigError::Syntax {
+                path,
+                line,
+                column,
+                message,
+            },
+            other => other,
+        }
+    }
     fn at<T>(&self, spanned: &Spanned<T>, key: &str, message: impl Into<String>) -> ConfigError {
         self.error(Some(spanned.span()), key, message)
+    }
+}
+
+/// A caller-supplied model inside a [`PlantSpec`]; compared by name, since models carry
+/// no equality of their own.
+#[derive(Debug, Clone)]
+pub struct CustomModel(pub Box<dyn Model>);
+
+impl PartialEq for CustomModel {
+    fn eq(&self, other: &Self) -> bool {
+        self.0.name() == other.0.name()
     }
 }
 
@@ -104,15 +144,21 @@ pub struct PlantSpec {
     pub substep: f64,
     /// Initial state, in the model's state order.
     pub initial: Vec<f64>,
+    /// The caller's model, for `kind = "custom"`.
+    pub custom: Option<CustomModel>,
 }
 
 impl PlantSpec {
     /// The model this spec describes.
     pub fn build(&self) -> Box<dyn Model> {
-        match self.kind {
-            PlantKind::Beam => Box::new(BeamPendulum::new(self.beam)),
-            PlantKind::BeamReduced => Box::new(BeamReduced::new(self.beam)),
-            PlantKind::Arm => Box::new(TwoLinkArm::new(self.arm)),
+        match (self.kind, &self.custom) {
+            (PlantKind::Beam, _) => Box::new(BeamPendulum::new(self.beam)),
+            (PlantKind::BeamReduced, _) => Box::new(BeamReduced::new(self.beam)),
+            (PlantKind::Arm, _) => Box::new(TwoLinkArm::new(self.arm)),
+            (PlantKind::Custom, Some(m)) => m.0.boxed_clone(),
+            // `plant_spec` refuses a custom kind without a model, so this is unreachable
+            // from a validated Config; a stand-in keeps `build` total.
+            (PlantKind::Custom, None) => Box::new(BeamPendulum::new(self.beam)),
         }
     }
 }
@@ -263,18 +309,35 @@ impl Config {
 
     /// Validates configuration text; `path` names it in errors.
     pub fn parse(text: &str, path: &Path) -> Result<Config, ConfigError> {
+        Self::parse_with_plant(text, path, None)
+    }
+
+    /// Validates configuration text in which `kind = "custom"` (in `[plant]` and/or
+    /// `[model]`) stands for `custom`: state names, PD channels and the task are then
+    /// checked against the caller's model. This is how a user's crate runs a plant of its
+    /// own without editing evompc (docs/custom-plant.md).
+    pub fn parse_with_plant(
+        text: &str,
+        path: &Path,
+        custom: Option<Box<dyn Model>>,
+    ) -> Result<Config, ConfigError> {
         let name = path.display().to_string();
         let src = Source { name: &name, text };
         let raw = parse_raw(&src)?;
-        Self::from_raw(raw, &src, path)
+        Self::from_raw(raw, &src, path, custom.map(CustomModel))
     }
 
-    fn from_raw(raw: RawConfig, src: &Source<'_>, path: &Path) -> Result<Config, ConfigError> {
-        let plant = plant_spec(&raw.plant, src, "plant")?;
+    fn from_raw(
+        raw: RawConfig,
+        src: &Source<'_>,
+        path: &Path,
+        custom: Option<CustomModel>,
+    ) -> Result<Config, ConfigError> {
+        let plant = plant_spec(&raw.plant, src, "plant", custom.as_ref())?;
         let model = raw
             .model
             .as_ref()
-            .map(|m| plant_spec(m, src, "model"))
+            .map(|m| plant_spec(m, src, "model", custom.as_ref()))
             .transpose()?;
         let plant_model = plant.build();
 
@@ -377,10 +440,14 @@ impl Config {
 }
 
 fn parse_raw(src: &Source<'_>) -> Result<RawConfig, ConfigError> {
-    let de = toml::Deserializer::parse(src.text)
-        .map_err(|e| src.error(e.span(), "(syntax)", e.message().to_string()))?;
+    let de = toml::Deserializer::parse(src.text).map_err(|e| src.syntax(e.span(), e.message()))?;
     serde_path_to_error::deserialize(de).map_err(|e| {
-        let path = e.path().to_string();
+        // `Spanned` wraps values in a private field that would otherwise show in the path.
+        let path = e
+            .path()
+            .to_string()
+            .replace(".$__serde_spanned_private_value", "")
+            .replace("$__serde_spanned_private_value", "");
         let inner = e.into_inner();
         let message = inner.message().to_string();
         // serde reports a missing key against its parent table: name the key itself.
@@ -399,10 +466,27 @@ fn parse_raw(src: &Source<'_>) -> Result<RawConfig, ConfigError> {
     })
 }
 
-fn plant_spec(raw: &RawPlant, src: &Source<'_>, table: &str) -> Result<PlantSpec, ConfigError> {
+fn plant_spec(
+    raw: &RawPlant,
+    src: &Source<'_>,
+    table: &str,
+    custom: Option<&CustomModel>,
+) -> Result<PlantSpec, ConfigError> {
+    let kind = *raw.kind.get_ref();
+    let custom = match (kind, custom) {
+        (PlantKind::Custom, None) => {
+            return Err(src.at(
+                &raw.kind,
+                &format!("{table}.kind"),
+                "\"custom\" needs a model from the library API (Config::parse_with_plant)",
+            ))
+        }
+        (PlantKind::Custom, Some(m)) => Some(m.clone()),
+        _ => None,
+    };
     let mut beam = BeamParams::default();
     let mut arm = ArmParams::default();
-    let is_beam = matches!(raw.kind, PlantKind::Beam | PlantKind::BeamReduced);
+    let is_beam = matches!(kind, PlantKind::Beam | PlantKind::BeamReduced);
     if let Some(b) = &raw.beam {
         if !is_beam {
             return Err(src.at(
@@ -427,7 +511,7 @@ fn plant_spec(raw: &RawPlant, src: &Source<'_>, table: &str) -> Result<PlantSpec
         set(&mut beam.c_cou, p.Ccou.map(|v| v.0));
     }
     if let Some(a) = &raw.arm {
-        if raw.kind != PlantKind::Arm {
+        if kind != PlantKind::Arm {
             return Err(src.at(
                 a,
                 &format!("{table}.arm"),
@@ -450,11 +534,12 @@ fn plant_spec(raw: &RawPlant, src: &Source<'_>, table: &str) -> Result<PlantSpec
         set(&mut arm.m3, p.m3.map(|v| v.0));
     }
     let mut spec = PlantSpec {
-        kind: raw.kind,
+        kind,
         beam,
         arm,
         substep: raw.substep.map(|s| s.0).unwrap_or(1e-3),
         initial: Vec::new(),
+        custom,
     };
     let model = spec.build();
     let names = model.state_names();
@@ -594,9 +679,9 @@ fn task_spec(
 ) -> Result<TaskSpec, ConfigError> {
     let names = model.state_names();
     let Some(task) = &raw.task else {
-        return Ok(match raw.plant.kind {
+        return Ok(match raw.plant.kind.get_ref() {
             PlantKind::Arm => TaskSpec::Rectangle,
-            PlantKind::Beam | PlantKind::BeamReduced => TaskSpec::Regulate {
+            PlantKind::Beam | PlantKind::BeamReduced | PlantKind::Custom => TaskSpec::Regulate {
                 channel: 0,
                 target: 0.0,
             },

@@ -86,6 +86,8 @@ pub enum PlantKind {
     BeamReduced,
     /// Plant 2, the two-link arm.
     Arm,
+    /// A model supplied by the caller through [`super::Config::parse_with_plant`].
+    Custom,
 }
 
 /// `[plant]` or `[model]`.
@@ -93,7 +95,7 @@ pub enum PlantKind {
 #[serde(deny_unknown_fields)]
 pub struct RawPlant {
     /// Which model.
-    pub kind: PlantKind,
+    pub kind: Spanned<PlantKind>,
     /// Longest RK4 sub-step (s).
     pub substep: Option<Positive>,
     /// Initial state by state name; unnamed entries start at 0.

@@ -1,0 +1,130 @@
+//! The binary as a user runs it: `evompc sim` writing telemetry, `evompc check-config` on
+//! good and broken files.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn evompc() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_evompc"));
+    c.current_dir(env!("CARGO_MANIFEST_DIR"));
+    c
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("cli");
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.join(name)
+}
+
+fn read_csv(path: &Path) -> (Vec<String>, Vec<Vec<f64>>) {
+    let mut r = csv::Reader::from_path(path).unwrap();
+    let header = r.headers().unwrap().iter().map(String::from).collect();
+    let rows = r
+        .records()
+        .map(|rec| rec.unwrap().iter().map(|v| v.parse().unwrap()).collect())
+        .collect();
+    (header, rows)
+}
+
+#[test]
+fn sim_writes_telemetry_whose_theta_gives_the_free_figure() {
+    let out = scratch("free.csv");
+    let status = evompc()
+        .args([
+            "sim",
+            "--config",
+            "config/beam-free.toml",
+            "--duration",
+            "15",
+            "--telemetry",
+        ])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        status.status.success(),
+        "{}",
+        String::from_utf8_lossy(&status.stderr)
+    );
+    let stdout = String::from_utf8_lossy(&status.stdout);
+    assert!(stdout.contains("mean |error| = 0.0553"), "{stdout}");
+    let (header, rows) = read_csv(&out);
+    assert_eq!(header, ["t", "theta", "phi", "theta_dot", "phi_dot", "u"]);
+    assert_eq!(rows.len(), 376);
+    for (k, row) in rows.iter().enumerate() {
+        assert!(
+            (row[0] - k as f64 * 0.04).abs() < 1e-9,
+            "row {k} at t = {}",
+            row[0]
+        );
+    }
+    let mean = rows.iter().map(|r| r[1].abs()).sum::<f64>() / rows.len() as f64;
+    assert!((mean - 0.05533).abs() < 0.05533 * 0.003, "mean |θ| {mean}");
+}
+
+#[test]
+fn sim_telemetry_of_the_arm_has_tip_and_reference_columns() {
+    let out = scratch("robot.csv");
+    let status = evompc()
+        .args([
+            "sim",
+            "--config",
+            "config/robot-free.toml",
+            "--duration",
+            "1",
+            "--telemetry",
+        ])
+        .arg(&out)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let (header, rows) = read_csv(&out);
+    assert_eq!(
+        header,
+        [
+            "t",
+            "theta",
+            "phi",
+            "theta_dot",
+            "phi_dot",
+            "u1",
+            "u2",
+            "x",
+            "y",
+            "x_ref",
+            "y_ref"
+        ]
+    );
+    assert_eq!(rows.len(), 51);
+}
+
+#[test]
+fn check_config_accepts_every_shipped_config() {
+    for entry in std::fs::read_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join("config")).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().is_some_and(|e| e == "toml") {
+            let out = evompc().arg("check-config").arg(&path).output().unwrap();
+            assert!(
+                out.status.success(),
+                "{}: {}",
+                path.display(),
+                String::from_utf8_lossy(&out.stderr)
+            );
+        }
+    }
+}
+
+#[test]
+fn check_config_rejects_a_broken_file_with_line_and_key() {
+    let bad = scratch("bad.toml");
+    std::fs::write(
+        &bad,
+        "[plant]\nkind = \"beam\"\n\n[timing]\nservo_period = -0.001\n\n[controller]\nkind = \"free\"\n",
+    )
+    .unwrap();
+    let out = evompc().arg("check-config").arg(&bad).output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("bad.toml:5:"), "{err}");
+    assert!(err.contains("timing.servo_period"), "{err}");
+}

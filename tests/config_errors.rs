@@ -1,0 +1,124 @@
+//! Configuration errors name the file, the line and the key.
+
+use std::path::Path;
+
+use evompc::config::{Config, ConfigError};
+
+const GOOD: &str = r#"
+[plant]
+kind = "beam"
+initial = { theta = 0.1 }
+
+[timing]
+servo_period = 0.001
+sample_period = 0.04
+
+[servo]
+law = "pd"
+
+[[servo.pd]]
+channel = "phi"
+kp = 5.0
+kd = 0.6
+
+[controller]
+kind = "pd"
+"#;
+
+fn parse(text: &str) -> Result<Config, ConfigError> {
+    Config::parse(text, Path::new("lab.toml"))
+}
+
+fn expect_error(text: &str, line: usize, key: &str, needle: &str) {
+    let err = parse(text).expect_err("must be rejected");
+    let msg = err.to_string();
+    assert_eq!(err.line(), Some(line), "{msg}");
+    assert_eq!(err.key(), Some(key), "{msg}");
+    assert!(msg.starts_with(&format!("lab.toml:{line}:")), "{msg}");
+    assert!(msg.contains(needle), "{msg}");
+}
+
+#[test]
+fn good_config_parses() {
+    let cfg = parse(GOOD).unwrap();
+    assert_eq!(cfg.timing.servo_per_sample, 40);
+    assert_eq!(cfg.plant.initial, vec![0.1, 0.0, 0.0, 0.0]);
+}
+
+#[test]
+fn missing_key() {
+    let text = GOOD.replace("servo_period = 0.001\n", "");
+    expect_error(&text, 6, "timing.servo_period", "missing field");
+}
+
+#[test]
+fn unknown_key() {
+    let text = GOOD.replace("kd = 0.6", "kd = 0.6\nki = 0.1");
+    expect_error(&text, 17, "servo.pd[0].ki", "unknown field `ki`");
+}
+
+#[test]
+fn wrong_type() {
+    let text = GOOD.replace("kp = 5.0", "kp = \"five\"");
+    expect_error(&text, 15, "servo.pd[0].kp", "invalid type");
+}
+
+#[test]
+fn negative_period() {
+    let text = GOOD.replace("servo_period = 0.001", "servo_period = -0.001");
+    expect_error(
+        &text,
+        7,
+        "timing.servo_period",
+        "must be a finite number > 0",
+    );
+}
+
+#[test]
+fn sample_period_not_a_multiple() {
+    let text = GOOD.replace("sample_period = 0.04", "sample_period = 0.0405");
+    expect_error(&text, 8, "timing.sample_period", "integer multiple");
+}
+
+#[test]
+fn unknown_state_name() {
+    let text = GOOD.replace("theta = 0.1", "psi = 0.1");
+    expect_error(&text, 4, "plant.initial.psi", "unknown state");
+}
+
+#[test]
+fn pd_channel_must_be_a_coordinate() {
+    let text = GOOD.replace("channel = \"phi\"", "channel = \"phi_dot\"");
+    expect_error(&text, 13, "servo.pd[0].channel", "not a coordinate");
+}
+
+#[test]
+fn unknown_enum_value() {
+    let text = GOOD.replace("kind = \"beam\"", "kind = \"bean\"");
+    expect_error(&text, 3, "plant.kind", "unknown variant");
+}
+
+#[test]
+fn limits_need_one_entry_per_actuator() {
+    // A sub-table may follow other tables in TOML, so appending it is a valid file.
+    let text = format!("{GOOD}\n[servo.limits]\ntorque = [0.2, 0.3]\n");
+    let err = parse(&text).expect_err("two limits for one actuator");
+    assert_eq!(err.key(), Some("servo.limits.torque"), "{err}");
+    assert!(err.to_string().contains("needs 1 entries"), "{err}");
+}
+
+#[test]
+fn syntax_error_names_the_line() {
+    let err = parse("[plant]\nkind = \"beam\"\n[timing\n").unwrap_err();
+    assert_eq!(err.line(), Some(3), "{err}");
+    assert!(err.to_string().contains("TOML syntax"), "{err}");
+}
+
+#[test]
+fn missing_file_names_the_path() {
+    let err = Config::load("/nonexistent/evompc.toml").unwrap_err();
+    assert!(
+        err.to_string().contains("/nonexistent/evompc.toml"),
+        "{err}"
+    );
+}
