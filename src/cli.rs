@@ -76,7 +76,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 keep_rows: false,
             };
             let outcome = Simulation::new(&cfg)
-                .run(&opts)
+                .and_then(|s| s.run(&opts))
                 .with_context(|| format!("simulating {}", config.display()))?;
             print_summary(&cfg, &outcome.summary);
             if let Some(p) = &opts.telemetry {

@@ -7,6 +7,8 @@
 use evompc_drivers::{Measurement, MAX_AXES};
 
 use crate::config::{Config, ControllerSpec};
+use crate::mpc::controller::MpcController;
+use crate::mpc::problem::ProblemError;
 use crate::servo::{ReferenceMode, Servo, Setpoint};
 
 /// An outer controller, called once per T_s.
@@ -59,9 +61,10 @@ impl Outer for ConstantReference {
 }
 
 /// The outer controller a configuration asks for.
-pub fn from_config(cfg: &Config) -> Box<dyn Outer> {
-    match &cfg.controller {
+pub fn from_config(cfg: &Config) -> Result<Box<dyn Outer>, ProblemError> {
+    Ok(match &cfg.controller {
         ControllerSpec::Free => Box::new(Free),
         ControllerSpec::Pd { reference } => Box::new(ConstantReference::new(reference)),
-    }
+        ControllerSpec::Mpc(spec) => Box::new(MpcController::new(cfg, spec)?),
+    })
 }

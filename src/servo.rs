@@ -145,6 +145,24 @@ impl Servo {
         self.r_dot[..n].copy_from_slice(&r_dot[..n]);
     }
 
+    /// The PD reference (r, ṙ) of the loop on coordinate `channel`, or zeros if no loop
+    /// acts on it.
+    pub fn reference_of_channel(&self, channel: usize) -> (f64, f64) {
+        match &self.law {
+            LawSpec::Pd(loops) => loops
+                .iter()
+                .position(|p| p.channel == channel)
+                .map(|i| (self.r[i], self.r_dot[i]))
+                .unwrap_or((0.0, 0.0)),
+            LawSpec::Direct => (0.0, 0.0),
+        }
+    }
+
+    /// The command of the last tick (after saturation).
+    pub fn last_command(&self) -> [f64; MAX_AXES] {
+        self.last_u
+    }
+
     /// The filtered rates of the last tick.
     pub fn filtered_rates(&self) -> &[f64; MAX_AXES] {
         self.filter.rates()

@@ -39,6 +39,9 @@ pub enum SimError {
     /// Options out of range.
     #[error("{0}")]
     Invalid(String),
+    /// The MPC could not be set up.
+    #[error(transparent)]
+    Mpc(#[from] crate::mpc::problem::ProblemError),
 }
 
 /// Statistics of a run over the samples k = 0..N at T_s, both ends included.
@@ -159,13 +162,13 @@ pub struct Simulation {
 
 impl Simulation {
     /// The loop a configuration describes, with its `[plant]` as the simulated rig.
-    pub fn new(cfg: &Config) -> Self {
-        Simulation {
+    pub fn new(cfg: &Config) -> Result<Self, SimError> {
+        Ok(Simulation {
             plant: cfg.plant.build(),
             initial: cfg.plant.initial.clone(),
-            outer: outer::from_config(cfg),
+            outer: outer::from_config(cfg)?,
             cfg: cfg.clone(),
-        }
+        })
     }
 
     /// Replaces the simulated plant with a model of the caller's own, from `initial`.
@@ -219,6 +222,15 @@ impl Simulation {
         let has_ref = matches!(cfg.task, TaskSpec::Rectangle);
         if has_ref {
             columns.extend(["x_ref".to_string(), "y_ref".to_string()]);
+        }
+        // The PD references the servo actually followed (φ_d of the MBPC, r_s of the
+        // shaper), so a run shows command and response side by side.
+        let pd_channels: Vec<usize> = match &cfg.servo.law {
+            crate::config::LawSpec::Pd(loops) => loops.iter().map(|p| p.channel).collect(),
+            crate::config::LawSpec::Direct => Vec::new(),
+        };
+        for &c in &pd_channels {
+            columns.push(format!("ref_{}", plant.state_names()[c]));
         }
         columns.extend(outer.columns());
         let schema = Schema::new(columns)?;
@@ -287,6 +299,9 @@ impl Simulation {
                 if let Some((xr, yr)) = cfg.task.reference_outputs(t) {
                     row.push(xr);
                     row.push(yr);
+                }
+                for i in 0..pd_channels.len() {
+                    row.push(tick.reference[i]);
                 }
                 extra.clear();
                 outer.values(&mut extra);

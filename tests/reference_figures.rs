@@ -9,6 +9,7 @@ use evompc::sim::{RunOptions, Simulation, Summary};
 fn run(config: &str, duration: f64) -> Summary {
     let cfg = Config::load(Path::new(env!("CARGO_MANIFEST_DIR")).join(config)).unwrap();
     Simulation::new(&cfg)
+        .unwrap()
         .run(&RunOptions {
             duration,
             ..RunOptions::default()
@@ -53,6 +54,7 @@ fn robot_free_stays_at_rest_on_the_first_corner() {
     let cfg =
         Config::load(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/robot-free.toml")).unwrap();
     let out = Simulation::new(&cfg)
+        .unwrap()
         .run(&RunOptions {
             duration: 1.0,
             keep_rows: true,

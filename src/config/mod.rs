@@ -6,6 +6,7 @@
 //! model, names resolve), so nothing downstream re-checks it; every rejection names the
 //! file, the line and the key.
 
+pub mod mpc;
 pub mod raw;
 
 use std::ops::Range;
@@ -14,7 +15,11 @@ use std::path::{Path, PathBuf};
 use evompc_model::{ArmParams, BeamParams, BeamPendulum, BeamReduced, Model, TwoLinkArm};
 use toml::Spanned;
 
-pub use raw::{ControllerKind, DriverKind, LawKind, PlantKind, TaskKind, VelocitySource};
+pub use mpc::{MpcSpec, OptimizerSpec};
+pub use raw::{
+    ControllerKind, DriverKind, FeedbackKind, HorizonKind, LawKind, PlantKind, RealignSource,
+    SetpointKind, TaskKind, VelocitySource,
+};
 use raw::{RawConfig, RawPlant};
 
 /// A configuration that could not be loaded.
@@ -74,13 +79,13 @@ impl ConfigError {
 }
 
 /// Source text plus its name, to turn byte spans into `file:line:column` errors.
-struct Source<'a> {
+pub(crate) struct Source<'a> {
     name: &'a str,
     text: &'a str,
 }
 
 impl Source<'_> {
-    fn error(
+    pub(crate) fn error(
         &self,
         span: Option<Range<usize>>,
         key: &str,
@@ -115,7 +120,12 @@ impl Source<'_> {
             other => other,
         }
     }
-    fn at<T>(&self, spanned: &Spanned<T>, key: &str, message: impl Into<String>) -> ConfigError {
+    pub(crate) fn at<T>(
+        &self,
+        spanned: &Spanned<T>,
+        key: &str,
+        message: impl Into<String>,
+    ) -> ConfigError {
         self.error(Some(spanned.span()), key, message)
     }
 }
@@ -246,6 +256,8 @@ pub enum ControllerSpec {
         /// References.
         reference: Vec<f64>,
     },
+    /// The evolutionary MPC.
+    Mpc(Box<MpcSpec>),
 }
 
 /// What the control error is measured against.
@@ -398,13 +410,15 @@ impl Config {
                 };
                 ControllerSpec::Pd { reference }
             }
-            ControllerKind::Mpc => {
-                return Err(src.at(
-                    &raw.controller.kind,
-                    "controller.kind",
-                    "\"mpc\" is not available in this build",
-                ))
-            }
+            ControllerKind::Mpc => ControllerSpec::Mpc(Box::new(mpc::mpc_spec(
+                &raw,
+                src,
+                model.as_ref(),
+                plant_model.as_ref(),
+                &servo,
+                &timing,
+                &raw.controller.kind,
+            )?)),
         };
 
         let task = task_spec(&raw, src, plant_model.as_ref())?;

@@ -74,6 +74,8 @@ pub struct RawConfig {
     /// Run length and seed.
     #[serde(default)]
     pub run: RawRun,
+    /// The MPC (`controller.kind = "mpc"`).
+    pub mpc: Option<Spanned<RawMpc>>,
 }
 
 /// Which built-in model.
@@ -248,7 +250,7 @@ pub enum ControllerKind {
     Free,
     /// The inner law with a constant reference.
     Pd,
-    /// The evolutionary MPC (next milestone).
+    /// The evolutionary MPC of `[mpc]`.
     Mpc,
 }
 
@@ -318,4 +320,232 @@ pub struct RawRun {
     pub duration: Option<Positive>,
     /// Seed of every random choice (EA, sensor noise).
     pub seed: Option<u64>,
+}
+
+/// Which optimizer runs in the MPC.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum OptimizerKind {
+    /// The chapter's EA.
+    #[default]
+    Ea,
+    /// The projected-gradient baseline.
+    Grad,
+}
+
+/// How the horizon relates to the committed samples (experiments.md).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum HorizonKind {
+    /// The committed H samples are predicted once; candidates cover N_u samples after.
+    #[default]
+    Extend,
+    /// Candidates cover N_u samples from now; their first H genes are the commitment.
+    Pinned,
+}
+
+/// How the servo reads the MPC's sequence.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum SetpointKind {
+    /// The value is held: a torque (law none) or a PD reference r_s.
+    #[default]
+    Hold,
+    /// The value is an acceleration r̈ (the MBPC's φ̈_d); the servo integrates r, ṙ.
+    Acceleration,
+}
+
+/// How measurements enter the model at each interval.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum FeedbackKind {
+    /// Realign the model state to the measured/estimated state (section 6.2.1).
+    #[default]
+    Realign,
+    /// A parallel model corrected by the current output error (eq. 21).
+    OutputCorrection,
+}
+
+/// Where one model state is realigned from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RealignSource {
+    /// The driver's position, or its rate (the filter's where the driver has none).
+    Measured,
+    /// The servo's velocity filter (rates only).
+    Filter,
+    /// The servo's commanded reference r or ṙ of the PD loop on that coordinate.
+    Reference,
+}
+
+/// How random chromosomes are drawn.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum RandomRegionKind {
+    /// L0 ± α·L0.
+    #[default]
+    Adaptive,
+    /// 0..=L.
+    Full,
+}
+
+/// Error norm of a cost term.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum NormKind {
+    /// |e|.
+    #[default]
+    Abs,
+    /// e².
+    Square,
+}
+
+/// `[mpc]`.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawMpc {
+    /// Which optimizer.
+    #[serde(default)]
+    pub optimizer: OptimizerKind,
+    /// Horizon reading.
+    #[serde(default)]
+    pub horizon: HorizonKind,
+    /// H: T_c = H·T_s.
+    pub interval: Option<Spanned<u32>>,
+    /// K: generations (or gradient steps) per T_c on the virtual clock.
+    pub generations: Option<Spanned<u32>>,
+    /// How the servo reads the sequence.
+    #[serde(default)]
+    pub setpoint: SetpointKind,
+    /// First prediction sample included in the cost sums.
+    pub cost_from: Option<u32>,
+    /// Close the inner PD (with saturation) around the model in the prediction.
+    #[serde(default)]
+    pub predict_inner: bool,
+    /// Realignment or output-error correction.
+    #[serde(default)]
+    pub feedback: FeedbackKind,
+    /// Realignment source per model state.
+    pub realign: Option<Spanned<BTreeMap<String, RealignSource>>>,
+    /// Wall-clock margin before the end of T_c at which the daemon stops the search (s).
+    pub deadline_margin: Option<NonNegative>,
+    /// EA settings.
+    pub ea: Option<RawEa>,
+    /// Gradient settings.
+    pub grad: Option<RawGrad>,
+    /// One block per model input.
+    #[serde(default)]
+    pub input: Vec<Spanned<RawInput>>,
+    /// Tracking terms.
+    #[serde(default)]
+    pub track: Vec<Spanned<RawTrack>>,
+    /// Increment terms.
+    #[serde(default)]
+    pub increment: Vec<Spanned<RawIncrement>>,
+    /// Penalties.
+    #[serde(default)]
+    pub penalty: Vec<Spanned<RawPenalty>>,
+}
+
+/// `[mpc.ea]`; defaults are Table 2's.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawEa {
+    /// N.
+    pub population: Option<u32>,
+    /// D.
+    pub mating_pool: Option<u32>,
+    /// S.
+    pub elite: Option<u32>,
+    /// S'.
+    pub heirs: Option<u32>,
+    /// p_m.
+    pub p_mutation: Option<Probability>,
+    /// p_c.
+    pub p_crossover: Option<Probability>,
+    /// Δx.
+    pub mutation_range: Option<u32>,
+    /// σ; omit for α = 1.
+    pub sigma: Option<Positive>,
+    /// Random chromosomes' region.
+    #[serde(default)]
+    pub random_region: RandomRegionKind,
+}
+
+/// `[mpc.grad]`.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawGrad {
+    /// Forward-difference step (fraction of the increment range).
+    pub fd_step: Option<Positive>,
+    /// First trial step (fraction of the increment range).
+    pub initial_step: Option<Positive>,
+    /// Backtracking shrink factor.
+    pub shrink: Option<Probability>,
+    /// Backtracks per step.
+    pub max_backtracks: Option<u32>,
+}
+
+/// `[[mpc.input]]`.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawInput {
+    /// N_u.
+    pub horizon: u32,
+    /// [ΔU⁻, ΔU⁺] per sample.
+    pub du: [Finite; 2],
+    /// [U⁻, U⁺], optional.
+    pub u: Option<[Finite; 2]>,
+    /// L (default 4000).
+    pub levels: Option<u32>,
+}
+
+/// A reference: a number or a named signal.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(untagged)]
+pub enum RawReference {
+    /// A constant.
+    Value(f64),
+    /// `rectangle-x` or `rectangle-y`.
+    Named(String),
+}
+
+/// `[[mpc.track]]`.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawTrack {
+    /// A model state or derived output name.
+    pub output: String,
+    /// Its reference (default 0).
+    pub reference: Option<RawReference>,
+    /// α_i (default 1).
+    pub weight: Option<NonNegative>,
+    /// Norm.
+    #[serde(default)]
+    pub norm: NormKind,
+}
+
+/// `[[mpc.increment]]`.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawIncrement {
+    /// Decision block index.
+    pub input: u32,
+    /// β_i.
+    pub weight: NonNegative,
+    /// Norm.
+    #[serde(default)]
+    pub norm: NormKind,
+}
+
+/// `[[mpc.penalty]]`: γ Σ max(|x| − bound, 0).
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawPenalty {
+    /// Model state name.
+    pub state: String,
+    /// Bound on its magnitude.
+    pub bound: NonNegative,
+    /// γ (default 1).
+    pub weight: Option<NonNegative>,
 }

@@ -1,0 +1,416 @@
+//! Validation of `[mpc]` into [`MpcSpec`]: names resolved against the prediction model,
+//! the three chapter variants (MBPC, reference shaper, direct torques) checked for the
+//! pieces they need.
+
+use evompc_model::Model;
+use toml::Spanned;
+
+use super::raw::{
+    FeedbackKind, HorizonKind, NormKind, OptimizerKind, RandomRegionKind, RawConfig, RawMpc,
+    RawReference, RealignSource, SetpointKind,
+};
+use super::{ConfigError, LawSpec, PlantSpec, ServoSpec, Source, Timing};
+use crate::mpc::ea::{EaSettings, RandomRegion};
+use crate::mpc::grad::GradSettings;
+use crate::mpc::problem::{
+    Cost, IncrementTerm, InnerPrediction, InputBlock, Norm, Output, PenaltyTerm, Reference,
+    TrackTerm,
+};
+
+/// Which optimizer, with its settings.
+#[derive(Debug, Clone, PartialEq)]
+pub enum OptimizerSpec {
+    /// The EA.
+    Ea(EaSettings),
+    /// The gradient baseline.
+    Grad(GradSettings),
+}
+
+/// A validated `[mpc]`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MpcSpec {
+    /// The prediction model.
+    pub model: PlantSpec,
+    /// The optimizer.
+    pub optimizer: OptimizerSpec,
+    /// Horizon reading.
+    pub horizon: HorizonKind,
+    /// H.
+    pub interval: u32,
+    /// K per T_c on the virtual clock.
+    pub generations: u32,
+    /// How the servo reads the sequence.
+    pub setpoint: SetpointKind,
+    /// Realignment or output correction.
+    pub feedback: FeedbackKind,
+    /// Source of every model state at realignment.
+    pub realign: Vec<RealignSource>,
+    /// Decision blocks.
+    pub blocks: Vec<InputBlock>,
+    /// Cost.
+    pub cost: Cost,
+    /// The inner loop in the prediction, if any.
+    pub inner: Option<InnerPrediction>,
+    /// Daemon: stop the search this long before the end of T_c (s).
+    pub deadline_margin: f64,
+}
+
+fn norm(n: NormKind) -> Norm {
+    match n {
+        NormKind::Abs => Norm::Abs,
+        NormKind::Square => Norm::Square,
+    }
+}
+
+pub(super) fn mpc_spec(
+    raw: &RawConfig,
+    src: &Source<'_>,
+    model: Option<&PlantSpec>,
+    plant: &dyn Model,
+    servo: &ServoSpec,
+    timing: &Timing,
+    kind_span: &Spanned<super::ControllerKind>,
+) -> Result<MpcSpec, ConfigError> {
+    let Some(mpc_s) = &raw.mpc else {
+        return Err(src.at(kind_span, "controller.kind", "\"mpc\" needs an [mpc] table"));
+    };
+    let mpc: &RawMpc = mpc_s.get_ref();
+    let Some(model_spec) = model else {
+        return Err(src.at(
+            kind_span,
+            "controller.kind",
+            "\"mpc\" needs a [model] table (the prediction model)",
+        ));
+    };
+    let m = model_spec.build();
+    let names = m.state_names();
+    let dof = m.dof();
+    if dof != plant.dof() {
+        return Err(src.at(
+            mpc_s,
+            "model.kind",
+            format!(
+                "the prediction model has {dof} coordinates, the plant {}: realignment needs the same",
+                plant.dof()
+            ),
+        ));
+    }
+    let interval = match &mpc.interval {
+        None => 1,
+        Some(h) if *h.get_ref() >= 1 => *h.get_ref(),
+        Some(h) => return Err(src.at(h, "mpc.interval", "H must be >= 1")),
+    };
+    let generations = mpc.generations.as_ref().map(|k| *k.get_ref()).unwrap_or(8);
+
+    if mpc.input.len() != m.input_dim() {
+        return Err(src.at(
+            mpc_s,
+            "mpc.input",
+            format!(
+                "needs one [[mpc.input]] per model input ({} for {}), got {}",
+                m.input_dim(),
+                m.name(),
+                mpc.input.len()
+            ),
+        ));
+    }
+    let mut blocks = Vec::new();
+    for (i, inp) in mpc.input.iter().enumerate() {
+        let r = inp.get_ref();
+        let key = format!("mpc.input[{i}]");
+        let (du_min, du_max) = (r.du[0].0, r.du[1].0);
+        if du_min >= du_max {
+            return Err(src.at(inp, &format!("{key}.du"), "needs ΔU⁻ < ΔU⁺"));
+        }
+        let u_bounds = match &r.u {
+            Some([lo, hi]) if lo.0 < hi.0 => Some((lo.0, hi.0)),
+            Some(_) => return Err(src.at(inp, &format!("{key}.u"), "needs U⁻ < U⁺")),
+            None => None,
+        };
+        let levels = r.levels.unwrap_or(4000);
+        if levels < 2 {
+            return Err(src.at(inp, &format!("{key}.levels"), "L must be >= 2"));
+        }
+        if r.horizon == 0 {
+            return Err(src.at(inp, &format!("{key}.horizon"), "N_u must be >= 1"));
+        }
+        if i > 0
+            && r.horizon as usize
+                != blocks
+                    .iter()
+                    .map(|b: &InputBlock| b.horizon)
+                    .next()
+                    .unwrap_or(0)
+        {
+            return Err(src.at(
+                inp,
+                &format!("{key}.horizon"),
+                "every input needs the same N_u (Note 2)",
+            ));
+        }
+        blocks.push(InputBlock {
+            horizon: r.horizon as usize,
+            du_min,
+            du_max,
+            u_bounds,
+            levels,
+        });
+    }
+    let horizon_len = blocks[0].horizon;
+    if mpc.horizon == HorizonKind::Pinned && horizon_len <= interval as usize {
+        return Err(src.at(
+            mpc_s,
+            "mpc.horizon",
+            format!("\"pinned\" needs N_u > H (N_u = {horizon_len}, H = {interval})"),
+        ));
+    }
+
+    let outputs = m.output_names();
+    let mut track = Vec::new();
+    for (i, t) in mpc.track.iter().enumerate() {
+        let r = t.get_ref();
+        let output = if let Some(s) = names.iter().position(|n| *n == r.output) {
+            Output::State(s)
+        } else if let Some(o) = outputs.iter().position(|n| *n == r.output) {
+            Output::Derived(o)
+        } else {
+            let mut all: Vec<&str> = names.to_vec();
+            all.extend(outputs);
+            return Err(src.at(
+                t,
+                &format!("mpc.track[{i}].output"),
+                format!(
+                    "\"{}\" is not a state or output of {}; use one of {}",
+                    r.output,
+                    m.name(),
+                    all.join(", ")
+                ),
+            ));
+        };
+        let reference = match &r.reference {
+            None => Reference::Constant(0.0),
+            Some(RawReference::Value(v)) => Reference::Constant(*v),
+            Some(RawReference::Named(n)) if n == "rectangle-x" => Reference::RectangleX,
+            Some(RawReference::Named(n)) if n == "rectangle-y" => Reference::RectangleY,
+            Some(RawReference::Named(n)) => {
+                return Err(src.at(
+                    t,
+                    &format!("mpc.track[{i}].reference"),
+                    format!("\"{n}\": use a number, \"rectangle-x\" or \"rectangle-y\""),
+                ))
+            }
+        };
+        track.push(TrackTerm {
+            output,
+            reference,
+            weight: r.weight.map(|w| w.0).unwrap_or(1.0),
+            norm: norm(r.norm),
+        });
+    }
+    if track.is_empty() {
+        return Err(src.at(mpc_s, "mpc.track", "needs at least one [[mpc.track]] term"));
+    }
+    let mut increments = Vec::new();
+    for (i, t) in mpc.increment.iter().enumerate() {
+        let r = t.get_ref();
+        if r.input as usize >= blocks.len() {
+            return Err(src.at(
+                t,
+                &format!("mpc.increment[{i}].input"),
+                format!("no input {}", r.input),
+            ));
+        }
+        increments.push(IncrementTerm {
+            input: r.input as usize,
+            weight: r.weight.0,
+            norm: norm(r.norm),
+        });
+    }
+    let mut penalties = Vec::new();
+    for (i, p) in mpc.penalty.iter().enumerate() {
+        let r = p.get_ref();
+        let state = names.iter().position(|n| *n == r.state).ok_or_else(|| {
+            src.at(
+                p,
+                &format!("mpc.penalty[{i}].state"),
+                format!(
+                    "\"{}\" is not a state of {}; use one of {}",
+                    r.state,
+                    m.name(),
+                    names.join(", ")
+                ),
+            )
+        })?;
+        penalties.push(PenaltyTerm {
+            state,
+            bound: r.bound.0,
+            weight: r.weight.map(|w| w.0).unwrap_or(1.0),
+        });
+    }
+    let cost = Cost {
+        track,
+        increments,
+        penalties,
+        from: mpc.cost_from.unwrap_or(0) as usize,
+    };
+    if cost.from > horizon_len {
+        return Err(src.at(mpc_s, "mpc.cost_from", "must not exceed N_u"));
+    }
+
+    let pd_loops = match &servo.law {
+        LawSpec::Pd(l) => Some(l),
+        LawSpec::Direct => None,
+    };
+    if mpc.setpoint == SetpointKind::Acceleration && pd_loops.is_none() {
+        return Err(src.at(
+            mpc_s,
+            "mpc.setpoint",
+            "\"acceleration\" needs servo.law = \"pd\"",
+        ));
+    }
+    let inner = if mpc.predict_inner {
+        let Some(loops) = pd_loops else {
+            return Err(src.at(mpc_s, "mpc.predict_inner", "needs servo.law = \"pd\""));
+        };
+        if loops.len() != m.input_dim() {
+            return Err(src.at(
+                mpc_s,
+                "mpc.predict_inner",
+                "needs one PD loop per model input",
+            ));
+        }
+        let ts = timing.sample_period();
+        Some(InnerPrediction {
+            pd: loops.clone(),
+            torque_limit: servo
+                .torque_limit
+                .iter()
+                .map(|l| l.unwrap_or(f64::INFINITY))
+                .collect(),
+            step_limit: servo
+                .rate_limit
+                .iter()
+                .map(|l| l.map(|r| r * ts).unwrap_or(f64::INFINITY))
+                .collect(),
+        })
+    } else {
+        None
+    };
+
+    let mut realign: Vec<RealignSource> = (0..names.len())
+        .map(|s| {
+            if s < dof {
+                RealignSource::Measured
+            } else {
+                match servo.velocity {
+                    super::VelocitySource::Measured => RealignSource::Measured,
+                    super::VelocitySource::Filter => RealignSource::Filter,
+                }
+            }
+        })
+        .collect();
+    if let Some(map) = &mpc.realign {
+        for (name, source) in map.get_ref() {
+            let key = format!("mpc.realign.{name}");
+            let s = names.iter().position(|n| n == name).ok_or_else(|| {
+                src.at(
+                    map,
+                    &key,
+                    format!("unknown state; {} has {}", m.name(), names.join(", ")),
+                )
+            })?;
+            if s >= 2 * dof {
+                return Err(src.at(
+                    map,
+                    &key,
+                    "only coordinates and their rates can be realigned",
+                ));
+            }
+            if *source == RealignSource::Filter && s < dof {
+                return Err(src.at(
+                    map,
+                    &key,
+                    "\"filter\" gives rates; positions are \"measured\" or \"reference\"",
+                ));
+            }
+            if *source == RealignSource::Reference {
+                let coord = s % dof;
+                let has = pd_loops.is_some_and(|l| l.iter().any(|p| p.channel == coord));
+                if !has {
+                    return Err(src.at(
+                        map,
+                        &key,
+                        "\"reference\" needs a [[servo.pd]] loop on this coordinate",
+                    ));
+                }
+            }
+            realign[s] = *source;
+        }
+    }
+
+    let optimizer = match mpc.optimizer {
+        OptimizerKind::Ea => {
+            let mut s = EaSettings::chapter(None);
+            if let Some(e) = &mpc.ea {
+                let set = |dst: &mut usize, v: Option<u32>| {
+                    if let Some(v) = v {
+                        *dst = v as usize;
+                    }
+                };
+                set(&mut s.population, e.population);
+                set(&mut s.mating_pool, e.mating_pool);
+                set(&mut s.elite, e.elite);
+                set(&mut s.heirs, e.heirs);
+                if let Some(p) = e.p_mutation {
+                    s.p_mutation = p.0;
+                }
+                if let Some(p) = e.p_crossover {
+                    s.p_crossover = p.0;
+                }
+                if let Some(d) = e.mutation_range {
+                    s.mutation_range = d;
+                }
+                s.sigma = e.sigma.map(|v| v.0);
+                s.random_region = match e.random_region {
+                    RandomRegionKind::Adaptive => RandomRegion::Adaptive,
+                    RandomRegionKind::Full => RandomRegion::Full,
+                };
+            }
+            s.check().map_err(|msg| src.at(mpc_s, "mpc.ea", msg))?;
+            OptimizerSpec::Ea(s)
+        }
+        OptimizerKind::Grad => {
+            let mut g = GradSettings::default();
+            if let Some(r) = &mpc.grad {
+                if let Some(v) = r.fd_step {
+                    g.fd_step = v.0;
+                }
+                if let Some(v) = r.initial_step {
+                    g.initial_step = v.0;
+                }
+                if let Some(v) = r.shrink {
+                    g.shrink = v.0;
+                }
+                if let Some(v) = r.max_backtracks {
+                    g.max_backtracks = v;
+                }
+            }
+            OptimizerSpec::Grad(g)
+        }
+    };
+
+    Ok(MpcSpec {
+        model: model_spec.clone(),
+        optimizer,
+        horizon: mpc.horizon,
+        interval,
+        generations,
+        setpoint: mpc.setpoint,
+        feedback: mpc.feedback,
+        realign,
+        blocks,
+        cost,
+        inner,
+        deadline_margin: mpc.deadline_margin.map(|d| d.0).unwrap_or(0.002),
+    })
+}

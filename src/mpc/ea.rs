@@ -1,0 +1,426 @@
+//! The chapter's genetic algorithm (sections 5.1, 6.1, 12.1 and the normative operators of
+//! experiments.md): integer genes 0..=L, steady-state elitism (best S kept), rank
+//! selection of two parents from the best D, uniform crossover, mutation by a uniform
+//! integer in ±α(k)·Δx with α(k) = 1 − exp(−Ē*²/σ), the thresholds of eq. 13-14, and
+//! receding-horizon heredity (best S' shifted by H genes, tail L0, the rest random).
+//!
+//! Invariant: after [`Ea::new`] nothing allocates — population, children, costs and the
+//! ordering scratch are sized once for the problem (OpEn's cache pattern). With the same
+//! seed and the same generation limit, a run is bit-for-bit repeatable.
+
+use rand::{RngExt, SeedableRng};
+use rand_pcg::Pcg64Mcg;
+
+use super::problem::{Problem, Start};
+use super::{Limits, Status};
+
+/// Where the random chromosomes of each interval are drawn.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RandomRegion {
+    /// Uniformly in L0 ± α·L0 (experiments.md: α scales the whole search region).
+    Adaptive,
+    /// Uniformly in 0..=L (leaves the late chattering the chapter's Fig. 5 removes).
+    Full,
+}
+
+/// The EA's parameters (Tables 2, 8, 11).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EaSettings {
+    /// Population size N.
+    pub population: usize,
+    /// Mating pool D: parents are drawn from the best D.
+    pub mating_pool: usize,
+    /// Elite S: the best S pass unchanged.
+    pub elite: usize,
+    /// Heirs S': the best S' are shifted into the next interval.
+    pub heirs: usize,
+    /// Per-gene mutation probability p_m.
+    pub p_mutation: f64,
+    /// Per-gene crossover (swap) probability p_c.
+    pub p_crossover: f64,
+    /// Largest mutation step Δx (genes).
+    pub mutation_range: u32,
+    /// σ of the adaptive range; `None` keeps α = 1.
+    pub sigma: Option<f64>,
+    /// Where random chromosomes come from.
+    pub random_region: RandomRegion,
+}
+
+impl EaSettings {
+    /// Table 2's settings (N = 20, D = 6, S = 2, S' = 4, p_m = 0.1, p_c = 0.8, Δx = 1000).
+    pub fn chapter(sigma: Option<f64>) -> Self {
+        EaSettings {
+            population: 20,
+            mating_pool: 6,
+            elite: 2,
+            heirs: 4,
+            p_mutation: 0.1,
+            p_crossover: 0.8,
+            mutation_range: 1000,
+            sigma,
+            random_region: RandomRegion::Adaptive,
+        }
+    }
+
+    /// Checks the settings are consistent (S < N, 1 ≤ D ≤ N, S' ≤ N, probabilities).
+    pub fn check(&self) -> Result<(), String> {
+        let n = self.population;
+        if n < 2 {
+            return Err("population must be at least 2".into());
+        }
+        if self.elite >= n {
+            return Err(format!("elite S = {} must be below N = {n}", self.elite));
+        }
+        if self.mating_pool == 0 || self.mating_pool > n {
+            return Err(format!(
+                "mating pool D = {} must be in 1..=N",
+                self.mating_pool
+            ));
+        }
+        if self.heirs > n {
+            return Err(format!("heirs S' = {} must be at most N = {n}", self.heirs));
+        }
+        if !(0.0..=1.0).contains(&self.p_mutation) || !(0.0..=1.0).contains(&self.p_crossover) {
+            return Err("probabilities must be in [0, 1]".into());
+        }
+        if let Some(s) = self.sigma {
+            if s.is_nan() || s <= 0.0 {
+                return Err("sigma must be > 0".into());
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The EA and its cache.
+#[derive(Debug, Clone)]
+pub struct Ea {
+    s: EaSettings,
+    rng: Pcg64Mcg,
+    genes: usize,
+    horizon: usize,
+    blocks: usize,
+    levels: Vec<i32>,
+    zero: Vec<i32>,
+    /// N chromosomes, row-major, kept sorted by cost after every evaluation round.
+    pop: Vec<i32>,
+    cost: Vec<f64>,
+    err: Vec<f64>,
+    children: Vec<i32>,
+    child_cost: Vec<f64>,
+    child_err: Vec<f64>,
+    scratch: Vec<i32>,
+    scratch_cost: Vec<f64>,
+    scratch_err: Vec<f64>,
+    order: Vec<usize>,
+    /// Genes at the front of each block that are committed (pinned horizon).
+    pinned: usize,
+    alpha: f64,
+    initialised: bool,
+}
+
+impl Ea {
+    /// An EA for `problem`, seeded.
+    pub fn new(problem: &Problem, settings: EaSettings, seed: u64) -> Result<Self, String> {
+        settings.check()?;
+        let g = problem.genes();
+        let n = settings.population;
+        let kids = n - settings.elite;
+        Ok(Ea {
+            s: settings,
+            rng: Pcg64Mcg::seed_from_u64(seed),
+            genes: g,
+            horizon: problem.horizon(),
+            blocks: problem.inputs(),
+            levels: problem.blocks().iter().map(|b| b.levels as i32).collect(),
+            zero: problem.blocks().iter().map(|b| b.zero_gene()).collect(),
+            pop: vec![0; n * g],
+            cost: vec![f64::INFINITY; n],
+            err: vec![0.0; n],
+            children: vec![0; kids * g],
+            child_cost: vec![f64::INFINITY; kids],
+            child_err: vec![0.0; kids],
+            scratch: vec![0; n * g],
+            scratch_cost: vec![0.0; n],
+            scratch_err: vec![0.0; n],
+            order: (0..n).collect(),
+            pinned: 0,
+            alpha: 1.0,
+            initialised: false,
+        })
+    }
+
+    /// The settings.
+    pub fn settings(&self) -> &EaSettings {
+        &self.s
+    }
+
+    /// The current mutation scale α.
+    pub fn alpha(&self) -> f64 {
+        self.alpha
+    }
+
+    /// The best chromosome so far.
+    pub fn best(&self) -> &[i32] {
+        &self.pop[..self.genes]
+    }
+
+    /// The population, best first (row-major, `genes()` per chromosome).
+    pub fn population(&self) -> &[i32] {
+        &self.pop
+    }
+
+    /// Costs of the population, best first.
+    pub fn costs(&self) -> &[f64] {
+        &self.cost
+    }
+
+    /// Genes per chromosome.
+    pub fn genes(&self) -> usize {
+        self.genes
+    }
+
+    /// The children of the last breeding round.
+    pub fn children(&self) -> &[i32] {
+        &self.children
+    }
+
+    fn random_gene(&mut self, block: usize) -> i32 {
+        let l = self.levels[block];
+        let l0 = self.zero[block];
+        match self.s.random_region {
+            RandomRegion::Full => self.rng.random_range(0..=l),
+            RandomRegion::Adaptive => {
+                // α = 1 before the first interval has been solved.
+                let a = if self.initialised { self.alpha } else { 1.0 };
+                let half = (a * f64::from(l0.min(l - l0))).round() as i32;
+                self.rng.random_range(l0 - half..=l0 + half)
+            }
+        }
+    }
+
+    /// Prepares the population of a new computation interval: the best S' of the last
+    /// interval shifted left by `shift` genes per block (tail L0, "control held"), the
+    /// rest random; the first `pinned` genes of every block copied from the best heir
+    /// (the committed values) so they are never searched.
+    pub fn start_interval(
+        &mut self,
+        problem: &Problem,
+        start: &Start,
+        shift: usize,
+        pinned: usize,
+    ) {
+        let (g, n, h) = (self.genes, self.s.population, self.horizon);
+        self.pinned = pinned.min(h);
+        let heirs = if self.initialised {
+            self.s.heirs.min(n)
+        } else {
+            0
+        };
+        for c in 0..heirs {
+            let row = &mut self.pop[c * g..(c + 1) * g];
+            for b in 0..self.blocks {
+                let blk = &mut row[b * h..(b + 1) * h];
+                let k = shift.min(h);
+                blk.copy_within(k.., 0);
+                for v in &mut blk[h - k..] {
+                    *v = self.zero[b];
+                }
+            }
+        }
+        for c in heirs..n {
+            for b in 0..self.blocks {
+                for j in 0..h {
+                    let v = if j < self.pinned {
+                        if heirs > 0 {
+                            self.pop[b * h + j]
+                        } else {
+                            self.zero[b]
+                        }
+                    } else {
+                        self.random_gene(b)
+                    };
+                    self.pop[c * g + b * h + j] = v;
+                }
+            }
+        }
+        if heirs == 0 {
+            // The first interval commits "hold": its pinned genes decode to Δu = 0.
+            for c in 0..n {
+                for b in 0..self.blocks {
+                    for j in 0..self.pinned {
+                        self.pop[c * g + b * h + j] = self.zero[b];
+                    }
+                }
+            }
+        }
+        for c in 0..n {
+            problem.repair(
+                &mut self.pop[c * g..(c + 1) * g],
+                &start.u_prev,
+                self.pinned,
+            );
+            self.cost[c] = f64::INFINITY;
+        }
+        self.initialised = true;
+    }
+
+    /// Runs one interval's search: evaluates the inherited population, then generations
+    /// until `limits` say stop. The clock is checked before every rollout, so a deadline
+    /// is overrun by at most one rollout; at least one rollout always runs so that a best
+    /// sequence with a known cost exists.
+    pub fn solve(&mut self, problem: &mut Problem, start: &Start, limits: &Limits) -> Status {
+        let (g, n) = (self.genes, self.s.population);
+        let mut rollouts = 0u32;
+        let mut cut = false;
+        for c in 0..n {
+            if rollouts > 0 && limits.expired() {
+                cut = true;
+                break;
+            }
+            let ev = problem.rollout(&self.pop[c * g..(c + 1) * g], start, None);
+            self.cost[c] = ev.cost;
+            self.err[c] = ev.mean_abs_error;
+            rollouts += 1;
+        }
+        self.sort_population();
+        self.update_alpha();
+        let mut generations = 0u32;
+        while !cut && limits.more_generations(generations) {
+            self.breed(problem, start);
+            let kids = n - self.s.elite;
+            let mut done = 0;
+            for c in 0..kids {
+                if limits.expired() {
+                    cut = true;
+                    break;
+                }
+                let ev = problem.rollout(&self.children[c * g..(c + 1) * g], start, None);
+                self.child_cost[c] = ev.cost;
+                self.child_err[c] = ev.mean_abs_error;
+                rollouts += 1;
+                done += 1;
+            }
+            self.merge(done);
+            self.update_alpha();
+            if !cut {
+                generations += 1;
+            }
+        }
+        Status {
+            generations,
+            rollouts,
+            best_cost: self.cost[0],
+            mean_abs_error: self.err[0],
+            alpha: self.alpha,
+            deadline_hit: cut,
+        }
+    }
+
+    /// α(k) = 1 − exp(−Ē*²/σ) of the current best (eq. 17).
+    fn update_alpha(&mut self) {
+        self.alpha = match self.s.sigma {
+            None => 1.0,
+            Some(sigma) => {
+                let e = self.err[0];
+                if self.cost[0].is_finite() {
+                    1.0 - (-(e * e) / sigma).exp()
+                } else {
+                    1.0
+                }
+            }
+        };
+    }
+
+    /// One round of selection, crossover and mutation into `children`.
+    pub(crate) fn breed(&mut self, problem: &Problem, start: &Start) {
+        let g = self.genes;
+        let kids = self.s.population - self.s.elite;
+        let d = self.s.mating_pool.min(self.s.population);
+        let step = (self.alpha * f64::from(self.s.mutation_range)).round() as i32;
+        let h = self.horizon;
+        let mut c = 0;
+        while c < kids {
+            let p1 = self.rng.random_range(0..d);
+            let p2 = if d > 1 {
+                // Two distinct parents: a parent mated with itself only mutates.
+                let q = self.rng.random_range(0..d - 1);
+                if q >= p1 {
+                    q + 1
+                } else {
+                    q
+                }
+            } else {
+                p1
+            };
+            let pair = (kids - c).min(2);
+            self.children[c * g..(c + 1) * g].copy_from_slice(&self.pop[p1 * g..(p1 + 1) * g]);
+            if pair == 2 {
+                self.children[(c + 1) * g..(c + 2) * g]
+                    .copy_from_slice(&self.pop[p2 * g..(p2 + 1) * g]);
+            }
+            for k in 0..g {
+                if k % h < self.pinned {
+                    continue;
+                }
+                if self.rng.random_bool(self.s.p_crossover) {
+                    if pair == 2 {
+                        self.children.swap(c * g + k, (c + 1) * g + k);
+                    } else {
+                        self.children[c * g + k] = self.pop[p2 * g + k];
+                    }
+                }
+            }
+            for child in c..c + pair {
+                for k in 0..g {
+                    if k % h < self.pinned {
+                        continue;
+                    }
+                    if self.rng.random_bool(self.s.p_mutation) && step > 0 {
+                        self.children[child * g + k] += self.rng.random_range(-step..=step);
+                    }
+                }
+                problem.repair(
+                    &mut self.children[child * g..(child + 1) * g],
+                    &start.u_prev,
+                    self.pinned,
+                );
+            }
+            c += pair;
+        }
+    }
+
+    /// Elite S + the `done` evaluated children, re-ranked.
+    fn merge(&mut self, done: usize) {
+        let (g, n) = (self.genes, self.s.population);
+        // Children take the last places so that, when a deadline cut the round short, the
+        // best of the previous non-elite ranks survive in the places they did not fill.
+        for c in 0..done {
+            let dst = n - done + c;
+            self.pop[dst * g..(dst + 1) * g].copy_from_slice(&self.children[c * g..(c + 1) * g]);
+            self.cost[dst] = self.child_cost[c];
+            self.err[dst] = self.child_err[c];
+        }
+        self.sort_population();
+    }
+
+    /// Sorts the population by cost, ties by position, in place through the scratch
+    /// buffers (`sort_unstable_by` does not allocate; the tie-break keeps it deterministic).
+    fn sort_population(&mut self) {
+        let g = self.genes;
+        for (i, o) in self.order.iter_mut().enumerate() {
+            *o = i;
+        }
+        let cost = &self.cost;
+        self.order
+            .sort_unstable_by(|&a, &b| cost[a].total_cmp(&cost[b]).then(a.cmp(&b)));
+        for (dst, &src) in self.order.iter().enumerate() {
+            self.scratch[dst * g..(dst + 1) * g].copy_from_slice(&self.pop[src * g..(src + 1) * g]);
+            self.scratch_cost[dst] = self.cost[src];
+            self.scratch_err[dst] = self.err[src];
+        }
+        std::mem::swap(&mut self.pop, &mut self.scratch);
+        std::mem::swap(&mut self.cost, &mut self.scratch_cost);
+        std::mem::swap(&mut self.err, &mut self.scratch_err);
+    }
+}

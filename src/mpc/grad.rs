@@ -1,0 +1,185 @@
+//! The gradient baseline of experiments.md: projected steepest descent on the same
+//! problem, derivatives by forward differences (one perturbed rollout per decision
+//! variable, the base rollout reused), a backtracking (Armijo) step, and the same warm
+//! start as the EA (the previous solution shifted, tail held).
+//!
+//! Invariant: like the EA, all buffers are allocated in [`Grad::new`]; a "cycle" is one
+//! gradient step, the unit the chapter's Tables 6 and 13 compare against EA generations.
+
+use super::problem::{Problem, Start};
+use super::{Limits, Optimizer, Status};
+
+/// Step-size and difference settings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GradSettings {
+    /// Forward-difference step, as a fraction of each block's increment range.
+    pub fd_step: f64,
+    /// First trial step, as a fraction of the increment range along the normalised
+    /// (max-norm) descent direction.
+    pub initial_step: f64,
+    /// Step shrink factor per backtrack.
+    pub shrink: f64,
+    /// Backtracks per cycle.
+    pub max_backtracks: u32,
+    /// Armijo sufficient-decrease constant.
+    pub armijo: f64,
+}
+
+impl Default for GradSettings {
+    fn default() -> Self {
+        GradSettings {
+            fd_step: 1e-4,
+            initial_step: 0.5,
+            shrink: 0.5,
+            max_backtracks: 8,
+            armijo: 1e-4,
+        }
+    }
+}
+
+/// The baseline's state.
+#[derive(Debug, Clone)]
+pub struct Grad {
+    s: GradSettings,
+    z: Vec<f64>,
+    trial: Vec<f64>,
+    grad: Vec<f64>,
+    range: Vec<f64>,
+    horizon: usize,
+    pinned: usize,
+    cost: f64,
+    err: f64,
+}
+
+impl Grad {
+    /// A baseline for `problem`.
+    pub fn new(problem: &Problem, settings: GradSettings) -> Self {
+        let g = problem.genes();
+        let h = problem.horizon();
+        let mut range = vec![0.0; g];
+        for (b, blk) in problem.blocks().iter().enumerate() {
+            for j in 0..h {
+                range[b * h + j] = blk.du_max - blk.du_min;
+            }
+        }
+        Grad {
+            s: settings,
+            z: vec![0.0; g],
+            trial: vec![0.0; g],
+            grad: vec![0.0; g],
+            range,
+            horizon: h,
+            pinned: 0,
+            cost: f64::INFINITY,
+            err: 0.0,
+        }
+    }
+
+    /// The current solution's increments.
+    pub fn solution(&self) -> &[f64] {
+        &self.z
+    }
+}
+
+impl Optimizer for Grad {
+    fn start_interval(&mut self, problem: &Problem, start: &Start, shift: usize, pinned: usize) {
+        let h = self.horizon;
+        let k = shift.min(h);
+        for b in 0..problem.inputs() {
+            let blk = &mut self.z[b * h..(b + 1) * h];
+            blk.copy_within(k.., 0);
+            for v in &mut blk[h - k..] {
+                *v = 0.0;
+            }
+        }
+        self.pinned = pinned.min(h);
+        problem.project(&mut self.z, &start.u_prev, self.pinned);
+        self.cost = f64::INFINITY;
+    }
+
+    fn solve(&mut self, problem: &mut Problem, start: &Start, limits: &Limits) -> Status {
+        let h = self.horizon;
+        let g = self.z.len();
+        let ev = problem.rollout_increments(&self.z, start, None);
+        let mut rollouts = 1u32;
+        self.cost = ev.cost;
+        self.err = ev.mean_abs_error;
+        let mut cycles = 0u32;
+        let mut cut = false;
+        'cycles: while limits.more_generations(cycles) {
+            // Forward differences, reusing the base rollout.
+            for v in 0..g {
+                self.grad[v] = 0.0;
+                if v % h < self.pinned {
+                    continue;
+                }
+                if limits.expired() {
+                    cut = true;
+                    break 'cycles;
+                }
+                let step = self.s.fd_step * self.range[v];
+                self.trial.copy_from_slice(&self.z);
+                self.trial[v] += step;
+                problem.project(&mut self.trial, &start.u_prev, self.pinned);
+                let actual = self.trial[v] - self.z[v];
+                let (delta, jv) = if actual.abs() > 0.5 * step {
+                    (
+                        actual,
+                        problem.rollout_increments(&self.trial, start, None).cost,
+                    )
+                } else {
+                    // At the upper bound: difference backwards instead.
+                    self.trial[v] = self.z[v] - step;
+                    problem.project(&mut self.trial, &start.u_prev, self.pinned);
+                    let d = self.trial[v] - self.z[v];
+                    (d, problem.rollout_increments(&self.trial, start, None).cost)
+                };
+                rollouts += 1;
+                if delta != 0.0 && jv.is_finite() {
+                    self.grad[v] = (jv - self.cost) / delta;
+                }
+            }
+            let gmax = self.grad.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            if gmax == 0.0 || !gmax.is_finite() {
+                cycles += 1;
+                continue;
+            }
+            let mut t = self.s.initial_step;
+            for _ in 0..=self.s.max_backtracks {
+                if limits.expired() {
+                    cut = true;
+                    break 'cycles;
+                }
+                for v in 0..g {
+                    self.trial[v] = self.z[v] - t * self.range[v] * self.grad[v] / gmax;
+                }
+                problem.project(&mut self.trial, &start.u_prev, self.pinned);
+                let decrease: f64 = (0..g)
+                    .map(|v| self.grad[v] * (self.trial[v] - self.z[v]))
+                    .sum();
+                let ev = problem.rollout_increments(&self.trial, start, None);
+                rollouts += 1;
+                if ev.cost <= self.cost + self.s.armijo * decrease {
+                    self.z.copy_from_slice(&self.trial);
+                    self.cost = ev.cost;
+                    self.err = ev.mean_abs_error;
+                    break;
+                }
+                t *= self.s.shrink;
+            }
+            cycles += 1;
+        }
+        Status {
+            generations: cycles,
+            rollouts,
+            best_cost: self.cost,
+            mean_abs_error: self.err,
+            alpha: 1.0,
+            deadline_hit: cut,
+        }
+    }
+
+    fn best_increments(&self, _problem: &Problem, out: &mut [f64]) {
+        out.copy_from_slice(&self.z);
+    }
+}

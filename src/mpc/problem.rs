@@ -1,0 +1,524 @@
+//! The MPC problem, independent of the optimizer: a prediction model (optionally closed by
+//! the inner loop, sampled at T_s and held, as the reference shaper needs), decision
+//! blocks (one per input: ΔU±, U±, L, N_u), and a cost built from terms.
+//!
+//! Invariant: a [`Problem`] owns every buffer a rollout needs, allocated in
+//! [`Problem::new`]; [`Problem::rollout`] never allocates.
+
+use evompc_model::{Model, Rk4};
+
+use crate::config::PdSpec;
+use crate::task::rectangle;
+
+/// One decision block: the increments of one input over its horizon.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct InputBlock {
+    /// Samples in the block, N_u.
+    pub horizon: usize,
+    /// Smallest increment per sample, ΔU⁻.
+    pub du_min: f64,
+    /// Largest increment per sample, ΔU⁺.
+    pub du_max: f64,
+    /// Amplitude bounds U⁻, U⁺ (eq. 14/17), if any.
+    pub u_bounds: Option<(f64, f64)>,
+    /// Quantisation L: genes are integers 0..=L.
+    pub levels: u32,
+}
+
+impl InputBlock {
+    /// Increment resolution Δ_U = |ΔU⁺ − ΔU⁻| / L.
+    pub fn resolution(&self) -> f64 {
+        (self.du_max - self.du_min).abs() / f64::from(self.levels)
+    }
+    /// The gene that decodes to the increment closest to zero (L0); L/2 for symmetric
+    /// bounds, as the chapter assumes.
+    pub fn zero_gene(&self) -> i32 {
+        let g = (-self.du_min / self.resolution()).round();
+        g.clamp(0.0, f64::from(self.levels)) as i32
+    }
+    /// Decodes a gene (eq. 9/12).
+    #[inline]
+    pub fn decode(&self, gene: i32) -> f64 {
+        self.du_min + self.resolution() * f64::from(gene)
+    }
+}
+
+/// What a tracked output is.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Output {
+    /// A model state by index.
+    State(usize),
+    /// A derived model output by index (e.g. the arm's tip x, y).
+    Derived(usize),
+}
+
+/// What a tracked output should follow.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Reference {
+    /// A constant.
+    Constant(f64),
+    /// The x coordinate of plant 2's rectangle at the sample's absolute time.
+    RectangleX,
+    /// The y coordinate of plant 2's rectangle.
+    RectangleY,
+}
+
+impl Reference {
+    /// The reference at absolute time `t`.
+    #[inline]
+    pub fn at(&self, t: f64) -> f64 {
+        match *self {
+            Reference::Constant(c) => c,
+            Reference::RectangleX => rectangle(t).0,
+            Reference::RectangleY => rectangle(t).1,
+        }
+    }
+}
+
+/// How an error is weighed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Norm {
+    /// |e| (the chapter's choice throughout).
+    Abs,
+    /// e² (eq. 1).
+    Square,
+}
+
+impl Norm {
+    #[inline]
+    fn apply(self, e: f64) -> f64 {
+        match self {
+            Norm::Abs => e.abs(),
+            Norm::Square => e * e,
+        }
+    }
+}
+
+/// α_i Σ_j ‖ŷ_i − r_i‖.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrackTerm {
+    /// The output.
+    pub output: Output,
+    /// Its reference.
+    pub reference: Reference,
+    /// Weight α_i.
+    pub weight: f64,
+    /// Norm.
+    pub norm: Norm,
+}
+
+/// β_i Σ_j ‖Δu_i‖.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IncrementTerm {
+    /// The decision block.
+    pub input: usize,
+    /// Weight β_i.
+    pub weight: f64,
+    /// Norm.
+    pub norm: Norm,
+}
+
+/// γ_i Σ_j max(h_i, 0) with h_i = |x_state| − bound (eq. 23 / 35).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PenaltyTerm {
+    /// Model state index.
+    pub state: usize,
+    /// Bound on its magnitude.
+    pub bound: f64,
+    /// Weight γ_i.
+    pub weight: f64,
+}
+
+/// The cost J = Σ tracking + Σ increments + J1.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Cost {
+    /// Tracking terms.
+    pub track: Vec<TrackTerm>,
+    /// Increment terms.
+    pub increments: Vec<IncrementTerm>,
+    /// State-constraint penalties.
+    pub penalties: Vec<PenaltyTerm>,
+    /// First prediction sample j that the sums include (0 for the beam's Σ_{j=0}, 1 for
+    /// the robot's Σ_{j=1}).
+    pub from: usize,
+}
+
+/// The inner loop inside the prediction (reference shaper): the PD laws on the model's
+/// own states, sampled at T_s and held, then amplitude and rate saturation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct InnerPrediction {
+    /// One PD per model input.
+    pub pd: Vec<PdSpec>,
+    /// |τ_i| bounds.
+    pub torque_limit: Vec<f64>,
+    /// |Δτ_i| bounds per T_s.
+    pub step_limit: Vec<f64>,
+}
+
+/// The result of one rollout.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Evaluation {
+    /// Total cost J.
+    pub cost: f64,
+    /// Ē*: mean absolute tracking error over the cost's samples (eq. 16), unweighted.
+    pub mean_abs_error: f64,
+}
+
+/// Where a prediction starts.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Start {
+    /// Model state at the first decision sample.
+    pub x: Vec<f64>,
+    /// Absolute input applied just before it (the base of eq. 10).
+    pub u_prev: Vec<f64>,
+    /// Absolute time of the first decision sample (s).
+    pub t: f64,
+    /// Previous inner-loop torques (for the predicted rate saturation).
+    pub tau_prev: Vec<f64>,
+    /// Output-error correction e(k) of eq. 21, one per tracking term (zeros if off).
+    pub output_offset: Vec<f64>,
+}
+
+/// The prediction model with its integrator and the inner loop closed around it.
+#[derive(Debug)]
+struct Predictor {
+    model: Box<dyn Model>,
+    rk: Rk4,
+    substep: f64,
+    ts: f64,
+    inner: Option<InnerPrediction>,
+    model_in: Vec<f64>,
+}
+
+impl Predictor {
+    /// Advances `x` one T_s under setpoint `sp` (the model input, or the inner loop's
+    /// reference); `tau` carries the inner loop's last torques for its rate limit.
+    fn advance(&mut self, x: &mut [f64], sp: &[f64], tau: &mut [f64]) {
+        match &self.inner {
+            None => self.model_in.copy_from_slice(sp),
+            Some(inner) => {
+                let dof = self.model.dof();
+                for (i, pd) in inner.pd.iter().enumerate() {
+                    // The prediction uses the model's own rates: it has no sensor noise.
+                    let raw = pd.kp * (sp[i] - x[pd.channel]) - pd.kd * x[dof + pd.channel];
+                    let stepped =
+                        raw.clamp(tau[i] - inner.step_limit[i], tau[i] + inner.step_limit[i]);
+                    let t = stepped.clamp(-inner.torque_limit[i], inner.torque_limit[i]);
+                    tau[i] = t;
+                    self.model_in[i] = t;
+                }
+            }
+        }
+        self.rk.advance(
+            self.model.as_ref(),
+            x,
+            &self.model_in,
+            self.ts,
+            self.substep,
+        );
+    }
+}
+
+/// The MPC problem.
+#[derive(Debug)]
+pub struct Problem {
+    pred: Predictor,
+    blocks: Vec<InputBlock>,
+    offsets: Vec<usize>,
+    cost: Cost,
+    // Scratch, allocated once.
+    x: Vec<f64>,
+    u: Vec<f64>,
+    tau: Vec<f64>,
+    y: Vec<f64>,
+    du: Vec<f64>,
+}
+
+/// A problem that cannot be set up.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("MPC problem: {0}")]
+pub struct ProblemError(pub String);
+
+impl Problem {
+    /// Sets up a problem; checks dimensions once so rollouts need not.
+    pub fn new(
+        model: Box<dyn Model>,
+        substep: f64,
+        ts: f64,
+        blocks: Vec<InputBlock>,
+        cost: Cost,
+        inner: Option<InnerPrediction>,
+    ) -> Result<Self, ProblemError> {
+        let n_in = model.input_dim();
+        if blocks.is_empty() {
+            return Err(ProblemError("no decision blocks".into()));
+        }
+        if inner.is_none() && blocks.len() != n_in {
+            return Err(ProblemError(format!(
+                "{} decision blocks for a model with {n_in} inputs",
+                blocks.len()
+            )));
+        }
+        if let Some(inner) = &inner {
+            if inner.pd.len() != n_in || blocks.len() != n_in {
+                return Err(ProblemError(format!(
+                    "the inner loop needs one PD and one block per model input ({n_in})"
+                )));
+            }
+        }
+        let h = blocks[0].horizon;
+        if blocks.iter().any(|b| b.horizon != h || b.horizon == 0) {
+            return Err(ProblemError(
+                "all blocks need the same horizon N_u > 0".into(),
+            ));
+        }
+        if blocks.iter().any(|b| b.levels < 2 || b.du_max <= b.du_min) {
+            return Err(ProblemError("each block needs L >= 2 and ΔU⁻ < ΔU⁺".into()));
+        }
+        let n = model.state_dim();
+        for t in &cost.track {
+            let ok = match t.output {
+                Output::State(i) => i < n,
+                Output::Derived(i) => i < model.output_names().len(),
+            };
+            if !ok {
+                return Err(ProblemError("tracked output outside the model".into()));
+            }
+        }
+        if cost.penalties.iter().any(|p| p.state >= n)
+            || cost.increments.iter().any(|t| t.input >= blocks.len())
+        {
+            return Err(ProblemError(
+                "penalty or increment term outside the model".into(),
+            ));
+        }
+        let mut offsets = Vec::with_capacity(blocks.len());
+        let mut acc = 0;
+        for b in &blocks {
+            offsets.push(acc);
+            acc += b.horizon;
+        }
+        let outputs = model.output_names().len();
+        Ok(Problem {
+            pred: Predictor {
+                rk: Rk4::for_model(model.as_ref()),
+                model_in: vec![0.0; n_in],
+                model,
+                substep,
+                ts,
+                inner,
+            },
+            x: vec![0.0; n],
+            u: vec![0.0; blocks.len()],
+            tau: vec![0.0; n_in],
+            y: vec![0.0; outputs],
+            du: vec![0.0; acc],
+            blocks,
+            offsets,
+            cost,
+        })
+    }
+
+    /// The decision blocks.
+    pub fn blocks(&self) -> &[InputBlock] {
+        &self.blocks
+    }
+    /// Total genes of a chromosome.
+    pub fn genes(&self) -> usize {
+        self.blocks.iter().map(|b| b.horizon).sum()
+    }
+    /// Samples per block, N_u.
+    pub fn horizon(&self) -> usize {
+        self.blocks[0].horizon
+    }
+    /// Offset of block `i`'s genes in a chromosome (eq. 11).
+    pub fn offset(&self, i: usize) -> usize {
+        self.offsets[i]
+    }
+    /// The sample period T_s.
+    pub fn sample_period(&self) -> f64 {
+        self.pred.ts
+    }
+    /// The prediction model.
+    pub fn model(&self) -> &dyn Model {
+        self.pred.model.as_ref()
+    }
+    /// The cost.
+    pub fn cost(&self) -> &Cost {
+        &self.cost
+    }
+    /// Number of model inputs (= blocks).
+    pub fn inputs(&self) -> usize {
+        self.blocks.len()
+    }
+
+    /// Applies the thresholds of eq. 13-14 (16-17) in place: genes clipped to 0..=L, then
+    /// each gene lowered or raised so the accumulated input stays inside U±, starting from
+    /// `u_prev`. Genes before `pinned` are left as they are (they are committed).
+    pub fn repair(&self, genes: &mut [i32], u_prev: &[f64], pinned: usize) {
+        for (i, b) in self.blocks.iter().enumerate() {
+            let off = self.offsets[i];
+            let res = b.resolution();
+            let l0 = b.zero_gene();
+            let mut u = u_prev[i];
+            for j in 0..b.horizon {
+                let g = &mut genes[off + j];
+                if j >= pinned {
+                    *g = (*g).clamp(0, b.levels as i32);
+                    if let Some((lo, hi)) = b.u_bounds {
+                        let du = b.decode(*g);
+                        // eq. 14: int() truncates toward zero, which keeps u inside.
+                        if u + du > hi {
+                            *g = l0 + ((hi - u) / res) as i32;
+                        } else if u + du < lo {
+                            *g = l0 + ((lo - u) / res) as i32;
+                        }
+                        *g = (*g).clamp(0, b.levels as i32);
+                    }
+                }
+                u += b.decode(*g);
+            }
+        }
+    }
+
+    /// Decodes a chromosome into absolute inputs, `out[j * inputs + i]` = u_i(j).
+    pub fn decode_into(&self, genes: &[i32], u_prev: &[f64], out: &mut [f64]) {
+        let m = self.blocks.len();
+        for (i, b) in self.blocks.iter().enumerate() {
+            let mut u = u_prev[i];
+            for j in 0..b.horizon {
+                u += b.decode(genes[self.offsets[i] + j]);
+                out[j * m + i] = u;
+            }
+        }
+    }
+
+    /// Predicts `x` forward through already-committed absolute setpoints (row-major,
+    /// `inputs` per sample), updating `start` in place: its state, base input, time and
+    /// inner torques then describe the first sample after the commitment.
+    pub fn predict_committed(&mut self, start: &mut Start, committed: &[f64]) {
+        let m = self.blocks.len();
+        for sp in committed.chunks_exact(m) {
+            self.pred.advance(&mut start.x, sp, &mut start.tau_prev);
+            start.u_prev.copy_from_slice(sp);
+            start.t += self.pred.ts;
+        }
+    }
+
+    /// Projects continuous increments onto the feasible set in place, sample by sample:
+    /// ΔU⁻ ≤ Δu ≤ ΔU⁺ and U⁻ ≤ u ≤ U⁺ (the gradient baseline's projection; the same
+    /// bounds the EA's thresholds enforce). The first `pinned` samples are left alone.
+    pub fn project(&self, du: &mut [f64], u_prev: &[f64], pinned: usize) {
+        for (i, b) in self.blocks.iter().enumerate() {
+            let off = self.offsets[i];
+            let mut u = u_prev[i];
+            for j in 0..b.horizon {
+                let d = &mut du[off + j];
+                if j >= pinned {
+                    let (mut lo, mut hi) = (b.du_min, b.du_max);
+                    if let Some((ulo, uhi)) = b.u_bounds {
+                        lo = lo.max(ulo - u);
+                        hi = hi.min(uhi - u);
+                    }
+                    // If u is already outside U± the rate bound wins: move back toward it.
+                    *d = if lo <= hi {
+                        d.clamp(lo, hi)
+                    } else {
+                        d.clamp(b.du_min, b.du_max)
+                    };
+                }
+                u += *d;
+            }
+        }
+    }
+
+    /// Evaluates one chromosome from `start`; if `trace` is given, writes every predicted
+    /// state (N_u + 1 rows of the state dimension) into it. Never allocates.
+    pub fn rollout(
+        &mut self,
+        genes: &[i32],
+        start: &Start,
+        trace: Option<&mut [f64]>,
+    ) -> Evaluation {
+        let mut du = std::mem::take(&mut self.du);
+        for (i, b) in self.blocks.iter().enumerate() {
+            let off = self.offsets[i];
+            for j in 0..b.horizon {
+                du[off + j] = b.decode(genes[off + j]);
+            }
+        }
+        let ev = self.rollout_increments(&du, start, trace);
+        self.du = du;
+        ev
+    }
+
+    /// Evaluates a sequence of increments Δu (block after block) from `start`.
+    pub fn rollout_increments(
+        &mut self,
+        du_all: &[f64],
+        start: &Start,
+        mut trace: Option<&mut [f64]>,
+    ) -> Evaluation {
+        let n = self.x.len();
+        let m = self.blocks.len();
+        self.x.copy_from_slice(&start.x);
+        self.u.copy_from_slice(&start.u_prev);
+        self.tau.copy_from_slice(&start.tau_prev);
+        let horizon = self.horizon();
+        let mut track = 0.0;
+        let mut err_sum = 0.0;
+        let mut err_count = 0usize;
+        let mut penalty = 0.0;
+        let mut increments = 0.0;
+        for j in 0..=horizon {
+            if j > 0 {
+                for i in 0..m {
+                    let du = du_all[self.offsets[i] + j - 1];
+                    self.u[i] += du;
+                    for t in &self.cost.increments {
+                        if t.input == i {
+                            increments += t.weight * t.norm.apply(du);
+                        }
+                    }
+                }
+                self.pred.advance(&mut self.x, &self.u, &mut self.tau);
+            }
+            if let Some(tr) = trace.as_deref_mut() {
+                tr[j * n..(j + 1) * n].copy_from_slice(&self.x);
+            }
+            if j < self.cost.from {
+                continue;
+            }
+            if !self.y.is_empty() {
+                self.pred.model.outputs(&self.x, &mut self.y);
+            }
+            let t = start.t + j as f64 * self.pred.ts;
+            for (k, term) in self.cost.track.iter().enumerate() {
+                let yv = match term.output {
+                    Output::State(i) => self.x[i],
+                    Output::Derived(i) => self.y[i],
+                } + start.output_offset.get(k).copied().unwrap_or(0.0);
+                let e = yv - term.reference.at(t);
+                track += term.weight * term.norm.apply(e);
+                err_sum += e.abs();
+                err_count += 1;
+            }
+            for p in &self.cost.penalties {
+                penalty += p.weight * (self.x[p.state].abs() - p.bound).max(0.0);
+            }
+        }
+        let mut cost = track + increments + penalty;
+        // A diverged prediction must rank last, never first (NaN compares as unordered).
+        if !cost.is_finite() {
+            cost = f64::INFINITY;
+        }
+        Evaluation {
+            cost,
+            mean_abs_error: if err_count > 0 {
+                err_sum / err_count as f64
+            } else {
+                0.0
+            },
+        }
+    }
+}
