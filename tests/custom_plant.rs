@@ -98,7 +98,7 @@ fn a_users_plant_runs_in_the_closed_loop() {
             ..RunOptions::default()
         })
         .unwrap();
-    assert_eq!(pd.schema.columns(), ["t", "p", "v", "u"]);
+    assert_eq!(pd.schema.columns(), ["t", "p", "v", "u", "ref_p"]);
     assert_eq!(pd.rows.len(), 501);
     // Undamped and free, the cart keeps oscillating with amplitude 0.5 ...
     let tail_max = |o: &evompc::sim::Outcome| {
