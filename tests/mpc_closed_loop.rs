@@ -1,0 +1,196 @@
+//! The evolutionary MPC in the closed loop on the simulator: the three chapter variants
+//! through their shipped configurations, the robot's constraint experiments, the gradient
+//! baseline on the same configurations, and repeatability by seed.
+
+use std::path::Path;
+
+use evompc::config::Config;
+use evompc::sim::{Outcome, RunOptions, Simulation};
+
+fn config_text(name: &str) -> String {
+    std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("config")
+            .join(name),
+    )
+    .unwrap()
+}
+
+fn run_text(text: &str, duration: f64, seed: u64) -> Outcome {
+    let mut cfg = Config::parse(text, Path::new("test.toml")).unwrap();
+    cfg.seed = seed;
+    Simulation::new(&cfg)
+        .unwrap()
+        .run(&RunOptions {
+            duration,
+            keep_rows: true,
+            ..RunOptions::default()
+        })
+        .unwrap()
+}
+
+fn column(out: &Outcome, name: &str) -> Vec<f64> {
+    let i = out
+        .schema
+        .index(name)
+        .unwrap_or_else(|| panic!("no column {name}"));
+    out.rows.iter().map(|r| r.as_slice()[i]).collect()
+}
+
+fn max_abs(v: &[f64]) -> f64 {
+    v.iter().fold(0.0, |m, x| m.max(x.abs()))
+}
+
+fn max_step(v: &[f64]) -> f64 {
+    v.windows(2).fold(0.0, |m, w| m.max((w[1] - w[0]).abs()))
+}
+
+const FREE_10S: f64 = 0.05795;
+const PD_15S: f64 = 0.02470;
+
+#[test]
+fn mbpc_case_a_damps_the_beam_and_alpha_falls() {
+    let out = run_text(&config_text("beam-mbpc.toml"), 10.0, 1);
+    let e = out.summary.mean_error;
+    eprintln!(
+        "MBPC case A, K = 8, H = 1: mean |θ| over 10 s = {e:.5} ({:.2}× free)",
+        e / FREE_10S
+    );
+    assert!(e <= 0.4 * FREE_10S, "mean |θ| {e}");
+    let alpha = column(&out, "alpha");
+    let first: f64 = alpha[..25].iter().sum::<f64>() / 25.0;
+    let last: f64 = alpha[alpha.len() - 25..].iter().sum::<f64>() / 25.0;
+    assert!(first > 0.5, "α starts large ({first})");
+    assert!(last < 0.05, "α falls toward 0 as the beam settles ({last})");
+    let gens = column(&out, "generations");
+    assert!(gens.iter().all(|&g| g == 8.0));
+}
+
+#[test]
+fn shaper_beats_the_inner_pd_alone() {
+    let out = run_text(&config_text("beam-shaper.toml"), 15.0, 1);
+    let e = out.summary.mean_error;
+    eprintln!("shaper H = 2: mean |θ| over 15 s = {e:.5} (PD alone {PD_15S})");
+    assert!(e < PD_15S, "mean |θ| {e}");
+    // The saturation holds in the plant: |u| ≤ 0.2 N·m.
+    assert!(max_abs(&column(&out, "u")) <= 0.2 + 1e-12);
+    // The shaped reference stays inside R± and moves by at most ΔR± per sample.
+    let rs = column(&out, "setpoint");
+    assert!(max_abs(&rs) <= 0.4 + 1e-9);
+    assert!(max_step(&rs) <= 0.01 + 1e-9);
+}
+
+fn robot_exp2() -> String {
+    let text = config_text("robot-mpc.toml");
+    let cut = text
+        .find("[[mpc.penalty]]")
+        .expect("robot config has penalties");
+    let tail = text[cut..].find("[run]").map(|i| cut + i).unwrap();
+    format!("{}{}", &text[..cut], &text[tail..])
+}
+
+#[test]
+fn robot_exp2_respects_torque_and_rate_bounds() {
+    let out = run_text(&robot_exp2(), 16.0, 1);
+    let (u1, u2) = (column(&out, "u1"), column(&out, "u2"));
+    eprintln!(
+        "robot Exp 2: mean tip error {:.4} m, |u1| {:.3}, |u2| {:.3}, |Δu1| {:.3}, |Δu2| {:.3}, |θ̇| {:.3}, |φ̇| {:.3}",
+        out.summary.mean_error,
+        max_abs(&u1),
+        max_abs(&u2),
+        max_step(&u1),
+        max_step(&u2),
+        out.summary.max_abs_rate[0],
+        out.summary.max_abs_rate[1]
+    );
+    assert!(max_abs(&u1) <= 10.0 + 1e-9 && max_abs(&u2) <= 2.0 + 1e-9);
+    assert!(max_step(&u1) <= 3.0 + 1e-9 && max_step(&u2) <= 0.3 + 1e-9);
+    assert!(
+        out.summary.mean_error < 0.05,
+        "tracks the rectangle: {}",
+        out.summary.mean_error
+    );
+}
+
+#[test]
+fn robot_exp3_keeps_joint_rates_near_the_penalty_bound() {
+    let out = run_text(&config_text("robot-mpc.toml"), 16.0, 1);
+    let (th, ph) = (out.summary.max_abs_rate[0], out.summary.max_abs_rate[1]);
+    eprintln!(
+        "robot Exp 3: mean tip error {:.4} m, max |θ̇| {th:.4}, max |φ̇| {ph:.4} rad/s",
+        out.summary.mean_error
+    );
+    assert!(th <= 0.9 * 1.05 && ph <= 0.9 * 1.05, "rates {th}, {ph}");
+    let exp2 = run_text(&robot_exp2(), 16.0, 1);
+    let worst2 = exp2.summary.max_abs_rate[0].max(exp2.summary.max_abs_rate[1]);
+    assert!(
+        worst2 > 0.9 * 1.05,
+        "without the penalty the rates exceed the bound ({worst2})"
+    );
+}
+
+#[test]
+fn robot_exp1_without_amplitude_bounds_tracks_closer() {
+    let text = config_text("robot-mpc.toml");
+    let exp1 = robot_exp2()
+        .replace("du = [-3.0, 3.0]\nu = [-10.0, 10.0]", "du = [-6.0, 6.0]")
+        .replace("du = [-0.3, 0.3]\nu = [-2.0, 2.0]", "du = [-2.0, 2.0]");
+    assert_ne!(exp1, text);
+    let e1 = run_text(&exp1, 16.0, 1);
+    let e2 = run_text(&robot_exp2(), 16.0, 1);
+    eprintln!(
+        "robot Exp 1 mean tip error {:.4} m, Exp 2 {:.4} m",
+        e1.summary.mean_error, e2.summary.mean_error
+    );
+    assert!(
+        max_abs(&column(&e1, "u2")) > 2.0,
+        "Exp 1 exceeds Exp 2's torque bound"
+    );
+    assert!(e1.summary.mean_error < e2.summary.mean_error);
+}
+
+#[test]
+fn same_seed_same_telemetry_other_seed_other_sequence() {
+    let text = config_text("beam-mbpc.toml");
+    let a = run_text(&text, 4.0, 42);
+    let b = run_text(&text, 4.0, 42);
+    assert_eq!(a.rows, b.rows, "bit-for-bit repeatable");
+    let c = run_text(&text, 4.0, 43);
+    assert_ne!(column(&a, "setpoint"), column(&c, "setpoint"));
+}
+
+#[test]
+fn gradient_baseline_runs_on_the_same_configs() {
+    for (name, duration) in [
+        ("beam-mbpc.toml", 10.0),
+        ("beam-shaper.toml", 15.0),
+        ("robot-mpc.toml", 16.0),
+    ] {
+        let text = config_text(name).replace("optimizer = \"ea\"", "optimizer = \"grad\"");
+        let out = run_text(&text, duration, 1);
+        eprintln!("grad on {name}: mean error {:.5}", out.summary.mean_error);
+        assert!(out.summary.mean_error.is_finite());
+        assert!(column(&out, "cost").iter().all(|c| c.is_finite()));
+        let gens = column(&out, "generations");
+        assert!(
+            gens.iter().all(|&g| g >= 1.0),
+            "{name}: gradient steps per T_c"
+        );
+    }
+    // On the MBPC it still damps the beam well below the free response.
+    let text = config_text("beam-mbpc.toml").replace("optimizer = \"ea\"", "optimizer = \"grad\"");
+    assert!(run_text(&text, 10.0, 1).summary.mean_error < 0.5 * FREE_10S);
+}
+
+#[test]
+fn mismatch_case_b_still_damps() {
+    let text = config_text("beam-mbpc.toml").replace(
+        "substep = 0.04            # one RK4",
+        "beam = { m = 0.091 }\nsubstep = 0.04            # one RK4",
+    );
+    let cfg = Config::parse(&text, Path::new("b.toml")).unwrap();
+    assert!((cfg.model.as_ref().unwrap().beam.m - 0.091).abs() < 1e-12);
+    let out = run_text(&text, 10.0, 1);
+    eprintln!("MBPC case B: mean |θ| {:.5}", out.summary.mean_error);
+    assert!(out.summary.mean_error < 0.5 * FREE_10S);
+}
