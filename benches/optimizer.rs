@@ -1,0 +1,79 @@
+//! Optimizer throughput per shipped MPC configuration: rollouts per second (one cost
+//! evaluation of a chromosome over the horizon) and generations per second (one interval
+//! with K generations, heredity included). Run: `cargo bench --bench optimizer`.
+
+use std::path::Path;
+
+use criterion::{criterion_group, criterion_main, Criterion, Throughput};
+use evompc::config::{Config, ControllerSpec};
+use evompc::mpc::controller::{Planner, Schedule, Snapshot, MAX_COMMIT};
+use evompc::mpc::Limits;
+
+const CONFIGS: [&str; 3] = ["beam-mbpc.toml", "beam-shaper.toml", "robot-mpc.toml"];
+
+fn setup(name: &str) -> (Planner, Snapshot) {
+    let cfg = Config::load(
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("config")
+            .join(name),
+    )
+    .expect("shipped config");
+    let ControllerSpec::Mpc(spec) = &cfg.controller else {
+        panic!("{name} is not an MPC config")
+    };
+    let planner = Planner::new(spec, cfg.timing.sample_period(), 1).expect("planner");
+    let mut x = [0.0; 8];
+    x[..cfg.plant.initial.len()].copy_from_slice(&cfg.plant.initial);
+    let snap = Snapshot {
+        k: 0,
+        t: 0.0,
+        x,
+        u_prev: [0.0; 4],
+        tau_prev: [0.0; 4],
+        committed: [[0.0; 4]; MAX_COMMIT],
+    };
+    (planner, snap)
+}
+
+fn rollouts(c: &mut Criterion) {
+    let mut g = c.benchmark_group("rollout");
+    g.throughput(Throughput::Elements(1));
+    for name in CONFIGS {
+        let (mut planner, snap) = setup(name);
+        let mut out = Schedule::with_capacity(planner.plan_len(), 4);
+        planner.plan(&snap, &Limits::generations(1), &mut out);
+        let start = planner.last_start().clone();
+        let genes: Vec<i32> = {
+            let p = planner.problem_mut();
+            let mut v = Vec::new();
+            for b in p.blocks() {
+                v.extend(std::iter::repeat_n(b.zero_gene(), b.horizon));
+            }
+            v
+        };
+        g.bench_function(name, |b| {
+            b.iter(|| planner.problem_mut().rollout(&genes, &start, None))
+        });
+    }
+    g.finish();
+}
+
+fn generations(c: &mut Criterion) {
+    const K: u32 = 10;
+    let mut g = c.benchmark_group("interval_10_generations");
+    g.throughput(Throughput::Elements(u64::from(K)));
+    for name in CONFIGS {
+        let (mut planner, mut snap) = setup(name);
+        let mut out = Schedule::with_capacity(planner.plan_len(), 4);
+        g.bench_function(name, |b| {
+            b.iter(|| {
+                snap.k += 1;
+                planner.plan(&snap, &Limits::generations(K), &mut out)
+            })
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, rollouts, generations);
+criterion_main!(benches);
