@@ -2,6 +2,9 @@
 //! evaluation of a chromosome over the horizon) and generations per second (one interval
 //! with K generations, heredity included). Run: `cargo bench --bench optimizer`.
 
+// criterion_group! generates an undocumented public function.
+#![allow(missing_docs)]
+
 use std::path::Path;
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
