@@ -75,6 +75,20 @@ pub struct Snapshot {
     pub committed: [[f64; MAX_AXES]; MAX_COMMIT],
 }
 
+impl Snapshot {
+    /// A zeroed snapshot (the buffer the servo fills at each boundary).
+    pub fn empty() -> Self {
+        Snapshot {
+            k: 0,
+            t: 0.0,
+            x: [0.0; 2 * MAX_AXES],
+            u_prev: [0.0; MAX_AXES],
+            tau_prev: [0.0; MAX_AXES],
+            committed: [[0.0; MAX_AXES]; MAX_COMMIT],
+        }
+    }
+}
+
 /// Most samples a commitment (H) may span.
 pub const MAX_COMMIT: usize = 64;
 
@@ -118,6 +132,8 @@ pub struct Planner {
     parallel_started: bool,
     y: Vec<f64>,
     y_meas: Vec<f64>,
+    committed_du: Vec<f64>,
+    last_k: Option<u64>,
 }
 
 impl std::fmt::Debug for Planner {
@@ -174,6 +190,8 @@ impl Planner {
             parallel_started: false,
             y: vec![0.0; outputs],
             y_meas: vec![0.0; outputs],
+            committed_du: vec![0.0; spec.interval as usize * m],
+            last_k: None,
             opt,
             problem,
             spec: spec.clone(),
@@ -218,16 +236,34 @@ impl Planner {
             }
             FeedbackKind::OutputCorrection => self.correct_outputs(snap),
         }
-        let (shift, pinned) = match self.spec.horizon {
+        // Heredity shifts by the samples since the last planned interval: H normally, more
+        // when the daemon skipped an interval because the optimizer was still busy.
+        let shift = self
+            .last_k
+            .map(|k0| snap.k.saturating_sub(k0) as usize)
+            .unwrap_or(h);
+        self.last_k = Some(snap.k);
+        let pinned = match self.spec.horizon {
             HorizonKind::Extend => {
                 self.problem
                     .predict_committed(&mut self.start, &self.committed);
-                (h, 0)
+                0
             }
-            HorizonKind::Pinned => (h, h),
+            HorizonKind::Pinned => h,
         };
         self.opt
             .start_interval(&self.problem, &self.start, shift, pinned);
+        if pinned > 0 {
+            for i in 0..m {
+                let mut prev = self.start.u_prev[i];
+                for j in 0..h {
+                    let v = self.committed[j * m + i];
+                    self.committed_du[i * h + j] = v - prev;
+                    prev = v;
+                }
+            }
+            self.opt.pin(&self.problem, &self.start, &self.committed_du);
+        }
         let status = self.opt.solve(&mut self.problem, &self.start, limits);
         self.opt.best_increments(&self.problem, &mut self.du);
         let nu = self.problem.horizon();
@@ -276,15 +312,99 @@ impl Planner {
     }
 }
 
+/// The servo side of the MPC: which schedule is in force at each sample, and what is
+/// committed for the next interval. Plans arrive as whole [`Schedule`] buffers that are
+/// swapped in (never copied or allocated).
+#[derive(Debug, Clone)]
+pub struct Playback {
+    active: Schedule,
+    pending: Schedule,
+    has_pending: bool,
+    last_sp: [f64; MAX_AXES],
+    inputs: usize,
+}
+
+impl Playback {
+    /// Playback for plans of up to `capacity` samples of `inputs` values; until the first
+    /// plan the setpoint is held at zero.
+    pub fn new(capacity: usize, inputs: usize) -> Self {
+        Playback {
+            active: Schedule::with_capacity(capacity, inputs),
+            pending: Schedule::with_capacity(capacity, inputs),
+            has_pending: false,
+            last_sp: [0.0; MAX_AXES],
+            inputs,
+        }
+    }
+
+    /// Promotes the pending plan once sample `k` reaches its start.
+    pub fn advance(&mut self, k: u64) {
+        if self.has_pending && k >= self.pending.start {
+            std::mem::swap(&mut self.active, &mut self.pending);
+            self.has_pending = false;
+        }
+    }
+
+    /// The planned value for sample `k`, if a plan covers it.
+    pub fn planned(&self, k: u64) -> Option<[f64; MAX_AXES]> {
+        let src = if self.has_pending && k >= self.pending.start {
+            self.pending.at(k)
+        } else {
+            self.active.at(k)
+        }?;
+        let mut v = self.last_sp;
+        v[..self.inputs].copy_from_slice(src);
+        Some(v)
+    }
+
+    /// The value for sample `k`: planned, else the last one held.
+    pub fn value_at(&self, k: u64) -> [f64; MAX_AXES] {
+        self.planned(k).unwrap_or(self.last_sp)
+    }
+
+    /// Records the setpoint actually applied at the current sample.
+    pub fn applied(&mut self, sp: [f64; MAX_AXES]) {
+        self.last_sp = sp;
+    }
+
+    /// The setpoint applied last.
+    pub fn last(&self) -> [f64; MAX_AXES] {
+        self.last_sp
+    }
+
+    /// Fills a snapshot's base input and its `h` committed samples from sample `k` on.
+    pub fn commit(&self, k: u64, h: usize, snap: &mut Snapshot) {
+        snap.u_prev = self.last_sp;
+        for j in 0..h.min(MAX_COMMIT) {
+            snap.committed[j] = self.value_at(k + j as u64);
+        }
+    }
+
+    /// Installs `plan` by swapping buffers; `plan` then holds the buffer to recycle.
+    pub fn install(&mut self, plan: &mut Schedule, now_k: u64) {
+        std::mem::swap(&mut self.pending, plan);
+        self.has_pending = true;
+        self.advance(now_k);
+    }
+
+    /// The end (exclusive) of the sample range the plans cover.
+    pub fn covered_until(&self) -> u64 {
+        let a = self.active.end();
+        if self.has_pending {
+            a.max(self.pending.end())
+        } else {
+            a
+        }
+    }
+}
+
 /// The MPC as an outer controller on the virtual clock: at each interval boundary it
 /// plans with K cycles (the chapter's "K generations per T_c") and schedules the result.
 pub struct MpcController {
     planner: Planner,
     generations: u32,
-    active: Schedule,
-    pending: Schedule,
-    has_pending: bool,
-    last_sp: [f64; MAX_AXES],
+    playback: Playback,
+    scratch: Schedule,
     inputs: usize,
     status: Option<Status>,
     snap: Snapshot,
@@ -298,20 +418,11 @@ impl MpcController {
         let cap = planner.plan_len();
         Ok(MpcController {
             generations: spec.generations,
-            active: Schedule::with_capacity(cap, inputs),
-            pending: Schedule::with_capacity(cap, inputs),
-            has_pending: false,
-            last_sp: [0.0; MAX_AXES],
+            playback: Playback::new(cap, inputs),
+            scratch: Schedule::with_capacity(cap, inputs),
             inputs,
             status: None,
-            snap: Snapshot {
-                k: 0,
-                t: 0.0,
-                x: [0.0; 2 * MAX_AXES],
-                u_prev: [0.0; MAX_AXES],
-                tau_prev: [0.0; MAX_AXES],
-                committed: [[0.0; MAX_AXES]; MAX_COMMIT],
-            },
+            snap: Snapshot::empty(),
             planner,
         })
     }
@@ -325,21 +436,6 @@ impl MpcController {
     pub fn planner_mut(&mut self) -> &mut Planner {
         &mut self.planner
     }
-
-    /// The value planned for sample `k`: the pending schedule once it starts, else the
-    /// active one, else the last value held.
-    fn value_at(&self, k: u64) -> [f64; MAX_AXES] {
-        let mut v = self.last_sp;
-        let src = if self.has_pending && k >= self.pending.start {
-            self.pending.at(k)
-        } else {
-            self.active.at(k)
-        };
-        if let Some(s) = src {
-            v[..self.inputs].copy_from_slice(s);
-        }
-        v
-    }
 }
 
 impl Outer for MpcController {
@@ -351,31 +447,21 @@ impl Outer for MpcController {
     }
 
     fn sample(&mut self, k: u64, t: f64, meas: &Measurement, servo: &Servo) -> Setpoint {
-        if self.has_pending && k >= self.pending.start {
-            std::mem::swap(&mut self.active, &mut self.pending);
-            self.has_pending = false;
-        }
+        self.playback.advance(k);
         let h = u64::from(self.planner.spec.interval);
         if k % h == 0 {
             self.snap.k = k;
             self.snap.t = t;
             realign(&self.planner.spec, meas, servo, &mut self.snap.x);
-            self.snap.u_prev = self.last_sp;
             self.snap.tau_prev = servo.last_command();
-            for j in 0..h as usize {
-                self.snap.committed[j] = self.value_at(k + j as u64);
-            }
+            self.playback.commit(k, h as usize, &mut self.snap);
             let limits = Limits::generations(self.generations);
-            let status = self.planner.plan(&self.snap, &limits, &mut self.pending);
-            self.has_pending = true;
+            let status = self.planner.plan(&self.snap, &limits, &mut self.scratch);
             self.status = Some(status);
-            if self.pending.start <= k {
-                std::mem::swap(&mut self.active, &mut self.pending);
-                self.has_pending = false;
-            }
+            self.playback.install(&mut self.scratch, k);
         }
-        let v = self.value_at(k);
-        self.last_sp = v;
+        let v = self.playback.value_at(k);
+        self.playback.applied(v);
         Setpoint::Values(v)
     }
 
@@ -398,6 +484,6 @@ impl Outer for MpcController {
         out.push(s.map(|s| s.alpha).unwrap_or(f64::NAN));
         out.push(s.map(|s| s.best_cost).unwrap_or(f64::NAN));
         out.push(s.map(|s| f64::from(s.generations)).unwrap_or(0.0));
-        out.extend_from_slice(&self.last_sp[..self.inputs]);
+        out.extend_from_slice(&self.playback.last()[..self.inputs]);
     }
 }

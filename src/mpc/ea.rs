@@ -265,6 +265,29 @@ impl Ea {
         self.initialised = true;
     }
 
+    /// Encodes the committed increments into the pinned genes of every chromosome, then
+    /// re-applies the thresholds: every heir was shifted from its own sequence, so its
+    /// free genes must be repaired against the commitment, not against its old first genes.
+    pub fn pin(&mut self, problem: &Problem, start: &Start, committed_du: &[f64]) {
+        let (g, h, p) = (self.genes, self.horizon, self.pinned);
+        if p == 0 {
+            return;
+        }
+        for (b, blk) in problem.blocks().iter().enumerate() {
+            for j in 0..p {
+                let du = committed_du[b * p + j];
+                let gene = ((du - blk.du_min) / blk.resolution()).round();
+                let gene = gene.clamp(0.0, f64::from(blk.levels)) as i32;
+                for c in 0..self.s.population {
+                    self.pop[c * g + b * h + j] = gene;
+                }
+            }
+        }
+        for c in 0..self.s.population {
+            problem.repair(&mut self.pop[c * g..(c + 1) * g], &start.u_prev, p);
+        }
+    }
+
     /// Runs one interval's search: evaluates the inherited population, then generations
     /// until `limits` say stop. The clock is checked before every rollout, so a deadline
     /// is overrun by at most one rollout; at least one rollout always runs so that a best
@@ -510,6 +533,27 @@ mod tests {
                 ea.breed(&p, &st);
                 for c in 0..s.population - s.elite {
                     prop_assert!(decoded_within_bounds(&p, &ea.children()[c * 8..(c + 1) * 8], u_prev, -3.0, 3.0));
+                }
+            }
+        }
+
+        #[test]
+        fn pinning_a_commitment_keeps_every_heir_inside_the_bounds(
+            seed in any::<u64>(),
+            du in proptest::collection::vec(-0.5f64..0.5, 3),
+        ) {
+            let mut p = problem(vec![block(Some((-1.0, 1.0)))]);
+            let st = start(0.0);
+            let mut ea = evaluated(EaSettings::chapter(None), &mut p, &st, seed);
+            ea.solve(&mut p, &st, &Limits::generations(3));
+            ea.start_interval(&p, &st, 2, 3);
+            ea.pin(&p, &st, &du);
+            let b = p.blocks()[0];
+            for c in 0..20 {
+                let row = &ea.population()[c * 8..(c + 1) * 8];
+                prop_assert!(decoded_within_bounds(&p, row, 0.0, -1.0, 1.0));
+                for j in 0..3 {
+                    prop_assert!((b.decode(row[j]) - du[j]).abs() <= b.resolution() / 2.0 + 1e-12);
                 }
             }
         }

@@ -97,6 +97,16 @@ impl Optimizer for Grad {
         self.cost = f64::INFINITY;
     }
 
+    fn pin(&mut self, problem: &Problem, start: &Start, committed_du: &[f64]) {
+        let (h, p) = (self.horizon, self.pinned);
+        for b in 0..problem.inputs() {
+            for j in 0..p {
+                self.z[b * h + j] = committed_du[b * p + j];
+            }
+        }
+        problem.project(&mut self.z, &start.u_prev, p);
+    }
+
     fn solve(&mut self, problem: &mut Problem, start: &Start, limits: &Limits) -> Status {
         let h = self.horizon;
         let g = self.z.len();

@@ -85,6 +85,10 @@ pub trait Optimizer: Send {
     /// Prepares the search of a new interval: shift the previous solution by `shift`
     /// samples (heredity / warm start) and pin its first `pinned` samples.
     fn start_interval(&mut self, problem: &Problem, start: &Start, shift: usize, pinned: usize);
+    /// Overwrites the pinned samples of every candidate with the increments actually
+    /// committed (block after block, `pinned` values each), so that the search is
+    /// consistent with what the servo plays even if an earlier plan was discarded.
+    fn pin(&mut self, problem: &Problem, start: &Start, committed_du: &[f64]);
     /// Searches until `limits`.
     fn solve(&mut self, problem: &mut Problem, start: &Start, limits: &Limits) -> Status;
     /// The best sequence's increments Δu, block after block (`problem.genes()` values).
@@ -94,6 +98,9 @@ pub trait Optimizer: Send {
 impl Optimizer for ea::Ea {
     fn start_interval(&mut self, problem: &Problem, start: &Start, shift: usize, pinned: usize) {
         ea::Ea::start_interval(self, problem, start, shift, pinned);
+    }
+    fn pin(&mut self, problem: &Problem, start: &Start, committed_du: &[f64]) {
+        ea::Ea::pin(self, problem, start, committed_du);
     }
     fn solve(&mut self, problem: &mut Problem, start: &Start, limits: &Limits) -> Status {
         ea::Ea::solve(self, problem, start, limits)
