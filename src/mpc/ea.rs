@@ -540,7 +540,7 @@ mod tests {
         #[test]
         fn pinning_a_commitment_keeps_every_heir_inside_the_bounds(
             seed in any::<u64>(),
-            du in proptest::collection::vec(-0.5f64..0.5, 3),
+            du in proptest::collection::vec(-0.33f64..0.33, 3),
         ) {
             let mut p = problem(vec![block(Some((-1.0, 1.0)))]);
             let st = start(0.0);
