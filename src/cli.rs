@@ -38,6 +38,39 @@ pub enum Command {
         #[arg(long)]
         telemetry: Option<PathBuf>,
     },
+    /// Run the controller in real time against the configured driver (the daemon).
+    Run {
+        /// Configuration file.
+        #[arg(long)]
+        config: PathBuf,
+        /// Stop after this long (seconds, or e.g. "90s", "5min"); default: until a signal.
+        #[arg(long, value_parser = parse_seconds)]
+        duration: Option<f64>,
+        /// Write one CSV row per T_s sample here.
+        #[arg(long)]
+        telemetry: Option<PathBuf>,
+        /// Write timing statistics here at exit.
+        #[arg(long)]
+        stats_json: Option<PathBuf>,
+    },
+    /// The servo timing loop alone: print the wake-up latency histogram (like cyclictest).
+    Latency {
+        /// Loop period (e.g. "1ms", "250us").
+        #[arg(long, default_value = "1ms", value_parser = parse_seconds)]
+        period: f64,
+        /// How long to measure (e.g. "60s").
+        #[arg(long, default_value = "10s", value_parser = parse_seconds)]
+        duration: f64,
+        /// SCHED_FIFO priority (0: normal scheduling).
+        #[arg(long, default_value_t = 80)]
+        priority: u8,
+        /// CPU to pin the loop to.
+        #[arg(long)]
+        cpu: Option<usize>,
+        /// Also write the numbers as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Validate a configuration file without running anything.
     CheckConfig {
         /// Configuration file.
@@ -45,11 +78,52 @@ pub enum Command {
     },
 }
 
-/// Runs the command line; errors are printed by the caller.
+/// A duration given as plain seconds ("0.5") or with a unit ("1ms", "60s", "5min").
+fn parse_seconds(s: &str) -> Result<f64, String> {
+    if let Ok(v) = s.parse::<f64>() {
+        return if v >= 0.0 && v.is_finite() {
+            Ok(v)
+        } else {
+            Err(format!("{s}: must be a non-negative number of seconds"))
+        };
+    }
+    humantime::parse_duration(s)
+        .map(|d| d.as_secs_f64())
+        .map_err(|e| format!("{s}: {e}"))
+}
+
+/// Logs to journald when systemd runs us with a journal (JOURNAL_STREAM is set), else
+/// to stderr; journald's absence is not an error.
+fn init_logging() {
+    use tracing_subscriber::prelude::*;
+    use tracing_subscriber::EnvFilter;
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
+    if std::env::var_os("JOURNAL_STREAM").is_some() {
+        if let Ok(journald) = tracing_journald::layer() {
+            let _ = tracing_subscriber::registry()
+                .with(filter)
+                .with(journald)
+                .try_init();
+            return;
+        }
+    }
+    let _ = tracing_subscriber::registry()
+        .with(filter)
+        .with(
+            tracing_subscriber::fmt::layer()
+                .with_writer(std::io::stderr)
+                .with_target(false),
+        )
+        .try_init();
+}
+
+/// Runs the command line; errors are printed here and mapped to exit codes
+/// (docs/daemon.md lists them).
 pub fn main() -> ExitCode {
     let cli = Cli::parse();
+    init_logging();
     match run(cli) {
-        Ok(()) => ExitCode::SUCCESS,
+        Ok(code) => ExitCode::from(code),
         Err(e) => {
             eprintln!("evompc: error: {e:#}");
             ExitCode::from(2)
@@ -57,8 +131,49 @@ pub fn main() -> ExitCode {
     }
 }
 
-fn run(cli: Cli) -> anyhow::Result<()> {
+fn run(cli: Cli) -> anyhow::Result<u8> {
     match cli.command {
+        Command::Run {
+            config,
+            duration,
+            telemetry,
+            stats_json,
+        } => {
+            let cfg = match Config::load(&config) {
+                Ok(c) => c,
+                Err(e) => {
+                    eprintln!("evompc: error: {e}");
+                    return Ok(crate::daemon::ExitCode::Setup as u8);
+                }
+            };
+            let opts = crate::daemon::RunOptions {
+                duration: duration.or(cfg.duration_for_daemon()),
+                telemetry,
+                stats_json,
+            };
+            match crate::daemon::run(&cfg, &opts) {
+                Ok(out) => Ok(out.exit_code as u8),
+                Err(e) => {
+                    eprintln!("evompc: error: {e}");
+                    Ok(e.exit_code() as u8)
+                }
+            }
+        }
+        Command::Latency {
+            period,
+            duration,
+            priority,
+            cpu,
+            json,
+        } => {
+            let report = crate::daemon::latency::measure(period, duration, priority, cpu);
+            print!("{}", report.text());
+            if let Some(p) = json {
+                std::fs::write(&p, serde_json::to_string_pretty(&report.json())?)
+                    .with_context(|| format!("writing {}", p.display()))?;
+            }
+            Ok(0)
+        }
         Command::Sim {
             config,
             duration,
@@ -82,7 +197,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             if let Some(p) = &opts.telemetry {
                 println!("telemetry: {}", p.display());
             }
-            Ok(())
+            Ok(0)
         }
         Command::CheckConfig { file } => {
             let cfg = Config::load(&file)?;
@@ -93,7 +208,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 cfg.timing.servo_period,
                 cfg.timing.sample_period()
             );
-            Ok(())
+            Ok(0)
         }
     }
 }
@@ -116,12 +231,13 @@ fn print_summary(cfg: &Config, s: &Summary) {
     );
     for i in 0..s.mean_abs_u.len() {
         println!(
-            "u{}: mean |u| = {:.5} N·m ({:.3} N·cm)   max = {:.5}   min = {:.5} N·m",
+            "u{}: mean |u| = {:.5} N·m ({:.3} N·cm)   max = {:.5}   min = {:.5}   max |Δu| per T_s = {:.5}",
             i + 1,
             s.mean_abs_u[i],
             100.0 * s.mean_abs_u[i],
             s.max_u[i],
-            s.min_u[i]
+            s.min_u[i],
+            s.max_du[i]
         );
     }
 }

@@ -8,6 +8,7 @@ pub mod config;
 pub use evompc_drivers as drivers;
 pub use evompc_model as model;
 pub mod cli;
+pub mod daemon;
 pub mod mpc;
 pub mod outer;
 pub mod servo;

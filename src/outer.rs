@@ -10,6 +10,7 @@ use crate::config::{Config, ControllerSpec};
 use crate::mpc::controller::MpcController;
 use crate::mpc::problem::ProblemError;
 use crate::servo::{ReferenceMode, Servo, Setpoint};
+use crate::telemetry::Row;
 
 /// An outer controller, called once per T_s.
 pub trait Outer: Send {
@@ -24,8 +25,14 @@ pub trait Outer: Send {
     fn columns(&self) -> Vec<String> {
         Vec::new()
     }
-    /// Values of the extra columns for the last sample, in [`Outer::columns`] order.
-    fn values(&self, _out: &mut Vec<f64>) {}
+    /// Appends the values of the extra columns for the last sample, in
+    /// [`Outer::columns`] order. Must not allocate (it runs in the servo tick).
+    fn values(&self, _row: &mut Row) {}
+    /// An event the controller wants logged (the daemon's deadline misses); the servo
+    /// loop drains these after every sample.
+    fn take_event(&mut self) -> Option<crate::daemon::events::Event> {
+        None
+    }
 }
 
 /// Zero torque.

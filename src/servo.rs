@@ -70,6 +70,9 @@ pub enum Setpoint {
     /// One value per actuator: the torque for a direct law, the reference (or its
     /// acceleration) for a PD law.
     Values([f64; MAX_AXES]),
+    /// Hold where we are: a PD loop keeps its reference r still (ṙ = 0, no further
+    /// integration); a direct law keeps its last values. The daemon's "hold" safe action.
+    Freeze,
 }
 
 /// What one tick produced, for telemetry.
@@ -99,6 +102,7 @@ pub struct Servo {
     r: [f64; MAX_AXES],
     r_dot: [f64; MAX_AXES],
     last_u: [f64; MAX_AXES],
+    last_values: [f64; MAX_AXES],
 }
 
 impl Servo {
@@ -123,6 +127,7 @@ impl Servo {
             r: [0.0; MAX_AXES],
             r_dot: [0.0; MAX_AXES],
             last_u: [0.0; MAX_AXES],
+            last_values: [0.0; MAX_AXES],
         }
     }
 
@@ -188,15 +193,23 @@ impl Servo {
         self.filter.update(&meas.pos[..dof]);
         let n = self.inputs;
         let mut raw = [0.0; MAX_AXES];
+        let frozen = self.setpoint == Setpoint::Freeze;
         let values = match self.setpoint {
             Setpoint::Off => None,
-            Setpoint::Values(v) => Some(v),
+            Setpoint::Values(v) => {
+                self.last_values = v;
+                Some(v)
+            }
+            Setpoint::Freeze => {
+                self.r_dot[..n].iter_mut().for_each(|x| *x = 0.0);
+                Some(self.last_values)
+            }
         };
         if let Some(v) = values {
             match &self.law {
                 LawSpec::Direct => raw[..n].copy_from_slice(&v[..n]),
                 LawSpec::Pd(loops) => {
-                    if self.mode == ReferenceMode::Hold {
+                    if self.mode == ReferenceMode::Hold && !frozen {
                         self.r[..n].copy_from_slice(&v[..n]);
                         self.r_dot[..n].iter_mut().for_each(|x| *x = 0.0);
                     }
@@ -224,7 +237,7 @@ impl Servo {
             reference: self.r,
             reference_rate: self.r_dot,
         };
-        if let (Some(v), ReferenceMode::Acceleration) = (values, self.mode) {
+        if let (Some(v), ReferenceMode::Acceleration, false) = (values, self.mode, frozen) {
             // Integrate the reference over this tick with the held acceleration (exact for
             // a double integrator, so it equals the model's RK4 of φ̈_d).
             let t = self.period;
@@ -340,6 +353,35 @@ mod tests {
         }
         s.set_setpoint(Setpoint::Off);
         assert_eq!(s.tick(&m).command.torque[0], 0.0);
+    }
+
+    #[test]
+    fn freeze_stops_an_accelerating_reference() {
+        let pd = PdSpec {
+            channel: 1,
+            kp: 0.0,
+            kd: 0.0,
+            velocity: VelocitySource::Measured,
+        };
+        let mut s = Servo::new(
+            &spec(LawSpec::Pd(vec![pd]), None, None),
+            0.001,
+            1,
+            ReferenceMode::Acceleration,
+        );
+        let mut sp = [0.0; MAX_AXES];
+        sp[0] = 5.0;
+        s.set_setpoint(Setpoint::Values(sp));
+        let m = meas([0.0; 2], [0.0; 2]);
+        for _ in 0..10 {
+            s.tick(&m);
+        }
+        s.set_setpoint(Setpoint::Freeze);
+        let a = s.tick(&m);
+        let b = s.tick(&m);
+        assert_eq!(a.reference[0], b.reference[0]);
+        assert_eq!(b.reference_rate[0], 0.0);
+        assert!(a.reference[0] > 0.0);
     }
 
     #[test]

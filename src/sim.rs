@@ -8,13 +8,13 @@
 use std::path::PathBuf;
 
 use evompc_drivers::sim::{SimDriver, SimOptions};
-use evompc_drivers::{Driver, DriverError, Measurement, MAX_AXES};
+use evompc_drivers::{Driver, DriverError, Measurement};
 use evompc_model::Model;
 
 use crate::config::{Config, TaskSpec};
 use crate::outer::{self, Outer};
 use crate::servo::Servo;
-use crate::telemetry::{CsvSink, Row, Schema, TelemetryError, TooManyColumns};
+use crate::telemetry::{CsvSink, Recorder, Row, Schema, TelemetryError, TooManyColumns};
 
 /// Why a simulation stopped early.
 #[derive(Debug, thiserror::Error)]
@@ -208,34 +208,8 @@ impl Simulation {
                 )));
             }
         }
-        let outputs = plant.output_names().len();
-        let mut columns: Vec<String> = vec!["t".into()];
-        columns.extend(plant.state_names().iter().map(|s| s.to_string()));
-        columns.extend(plant.input_names().iter().map(|s| {
-            if inputs == 1 {
-                "u".to_string()
-            } else {
-                s.to_string()
-            }
-        }));
-        columns.extend(plant.output_names().iter().map(|s| s.to_string()));
-        let has_ref = matches!(cfg.task, TaskSpec::Rectangle);
-        if has_ref {
-            columns.extend(["x_ref".to_string(), "y_ref".to_string()]);
-        }
-        // The PD references the servo actually followed (φ_d of the MBPC, r_s of the
-        // shaper), so a run shows command and response side by side.
-        let pd_channels: Vec<usize> = match &cfg.servo.law {
-            crate::config::LawSpec::Pd(loops) => loops.iter().map(|p| p.channel).collect(),
-            crate::config::LawSpec::Direct => Vec::new(),
-        };
-        for &c in &pd_channels {
-            columns.push(format!("ref_{}", plant.state_names()[c]));
-        }
-        columns.extend(outer.columns());
-        let schema = Schema::new(columns)?;
-
-        let out_model = plant.boxed_clone();
+        let recorder = Recorder::new(plant.as_ref(), &cfg, outer.as_ref())?;
+        let schema = recorder.schema().clone();
         let mut driver = SimDriver::new(
             plant,
             SimOptions {
@@ -272,8 +246,6 @@ impl Simulation {
         let mut stats = Stats::new(inputs, dof);
         let mut rows = Vec::new();
         let mut meas = Measurement::default();
-        let mut y = [0.0; MAX_AXES];
-        let mut extra = Vec::new();
         driver.arm(0.0).map_err(|e| derr(0.0, e))?;
         for i in 0..=ticks {
             let t = i as f64 * period;
@@ -287,25 +259,8 @@ impl Simulation {
             driver.write(t, &tick.command).map_err(|e| derr(t, e))?;
             if at_sample {
                 let x = driver.plant_state().unwrap_or(&[]);
-                out_model.outputs(x, &mut y[..outputs]);
-                let u = &tick.command.torque[..inputs];
-                let err = cfg.task.error(t, x, &y[..outputs]);
-                stats.add(err, u, &x[dof..2 * dof]);
-                let mut row = Row::default();
-                row.push(t);
-                x.iter().for_each(|v| row.push(*v));
-                u.iter().for_each(|v| row.push(*v));
-                y[..outputs].iter().for_each(|v| row.push(*v));
-                if let Some((xr, yr)) = cfg.task.reference_outputs(t) {
-                    row.push(xr);
-                    row.push(yr);
-                }
-                for i in 0..pd_channels.len() {
-                    row.push(tick.reference[i]);
-                }
-                extra.clear();
-                outer.values(&mut extra);
-                extra.iter().for_each(|v| row.push(*v));
+                let (row, err) = recorder.row(t, x, &tick, outer.as_ref());
+                stats.add(err, &tick.command.torque[..inputs], &x[dof..2 * dof]);
                 if let Some(s) = sink.as_mut() {
                     s.write(&row)?;
                 }

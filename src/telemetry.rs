@@ -5,6 +5,13 @@
 //! is built once at start-up.
 
 use std::fs::File;
+
+use evompc_drivers::{Measurement, MAX_AXES};
+use evompc_model::Model;
+
+use crate::config::{Config, LawSpec, TaskSpec};
+use crate::outer::Outer;
+use crate::servo::{Servo, TickOutput};
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
@@ -125,5 +132,101 @@ impl CsvSink {
             path: self.path.clone(),
             source: e.into(),
         })
+    }
+}
+
+/// Builds the schema of a run and one [`Row`] per T_s sample, the same way for the
+/// simulator and the daemon: `t`, the plant states, the torques, derived outputs, the
+/// task's reference outputs, the PD references followed, then the outer controller's
+/// columns.
+pub struct Recorder {
+    schema: Schema,
+    model: Box<dyn Model>,
+    task: TaskSpec,
+    inputs: usize,
+    outputs: usize,
+    dof: usize,
+    pd_loops: usize,
+}
+
+impl Recorder {
+    /// The recorder for `plant` under `cfg`, with the outer controller's extra columns.
+    pub fn new(plant: &dyn Model, cfg: &Config, outer: &dyn Outer) -> Result<Self, TooManyColumns> {
+        let inputs = plant.input_dim();
+        let mut columns: Vec<String> = vec!["t".into()];
+        columns.extend(plant.state_names().iter().map(|s| s.to_string()));
+        if inputs == 1 {
+            columns.push("u".into());
+        } else {
+            columns.extend(plant.input_names().iter().map(|s| s.to_string()));
+        }
+        columns.extend(plant.output_names().iter().map(|s| s.to_string()));
+        if cfg.task.reference_outputs(0.0).is_some() {
+            columns.extend(["x_ref".to_string(), "y_ref".to_string()]);
+        }
+        // The PD references the servo actually followed (φ_d of the MBPC, r_s of the
+        // shaper), so a run shows command and response side by side.
+        let pd_loops = match &cfg.servo.law {
+            LawSpec::Pd(loops) => {
+                for p in loops {
+                    columns.push(format!("ref_{}", plant.state_names()[p.channel]));
+                }
+                loops.len()
+            }
+            LawSpec::Direct => 0,
+        };
+        columns.extend(outer.columns());
+        Ok(Recorder {
+            schema: Schema::new(columns)?,
+            outputs: plant.output_names().len().min(2 * MAX_AXES),
+            dof: plant.dof(),
+            model: plant.boxed_clone(),
+            task: cfg.task.clone(),
+            inputs,
+            pd_loops,
+        })
+    }
+
+    /// The column names.
+    pub fn schema(&self) -> &Schema {
+        &self.schema
+    }
+
+    /// The plant state to record when the driver has no simulated plant: the measured
+    /// positions and the servo's rates.
+    pub fn state_from_measurement(
+        &self,
+        meas: &Measurement,
+        servo: &Servo,
+        out: &mut [f64; 2 * MAX_AXES],
+    ) {
+        for c in 0..self.dof.min(MAX_AXES) {
+            out[c] = meas.pos[c];
+            out[self.dof + c] = servo.rate(meas, c, crate::config::VelocitySource::Measured);
+        }
+    }
+
+    /// One row at time `t` for plant state `x`; also returns the task error. Never
+    /// allocates.
+    pub fn row(&self, t: f64, x: &[f64], tick: &TickOutput, outer: &dyn Outer) -> (Row, f64) {
+        let mut y = [0.0; 2 * MAX_AXES];
+        self.model.outputs(x, &mut y[..self.outputs]);
+        let err = self.task.error(t, x, &y[..self.outputs]);
+        let mut row = Row::default();
+        row.push(t);
+        x.iter().for_each(|v| row.push(*v));
+        tick.command.torque[..self.inputs]
+            .iter()
+            .for_each(|v| row.push(*v));
+        y[..self.outputs].iter().for_each(|v| row.push(*v));
+        if let Some((xr, yr)) = self.task.reference_outputs(t) {
+            row.push(xr);
+            row.push(yr);
+        }
+        tick.reference[..self.pd_loops]
+            .iter()
+            .for_each(|v| row.push(*v));
+        outer.values(&mut row);
+        (row, err)
     }
 }

@@ -17,8 +17,8 @@ use toml::Spanned;
 
 pub use mpc::{MpcSpec, OptimizerSpec};
 pub use raw::{
-    ControllerKind, DriverKind, FeedbackKind, HorizonKind, LawKind, PlantKind, RealignSource,
-    SetpointKind, TaskKind, VelocitySource,
+    ControllerKind, DriverKind, ExhaustedAction, FeedbackKind, HorizonKind, LawKind, PlantKind,
+    RealignSource, SetpointKind, TaskKind, VelocitySource,
 };
 use raw::{RawConfig, RawPlant};
 
@@ -281,6 +281,33 @@ pub enum DriverSpec {
     Sim,
 }
 
+/// The real-time daemon's settings.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DaemonSpec {
+    /// SCHED_FIFO priority of the servo thread, if any.
+    pub servo_priority: Option<u8>,
+    /// SCHED_FIFO priority of the optimizer thread, if any.
+    pub optimizer_priority: Option<u8>,
+    /// CPU pinning of the servo thread.
+    pub servo_cpu: Option<usize>,
+    /// CPU pinning of the optimizer thread.
+    pub optimizer_cpu: Option<usize>,
+    /// `mlockall` at start.
+    pub lock_memory: bool,
+    /// Safe action when no plan covers a sample.
+    pub on_plan_exhausted: raw::ExhaustedAction,
+    /// Deadline-miss log path.
+    pub deadline_log: Option<PathBuf>,
+    /// Seconds between summary lines.
+    pub summary_interval: f64,
+    /// Cap on generations per interval.
+    pub max_generations: Option<u32>,
+    /// Test hook: optimizer sleep before each interval (s) ...
+    pub optimizer_delay: f64,
+    /// ... for intervals from this time (s) on.
+    pub optimizer_delay_after: f64,
+}
+
 /// A validated configuration.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Config {
@@ -306,9 +333,19 @@ pub struct Config {
     pub duration: Option<f64>,
     /// Seed.
     pub seed: u64,
+    /// The real-time daemon.
+    pub daemon: DaemonSpec,
+    /// `[daemon] duration`: stop the daemon after this long (s).
+    pub daemon_duration: Option<f64>,
 }
 
 impl Config {
+    /// The daemon's default run length: `[run] duration` if the file sets one explicitly
+    /// for the daemon, else run until a signal.
+    pub fn duration_for_daemon(&self) -> Option<f64> {
+        self.daemon_duration
+    }
+
     /// Reads and validates a configuration file.
     pub fn load(path: impl AsRef<Path>) -> Result<Config, ConfigError> {
         let path = path.as_ref();
@@ -449,7 +486,27 @@ impl Config {
             telemetry: raw.logging.telemetry.map(PathBuf::from),
             duration: raw.run.duration.map(|d| d.0),
             seed: raw.run.seed.unwrap_or(1),
+            daemon: daemon_spec(&raw.daemon),
+            daemon_duration: raw.daemon.duration.map(|d| d.0),
         })
+    }
+}
+
+fn daemon_spec(d: &raw::RawDaemon) -> DaemonSpec {
+    // 0 means "no real-time priority", which is also the default.
+    let prio = |p: Option<raw::RtPriority>| p.map(|v| v.0).filter(|&v| v > 0);
+    DaemonSpec {
+        servo_priority: prio(d.servo_priority),
+        optimizer_priority: prio(d.optimizer_priority),
+        servo_cpu: d.servo_cpu,
+        optimizer_cpu: d.optimizer_cpu,
+        lock_memory: d.lock_memory.unwrap_or(true),
+        on_plan_exhausted: d.on_plan_exhausted,
+        deadline_log: d.deadline_log.as_ref().map(PathBuf::from),
+        summary_interval: d.summary_interval.map(|v| v.0).unwrap_or(10.0),
+        max_generations: d.max_generations,
+        optimizer_delay: d.optimizer_delay.map(|v| v.0).unwrap_or(0.0),
+        optimizer_delay_after: d.optimizer_delay_after.map(|v| v.0).unwrap_or(0.0),
     }
 }
 

@@ -76,6 +76,9 @@ pub struct RawConfig {
     pub run: RawRun,
     /// The MPC (`controller.kind = "mpc"`).
     pub mpc: Option<Spanned<RawMpc>>,
+    /// The real-time daemon.
+    #[serde(default)]
+    pub daemon: RawDaemon,
 }
 
 /// Which built-in model.
@@ -548,4 +551,64 @@ pub struct RawPenalty {
     pub bound: NonNegative,
     /// γ (default 1).
     pub weight: Option<NonNegative>,
+}
+
+/// What the servo does when no plan covers the current sample.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum ExhaustedAction {
+    /// Hold the last setpoint (a PD reference stands still).
+    #[default]
+    Hold,
+    /// Command zero torque.
+    ZeroTorque,
+}
+
+/// A SCHED_FIFO priority, 0..=99 (0: normal scheduling).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(try_from = "u8")]
+pub struct RtPriority(pub u8);
+
+impl TryFrom<u8> for RtPriority {
+    type Error = String;
+    fn try_from(v: u8) -> Result<Self, String> {
+        if v <= 99 {
+            Ok(RtPriority(v))
+        } else {
+            Err(format!(
+                "must be a SCHED_FIFO priority in 0..=99 (0: none), got {v}"
+            ))
+        }
+    }
+}
+
+/// `[daemon]`: the real-time run.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawDaemon {
+    /// SCHED_FIFO priority of the servo thread (1..=99); 0 = normal scheduling.
+    pub servo_priority: Option<RtPriority>,
+    /// SCHED_FIFO priority of the optimizer thread; 0 = normal scheduling.
+    pub optimizer_priority: Option<RtPriority>,
+    /// CPU to pin the servo thread to.
+    pub servo_cpu: Option<usize>,
+    /// CPU to pin the optimizer thread to.
+    pub optimizer_cpu: Option<usize>,
+    /// `mlockall` at start.
+    pub lock_memory: Option<bool>,
+    /// Safe action when the plan runs out.
+    #[serde(default)]
+    pub on_plan_exhausted: ExhaustedAction,
+    /// Deadline-miss log (JSON lines).
+    pub deadline_log: Option<String>,
+    /// Seconds between summary lines in the log.
+    pub summary_interval: Option<Positive>,
+    /// Cap on generations per interval (the deadline stops the search otherwise).
+    pub max_generations: Option<u32>,
+    /// Test hook: the optimizer sleeps this long (s) before each interval ...
+    pub optimizer_delay: Option<NonNegative>,
+    /// ... from this time (s) on.
+    pub optimizer_delay_after: Option<NonNegative>,
+    /// Stop after this long (s); default: run until a signal.
+    pub duration: Option<Positive>,
 }

@@ -20,6 +20,7 @@ use crate::config::{
 };
 use crate::outer::Outer;
 use crate::servo::{ReferenceMode, Servo, Setpoint};
+use crate::telemetry::Row;
 
 /// Absolute setpoints for consecutive samples from `start` on.
 #[derive(Debug, Clone)]
@@ -438,6 +439,29 @@ impl MpcController {
     }
 }
 
+/// The MPC's telemetry columns: α, J, generations, then the setpoint(s).
+pub fn status_columns(inputs: usize) -> Vec<String> {
+    let mut c = vec![
+        "alpha".to_string(),
+        "cost".to_string(),
+        "generations".to_string(),
+    ];
+    if inputs == 1 {
+        c.push("setpoint".into());
+    } else {
+        c.extend((1..=inputs).map(|i| format!("setpoint{i}")));
+    }
+    c
+}
+
+/// The values of [`status_columns`].
+pub fn status_values(status: Option<Status>, setpoint: &[f64], row: &mut Row) {
+    row.push(status.map(|s| s.alpha).unwrap_or(f64::NAN));
+    row.push(status.map(|s| s.best_cost).unwrap_or(f64::NAN));
+    row.push(status.map(|s| f64::from(s.generations)).unwrap_or(0.0));
+    setpoint.iter().for_each(|v| row.push(*v));
+}
+
 impl Outer for MpcController {
     fn reference_mode(&self) -> ReferenceMode {
         match self.planner.spec.setpoint {
@@ -479,11 +503,7 @@ impl Outer for MpcController {
         c
     }
 
-    fn values(&self, out: &mut Vec<f64>) {
-        let s = self.status;
-        out.push(s.map(|s| s.alpha).unwrap_or(f64::NAN));
-        out.push(s.map(|s| s.best_cost).unwrap_or(f64::NAN));
-        out.push(s.map(|s| f64::from(s.generations)).unwrap_or(0.0));
-        out.extend_from_slice(&self.playback.last()[..self.inputs]);
+    fn values(&self, row: &mut Row) {
+        status_values(self.status, &self.playback.last()[..self.inputs], row);
     }
 }

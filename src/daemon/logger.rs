@@ -1,0 +1,517 @@
+//! The logger thread: drains the event ring off the real-time path, writes telemetry and
+//! the deadline-miss log, keeps the timing histograms, prints throttled warnings and a
+//! periodic summary, and produces the final statistics (`--stats-json`).
+//!
+//! Invariant: it never runs at real-time priority and nothing on the real-time side ever
+//! waits for it; if it falls behind, events are dropped and counted, never queued up.
+
+use std::fs::{File, OpenOptions};
+use std::io::{BufWriter, Write};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use hdrhistogram::Histogram;
+use serde_json::{json, Value};
+
+use super::events::{Event, MissKind, StopReason, TickTimes};
+use crate::telemetry::{CsvSink, Schema, TelemetryError};
+
+/// Where the logger writes.
+#[derive(Debug, Clone)]
+pub struct LoggerConfig {
+    /// Telemetry CSV.
+    pub telemetry: Option<PathBuf>,
+    /// Its columns.
+    pub schema: Schema,
+    /// Deadline-miss log (JSON lines).
+    pub deadline_log: Option<PathBuf>,
+    /// Seconds between summary lines.
+    pub summary_interval: f64,
+    /// T_servo (s).
+    pub servo_period: f64,
+    /// H (samples per interval), for interval indices of overruns.
+    pub interval: u64,
+    /// T_s (s).
+    pub sample_period: f64,
+}
+
+/// Shared flags.
+#[derive(Debug, Clone)]
+pub struct LoggerFlags {
+    /// The servo loop has ended: drain and finish.
+    pub done: Arc<AtomicBool>,
+    /// Finish now without draining (second SIGINT).
+    pub abort: Arc<AtomicBool>,
+    /// SIGHUP: reopen the deadline-miss log.
+    pub reopen: Arc<AtomicBool>,
+    /// Events dropped by a full ring.
+    pub dropped: Arc<AtomicU64>,
+}
+
+/// The logger could not write.
+#[derive(Debug, thiserror::Error)]
+pub enum LoggerError {
+    /// Telemetry.
+    #[error(transparent)]
+    Telemetry(#[from] TelemetryError),
+    /// The deadline-miss log.
+    #[error("deadline log {path}: {source}")]
+    Log {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
+}
+
+fn hist() -> Histogram<u64> {
+    // 1 ns .. 100 s at 3 significant digits.
+    Histogram::new_with_bounds(1, 100_000_000_000, 3).expect("valid histogram bounds")
+}
+
+fn record(h: &mut Histogram<u64>, ns: i64) {
+    let _ = h.record(ns.max(1) as u64);
+}
+
+fn summary_us(h: &Histogram<u64>) -> Value {
+    if h.is_empty() {
+        return json!(null);
+    }
+    let us = |v: u64| v as f64 / 1000.0;
+    json!({
+        "p50": us(h.value_at_quantile(0.50)),
+        "p99": us(h.value_at_quantile(0.99)),
+        "p999": us(h.value_at_quantile(0.999)),
+        "max": us(h.max()),
+        "mean": h.mean() / 1000.0,
+        "count": h.len(),
+    })
+}
+
+/// Everything the logger accumulates.
+pub struct Stats {
+    wake: Histogram<u64>,
+    read: Histogram<u64>,
+    compute: Histogram<u64>,
+    write: Histogram<u64>,
+    tick: Histogram<u64>,
+    ticks: u64,
+    overruns: u64,
+    missed_cycles: u64,
+    rows: u64,
+    last_row_t: Option<f64>,
+    plans: u64,
+    plans_accepted: u64,
+    generations: Vec<u32>,
+    slack_ns: Vec<i64>,
+    misses_late: u64,
+    misses_busy: u64,
+    misses_exhausted: u64,
+    stop: Option<(f64, StopReason, Vec<f64>)>,
+}
+
+impl Stats {
+    fn new() -> Self {
+        Stats {
+            wake: hist(),
+            read: hist(),
+            compute: hist(),
+            write: hist(),
+            tick: hist(),
+            ticks: 0,
+            overruns: 0,
+            missed_cycles: 0,
+            rows: 0,
+            last_row_t: None,
+            plans: 0,
+            plans_accepted: 0,
+            generations: Vec::new(),
+            slack_ns: Vec::new(),
+            misses_late: 0,
+            misses_busy: 0,
+            misses_exhausted: 0,
+            stop: None,
+        }
+    }
+
+    fn tick(&mut self, t: &TickTimes) {
+        self.ticks += 1;
+        record(&mut self.wake, t.wake_ns);
+        record(&mut self.read, t.read_ns);
+        record(&mut self.compute, t.compute_ns);
+        record(&mut self.write, t.write_ns);
+        record(&mut self.tick, t.read_ns + t.compute_ns + t.write_ns);
+    }
+
+    /// Deadline misses of every kind, overruns included.
+    pub fn deadline_misses(&self) -> u64 {
+        self.overruns + self.misses_late + self.misses_busy + self.misses_exhausted
+    }
+
+    /// Telemetry rows written.
+    pub fn rows(&self) -> u64 {
+        self.rows
+    }
+
+    /// Servo overruns.
+    pub fn overruns(&self) -> u64 {
+        self.overruns
+    }
+
+    /// Why the servo stopped and the last command, if it reported.
+    pub fn stop(&self) -> Option<&(f64, StopReason, Vec<f64>)> {
+        self.stop.as_ref()
+    }
+
+    fn one_line(&self) -> String {
+        let p99 = |h: &Histogram<u64>| {
+            if h.is_empty() {
+                0.0
+            } else {
+                h.value_at_quantile(0.99) as f64 / 1000.0
+            }
+        };
+        let mut g = self.generations.clone();
+        g.sort_unstable();
+        let med = g.get(g.len() / 2).copied().unwrap_or(0);
+        format!(
+            "servo: {} ticks, wake p99 {:.1} µs, tick p99 {:.1} µs, {} overruns ({} cycles missed); \
+             optimizer: {}/{} plans on time, generations/interval median {}; misses: {} late, {} busy, {} exhausted",
+            self.ticks,
+            p99(&self.wake),
+            p99(&self.tick),
+            self.overruns,
+            self.missed_cycles,
+            self.plans_accepted,
+            self.plans,
+            med,
+            self.misses_late,
+            self.misses_busy,
+            self.misses_exhausted,
+        )
+    }
+
+    /// The `--stats-json` document (fields are documented in docs/daemon.md).
+    pub fn to_json(&self, dropped: u64, extra: Value) -> Value {
+        let mut g = self.generations.clone();
+        g.sort_unstable();
+        let mut s = self.slack_ns.clone();
+        s.sort_unstable();
+        let gens = if g.is_empty() {
+            json!(null)
+        } else {
+            json!({"min": g[0], "median": g[g.len() / 2], "max": g[g.len() - 1], "count": g.len()})
+        };
+        let slack = if s.is_empty() {
+            json!(null)
+        } else {
+            let us = |v: i64| v as f64 / 1000.0;
+            json!({"min": us(s[0]), "p50": us(s[s.len() / 2]), "max": us(s[s.len() - 1])})
+        };
+        let (stop_t, reason, last) = match &self.stop {
+            Some((t, r, l)) => (json!(t), json!(reason_text(r)), json!(l)),
+            None => (json!(null), json!(null), json!(null)),
+        };
+        json!({
+            "servo": {
+                "ticks": self.ticks,
+                "overruns": self.overruns,
+                "missed_cycles": self.missed_cycles,
+                "wake_latency_us": summary_us(&self.wake),
+                "read_us": summary_us(&self.read),
+                "compute_us": summary_us(&self.compute),
+                "write_us": summary_us(&self.write),
+                "tick_us": summary_us(&self.tick),
+            },
+            "optimizer": {
+                "plans": self.plans,
+                "plans_on_time": self.plans_accepted,
+                "generations_per_interval": gens,
+                "slack_at_handover_us": slack,
+            },
+            "misses": {
+                "total": self.deadline_misses(),
+                "overrun": self.overruns,
+                "late_plan": self.misses_late,
+                "optimizer_busy": self.misses_busy,
+                "plan_exhausted": self.misses_exhausted,
+            },
+            "telemetry_rows": self.rows,
+            "last_row_t": self.last_row_t,
+            "events_dropped": dropped,
+            "stop": {"t": stop_t, "reason": reason, "last_command": last},
+            "run": extra,
+        })
+    }
+}
+
+/// A human-readable stop reason.
+pub fn reason_text(r: &StopReason) -> String {
+    match r {
+        StopReason::Duration => "duration elapsed".into(),
+        StopReason::Signal(s) => format!("signal {s}"),
+        StopReason::Fault(e) => format!("driver fault: {e}"),
+        StopReason::NonFinite => "non-finite command".into(),
+        StopReason::Internal(s) => format!("internal: {s}"),
+    }
+}
+
+struct MissLog {
+    path: PathBuf,
+    out: BufWriter<File>,
+}
+
+impl MissLog {
+    fn open(path: &PathBuf) -> Result<Self, LoggerError> {
+        let file = OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(path)
+            .map_err(|source| LoggerError::Log {
+                path: path.clone(),
+                source,
+            })?;
+        Ok(MissLog {
+            path: path.clone(),
+            out: BufWriter::new(file),
+        })
+    }
+    fn write(&mut self, v: &Value) -> Result<(), LoggerError> {
+        writeln!(self.out, "{v}").map_err(|source| LoggerError::Log {
+            path: self.path.clone(),
+            source,
+        })
+    }
+    fn flush(&mut self) -> Result<(), LoggerError> {
+        self.out.flush().map_err(|source| LoggerError::Log {
+            path: self.path.clone(),
+            source,
+        })
+    }
+}
+
+/// At most one warning a second, with the count of those held back.
+struct Throttle {
+    last: Option<Instant>,
+    suppressed: u64,
+}
+
+impl Throttle {
+    fn warn(&mut self, msg: impl FnOnce() -> String) {
+        let now = Instant::now();
+        match self.last {
+            Some(t) if now.duration_since(t) < Duration::from_secs(1) => self.suppressed += 1,
+            _ => {
+                if self.suppressed > 0 {
+                    tracing::warn!(
+                        "{} ({} similar warnings suppressed)",
+                        msg(),
+                        self.suppressed
+                    );
+                } else {
+                    tracing::warn!("{}", msg());
+                }
+                self.last = Some(now);
+                self.suppressed = 0;
+            }
+        }
+    }
+}
+
+/// Drains `rx` until the servo is done, then returns the statistics.
+pub fn logger_loop(
+    cfg: LoggerConfig,
+    mut rx: rtrb::Consumer<Event>,
+    flags: LoggerFlags,
+) -> Result<Stats, LoggerError> {
+    let mut sink = match &cfg.telemetry {
+        Some(p) => Some(CsvSink::create(p, &cfg.schema)?),
+        None => None,
+    };
+    let mut log = match &cfg.deadline_log {
+        Some(p) => Some(MissLog::open(p)?),
+        None => None,
+    };
+    let mut stats = Stats::new();
+    let mut throttle = Throttle {
+        last: None,
+        suppressed: 0,
+    };
+    let summary_every = Duration::from_secs_f64(cfg.summary_interval);
+    let mut last_summary = Instant::now();
+    let mut last_flush = Instant::now();
+    loop {
+        if flags.abort.load(Ordering::Relaxed) {
+            break;
+        }
+        if flags.reopen.swap(false, Ordering::Relaxed) {
+            if let (Some(l), Some(p)) = (log.as_mut(), cfg.deadline_log.as_ref()) {
+                l.flush()?;
+                *l = MissLog::open(p)?;
+                tracing::info!("reopened {}", p.display());
+            }
+        }
+        let done = flags.done.load(Ordering::Acquire);
+        let mut n = 0;
+        while let Ok(e) = rx.pop() {
+            n += 1;
+            handle(
+                &cfg,
+                e,
+                &mut stats,
+                sink.as_mut(),
+                log.as_mut(),
+                &mut throttle,
+            )?;
+        }
+        if last_summary.elapsed() >= summary_every {
+            tracing::info!("{}", stats.one_line());
+            last_summary = Instant::now();
+        }
+        if last_flush.elapsed() >= Duration::from_secs(1) {
+            // Bounded data loss on a crash: at most a second of telemetry.
+            if let Some(s) = sink.as_mut() {
+                s.flush()?;
+            }
+            if let Some(l) = log.as_mut() {
+                l.flush()?;
+            }
+            last_flush = Instant::now();
+        }
+        if done && n == 0 {
+            break;
+        }
+        if n == 0 {
+            std::thread::sleep(Duration::from_millis(2));
+        }
+    }
+    if let Some(s) = sink.as_mut() {
+        s.flush()?;
+    }
+    if let Some(l) = log.as_mut() {
+        l.flush()?;
+    }
+    tracing::info!("{}", stats.one_line());
+    let dropped = flags.dropped.load(Ordering::Relaxed);
+    if dropped > 0 {
+        tracing::warn!("{dropped} events were dropped because the logger fell behind");
+    }
+    Ok(stats)
+}
+
+fn handle(
+    cfg: &LoggerConfig,
+    e: Event,
+    stats: &mut Stats,
+    sink: Option<&mut CsvSink>,
+    log: Option<&mut MissLog>,
+    throttle: &mut Throttle,
+) -> Result<(), LoggerError> {
+    let us = |ns: i64| ns as f64 / 1000.0;
+    match e {
+        Event::Tick(t) => stats.tick(&t),
+        Event::Row(row) => {
+            stats.rows += 1;
+            stats.last_row_t = row.as_slice().first().copied();
+            if let Some(s) = sink {
+                s.write(&row)?;
+            }
+        }
+        Event::Overrun {
+            t,
+            tick,
+            missed,
+            late_ns,
+            times,
+        } => {
+            stats.overruns += 1;
+            stats.missed_cycles += missed;
+            let sample = (t / cfg.sample_period).floor() as u64;
+            if let Some(l) = log {
+                l.write(&json!({
+                    "t": t, "kind": "overrun", "tick": tick, "sample": sample,
+                    "interval": sample / cfg.interval.max(1),
+                    "lateness_us": us(late_ns), "missed_cycles": missed,
+                    "generations": null,
+                    "read_us": us(times.read_ns), "compute_us": us(times.compute_ns), "write_us": us(times.write_ns),
+                }))?;
+            }
+            throttle.warn(|| {
+                format!(
+                    "servo overrun at t = {t:.3} s: woke {:.0} µs late, {missed} cycle(s) of {:.0} µs skipped",
+                    us(late_ns),
+                    cfg.servo_period * 1e6
+                )
+            });
+        }
+        Event::Plan {
+            accepted,
+            slack_ns,
+            generations,
+            ..
+        } => {
+            stats.plans += 1;
+            if accepted {
+                stats.plans_accepted += 1;
+            }
+            stats.generations.push(generations);
+            stats.slack_ns.push(slack_ns);
+        }
+        Event::Miss {
+            kind,
+            t,
+            sample,
+            interval,
+            lateness_ns,
+            generations,
+        } => {
+            match kind {
+                MissKind::LatePlan => stats.misses_late += 1,
+                MissKind::OptimizerBusy => stats.misses_busy += 1,
+                MissKind::PlanExhausted => stats.misses_exhausted += 1,
+            }
+            if let Some(l) = log {
+                l.write(&json!({
+                    "t": t, "kind": kind.as_str(), "sample": sample, "interval": interval,
+                    "lateness_us": us(lateness_ns), "missed_cycles": null,
+                    "generations": generations,
+                    "read_us": null, "compute_us": null, "write_us": null,
+                }))?;
+            }
+            throttle.warn(|| match kind {
+                MissKind::LatePlan => format!(
+                    "deadline miss at t = {t:.3} s (interval {interval}): plan {:.0} µs late after {generations} generations; playing the previous plan's tail",
+                    us(lateness_ns)
+                ),
+                MissKind::OptimizerBusy => format!(
+                    "deadline miss at t = {t:.3} s (interval {interval}): optimizer still busy, interval skipped"
+                ),
+                MissKind::PlanExhausted => format!(
+                    "deadline miss at t = {t:.3} s (interval {interval}): no plan covers this sample; safe action in force"
+                ),
+            });
+        }
+        Event::Stopped {
+            t,
+            reason,
+            last_command,
+        } => {
+            match &reason {
+                StopReason::Fault(e) => tracing::error!(
+                    "servo stopped at t = {t:.3} s: driver fault: {e}; actuator commanded safe"
+                ),
+                StopReason::NonFinite => tracing::error!(
+                    "servo stopped at t = {t:.3} s: non-finite command; actuator commanded safe"
+                ),
+                r => tracing::info!(
+                    "servo stopped at t = {t:.3} s: {}; actuator commanded safe",
+                    reason_text(r)
+                ),
+            }
+            stats.stop = Some((t, reason, last_command.torque[..last_command.n].to_vec()));
+        }
+    }
+    Ok(())
+}
