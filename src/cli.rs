@@ -71,6 +71,19 @@ pub enum Command {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+    /// Benchmark the daemon in real time beside cyclictest (servo wake latency, tick
+    /// time, optimizer generations per T_c).
+    Bench {
+        /// Configuration file.
+        #[arg(long, default_value = "config/beam.toml")]
+        config: PathBuf,
+        /// How long (e.g. "30s").
+        #[arg(long, default_value = "20s", value_parser = parse_seconds)]
+        duration: f64,
+        /// Also write the report as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Validate a configuration file without running anything.
     CheckConfig {
         /// Configuration file.
@@ -197,6 +210,15 @@ fn run(cli: Cli) -> anyhow::Result<u8> {
             if let Some(p) = &opts.telemetry {
                 println!("telemetry: {}", p.display());
             }
+            Ok(0)
+        }
+        Command::Bench {
+            config,
+            duration,
+            json,
+        } => {
+            let cfg = Config::load(&config)?;
+            crate::daemon::bench::bench(&cfg, duration, json)?;
             Ok(0)
         }
         Command::CheckConfig { file } => {

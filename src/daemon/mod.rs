@@ -7,6 +7,7 @@
 //! thread — passes through its safe stop (zero torque, disarm) before the process exits,
 //! and telemetry is flushed afterwards. Exit codes are listed in [`ExitCode`].
 
+pub mod bench;
 pub mod events;
 pub mod latency;
 pub mod logger;

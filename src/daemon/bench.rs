@@ -1,0 +1,187 @@
+//! `evompc bench`: the daemon's real-time figures beside cyclictest's, in the same run at
+//! the same priority — the servo's wake-up latency (p50/p99/max), its tick time, and the
+//! optimizer's generations per T_c. A benchmark, never a test: the numbers depend on the
+//! machine and its load.
+
+use std::path::PathBuf;
+use std::process::{Command, Stdio};
+
+use serde_json::{json, Value};
+
+use super::{run, DaemonError, RunOptions};
+use crate::config::Config;
+
+/// cyclictest's latency distribution (µs).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Cyclic {
+    /// Median.
+    pub p50: f64,
+    /// 99th percentile.
+    pub p99: f64,
+    /// Maximum.
+    pub max: f64,
+    /// Samples.
+    pub count: u64,
+}
+
+/// Parses `cyclictest -q -h N` output: histogram lines `USEC COUNT`, then `# Max
+/// Latencies: M` (overflows beyond the histogram only count toward the max).
+pub fn parse_cyclictest(text: &str) -> Option<Cyclic> {
+    let mut buckets = Vec::new();
+    let mut max = None;
+    let mut total = None;
+    for line in text.lines() {
+        if let Some(rest) = line.strip_prefix("# Max Latencies:") {
+            max = rest
+                .split_whitespace()
+                .next()
+                .and_then(|v| v.parse::<f64>().ok());
+        } else if let Some(rest) = line.strip_prefix("# Total:") {
+            total = rest
+                .split_whitespace()
+                .next()
+                .and_then(|v| v.parse::<u64>().ok());
+        } else if !line.starts_with('#') {
+            let mut it = line.split_whitespace();
+            if let (Some(a), Some(b)) = (it.next(), it.next()) {
+                if let (Ok(us), Ok(n)) = (a.parse::<u64>(), b.parse::<u64>()) {
+                    buckets.push((us, n));
+                }
+            }
+        }
+    }
+    let count = total.unwrap_or_else(|| buckets.iter().map(|b| b.1).sum());
+    if count == 0 {
+        return None;
+    }
+    let quantile = |q: f64| {
+        let target = (q * count as f64).ceil() as u64;
+        let mut acc = 0;
+        for &(us, n) in &buckets {
+            acc += n;
+            if acc >= target {
+                return us as f64;
+            }
+        }
+        max.unwrap_or(f64::NAN)
+    };
+    Some(Cyclic {
+        p50: quantile(0.5),
+        p99: quantile(0.99),
+        max: max?,
+        count,
+    })
+}
+
+/// Runs the daemon on `cfg` for `duration` s with cyclictest beside it at the servo's
+/// priority and period; returns the report.
+pub fn bench(cfg: &Config, duration: f64, out: Option<PathBuf>) -> Result<Value, DaemonError> {
+    let period_us = (cfg.timing.servo_period * 1e6).round() as u64;
+    let prio = cfg.daemon.servo_priority.unwrap_or(0);
+    let cyclic = Command::new("cyclictest")
+        .args(["-m", "-q", "-t", "1", "-h", "5000"])
+        .arg(format!("-p{prio}"))
+        .arg(format!("-i{period_us}"))
+        .arg(format!("-D{}s", duration.ceil() as u64))
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn();
+    let stats_path = std::env::temp_dir().join(format!("evompc-bench-{}.json", std::process::id()));
+    let outcome = run(
+        cfg,
+        &RunOptions {
+            duration: Some(duration),
+            telemetry: None,
+            stats_json: Some(stats_path.clone()),
+        },
+    )?;
+    let _ = std::fs::remove_file(&stats_path);
+    let cyclic = match cyclic {
+        Ok(child) => child
+            .wait_with_output()
+            .ok()
+            .and_then(|o| parse_cyclictest(&String::from_utf8_lossy(&o.stdout))),
+        Err(e) => {
+            tracing::warn!("cyclictest not available ({e}); install rt-tests to compare");
+            None
+        }
+    };
+    let s = &outcome.stats;
+    let report = json!({
+        "config": cfg.path.display().to_string(),
+        "duration_s": duration,
+        "servo_period_us": period_us,
+        "priority": prio,
+        "evompc_wake_latency_us": s["servo"]["wake_latency_us"],
+        "cyclictest_latency_us": cyclic.as_ref().map(|c| json!({"p50": c.p50, "p99": c.p99, "max": c.max, "count": c.count})),
+        "tick_us": s["servo"]["tick_us"],
+        "read_us": s["servo"]["read_us"],
+        "compute_us": s["servo"]["compute_us"],
+        "write_us": s["servo"]["write_us"],
+        "overruns": s["servo"]["overruns"],
+        "generations_per_interval": s["optimizer"]["generations_per_interval"],
+        "interval_ms": s["run"]["sample_period_us"].as_f64().unwrap_or(0.0) * s["run"]["interval_samples"].as_f64().unwrap_or(1.0) / 1000.0,
+        "slack_at_handover_us": s["optimizer"]["slack_at_handover_us"],
+        "misses": s["misses"],
+        "preempt_rt": s["run"]["preempt_rt"],
+    });
+    let f = |v: &Value, k: &str| {
+        v[k].as_f64()
+            .map(|x| format!("{x:.1}"))
+            .unwrap_or_else(|| "-".into())
+    };
+    let w = &report["evompc_wake_latency_us"];
+    let c = &report["cyclictest_latency_us"];
+    let t = &report["tick_us"];
+    let g = &report["generations_per_interval"];
+    println!("{:<34} {:>8} {:>8} {:>8}", "", "p50", "p99", "max");
+    println!(
+        "{:<34} {:>8} {:>8} {:>8}",
+        "evompc servo wake latency (µs)",
+        f(w, "p50"),
+        f(w, "p99"),
+        f(w, "max")
+    );
+    println!(
+        "{:<34} {:>8} {:>8} {:>8}",
+        "cyclictest, same run (µs)",
+        f(c, "p50"),
+        f(c, "p99"),
+        f(c, "max")
+    );
+    println!(
+        "{:<34} {:>8} {:>8} {:>8}",
+        "servo tick read+compute+write (µs)",
+        f(t, "p50"),
+        f(t, "p99"),
+        f(t, "max")
+    );
+    println!(
+        "optimizer generations per T_c ({} ms): min {} median {} max {}; overruns {}",
+        report["interval_ms"], g["min"], g["median"], g["max"], report["overruns"]
+    );
+    if let Some(p) = out {
+        std::fs::write(
+            &p,
+            serde_json::to_string_pretty(&report).unwrap_or_default(),
+        )
+        .map_err(|e| DaemonError::Io(format!("{}: {e}", p.display())))?;
+    }
+    Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parses_cyclictest_histograms() {
+        let text = "# /dev/cpu_dma_latency set to 0us\n000008 000001\n000009 000097\n000030 000001\n000100 000001\n# Total: 000000100\n# Min Latencies: 00008\n# Avg Latencies: 00010\n# Max Latencies: 00587\n";
+        let c = parse_cyclictest(text).unwrap();
+        assert_eq!(c.count, 100);
+        assert_eq!(c.p50, 9.0);
+        assert_eq!(c.p99, 30.0);
+        assert_eq!(c.max, 587.0);
+        assert!(parse_cyclictest("# Total: 000000000\n").is_none());
+    }
+}
