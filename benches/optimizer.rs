@@ -78,5 +78,23 @@ fn generations(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, rollouts, generations);
+/// An interval planned against a 500 µs wall-clock deadline: the time per call minus
+/// 500 µs is the overrun, which should stay within about one rollout.
+fn deadline(c: &mut Criterion) {
+    let mut g = c.benchmark_group("interval_deadline_500us");
+    for name in CONFIGS {
+        let (mut planner, mut snap) = setup(name);
+        let mut out = Schedule::with_capacity(planner.plan_len(), 4);
+        g.bench_function(name, |b| {
+            b.iter(|| {
+                snap.k += 1;
+                let at = std::time::Instant::now() + std::time::Duration::from_micros(500);
+                planner.plan(&snap, &Limits::deadline(at), &mut out)
+            })
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, rollouts, generations, deadline);
 criterion_main!(benches);
