@@ -9,6 +9,7 @@
 //! Invariant: `read`, `write` and `safe_stop` never allocate on their success path, so
 //! they may run inside the real-time servo tick.
 
+pub mod odrive;
 pub mod sim;
 
 use std::borrow::Cow;
