@@ -44,7 +44,8 @@ impl Line {
         let body_len = cur.position() as usize;
         let cks = checksum(&self.buf[..body_len]);
         let mut cur = std::io::Cursor::new(&mut self.buf[body_len..]);
-        write!(cur, "*{cks}\n").map_err(|_| LineTooLong)?;
+        // LF only: the board also ends lines on CR, and CR LF would read as two lines.
+        writeln!(cur, "*{cks}").map_err(|_| LineTooLong)?;
         self.len = body_len + cur.position() as usize;
         Ok(&self.buf[..self.len])
     }
