@@ -26,7 +26,11 @@ fn beam_config(name: &str, daemon_extra: &str) -> (PathBuf, PathBuf) {
     let _ = std::fs::remove_file(&log);
     let text = text.replace(
         "deadline_log = \"deadline-misses.jsonl\"",
-        &format!("deadline_log = \"{}\"\n{daemon_extra}", log.display()),
+        // A cap keeps three concurrent daemons from saturating two cores.
+        &format!(
+            "deadline_log = \"{}\"\nmax_generations = 400\n{daemon_extra}",
+            log.display()
+        ),
     );
     let path = scratch(&format!("{name}.toml"));
     std::fs::write(&path, text).unwrap();

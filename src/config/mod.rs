@@ -279,6 +279,13 @@ pub enum TaskSpec {
 pub enum DriverSpec {
     /// The simulated driver playing `Config::plant`.
     Sim,
+    /// An ODrive board; `fallback_to_sim` only if the config asks for it.
+    Odrive {
+        /// Driver options.
+        options: evompc_drivers::odrive::OdriveOptions,
+        /// Use the simulated driver if the board cannot be opened at start.
+        fallback_to_sim: bool,
+    },
 }
 
 /// The real-time daemon's settings.
@@ -470,9 +477,7 @@ impl Config {
                 plant.initial = vec![th, ph, 0.0, 0.0];
             }
         }
-        let driver = match raw.driver.kind {
-            DriverKind::Sim => DriverSpec::Sim,
-        };
+        let driver = driver_spec(&raw, src, plant_model.as_ref(), timing.servo_period)?;
 
         Ok(Config {
             path: path.to_path_buf(),
@@ -489,6 +494,85 @@ impl Config {
             daemon: daemon_spec(&raw.daemon),
             daemon_duration: raw.daemon.duration.map(|d| d.0),
         })
+    }
+}
+
+fn driver_spec(
+    raw: &RawConfig,
+    src: &Source<'_>,
+    plant: &dyn Model,
+    period: f64,
+) -> Result<DriverSpec, ConfigError> {
+    use evompc_drivers::odrive::{ChannelMap, OdriveOptions};
+    use std::time::Duration;
+    match raw.driver.kind {
+        DriverKind::Sim => Ok(DriverSpec::Sim),
+        DriverKind::Odrive => {
+            let Some(o) = &raw.driver.odrive else {
+                return Err(src.error(
+                    None,
+                    "driver.odrive",
+                    "kind = \"odrive\" needs a [driver.odrive] table",
+                ));
+            };
+            let r = o.get_ref();
+            let map = |c: &raw::RawChannel, key: &str| -> Result<ChannelMap, ConfigError> {
+                if c.axis > 1 {
+                    return Err(src.at(o, key, format!("axis must be 0 or 1, got {}", c.axis)));
+                }
+                let sign = c.sign.map(|v| v.0).unwrap_or(1.0);
+                if sign != 1.0 && sign != -1.0 {
+                    return Err(src.at(o, key, "sign must be 1 or -1"));
+                }
+                Ok(ChannelMap {
+                    axis: c.axis,
+                    sign,
+                    offset: c.offset.map(|v| v.0).unwrap_or(0.0),
+                    gear: c.gear.map(|v| v.0).unwrap_or(1.0),
+                })
+            };
+            if r.coordinate.len() != plant.dof() {
+                return Err(src.at(
+                    o,
+                    "driver.odrive.coordinate",
+                    format!(
+                        "needs one [[driver.odrive.coordinate]] per plant coordinate ({}: {})",
+                        plant.dof(),
+                        plant.state_names()[..plant.dof()].join(", ")
+                    ),
+                ));
+            }
+            let mut coordinates = Vec::new();
+            for (i, c) in r.coordinate.iter().enumerate() {
+                coordinates.push(map(c, &format!("driver.odrive.coordinate[{i}]"))?);
+            }
+            let watchdog_timeout = r
+                .watchdog_timeout
+                .map(|v| v.0)
+                .unwrap_or((5.0 * period).max(0.01));
+            if watchdog_timeout < 3.0 * period {
+                return Err(src.at(
+                    o,
+                    "driver.odrive.watchdog_timeout",
+                    format!("must be at least 3 servo periods ({} s)", 3.0 * period),
+                ));
+            }
+            Ok(DriverSpec::Odrive {
+                options: OdriveOptions {
+                    port: r.port.clone(),
+                    baud: r.baud.unwrap_or(115_200),
+                    timeout: Duration::from_secs_f64(r.timeout.map(|v| v.0).unwrap_or(0.02)),
+                    coordinates,
+                    motor: map(&r.motor, "driver.odrive.motor")?,
+                    watchdog_timeout,
+                    error_poll_period: r.error_poll_period.map(|v| v.0).unwrap_or(0.1),
+                    tolerated_timeouts: r.tolerated_timeouts.unwrap_or(1),
+                    max_angle: r.max_angle.map(|v| v.0).unwrap_or(100.0),
+                    arm_timeout: Duration::from_secs(2),
+                },
+                fallback_to_sim: raw.driver.fallback == raw::Fallback::Sim,
+            })
+        }
     }
 }
 

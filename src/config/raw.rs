@@ -296,6 +296,19 @@ pub enum DriverKind {
     /// The simulated driver playing `[plant]`.
     #[default]
     Sim,
+    /// An ODrive board over its ASCII protocol.
+    Odrive,
+}
+
+/// What to use when the configured board cannot be opened.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum Fallback {
+    /// Nothing: a missing board is an error.
+    #[default]
+    None,
+    /// The simulated driver, with a loud warning.
+    Sim,
 }
 
 /// `[driver]`.
@@ -305,6 +318,49 @@ pub struct RawDriver {
     /// Which driver.
     #[serde(default)]
     pub kind: DriverKind,
+    /// Fallback when the board cannot be opened at start.
+    #[serde(default)]
+    pub fallback: Fallback,
+    /// `[driver.odrive]`.
+    pub odrive: Option<Spanned<RawOdrive>>,
+}
+
+/// One board-to-plant mapping.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawChannel {
+    /// Board axis, 0 or 1.
+    pub axis: u8,
+    /// +1 or −1 (default +1).
+    pub sign: Option<Finite>,
+    /// Offset added after scaling (rad, default 0).
+    pub offset: Option<Finite>,
+    /// Encoder turns per joint turn (default 1).
+    pub gear: Option<Positive>,
+}
+
+/// `[driver.odrive]`.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawOdrive {
+    /// Serial device.
+    pub port: String,
+    /// Baud (UART; ignored by USB).
+    pub baud: Option<u32>,
+    /// Reply timeout (s).
+    pub timeout: Option<Positive>,
+    /// Board watchdog timeout (s).
+    pub watchdog_timeout: Option<Positive>,
+    /// Error poll period (s).
+    pub error_poll_period: Option<Positive>,
+    /// Consecutive timeouts tolerated.
+    pub tolerated_timeouts: Option<u32>,
+    /// Largest plausible |angle| (rad).
+    pub max_angle: Option<Positive>,
+    /// The axis receiving the torque.
+    pub motor: RawChannel,
+    /// One per plant coordinate, in the plant's order.
+    pub coordinate: Vec<RawChannel>,
 }
 
 /// `[logging]`.

@@ -99,15 +99,32 @@ pub struct RunOutcome {
     pub stats: serde_json::Value,
 }
 
+fn sim_driver(cfg: &Config) -> Result<Box<dyn Driver>, DaemonError> {
+    Ok(Box::new(SimDriver::new(
+        cfg.plant.build(),
+        SimOptions {
+            max_substep: cfg.plant.substep,
+            initial: cfg.plant.initial.clone(),
+        },
+    )?))
+}
+
 fn build_driver(cfg: &Config) -> Result<Box<dyn Driver>, DaemonError> {
-    match cfg.driver {
-        DriverSpec::Sim => Ok(Box::new(SimDriver::new(
-            cfg.plant.build(),
-            SimOptions {
-                max_substep: cfg.plant.substep,
-                initial: cfg.plant.initial.clone(),
-            },
-        )?)),
+    match &cfg.driver {
+        DriverSpec::Sim => sim_driver(cfg),
+        DriverSpec::Odrive {
+            options,
+            fallback_to_sim,
+        } => match evompc_drivers::odrive::open(options.clone()) {
+            Ok(d) => Ok(Box::new(d)),
+            Err(e) if *fallback_to_sim => {
+                tracing::error!(
+                    "{e}; FALLING BACK TO THE SIMULATED DRIVER as [driver] fallback = \"sim\" asks: no hardware is being controlled"
+                );
+                sim_driver(cfg)
+            }
+            Err(e) => Err(e.into()),
+        },
     }
 }
 

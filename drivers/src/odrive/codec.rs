@@ -99,6 +99,33 @@ impl LineReader {
         bytes.len()
     }
 
+    /// Feeds one byte; returns the completed line when `b` ends a non-empty one.
+    pub fn push(&mut self, b: u8) -> Option<&[u8]> {
+        if b == b'\r' || b == b'\n' {
+            let done = if self.overlong {
+                self.overlong = false;
+                self.discarded += 1;
+                None
+            } else if self.len > 0 {
+                Some(self.len)
+            } else {
+                None
+            };
+            self.len = 0;
+            return done.map(|n| &self.buf[..n]);
+        }
+        if self.overlong {
+            // Discarding up to the next terminator.
+        } else if self.len >= MAX_LINE {
+            self.overlong = true;
+            self.len = 0;
+        } else {
+            self.buf[self.len] = b;
+            self.len += 1;
+        }
+        None
+    }
+
     /// Forgets any partial line (after a resynchronisation).
     pub fn reset(&mut self) {
         self.len = 0;

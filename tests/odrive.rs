@@ -1,0 +1,380 @@
+//! The daemon through the real serial path against the pty ODrive emulator: the closed
+//! loop damps the beam as on the simulated driver, and every fault ends with zero torque
+//! then idle commanded, an error naming the cause, and no telemetry row lost before it.
+
+mod support;
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::Ordering;
+use std::sync::Mutex;
+use std::time::Duration;
+
+use evompc::config::Config;
+use evompc::daemon::events::StopReason;
+use evompc::daemon::{run, ExitCode, RunOptions};
+use evompc_drivers::ErrorKind;
+use support::Emulator;
+
+/// One emulator-backed daemon at a time: they are real-time and share two cores.
+static SERIAL: Mutex<()> = Mutex::new(());
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("odrive");
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.join(name)
+}
+
+const DRIVER: &str = r#"
+[driver]
+kind = "odrive"
+
+[driver.odrive]
+port = "PORT"
+timeout = 0.02
+watchdog_timeout = 0.05
+error_poll_period = 0.1
+tolerated_timeouts = 1
+
+[driver.odrive.motor]
+axis = 0
+
+[[driver.odrive.coordinate]]
+axis = 1
+
+[[driver.odrive.coordinate]]
+axis = 0
+"#;
+
+/// config/beam.toml (the lab job) with the given driver section and daemon extras.
+fn lab_config(driver: &str, extra_daemon: &str) -> Config {
+    let text =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/beam.toml"))
+            .unwrap();
+    let text = text
+        .replace(
+            "deadline_log = \"deadline-misses.jsonl\"",
+            &format!("max_generations = 300\nlock_memory = false\n{extra_daemon}"),
+        )
+        .replace("lock_memory = true\n", "");
+    Config::parse(&format!("{text}\n{driver}"), Path::new("lab-odrive.toml")).unwrap()
+}
+
+/// A light job for fault tests: the pendulum PD (eq. 28) holding φ at 0, 1 ms servo.
+fn pd_config(port: &str) -> Config {
+    let text = format!(
+        r#"
+[plant]
+kind = "beam"
+initial = {{ theta = 0.1 }}
+
+[timing]
+servo_period = 0.001
+sample_period = 0.04
+
+[servo]
+law = "pd"
+
+[[servo.pd]]
+channel = "phi"
+kp = 5.0
+kd = 0.6
+velocity = "board"
+
+[controller]
+kind = "pd"
+
+[daemon]
+servo_priority = 80
+lock_memory = false
+{}"#,
+        DRIVER.replace("PORT", port)
+    );
+    Config::parse(&text, Path::new("pd-odrive.toml")).unwrap()
+}
+
+fn rows(path: &Path) -> Vec<Vec<f64>> {
+    let mut r = csv::Reader::from_path(path).unwrap();
+    r.records()
+        .map(|rec| {
+            rec.unwrap()
+                .iter()
+                .map(|v| v.parse().unwrap_or(f64::NAN))
+                .collect()
+        })
+        .collect()
+}
+
+fn mean_abs_theta_10s(path: &Path) -> f64 {
+    let r = rows(path);
+    let v: Vec<f64> = r
+        .iter()
+        .filter(|row| row[0] <= 10.0 + 1e-9)
+        .map(|row| row[1].abs())
+        .collect();
+    v.iter().sum::<f64>() / v.len() as f64
+}
+
+#[test]
+fn closed_loop_through_the_serial_path_damps_like_the_simulated_driver() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let emu = Emulator::start(0.1);
+    let tel = scratch("loop-odrive.csv");
+    let cfg = lab_config(&DRIVER.replace("PORT", &emu.path), "");
+    let out = run(
+        &cfg,
+        &RunOptions {
+            duration: Some(12.0),
+            telemetry: Some(tel.clone()),
+            stats_json: None,
+        },
+    )
+    .unwrap();
+    assert_eq!(out.exit_code, ExitCode::Ok, "{:?}", out.reason);
+    let e_odrive = mean_abs_theta_10s(&tel);
+
+    let tel_sim = scratch("loop-sim.csv");
+    let cfg = lab_config("", "");
+    let out_sim = run(
+        &cfg,
+        &RunOptions {
+            duration: Some(12.0),
+            telemetry: Some(tel_sim.clone()),
+            stats_json: None,
+        },
+    )
+    .unwrap();
+    assert_eq!(out_sim.exit_code, ExitCode::Ok);
+    let e_sim = mean_abs_theta_10s(&tel_sim);
+    eprintln!(
+        "mean |θ| over 10 s: odrive/pty {e_odrive:.5}, simulated driver {e_sim:.5}; stats {}",
+        out.stats["servo"]["read_us"]
+    );
+    assert!(
+        (e_odrive - e_sim).abs() <= 0.10 * e_sim,
+        "odrive {e_odrive} vs sim {e_sim}"
+    );
+    let (t, st) = emu.last_torque_and_state();
+    assert_eq!(
+        (t, st),
+        (Some(0.0), Some(1)),
+        "zero torque, then idle, at the end"
+    );
+}
+
+struct FaultRun {
+    reason: StopReason,
+    exit: ExitCode,
+    rows: Vec<Vec<f64>>,
+    stop_t: f64,
+    emu: Emulator,
+}
+
+/// Runs the PD job for up to 6 s, injecting `fault` after 1 s.
+fn with_fault(name: &str, fault: impl FnOnce(&Emulator) + Send) -> FaultRun {
+    let emu = Emulator::start(0.1);
+    let tel = scratch(&format!("{name}.csv"));
+    let cfg = pd_config(&emu.path);
+    let out = std::thread::scope(|s| {
+        s.spawn(|| {
+            std::thread::sleep(Duration::from_millis(1000));
+            fault(&emu);
+        });
+        run(
+            &cfg,
+            &RunOptions {
+                duration: Some(6.0),
+                telemetry: Some(tel.clone()),
+                stats_json: None,
+            },
+        )
+        .unwrap()
+    });
+    let stop_t = out.stats["stop"]["t"].as_f64().unwrap();
+    FaultRun {
+        reason: out.reason,
+        exit: out.exit_code,
+        rows: rows(&tel),
+        stop_t,
+        emu,
+    }
+}
+
+fn assert_safe_fault(r: &FaultRun, kind: ErrorKind, needle: &str) {
+    match &r.reason {
+        StopReason::Fault(e) => {
+            assert_eq!(e.kind(), kind, "{e}");
+            assert!(e.to_string().contains(needle), "cause named: {e}");
+        }
+        other => panic!("expected a driver fault, got {other:?}"),
+    }
+    assert_eq!(r.exit, ExitCode::Fault);
+    assert!(
+        r.stop_t > 0.9 && r.stop_t < 5.0,
+        "stopped at the fault ({})",
+        r.stop_t
+    );
+    // No telemetry row before the fault is lost.
+    for (k, row) in r.rows.iter().enumerate() {
+        assert!(
+            (row[0] - k as f64 * 0.04).abs() < 1e-9,
+            "row {k} at {}",
+            row[0]
+        );
+    }
+    assert!(
+        r.stop_t - r.rows.last().unwrap()[0] < 0.04 + 1e-9,
+        "rows up to the fault"
+    );
+    // The last torque the board received was zero and it was then told to idle (unless
+    // the link was gone, when nothing can reach it and the board watchdog stops it).
+    if kind != ErrorKind::Lost {
+        assert_eq!(r.emu.last_torque_and_state(), (Some(0.0), Some(1)));
+        let log = r.emu.requests();
+        let last_c = log.iter().rposition(|l| l.starts_with("c 0 ")).unwrap();
+        let last_idle = log
+            .iter()
+            .rposition(|l| l == "w axis0.requested_state 1")
+            .unwrap();
+        assert!(last_idle > last_c, "idle after the zero torque");
+    }
+}
+
+#[test]
+fn fault_device_unplugged() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let r = with_fault("unplug", |e| {
+        e.faults.disconnect.store(true, Ordering::Relaxed)
+    });
+    assert_safe_fault(&r, ErrorKind::Lost, "lost");
+}
+
+#[test]
+fn fault_one_timeout_is_survived() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let r = with_fault("timeout-once", |e| {
+        e.faults.stall_queries.store(1, Ordering::Relaxed)
+    });
+    assert_eq!(
+        r.reason,
+        StopReason::Duration,
+        "one late reply reuses the last sample"
+    );
+    assert_eq!(r.exit, ExitCode::Ok);
+    assert_eq!(r.rows.len(), 151);
+}
+
+#[test]
+fn fault_repeated_timeouts() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let r = with_fault("stall", |e| e.faults.stall.store(true, Ordering::Relaxed));
+    // A stalled board cannot be told anything either; the driver still sends zero/idle.
+    match &r.reason {
+        StopReason::Fault(e) => {
+            assert_eq!(e.kind(), ErrorKind::Lost);
+            assert!(e.to_string().contains("stopped replying"), "{e}");
+        }
+        other => panic!("{other:?}"),
+    }
+    assert_eq!(r.exit, ExitCode::Fault);
+    // What the driver sent last: zero torque, then idle (the stalled board ignores it;
+    // its watchdog stops the motor).
+    assert_eq!(r.emu.last_torque_and_state(), (Some(0.0), Some(1)));
+}
+
+#[test]
+fn fault_garbage_lines() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let r = with_fault("garbage", |e| {
+        e.faults.garbage.store(true, Ordering::Relaxed)
+    });
+    match &r.reason {
+        StopReason::Fault(e) => assert!(e.to_string().contains("garbage"), "{e}"),
+        other => panic!("{other:?}"),
+    }
+    assert_eq!(r.exit, ExitCode::Fault);
+}
+
+#[test]
+fn fault_truncated_lines() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let r = with_fault("truncated", |e| {
+        e.faults.truncate.store(true, Ordering::Relaxed)
+    });
+    assert!(
+        matches!(&r.reason, StopReason::Fault(e) if e.kind() == ErrorKind::Lost),
+        "{:?}",
+        r.reason
+    );
+}
+
+#[test]
+fn fault_board_error_flag() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let r = with_fault("error-flag", |e| {
+        e.faults.error_flag.store(true, Ordering::Relaxed)
+    });
+    assert_safe_fault(&r, ErrorKind::BoardFault, "axis error");
+}
+
+#[test]
+fn fault_watchdog_expiry() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let r = with_fault("watchdog", |e| {
+        e.faults.expire_watchdog.store(true, Ordering::Relaxed)
+    });
+    assert_safe_fault(&r, ErrorKind::BoardFault, "watchdog expired");
+}
+
+#[test]
+fn fault_nan_measurement() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let r = with_fault("nan", |e| e.faults.nan.store(true, Ordering::Relaxed));
+    assert_safe_fault(&r, ErrorKind::BadData, "NaN");
+}
+
+#[test]
+fn missing_device_at_start_names_the_port_and_never_falls_back_silently() {
+    let cfg = pd_config("/dev/evompc-no-such-device");
+    let err = run(
+        &cfg,
+        &RunOptions {
+            duration: Some(1.0),
+            ..RunOptions::default()
+        },
+    )
+    .unwrap_err();
+    let msg = err.to_string();
+    assert!(msg.contains("/dev/evompc-no-such-device"), "{msg}");
+    assert_eq!(err.exit_code(), ExitCode::Setup);
+    // With the fallback asked for (loudly logged), the simulated driver runs instead.
+    let mut cfg = pd_config("/dev/evompc-no-such-device");
+    if let evompc::config::DriverSpec::Odrive {
+        fallback_to_sim, ..
+    } = &mut cfg.driver
+    {
+        *fallback_to_sim = true;
+    }
+    let out = run(
+        &cfg,
+        &RunOptions {
+            duration: Some(0.5),
+            ..RunOptions::default()
+        },
+    )
+    .unwrap();
+    assert_eq!(out.exit_code, ExitCode::Ok);
+}
+
+#[test]
+fn permission_denied_names_the_fix() {
+    let e = serialport::Error::new(
+        serialport::ErrorKind::Io(std::io::ErrorKind::PermissionDenied),
+        "Permission denied",
+    );
+    let d = evompc::drivers::odrive::open_error("/dev/ttyACM0", &e);
+    assert_eq!(d.kind(), ErrorKind::Setup);
+    assert!(d
+        .to_string()
+        .contains("permission denied opening /dev/ttyACM0"));
+    assert!(d.to_string().contains("dialout"));
+}
