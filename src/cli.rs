@@ -84,6 +84,13 @@ pub enum Command {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+    /// Check the link to the configured board: firmware errors, bus voltage, one feedback
+    /// line, the round-trip time.
+    Probe {
+        /// Configuration file (its `[driver]` section).
+        #[arg(long)]
+        config: PathBuf,
+    },
     /// Validate a configuration file without running anything.
     CheckConfig {
         /// Configuration file.
@@ -220,6 +227,20 @@ fn run(cli: Cli) -> anyhow::Result<u8> {
             let cfg = Config::load(&config)?;
             crate::daemon::bench::bench(&cfg, duration, json)?;
             Ok(0)
+        }
+        Command::Probe { config } => {
+            let cfg = Config::load(&config)?;
+            match &cfg.driver {
+                crate::config::DriverSpec::Odrive { options, .. } => {
+                    let mut d = crate::drivers::odrive::open(options.clone())?;
+                    println!("{}", d.probe()?);
+                    Ok(0)
+                }
+                crate::config::DriverSpec::Sim => {
+                    println!("{}: driver \"sim\": no hardware to probe", config.display());
+                    Ok(0)
+                }
+            }
         }
         Command::CheckConfig { file } => {
             let cfg = Config::load(&file)?;

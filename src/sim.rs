@@ -217,6 +217,11 @@ impl Simulation {
                 initial,
             },
         )
+        .and_then(|d| {
+            let mut realism = cfg.sim_realism.clone();
+            realism.seed = cfg.seed;
+            d.with_realism(realism)
+        })
         .map_err(|source| SimError::Driver {
             name: "sim".into(),
             t: 0.0,

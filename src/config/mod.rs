@@ -344,6 +344,8 @@ pub struct Config {
     pub daemon: DaemonSpec,
     /// `[daemon] duration`: stop the daemon after this long (s).
     pub daemon_duration: Option<f64>,
+    /// `[driver.sim]`: quantisation, noise, latency, board-like velocity.
+    pub sim_realism: evompc_drivers::sim::Realism,
 }
 
 impl Config {
@@ -493,6 +495,16 @@ impl Config {
             seed: raw.run.seed.unwrap_or(1),
             daemon: daemon_spec(&raw.daemon),
             daemon_duration: raw.daemon.duration.map(|d| d.0),
+            sim_realism: {
+                let r = raw.driver.sim.unwrap_or_default();
+                evompc_drivers::sim::Realism {
+                    counts_per_turn: r.counts_per_turn,
+                    noise: r.noise.map(|v| v.0).unwrap_or(0.0),
+                    latency: r.latency.map(|v| v.0).unwrap_or(0.0),
+                    board_velocity_tau: r.board_velocity_tau.map(|v| v.0),
+                    seed: raw.run.seed.unwrap_or(1),
+                }
+            },
         })
     }
 }

@@ -323,6 +323,22 @@ pub struct RawDriver {
     pub fallback: Fallback,
     /// `[driver.odrive]`.
     pub odrive: Option<Spanned<RawOdrive>>,
+    /// `[driver.sim]`: what real hardware adds to the simulated driver.
+    pub sim: Option<RawSimRealism>,
+}
+
+/// `[driver.sim]`.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawSimRealism {
+    /// Encoder counts per turn.
+    pub counts_per_turn: Option<u32>,
+    /// Position noise standard deviation (rad).
+    pub noise: Option<NonNegative>,
+    /// Read latency (s).
+    pub latency: Option<NonNegative>,
+    /// Board-like velocity estimate with this time constant (s).
+    pub board_velocity_tau: Option<Positive>,
 }
 
 /// One board-to-plant mapping.

@@ -100,13 +100,18 @@ pub struct RunOutcome {
 }
 
 fn sim_driver(cfg: &Config) -> Result<Box<dyn Driver>, DaemonError> {
-    Ok(Box::new(SimDriver::new(
-        cfg.plant.build(),
-        SimOptions {
-            max_substep: cfg.plant.substep,
-            initial: cfg.plant.initial.clone(),
-        },
-    )?))
+    let mut realism = cfg.sim_realism.clone();
+    realism.seed = cfg.seed;
+    Ok(Box::new(
+        SimDriver::new(
+            cfg.plant.build(),
+            SimOptions {
+                max_substep: cfg.plant.substep,
+                initial: cfg.plant.initial.clone(),
+            },
+        )?
+        .with_realism(realism)?,
+    ))
 }
 
 fn build_driver(cfg: &Config) -> Result<Box<dyn Driver>, DaemonError> {
