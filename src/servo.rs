@@ -131,6 +131,13 @@ impl Servo {
         }
     }
 
+    /// Forgets the velocity filters' history (after a reconnect the next sample must not
+    /// be differenced against a stale one).
+    pub fn reset_filter(&mut self) {
+        self.filter.primed = false;
+        self.filter.v = [0.0; MAX_AXES];
+    }
+
     /// Sets the setpoint held from the next tick on (the zero-order hold of the outer loop).
     pub fn set_setpoint(&mut self, sp: Setpoint) {
         self.setpoint = sp;

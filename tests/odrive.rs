@@ -61,6 +61,11 @@ fn lab_config(driver: &str, extra_daemon: &str) -> Config {
 
 /// A light job for fault tests: the pendulum PD (eq. 28) holding φ at 0, 1 ms servo.
 fn pd_config(port: &str) -> Config {
+    pd_config_with(port, "")
+}
+
+/// [`pd_config`] with extra `[driver]` keys.
+fn pd_config_with(port: &str, driver_extra: &str) -> Config {
     let text = format!(
         r#"
 [plant]
@@ -87,7 +92,10 @@ kind = "pd"
 servo_priority = 80
 lock_memory = false
 {}"#,
-        DRIVER.replace("PORT", port)
+        DRIVER.replace("PORT", port).replace(
+            "kind = \"odrive\"",
+            &format!("kind = \"odrive\"\n{driver_extra}")
+        )
     );
     Config::parse(&text, Path::new("pd-odrive.toml")).unwrap()
 }
@@ -377,4 +385,63 @@ fn permission_denied_names_the_fix() {
         .to_string()
         .contains("permission denied opening /dev/ttyACM0"));
     assert!(d.to_string().contains("dialout"));
+}
+
+#[test]
+fn reconnects_and_rearms_with_backoff_when_configured() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let emu = Emulator::start(0.1);
+    let tel = scratch("reconnect.csv");
+    let cfg = pd_config_with(
+        &emu.path,
+        "on_fault = \"reconnect\"\nreconnect_attempts = 20",
+    );
+    assert_eq!(cfg.reconnect_attempts, 20);
+    let out = std::thread::scope(|s| {
+        s.spawn(|| {
+            std::thread::sleep(Duration::from_millis(1000));
+            emu.faults.stall.store(true, Ordering::Relaxed);
+            std::thread::sleep(Duration::from_millis(1500));
+            emu.faults.stall.store(false, Ordering::Relaxed);
+        });
+        run(
+            &cfg,
+            &RunOptions {
+                duration: Some(5.0),
+                telemetry: Some(tel.clone()),
+                stats_json: None,
+            },
+        )
+        .unwrap()
+    });
+    assert_eq!(out.exit_code, ExitCode::Ok, "{:?}", out.reason);
+    assert!(
+        out.stats["reconnects"].as_u64().unwrap() >= 1,
+        "{}",
+        out.stats
+    );
+    let log = emu.requests();
+    let arms = log
+        .iter()
+        .filter(|l| *l == "w axis0.requested_state 8")
+        .count();
+    assert!(arms >= 2, "re-armed ({arms} arm requests)");
+    // Zero torque and idle were sent at the fault, before the re-arm.
+    let first_idle = log
+        .iter()
+        .position(|l| l == "w axis0.requested_state 1")
+        .unwrap();
+    let rearm = log
+        .iter()
+        .rposition(|l| l == "w axis0.requested_state 8")
+        .unwrap();
+    assert!(first_idle < rearm);
+    assert_eq!(log[first_idle - 1], "c 0 0.000000");
+    // Telemetry resumed after the outage.
+    let r = rows(&tel);
+    assert!(
+        r.last().unwrap()[0] > 4.5,
+        "ran to the end: {}",
+        r.last().unwrap()[0]
+    );
 }

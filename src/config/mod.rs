@@ -346,6 +346,8 @@ pub struct Config {
     pub daemon_duration: Option<f64>,
     /// `[driver.sim]`: quantisation, noise, latency, board-like velocity.
     pub sim_realism: evompc_drivers::sim::Realism,
+    /// Reconnect attempts after a run-time driver fault (0: exit on the first fault).
+    pub reconnect_attempts: u32,
 }
 
 impl Config {
@@ -495,6 +497,10 @@ impl Config {
             seed: raw.run.seed.unwrap_or(1),
             daemon: daemon_spec(&raw.daemon),
             daemon_duration: raw.daemon.duration.map(|d| d.0),
+            reconnect_attempts: match raw.driver.on_fault {
+                raw::OnFault::Exit => 0,
+                raw::OnFault::Reconnect => raw.driver.reconnect_attempts.unwrap_or(20).max(1),
+            },
             sim_realism: {
                 let r = raw.driver.sim.unwrap_or_default();
                 evompc_drivers::sim::Realism {

@@ -311,6 +311,17 @@ pub enum Fallback {
     Sim,
 }
 
+/// What a driver fault at run time does.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum OnFault {
+    /// Safe stop, flush, exit non-zero.
+    #[default]
+    Exit,
+    /// Safe stop, then reopen and re-arm with exponential backoff.
+    Reconnect,
+}
+
 /// `[driver]`.
 #[derive(Debug, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -321,6 +332,11 @@ pub struct RawDriver {
     /// Fallback when the board cannot be opened at start.
     #[serde(default)]
     pub fallback: Fallback,
+    /// What a driver fault at run time does.
+    #[serde(default)]
+    pub on_fault: OnFault,
+    /// Reconnect attempts before giving up (with `on_fault = "reconnect"`).
+    pub reconnect_attempts: Option<u32>,
     /// `[driver.odrive]`.
     pub odrive: Option<Spanned<RawOdrive>>,
     /// `[driver.sim]`: what real hardware adds to the simulated driver.

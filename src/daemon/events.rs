@@ -111,6 +111,17 @@ pub enum Event {
         /// Generations of the plan involved.
         generations: u32,
     },
+    /// The driver faulted and was reopened and re-armed.
+    Reconnected {
+        /// Time of the fault (s).
+        t: f64,
+        /// The fault.
+        cause: DriverError,
+        /// Attempts it took.
+        attempts: u32,
+        /// Seconds without control.
+        outage: f64,
+    },
     /// The servo loop ended; the actuator has been commanded safe.
     Stopped {
         /// Time since start (s).

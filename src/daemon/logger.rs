@@ -110,6 +110,7 @@ pub struct Stats {
     misses_busy: u64,
     misses_exhausted: u64,
     stop: Option<(f64, StopReason, Vec<f64>)>,
+    reconnects: u64,
 }
 
 impl Stats {
@@ -133,6 +134,7 @@ impl Stats {
             misses_busy: 0,
             misses_exhausted: 0,
             stop: None,
+            reconnects: 0,
         }
     }
 
@@ -238,6 +240,7 @@ impl Stats {
                 "optimizer_busy": self.misses_busy,
                 "plan_exhausted": self.misses_exhausted,
             },
+            "reconnects": self.reconnects,
             "telemetry_rows": self.rows,
             "last_row_t": self.last_row_t,
             "events_dropped": dropped,
@@ -492,6 +495,18 @@ fn handle(
                     "deadline miss at t = {t:.3} s (interval {interval}): no plan covers this sample; safe action in force"
                 ),
             });
+        }
+        Event::Reconnected {
+            t,
+            cause,
+            attempts,
+            outage,
+        } => {
+            stats.reconnects += 1;
+            tracing::warn!("driver fault at t = {t:.3} s ({cause}); actuator was commanded safe; reconnected and re-armed after {attempts} attempt(s), {outage:.2} s without control");
+            if let Some(l) = log {
+                l.write(&json!({"t": t, "kind": "reconnect", "cause": cause.to_string(), "attempts": attempts, "outage_s": outage}))?;
+            }
         }
         Event::Stopped {
             t,

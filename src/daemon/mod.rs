@@ -211,6 +211,19 @@ pub fn assemble(cfg: &Config) -> Result<Assembly, DaemonError> {
         stop.clone(),
         heartbeat.clone(),
     );
+    let core = match (&cfg.driver, cfg.reconnect_attempts) {
+        (DriverSpec::Odrive { options, .. }, n) if n > 0 => {
+            let opts = options.clone();
+            core.with_reconnect(servo::Reconnect {
+                open: Box::new(move || {
+                    evompc_drivers::odrive::open(opts.clone())
+                        .map(|d| Box::new(d) as Box<dyn Driver>)
+                }),
+                attempts: n,
+            })
+        }
+        _ => core,
+    };
     Ok(Assembly {
         core,
         optimizer,

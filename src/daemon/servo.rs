@@ -53,6 +53,15 @@ pub struct ServoCore {
     state: [f64; 2 * MAX_AXES],
     inputs: usize,
     last_times: TickTimes,
+    reconnect: Option<Reconnect>,
+}
+
+/// Reopens the driver after a run-time fault.
+pub struct Reconnect {
+    /// Opens a fresh driver.
+    pub open: Box<dyn FnMut() -> Result<Box<dyn Driver>, evompc_drivers::DriverError> + Send>,
+    /// Attempts before giving up.
+    pub attempts: u32,
 }
 
 impl ServoCore {
@@ -86,7 +95,59 @@ impl ServoCore {
             state: [0.0; 2 * MAX_AXES],
             inputs,
             last_times: TickTimes::default(),
+            reconnect: None,
         }
+    }
+
+    /// Reopen and re-arm the driver after a fault instead of ending the run.
+    pub fn with_reconnect(mut self, r: Reconnect) -> Self {
+        self.reconnect = Some(r);
+        self
+    }
+
+    /// After a driver fault (already safe-stopped): reopen and re-arm with exponential
+    /// backoff, 0.2 s doubling to 5 s. Returns the new tick index to resume at, or `None`
+    /// when the attempts are used up or a stop was requested.
+    fn try_reconnect(
+        &mut self,
+        cause: &evompc_drivers::DriverError,
+        t_fault: f64,
+        start_ns: i64,
+        period_ns: i64,
+    ) -> Option<u64> {
+        self.reconnect.as_ref()?;
+        // Close the faulted link first: serial devices are opened exclusively.
+        self.driver = Box::new(Unplugged(self.inputs));
+        let r = self.reconnect.as_mut()?;
+        let mut backoff = std::time::Duration::from_millis(200);
+        for attempt in 1..=r.attempts {
+            let wake = std::time::Instant::now() + backoff;
+            while std::time::Instant::now() < wake {
+                if self.stop.load(Ordering::Relaxed) != RUN {
+                    return None;
+                }
+                std::thread::sleep(std::time::Duration::from_millis(20));
+            }
+            backoff = (backoff * 2).min(std::time::Duration::from_secs(5));
+            let now_t = (now_ns() - start_ns) as f64 * 1e-9;
+            let Ok(mut d) = (r.open)() else { continue };
+            if d.arm(now_t).is_err() {
+                let _ = d.safe_stop(now_t);
+                continue;
+            }
+            self.driver = d;
+            self.stopped = false;
+            self.servo.reset_filter();
+            let i = ((now_ns() - start_ns) / period_ns + 1).max(0) as u64;
+            self.events.push(Event::Reconnected {
+                t: t_fault,
+                cause: cause.clone(),
+                attempts: attempt,
+                outage: i as f64 * self.period - t_fault,
+            });
+            return Some(i);
+        }
+        None
     }
 
     /// Arms the driver at time `t`.
@@ -215,6 +276,15 @@ impl ServoCore {
             }
             match self.tick(i, wake) {
                 Control::Continue => {}
+                Control::Stopped(StopReason::Fault(e)) if self.reconnect.is_some() => {
+                    match self.try_reconnect(&e, i as f64 * self.period, start_ns, period_ns) {
+                        Some(resume) => {
+                            i = resume;
+                            continue;
+                        }
+                        None => return StopReason::Fault(e),
+                    }
+                }
                 Control::Stopped(r) => return r,
             }
             if i == last_tick {
@@ -227,6 +297,45 @@ impl ServoCore {
         }
     }
 }
+
+/// Stands in for a closed driver while a reconnect is attempted: every operation fails
+/// as lost, and there is nothing to command.
+struct Unplugged(usize);
+
+impl Driver for Unplugged {
+    fn name(&self) -> &str {
+        "unplugged"
+    }
+    fn dof(&self) -> usize {
+        0
+    }
+    fn inputs(&self) -> usize {
+        self.0
+    }
+    fn arm(&mut self, _: f64) -> Result<(), evompc_drivers::DriverError> {
+        Err(UNPLUGGED)
+    }
+    fn read(&mut self, _: f64, _: &mut Measurement) -> Result<(), evompc_drivers::DriverError> {
+        Err(UNPLUGGED)
+    }
+    fn write(&mut self, _: f64, _: &Command) -> Result<(), evompc_drivers::DriverError> {
+        Err(UNPLUGGED)
+    }
+    fn safe_stop(&mut self, _: f64) -> Result<(), evompc_drivers::DriverError> {
+        Ok(())
+    }
+    fn health(&self) -> evompc_drivers::Health {
+        evompc_drivers::Health::Faulted
+    }
+    fn last_command(&self) -> Command {
+        Command::zero(self.0)
+    }
+}
+
+const UNPLUGGED: evompc_drivers::DriverError = evompc_drivers::DriverError::new(
+    evompc_drivers::ErrorKind::Lost,
+    "driver closed for reconnect",
+);
 
 impl Drop for ServoCore {
     fn drop(&mut self) {
