@@ -445,3 +445,99 @@ fn reconnects_and_rearms_with_backoff_when_configured() {
         r.last().unwrap()[0]
     );
 }
+
+#[test]
+fn the_shipped_odrive_config_drives_the_emulator() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let emu = Emulator::start(0.1);
+    let text = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("config/beam-odrive.toml"),
+    )
+    .unwrap()
+    .replace("/dev/ttyACM0", &emu.path)
+    .replace(
+        "deadline_log = \"deadline-misses.jsonl\"",
+        "max_generations = 300",
+    )
+    .replace("lock_memory = true", "lock_memory = false");
+    let cfg_path = scratch("beam-odrive.toml");
+    std::fs::write(&cfg_path, text).unwrap();
+    let tel = scratch("beam-odrive.csv");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_evompc"))
+        .args(["run", "--duration", "8", "--config"])
+        .arg(&cfg_path)
+        .arg("--telemetry")
+        .arg(&tel)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let r = rows(&tel);
+    assert_eq!(r.len(), 201);
+    // Damped: the last two seconds swing far less than the first.
+    let amp = |a: f64, b: f64| {
+        r.iter()
+            .filter(|row| row[0] >= a && row[0] < b)
+            .map(|row| row[1].abs())
+            .fold(0.0, f64::max)
+    };
+    let (early, late) = (amp(0.0, 2.0), amp(6.0, 8.0));
+    eprintln!("beam-odrive.toml through the pty: max |θ| {early:.4} early, {late:.4} late");
+    assert!(late < 0.3 * early);
+    assert_eq!(emu.last_torque_and_state(), (Some(0.0), Some(1)));
+}
+
+#[test]
+fn permission_denied_on_open_names_the_port_and_the_fix() {
+    // Root may open anything; run the probe as `nobody`, to whom a root-owned pty slave
+    // (mode 620, group tty) is closed.
+    if unsafe { libc::geteuid() } != 0
+        || std::process::Command::new("runuser")
+            .arg("--help")
+            .output()
+            .is_err()
+    {
+        eprintln!("SKIPPED: needs root and runuser to test as an unprivileged user");
+        return;
+    }
+    let emu = Emulator::start(0.1);
+    let text = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("config/beam-odrive.toml"),
+    )
+    .unwrap()
+    .replace("/dev/ttyACM0", &emu.path);
+    let dir = std::env::temp_dir().join(format!("evompc-perm-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let cfg = dir.join("odrive.toml");
+    std::fs::write(&cfg, text).unwrap();
+    let _ = std::process::Command::new("chmod")
+        .arg("-R")
+        .arg("a+rX")
+        .arg(&dir)
+        .status();
+    let out = std::process::Command::new("runuser")
+        .args(["-u", "nobody", "--"])
+        .arg(env!("CARGO_BIN_EXE_evompc"))
+        .args(["probe", "--config"])
+        .arg(&cfg)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    if stderr.contains("Permission denied")
+        && stderr.contains("evompc")
+        && !stderr.contains(&emu.path)
+    {
+        eprintln!("SKIPPED: nobody cannot run the test binary here: {stderr}");
+        return;
+    }
+    assert!(!out.status.success());
+    assert!(
+        stderr.contains(&format!("permission denied opening {}", emu.path)),
+        "{stderr}"
+    );
+    assert!(stderr.contains("dialout"), "{stderr}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
