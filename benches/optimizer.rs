@@ -9,7 +9,7 @@ use std::path::Path;
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use evompc::config::{Config, ControllerSpec};
-use evompc::mpc::controller::{Planner, Schedule, Snapshot, MAX_COMMIT};
+use evompc::mpc::controller::{Planner, Schedule, Snapshot};
 use evompc::mpc::Limits;
 
 const CONFIGS: [&str; 3] = ["beam-mbpc.toml", "beam-shaper.toml", "robot-mpc.toml"];
@@ -27,14 +27,8 @@ fn setup(name: &str) -> (Planner, Snapshot) {
     let planner = Planner::new(spec, cfg.timing.sample_period(), 1).expect("planner");
     let mut x = [0.0; 8];
     x[..cfg.plant.initial.len()].copy_from_slice(&cfg.plant.initial);
-    let snap = Snapshot {
-        k: 0,
-        t: 0.0,
-        x,
-        u_prev: [0.0; 4],
-        tau_prev: [0.0; 4],
-        committed: [[0.0; 4]; MAX_COMMIT],
-    };
+    let mut snap = Snapshot::empty();
+    snap.x = x;
     (planner, snap)
 }
 

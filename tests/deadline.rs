@@ -6,7 +6,7 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use evompc::config::{Config, ControllerSpec};
-use evompc::mpc::controller::{Planner, Schedule, Snapshot, MAX_COMMIT};
+use evompc::mpc::controller::{Planner, Schedule, Snapshot};
 use evompc::mpc::Limits;
 
 fn planner(name: &str) -> (Planner, Snapshot) {
@@ -22,14 +22,8 @@ fn planner(name: &str) -> (Planner, Snapshot) {
     let planner = Planner::new(spec, cfg.timing.sample_period(), 1).unwrap();
     let mut x = [0.0; 8];
     x[..4].copy_from_slice(&cfg.plant.initial);
-    let snap = Snapshot {
-        k: 0,
-        t: 0.0,
-        x,
-        u_prev: [0.0; 4],
-        tau_prev: [0.0; 4],
-        committed: [[0.0; 4]; MAX_COMMIT],
-    };
+    let mut snap = Snapshot::empty();
+    snap.x = x;
     (planner, snap)
 }
 

@@ -639,6 +639,13 @@ fn parse_raw(src: &Source<'_>) -> Result<RawConfig, ConfigError> {
     })
 }
 
+/// Overrides a default parameter where the file gives one.
+fn set(dst: &mut f64, v: Option<f64>) {
+    if let Some(v) = v {
+        *dst = v;
+    }
+}
+
 fn plant_spec(
     raw: &RawPlant,
     src: &Source<'_>,
@@ -669,11 +676,6 @@ fn plant_spec(
             ));
         }
         let p = b.get_ref();
-        let set = |dst: &mut f64, v: Option<f64>| {
-            if let Some(v) = v {
-                *dst = v;
-            }
-        };
         set(&mut beam.big_m, p.M.map(|v| v.0));
         set(&mut beam.m, p.m.map(|v| v.0));
         set(&mut beam.big_l, p.L.map(|v| v.0));
@@ -692,11 +694,6 @@ fn plant_spec(
             ));
         }
         let p = a.get_ref();
-        let set = |dst: &mut f64, v: Option<f64>| {
-            if let Some(v) = v {
-                *dst = v;
-            }
-        };
         set(&mut arm.l1, p.l1.map(|v| v.0));
         set(&mut arm.l2, p.l2.map(|v| v.0));
         set(&mut arm.b2, p.b2.map(|v| v.0));

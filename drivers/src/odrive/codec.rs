@@ -78,22 +78,8 @@ impl LineReader {
     /// excluded). Returns how many bytes were consumed (always all of them).
     pub fn feed(&mut self, bytes: &[u8], mut on_line: impl FnMut(&[u8])) -> usize {
         for &b in bytes {
-            if b == b'\r' || b == b'\n' {
-                if self.overlong {
-                    self.overlong = false;
-                    self.discarded += 1;
-                } else if self.len > 0 {
-                    on_line(&self.buf[..self.len]);
-                }
-                self.len = 0;
-            } else if self.overlong {
-                // Discarding up to the next terminator.
-            } else if self.len >= MAX_LINE {
-                self.overlong = true;
-                self.len = 0;
-            } else {
-                self.buf[self.len] = b;
-                self.len += 1;
+            if let Some(line) = self.push(b) {
+                on_line(line);
             }
         }
         bytes.len()
