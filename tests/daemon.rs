@@ -252,3 +252,55 @@ fn a_broken_config_exits_with_the_setup_code() {
     assert_eq!(out.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&out.stderr).contains("bad.toml:"));
 }
+
+#[test]
+fn a_dying_optimizer_thread_stops_the_rig_safely_with_exit_4() {
+    let (cfg, _log) = beam_config("panic", "fail_optimizer_after = 1.0");
+    let stats = scratch("panic.json");
+    let out = evompc()
+        .args(["run", "--config"])
+        .arg(&cfg)
+        .args(["--duration", "10", "--stats-json"])
+        .arg(&stats)
+        .output()
+        .unwrap();
+    assert_eq!(
+        out.status.code(),
+        Some(4),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let s: Value = serde_json::from_str(&std::fs::read_to_string(&stats).unwrap()).unwrap();
+    assert!(
+        s["stop"]["t"].as_f64().unwrap() < 3.0,
+        "stopped soon after the death: {}",
+        s["stop"]
+    );
+    assert_eq!(s["stop"]["last_command"], serde_json::json!([0.0]));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("optimizer thread died"));
+}
+
+#[test]
+fn sighup_reopens_the_deadline_log() {
+    // Misses start at t = 1.5 s; the log is moved away at 1 s, as logrotate does, then
+    // SIGHUP: the records after it land in a new file at the configured path.
+    let (cfg, log) = beam_config("hup", "optimizer_delay = 0.25\noptimizer_delay_after = 1.5");
+    let mut child = evompc()
+        .args(["run", "--config"])
+        .arg(&cfg)
+        .args(["--duration", "4"])
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(1000));
+    let rotated = log.with_extension("jsonl.1");
+    let _ = std::fs::rename(&log, &rotated);
+    // SAFETY: kill(2) on our own child's pid.
+    unsafe { libc::kill(child.id() as i32, libc::SIGHUP) };
+    assert!(child.wait().unwrap().success());
+    let text = std::fs::read_to_string(&log).expect("reopened at the configured path");
+    assert!(
+        text.lines().any(|l| l.contains("\"kind\":\"late_plan\"")),
+        "{text}"
+    );
+}

@@ -194,3 +194,30 @@ fn mismatch_case_b_still_damps() {
     eprintln!("MBPC case B: mean |θ| {:.5}", out.summary.mean_error);
     assert!(out.summary.mean_error < 0.5 * FREE_10S);
 }
+
+#[test]
+fn output_error_correction_instead_of_realignment() {
+    // eq. 21: a parallel model, never realigned, corrected by the current output error.
+    // Without mismatch (case A) the parallel model stays on the plant and still damps it;
+    // with the mismatch of case B the correction keeps it usable.
+    let a = config_text("beam-mbpc.toml").replace(
+        "cost_from = 0",
+        "cost_from = 0\nfeedback = \"output-correction\"",
+    );
+    let out = run_text(&a, 10.0, 1);
+    eprintln!(
+        "output correction, case A: mean |θ| {:.5}",
+        out.summary.mean_error
+    );
+    assert!(out.summary.mean_error <= 0.4 * FREE_10S);
+    let b = a.replace(
+        "substep = 0.04            # one RK4",
+        "beam = { m = 0.091 }\nsubstep = 0.04            # one RK4",
+    );
+    let out = run_text(&b, 10.0, 1);
+    eprintln!(
+        "output correction, case B: mean |θ| {:.5}",
+        out.summary.mean_error
+    );
+    assert!(out.summary.mean_error < FREE_10S);
+}

@@ -313,6 +313,8 @@ pub struct DaemonSpec {
     pub optimizer_delay: f64,
     /// ... for intervals from this time (s) on.
     pub optimizer_delay_after: f64,
+    /// Test hook: the optimizer thread dies at this time (s).
+    pub fail_optimizer_after: Option<f64>,
 }
 
 /// A validated configuration.
@@ -609,6 +611,7 @@ fn daemon_spec(d: &raw::RawDaemon) -> DaemonSpec {
         max_generations: d.max_generations,
         optimizer_delay: d.optimizer_delay.map(|v| v.0).unwrap_or(0.0),
         optimizer_delay_after: d.optimizer_delay_after.map(|v| v.0).unwrap_or(0.0),
+        fail_optimizer_after: d.fail_optimizer_after.map(|v| v.0),
     }
 }
 

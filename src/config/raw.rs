@@ -697,6 +697,9 @@ pub struct RawDaemon {
     pub optimizer_delay: Option<NonNegative>,
     /// ... from this time (s) on.
     pub optimizer_delay_after: Option<NonNegative>,
+    /// Test hook: the optimizer thread dies (panics) at the first interval from this
+    /// time (s) on, to exercise the safe stop on a dead thread.
+    pub fail_optimizer_after: Option<NonNegative>,
     /// Stop after this long (s); default: run until a signal.
     pub duration: Option<Positive>,
 }

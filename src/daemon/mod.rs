@@ -180,6 +180,7 @@ pub fn assemble(cfg: &Config) -> Result<Assembly, DaemonError> {
                 max_generations: d.max_generations,
                 delay: d.optimizer_delay,
                 delay_after: d.optimizer_delay_after,
+                fail_after: d.fail_optimizer_after,
             };
             optimizer = Some((planner, opt_links, timing));
             (

@@ -266,6 +266,8 @@ pub struct OptimizerTiming {
     pub delay: f64,
     /// ... whose boundary is at or after this time (s).
     pub delay_after: f64,
+    /// Test hook: die at the first boundary at or after this time (s).
+    pub fail_after: Option<f64>,
 }
 
 /// The optimizer thread's loop: plan every snapshot until its deadline, hand it over.
@@ -287,6 +289,10 @@ pub fn optimizer_loop(
         }
         if stop.load(Ordering::Relaxed) != 0 {
             break;
+        }
+        if timing.fail_after.is_some_and(|t| snap.t >= t) {
+            // The test hook for a dying thread: the supervisor must stop the rig safely.
+            panic!("optimizer thread: fail_optimizer_after test hook");
         }
         if timing.delay > 0.0 && snap.t >= timing.delay_after {
             std::thread::sleep(Duration::from_secs_f64(timing.delay));
