@@ -14,17 +14,21 @@ use crate::config::{FilterSpec, LawSpec, PdSpec, ServoSpec, VelocitySource};
 pub struct VelocityFilter {
     a: f64,
     b: f64,
+    tau: Option<f64>,
+    period: f64,
     prev: [f64; MAX_AXES],
     v: [f64; MAX_AXES],
     primed: bool,
 }
 
 impl VelocityFilter {
-    /// A filter with the given coefficients, at rest.
-    pub fn new(spec: FilterSpec) -> Self {
+    /// A filter with the given coefficients for steps of `period`, at rest.
+    pub fn new(spec: FilterSpec, period: f64) -> Self {
         VelocityFilter {
             a: spec.a,
             b: spec.b,
+            tau: spec.tau,
+            period,
             prev: [0.0; MAX_AXES],
             v: [0.0; MAX_AXES],
             primed: false,
@@ -33,6 +37,21 @@ impl VelocityFilter {
 
     /// Feeds one sample of the positions; returns the filtered rates.
     pub fn update(&mut self, pos: &[f64]) -> &[f64; MAX_AXES] {
+        self.update_after(pos, 1)
+    }
+
+    /// Feeds a sample taken `steps` periods after the previous one (more than one after
+    /// an overrun skipped cycles): a time-constant filter is re-discretised for the longer
+    /// step, so the estimate does not spike by the number of skipped cycles.
+    pub fn update_after(&mut self, pos: &[f64], steps: u32) -> &[f64; MAX_AXES] {
+        let (a, b) = match (self.tau, steps) {
+            (Some(tau), s) if s > 1 => {
+                let dt = self.period * f64::from(s);
+                let a = (-dt / tau).exp();
+                (a, (1.0 - a) / dt)
+            }
+            _ => (self.a, self.b),
+        };
         let n = pos.len().min(MAX_AXES);
         if !self.primed {
             // The first sample has no predecessor; starting from it (not from 0) avoids a
@@ -41,7 +60,7 @@ impl VelocityFilter {
             self.primed = true;
         }
         for i in 0..n {
-            self.v[i] = self.a * self.v[i] + self.b * (pos[i] - self.prev[i]);
+            self.v[i] = a * self.v[i] + b * (pos[i] - self.prev[i]);
             self.prev[i] = pos[i];
         }
         &self.v
@@ -103,6 +122,7 @@ pub struct Servo {
     r_dot: [f64; MAX_AXES],
     last_u: [f64; MAX_AXES],
     last_values: [f64; MAX_AXES],
+    accel: [f64; MAX_AXES],
 }
 
 impl Servo {
@@ -120,7 +140,7 @@ impl Servo {
             inputs,
             law: spec.law.clone(),
             mode,
-            filter: VelocityFilter::new(spec.filter),
+            filter: VelocityFilter::new(spec.filter, period),
             torque_limit: lim(&spec.torque_limit),
             rate_limit: lim(&spec.rate_limit),
             setpoint: Setpoint::Off,
@@ -128,6 +148,7 @@ impl Servo {
             r_dot: [0.0; MAX_AXES],
             last_u: [0.0; MAX_AXES],
             last_values: [0.0; MAX_AXES],
+            accel: [0.0; MAX_AXES],
         }
     }
 
@@ -196,9 +217,26 @@ impl Servo {
 
     /// One servo period: filter, law, saturation. Never allocates.
     pub fn tick(&mut self, meas: &Measurement) -> TickOutput {
+        self.tick_after(meas, 1)
+    }
+
+    /// A tick `steps` periods after the previous one (the daemon passes more than one
+    /// after an overrun): the filters, the rate limit and the integrated reference all
+    /// account for the time that really passed. Never allocates.
+    pub fn tick_after(&mut self, meas: &Measurement, steps: u32) -> TickOutput {
+        let steps = steps.max(1);
+        let dt = self.period * f64::from(steps);
         let dof = meas.dof.min(MAX_AXES);
-        self.filter.update(&meas.pos[..dof]);
+        self.filter.update_after(&meas.pos[..dof], steps);
         let n = self.inputs;
+        if steps > 1 && self.mode == ReferenceMode::Acceleration {
+            // The skipped periods ran under the previous acceleration (zero-order hold).
+            let t = self.period * f64::from(steps - 1);
+            for i in 0..n {
+                self.r[i] += self.r_dot[i] * t + 0.5 * self.accel[i] * t * t;
+                self.r_dot[i] += self.accel[i] * t;
+            }
+        }
         let mut raw = [0.0; MAX_AXES];
         let frozen = self.setpoint == Setpoint::Freeze;
         let values = match self.setpoint {
@@ -228,7 +266,7 @@ impl Servo {
         }
         let mut command = Command::zero(n);
         for i in 0..n {
-            let max_step = self.rate_limit[i] * self.period;
+            let max_step = self.rate_limit[i] * dt;
             let stepped = raw[i].clamp(self.last_u[i] - max_step, self.last_u[i] + max_step);
             let u = stepped.clamp(-self.torque_limit[i], self.torque_limit[i]);
             command.torque[i] = u;
@@ -247,11 +285,15 @@ impl Servo {
         if let (Some(v), ReferenceMode::Acceleration, false) = (values, self.mode, frozen) {
             // Integrate the reference over this tick with the held acceleration (exact for
             // a double integrator, so it equals the model's RK4 of φ̈_d).
+            // Integrate over this tick's own period (skipped ones were integrated above).
             let t = self.period;
             for i in 0..n {
                 self.r[i] += self.r_dot[i] * t + 0.5 * v[i] * t * t;
                 self.r_dot[i] += v[i] * t;
             }
+            self.accel = v;
+        } else {
+            self.accel = [0.0; MAX_AXES];
         }
         out
     }
@@ -302,12 +344,53 @@ mod tests {
     #[test]
     fn filter_tracks_a_ramp_slope() {
         let t = 0.001;
-        let mut f = VelocityFilter::new(FilterSpec::from_tau(0.1, t));
+        let mut f = VelocityFilter::new(FilterSpec::from_tau(0.1, t), t);
         let mut v = 0.0;
         for k in 0..5000 {
             v = f.update(&[0.3 + 2.0 * k as f64 * t])[0];
         }
         assert!((v - 2.0).abs() < 1e-9, "{v}");
+    }
+
+    #[test]
+    fn skipped_cycles_do_not_spike_the_filter_or_lag_the_reference() {
+        let t = 0.001;
+        let mut f = VelocityFilter::new(FilterSpec::from_tau(0.1, t), t);
+        let mut x = 0.0;
+        for _ in 0..3000 {
+            x += 2.0 * t;
+            f.update(&[x]);
+        }
+        // Three cycles skipped: the next sample is 4 ms on, the rate still 2 rad/s.
+        x += 4.0 * 2.0 * t;
+        let v = f.update_after(&[x], 4)[0];
+        assert!((v - 2.0).abs() < 1e-6, "{v}");
+
+        let pd = PdSpec {
+            channel: 1,
+            kp: 0.0,
+            kd: 0.0,
+            velocity: VelocitySource::Measured,
+        };
+        let mut s = Servo::new(
+            &spec(LawSpec::Pd(vec![pd]), None, None),
+            t,
+            1,
+            ReferenceMode::Acceleration,
+        );
+        let mut sp = [0.0; MAX_AXES];
+        sp[0] = 2.0;
+        s.set_setpoint(Setpoint::Values(sp));
+        let m = meas([0.0; 2], [0.0; 2]);
+        s.tick(&m);
+        // 10 ms pass in one late tick: the reference is where 11 ms of 2 rad/s² put it.
+        let out = s.tick_after(&m, 10);
+        let tt: f64 = 0.010;
+        assert!(
+            (out.reference[0] - 0.5 * 2.0 * tt * tt).abs() < 1e-12,
+            "{}",
+            out.reference[0]
+        );
     }
 
     #[test]

@@ -31,7 +31,7 @@ kind = "odrive"
 [driver.odrive]
 port = "PORT"
 timeout = 0.02
-watchdog_timeout = 0.05
+watchdog_timeout = 0.06
 error_poll_period = 0.1
 tolerated_timeouts = 1
 
@@ -208,6 +208,12 @@ fn with_fault(name: &str, fault: impl FnOnce(&Emulator) + Send) -> FaultRun {
 }
 
 fn assert_safe_fault(r: &FaultRun, kind: ErrorKind, needle: &str) {
+    assert_safe_fault_reaching(r, kind, needle, kind != ErrorKind::Lost)
+}
+
+/// `board_hears_us`: whether commands still reach the board after the fault (not after
+/// an unplug), so the zero-then-idle sequence can be checked on its side.
+fn assert_safe_fault_reaching(r: &FaultRun, kind: ErrorKind, needle: &str, board_hears_us: bool) {
     match &r.reason {
         StopReason::Fault(e) => {
             assert_eq!(e.kind(), kind, "{e}");
@@ -229,13 +235,16 @@ fn assert_safe_fault(r: &FaultRun, kind: ErrorKind, needle: &str) {
             row[0]
         );
     }
+    // Every sample before the one whose read failed has its row.
+    let last = r.rows.last().unwrap()[0];
     assert!(
-        r.stop_t - r.rows.last().unwrap()[0] < 0.04 + 1e-9,
-        "rows up to the fault"
+        r.stop_t - last < 2.0 * 0.04 + 1e-9,
+        "rows up to the fault ({last} vs {})",
+        r.stop_t
     );
     // The last torque the board received was zero and it was then told to idle (unless
     // the link was gone, when nothing can reach it and the board watchdog stops it).
-    if kind != ErrorKind::Lost {
+    if board_hears_us {
         assert_eq!(r.emu.last_torque_and_state(), (Some(0.0), Some(1)));
         let log = r.emu.requests();
         let last_c = log.iter().rposition(|l| l.starts_with("c 0 ")).unwrap();
@@ -275,18 +284,9 @@ fn fault_one_timeout_is_survived() {
 fn fault_repeated_timeouts() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let r = with_fault("stall", |e| e.faults.stall.store(true, Ordering::Relaxed));
-    // A stalled board cannot be told anything either; the driver still sends zero/idle.
-    match &r.reason {
-        StopReason::Fault(e) => {
-            assert_eq!(e.kind(), ErrorKind::Lost);
-            assert!(e.to_string().contains("stopped replying"), "{e}");
-        }
-        other => panic!("{other:?}"),
-    }
-    assert_eq!(r.exit, ExitCode::Fault);
-    // What the driver sent last: zero torque, then idle (the stalled board ignores it;
-    // its watchdog stops the motor).
-    assert_eq!(r.emu.last_torque_and_state(), (Some(0.0), Some(1)));
+    // The stalled board ignores what it is sent (its watchdog stops the motor), but the
+    // driver still sent zero torque, then idle: the emulator logs what arrived.
+    assert_safe_fault_reaching(&r, ErrorKind::Lost, "stopped replying", true);
 }
 
 #[test]
@@ -540,4 +540,16 @@ fn permission_denied_on_open_names_the_port_and_the_fix() {
     );
     assert!(stderr.contains("dialout"), "{stderr}");
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_watchdog_shorter_than_a_timeout_and_resync_is_refused() {
+    let text = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("config/beam-odrive.toml"),
+    )
+    .unwrap()
+    .replace("watchdog_timeout = 0.05 ", "watchdog_timeout = 0.02 ");
+    let err = Config::parse(&text, Path::new("beam-odrive.toml")).unwrap_err();
+    assert_eq!(err.key(), Some("driver.odrive.watchdog_timeout"), "{err}");
+    assert!(err.to_string().contains("resync"), "{err}");
 }

@@ -218,6 +218,9 @@ pub struct FilterSpec {
     pub a: f64,
     /// Gain b (1/s).
     pub b: f64,
+    /// The time constant, when the filter was given by one (so it can be re-discretised
+    /// for a longer step after an overrun).
+    pub tau: Option<f64>,
 }
 
 impl FilterSpec {
@@ -227,6 +230,7 @@ impl FilterSpec {
         FilterSpec {
             a,
             b: (1.0 - a) / t,
+            tau: Some(tau),
         }
     }
 }
@@ -566,22 +570,32 @@ fn driver_spec(
             for (i, c) in r.coordinate.iter().enumerate() {
                 coordinates.push(map(c, &format!("driver.odrive.coordinate[{i}]"))?);
             }
-            let watchdog_timeout = r
+            let timeout = r.timeout.map(|v| v.0).unwrap_or(0.02);
+            // A tolerated timeout costs the timeout plus half of it for the resync; the
+            // board watchdog must outlast that, plus the servo periods around it.
+            let minimum = 1.5 * timeout + 3.0 * period;
+            // The default (twice the minimum) is always long enough; a given value may not be.
+            if let Some(w) = r
                 .watchdog_timeout
-                .map(|v| v.0)
-                .unwrap_or((5.0 * period).max(0.01));
-            if watchdog_timeout < 3.0 * period {
+                .as_ref()
+                .filter(|w| w.get_ref().0 < minimum)
+            {
                 return Err(src.at(
-                    o,
+                    w,
                     "driver.odrive.watchdog_timeout",
-                    format!("must be at least 3 servo periods ({} s)", 3.0 * period),
+                    format!("must outlast 3 servo periods plus a timeout and its resync: >= {minimum} s with timeout = {timeout} s"),
                 ));
             }
+            let watchdog_timeout = r
+                .watchdog_timeout
+                .as_ref()
+                .map(|v| v.get_ref().0)
+                .unwrap_or(2.0 * minimum);
             Ok(DriverSpec::Odrive {
                 options: OdriveOptions {
                     port: r.port.clone(),
                     baud: r.baud.unwrap_or(115_200),
-                    timeout: Duration::from_secs_f64(r.timeout.map(|v| v.0).unwrap_or(0.02)),
+                    timeout: Duration::from_secs_f64(timeout),
                     coordinates,
                     motor: map(&r.motor, "driver.odrive.motor")?,
                     watchdog_timeout,
@@ -755,6 +769,7 @@ fn servo_spec(
                 (Some(a), Some(b), None) => FilterSpec {
                     a: a.get_ref().0,
                     b: b.get_ref().0,
+                    tau: None,
                 },
                 (None, None, tau) => {
                     FilterSpec::from_tau(tau.map(|t| t.0).unwrap_or(0.1), servo_period)

@@ -382,7 +382,7 @@ pub struct RawOdrive {
     /// Reply timeout (s).
     pub timeout: Option<Positive>,
     /// Board watchdog timeout (s).
-    pub watchdog_timeout: Option<Positive>,
+    pub watchdog_timeout: Option<Spanned<Positive>>,
     /// Error poll period (s).
     pub error_poll_period: Option<Positive>,
     /// Consecutive timeouts tolerated.

@@ -54,6 +54,7 @@ pub struct ServoCore {
     inputs: usize,
     last_times: TickTimes,
     reconnect: Option<Reconnect>,
+    last_tick: Option<u64>,
 }
 
 /// Reopens the driver after a run-time fault.
@@ -96,6 +97,7 @@ impl ServoCore {
             inputs,
             last_times: TickTimes::default(),
             reconnect: None,
+            last_tick: None,
         }
     }
 
@@ -204,7 +206,13 @@ impl ServoCore {
                 self.events.push(e);
             }
         }
-        let out = self.servo.tick(&self.meas);
+        // More than one period since the last tick after an overrun (or a reconnect).
+        let steps = self
+            .last_tick
+            .map(|l| i.saturating_sub(l).clamp(1, u64::from(u32::MAX)) as u32)
+            .unwrap_or(1);
+        self.last_tick = Some(i);
+        let out = self.servo.tick_after(&self.meas, steps);
         if !out.command.torque[..self.inputs]
             .iter()
             .all(|v| v.is_finite())

@@ -167,13 +167,25 @@ pub fn open(
     OdriveDriver::with_link(port, opts)
 }
 
+/// The serial ports present (without libudev, serialport scans /sys).
+fn present_ports() -> String {
+    match serialport::available_ports() {
+        Ok(p) if !p.is_empty() => p
+            .iter()
+            .map(|p| p.port_name.as_str())
+            .collect::<Vec<_>>()
+            .join(", "),
+        _ => "none".to_string(),
+    }
+}
+
 /// Turns an open failure into a clear error naming the port and the likely fix.
 pub fn open_error(port: &str, e: &serialport::Error) -> DriverError {
     let detail = match e.kind() {
-        serialport::ErrorKind::NoDevice => format!("no device at {port} ({e}): is the board plugged in and the path right?"),
-        serialport::ErrorKind::Io(io::ErrorKind::NotFound) => {
-            format!("no device at {port}: is the board plugged in and the path right?")
-        }
+        serialport::ErrorKind::NoDevice | serialport::ErrorKind::Io(io::ErrorKind::NotFound) => format!(
+            "no device at {port}: is the board plugged in and the path right? (serial ports present: {})",
+            present_ports()
+        ),
         serialport::ErrorKind::Io(io::ErrorKind::PermissionDenied) => format!(
             "permission denied opening {port}: add the user to the device's group (dialout) or install the udev rule of docs/hardware.md"
         ),
