@@ -39,6 +39,7 @@ fn beam_energy_is_conserved_without_damping() {
     let beam = undamped_beam();
     // A large-ish excursion so the nonlinear coupling terms matter.
     let drift = max_relative_energy_drift(&beam, &[0.1, 0.5, 0.0, 2.0], &[0.0], 10.0, 1e-3);
+    eprintln!("beam: max relative energy drift over 10 s {drift:e}");
     assert!(drift < 1e-6, "relative energy drift {drift:e}");
 }
 
@@ -46,6 +47,7 @@ fn beam_energy_is_conserved_without_damping() {
 fn arm_energy_is_conserved() {
     let arm = TwoLinkArm::default();
     let drift = max_relative_energy_drift(&arm, &[0.3, 1.0, 0.8, -0.6], &[0.0, 0.0], 10.0, 1e-3);
+    eprintln!("arm: max relative energy drift over 10 s {drift:e}");
     assert!(drift < 1e-6, "relative energy drift {drift:e}");
 }
 
@@ -64,6 +66,7 @@ fn rk4_global_error_is_fourth_order() {
     };
     let (e1, e2) = (err(4e-3), err(2e-3));
     let ratio = e1 / e2;
+    eprintln!("RK4 global error: h = 4 ms {e1:e}, h = 2 ms {e2:e}, ratio {ratio:.2}");
     assert!(
         (13.0..19.0).contains(&ratio),
         "error ratio {ratio} (errors {e1:e}, {e2:e})"
