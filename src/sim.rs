@@ -77,7 +77,8 @@ struct Stats {
     max_u: Vec<f64>,
     min_u: Vec<f64>,
     max_du: Vec<f64>,
-    last_u: Option<Vec<f64>>,
+    last_u: Vec<f64>,
+    has_last_u: bool,
     max_rate: Vec<f64>,
 }
 
@@ -91,7 +92,8 @@ impl Stats {
             max_u: vec![f64::NEG_INFINITY; inputs],
             min_u: vec![f64::INFINITY; inputs],
             max_du: vec![0.0; inputs],
-            last_u: None,
+            last_u: vec![0.0; inputs],
+            has_last_u: false,
             max_rate: vec![0.0; dof],
         }
     }
@@ -104,11 +106,12 @@ impl Stats {
             self.sum_abs_u[i] += v.abs();
             self.max_u[i] = self.max_u[i].max(v);
             self.min_u[i] = self.min_u[i].min(v);
-            if let Some(last) = &self.last_u {
-                self.max_du[i] = self.max_du[i].max((v - last[i]).abs());
+            if self.has_last_u {
+                self.max_du[i] = self.max_du[i].max((v - self.last_u[i]).abs());
             }
         }
-        self.last_u = Some(u.to_vec());
+        self.last_u.copy_from_slice(u);
+        self.has_last_u = true;
         for (m, r) in self.max_rate.iter_mut().zip(rates) {
             *m = m.max(r.abs());
         }

@@ -134,13 +134,9 @@ pub(super) fn mpc_spec(
         if r.horizon == 0 {
             return Err(src.at(inp, &format!("{key}.horizon"), "N_u must be >= 1"));
         }
-        if i > 0
-            && r.horizon as usize
-                != blocks
-                    .iter()
-                    .map(|b: &InputBlock| b.horizon)
-                    .next()
-                    .unwrap_or(0)
+        if blocks
+            .first()
+            .is_some_and(|b: &InputBlock| b.horizon != r.horizon as usize)
         {
             return Err(src.at(
                 inp,

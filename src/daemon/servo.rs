@@ -192,15 +192,11 @@ impl ServoCore {
         }
         let t1 = now_ns();
         let k = i / self.ratio;
+        let t_sample = k as f64 * self.period * self.ratio as f64;
         let at_sample = self.last_sample != Some(k);
         if at_sample {
             self.last_sample = Some(k);
-            let sp = self.outer.sample(
-                k,
-                k as f64 * self.period * self.ratio as f64,
-                &self.meas,
-                &self.servo,
-            );
+            let sp = self.outer.sample(k, t_sample, &self.meas, &self.servo);
             self.servo.set_setpoint(sp);
             while let Some(e) = self.outer.take_event() {
                 self.events.push(e);
@@ -233,12 +229,7 @@ impl ServoCore {
                     &self.state[..2 * self.meas.dof]
                 }
             };
-            let (row, _) = self.recorder.row(
-                k as f64 * self.period * self.ratio as f64,
-                x,
-                &out,
-                self.outer.as_ref(),
-            );
+            let (row, _) = self.recorder.row(t_sample, x, &out, self.outer.as_ref());
             self.events.push(Event::Row(row));
         }
         self.last_times = TickTimes {
