@@ -8,7 +8,9 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 
 use crate::config::Config;
-use crate::sim::{RunOptions, Simulation, Summary};
+use crate::sim::{RunOptions, Simulation};
+use crate::task::TaskSpec;
+use crate::telemetry::Summary;
 
 /// Evolutionary model-predictive control for lab rigs.
 #[derive(Debug, Parser)]
@@ -137,9 +139,25 @@ fn init_logging() {
         .try_init();
 }
 
+/// A parent may start us with stdin, stdout or stderr closed; the next file we open would
+/// then take that descriptor, and log lines would land in the telemetry. Each closed one
+/// is pointed at /dev/null first.
+fn reserve_standard_fds() {
+    for fd in 0..3 {
+        // SAFETY: F_GETFD only queries the descriptor; open() with a static C string
+        // returns the lowest free descriptor, which is `fd` when `fd` is closed.
+        unsafe {
+            if libc::fcntl(fd, libc::F_GETFD) == -1 {
+                libc::open(c"/dev/null".as_ptr(), libc::O_RDWR);
+            }
+        }
+    }
+}
+
 /// Runs the command line; errors are printed here and mapped to exit codes
 /// (docs/daemon.md lists them).
 pub fn main() -> ExitCode {
+    reserve_standard_fds();
     let cli = Cli::parse();
     init_logging();
     match run(cli) {
@@ -158,27 +176,7 @@ fn run(cli: Cli) -> anyhow::Result<u8> {
             duration,
             telemetry,
             stats_json,
-        } => {
-            let cfg = match Config::load(&config) {
-                Ok(c) => c,
-                Err(e) => {
-                    eprintln!("evompc: error: {e}");
-                    return Ok(crate::daemon::ExitCode::Setup as u8);
-                }
-            };
-            let opts = crate::daemon::RunOptions {
-                duration: duration.or(cfg.duration_for_daemon()),
-                telemetry,
-                stats_json,
-            };
-            match crate::daemon::run(&cfg, &opts) {
-                Ok(out) => Ok(out.exit_code as u8),
-                Err(e) => {
-                    eprintln!("evompc: error: {e}");
-                    Ok(e.exit_code() as u8)
-                }
-            }
-        }
+        } => run_daemon(&config, duration, telemetry, stats_json),
         Command::Latency {
             period,
             duration,
@@ -202,19 +200,18 @@ fn run(cli: Cli) -> anyhow::Result<u8> {
         } => {
             let mut cfg = Config::load(&config)?;
             if let Some(s) = seed {
-                cfg.seed = s;
+                cfg.set_seed(s);
             }
-            let duration = duration.or(cfg.duration).unwrap_or(10.0);
             let opts = RunOptions {
                 duration,
-                telemetry: telemetry.or_else(|| cfg.telemetry.clone()),
-                keep_rows: false,
+                telemetry,
+                ..RunOptions::default()
             };
             let outcome = Simulation::new(&cfg)
-                .and_then(|s| s.run(&opts))
+                .run(&opts)
                 .with_context(|| format!("simulating {}", config.display()))?;
             print_summary(&cfg, &outcome.summary);
-            if let Some(p) = &opts.telemetry {
+            if let Some(p) = opts.telemetry.as_ref().or(cfg.telemetry.as_ref()) {
                 println!("telemetry: {}", p.display());
             }
             Ok(0)
@@ -230,17 +227,11 @@ fn run(cli: Cli) -> anyhow::Result<u8> {
         }
         Command::Probe { config } => {
             let cfg = Config::load(&config)?;
-            match &cfg.driver {
-                crate::config::DriverSpec::Odrive { options, .. } => {
-                    let mut d = crate::drivers::odrive::open(options.clone())?;
-                    println!("{}", d.probe()?);
-                    Ok(0)
-                }
-                crate::config::DriverSpec::Sim => {
-                    println!("{}: driver \"sim\": no hardware to probe", config.display());
-                    Ok(0)
-                }
+            match crate::drivers::probe(&cfg.driver)? {
+                Some(report) => println!("{report}"),
+                None => println!("{}: driver \"sim\": no hardware to probe", config.display()),
             }
+            Ok(0)
         }
         Command::CheckConfig { file } => {
             let cfg = Config::load(&file)?;
@@ -256,10 +247,45 @@ fn run(cli: Cli) -> anyhow::Result<u8> {
     }
 }
 
+/// `evompc run`: the signal handlers go in first, so that a signal at any moment of
+/// start-up is a safe stop (exit 0), never the default action.
+fn run_daemon(
+    config: &std::path::Path,
+    duration: Option<f64>,
+    telemetry: Option<PathBuf>,
+    stats_json: Option<PathBuf>,
+) -> anyhow::Result<u8> {
+    use crate::daemon::{signals::SignalThread, ExitCode};
+    let signals = SignalThread::install().context("installing signal handlers")?;
+    let code = match Config::load(config) {
+        Err(e) => {
+            eprintln!("evompc: error: {e}");
+            ExitCode::Setup
+        }
+        Ok(cfg) => {
+            let opts = RunOptions {
+                duration: duration.or(cfg.duration_for_daemon()),
+                telemetry,
+                stats_json,
+                ..RunOptions::default()
+            };
+            match crate::daemon::run_with(&cfg, &opts, &signals.shared) {
+                Ok(out) => out.exit_code,
+                Err(e) => {
+                    eprintln!("evompc: error: {e}");
+                    e.exit_code()
+                }
+            }
+        }
+    };
+    signals.close();
+    Ok(code as u8)
+}
+
 fn print_summary(cfg: &Config, s: &Summary) {
     let unit = match cfg.task {
-        crate::config::TaskSpec::Regulate { .. } => "rad",
-        crate::config::TaskSpec::Rectangle => "m",
+        TaskSpec::Regulate { .. } => "rad",
+        TaskSpec::Rectangle => "m",
     };
     println!(
         "simulated {:.3} s, {} samples at T_s = {} s (seed {})",

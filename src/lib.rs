@@ -3,12 +3,16 @@
 //! The library holds everything the `evompc` binary runs; `main.rs` only parses the
 //! command line and reports errors. See `docs/ARCHITECTURE.md` for the map.
 
-pub mod config;
-
 pub use evompc_drivers as drivers;
 pub use evompc_model as model;
+
+pub mod app;
 pub mod cli;
+pub mod clock;
+pub mod config;
+pub mod control;
 pub mod daemon;
+pub mod events;
 pub mod mpc;
 pub mod outer;
 pub mod servo;

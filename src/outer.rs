@@ -2,15 +2,109 @@
 //!
 //! The servo runs the inner law every T_servo; at each T_s boundary the loop asks the
 //! [`Outer`] controller for the setpoint to hold until the next one. `free` and `pd` are
-//! here; the MPC implements the same trait.
+//! here; the MPC (`mpc::receding::MpcOuter`) implements the same trait. What a
+//! controller wants logged it reports as a [`Notice`], which the loop forwards.
 
 use evompc_drivers::{Measurement, MAX_AXES};
+use serde::Deserialize;
 
-use crate::config::{Config, ControllerSpec};
-use crate::mpc::controller::MpcController;
-use crate::mpc::problem::ProblemError;
 use crate::servo::{ReferenceMode, Servo, Setpoint};
-use crate::telemetry::Row;
+
+/// The safe outer law the plan-health policy falls back to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum SafeLaw {
+    /// Hold the PD references still (a direct law holds its last values).
+    #[default]
+    Hold,
+    /// The inner PD loops alone, regulating to a reference of zero (needs a PD law).
+    Pd,
+    /// Zero torque.
+    ZeroTorque,
+    /// Stop the run safely (zero torque, disarm) with its own exit code.
+    Stop,
+}
+
+impl SafeLaw {
+    /// Name in logs and the stats JSON.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            SafeLaw::Hold => "hold",
+            SafeLaw::Pd => "pd",
+            SafeLaw::ZeroTorque => "zero-torque",
+            SafeLaw::Stop => "stop",
+        }
+    }
+}
+
+/// Why the MPC's plan did not take effect as scheduled.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MissKind {
+    /// A plan arrived after its first new sample had been played; it was discarded.
+    LatePlan,
+    /// The optimizer was still busy at an interval boundary; that interval was skipped.
+    OptimizerBusy,
+    /// No plan covered the sample: the safe action took over.
+    PlanExhausted,
+}
+
+impl MissKind {
+    /// Name used in the deadline-miss log.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            MissKind::LatePlan => "late_plan",
+            MissKind::OptimizerBusy => "optimizer_busy",
+            MissKind::PlanExhausted => "plan_exhausted",
+        }
+    }
+}
+
+/// Something an outer controller reports; fixed-size, so it can travel through the
+/// preallocated event ring.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Notice {
+    /// A plan reached the servo.
+    Plan {
+        /// Interval boundary sample it was planned at.
+        k: u64,
+        /// Whether it took effect (else it came late).
+        accepted: bool,
+        /// Deadline minus arrival (ns); negative when late; 0 on the virtual clock.
+        slack_ns: i64,
+        /// Generations done.
+        generations: u32,
+        /// Rollouts done.
+        rollouts: u32,
+        /// Best J.
+        cost: f64,
+    },
+    /// A deadline miss of the MPC.
+    Miss {
+        /// What kind.
+        kind: MissKind,
+        /// Time since start (s).
+        t: f64,
+        /// Sample index.
+        sample: u64,
+        /// Interval index (sample / H).
+        interval: u64,
+        /// Lateness (ns), where one applies.
+        lateness_ns: i64,
+        /// Generations of the plan involved.
+        generations: u32,
+    },
+    /// The plan-health policy handed control to a safe law (an alarm).
+    Fallback {
+        /// Time (s).
+        t: f64,
+        /// Sample index.
+        sample: u64,
+        /// Consecutive intervals without an on-time plan.
+        bad_intervals: u32,
+        /// The law now in force.
+        law: SafeLaw,
+    },
+}
 
 /// An outer controller, called once per T_s.
 pub trait Outer: Send {
@@ -18,19 +112,25 @@ pub trait Outer: Send {
     fn reference_mode(&self) -> ReferenceMode {
         ReferenceMode::Hold
     }
+    /// The loop starts on the wall clock: sample 0 is at monotonic time `origin_ns`.
+    /// Never called on the virtual clock.
+    fn start(&mut self, _origin_ns: i64) {}
     /// The setpoint for sample `k` at time `t`, given the measurement and the servo's
-    /// state (filtered rates, references) at that instant.
+    /// state (filtered rates, references) at that instant. Must not allocate.
     fn sample(&mut self, k: u64, t: f64, meas: &Measurement, servo: &Servo) -> Setpoint;
+    /// Whether the controller asks the loop to stop safely (the plan-health "stop").
+    fn halt(&self) -> bool {
+        false
+    }
     /// Names of extra telemetry columns this controller reports.
     fn columns(&self) -> Vec<String> {
         Vec::new()
     }
-    /// Appends the values of the extra columns for the last sample, in
+    /// Pushes the values of the extra columns for the last sample, in
     /// [`Outer::columns`] order. Must not allocate (it runs in the servo tick).
-    fn values(&self, _row: &mut Row) {}
-    /// An event the controller wants logged (the daemon's deadline misses); the servo
-    /// loop drains these after every sample.
-    fn take_event(&mut self) -> Option<crate::daemon::events::Event> {
+    fn values(&self, _push: &mut dyn FnMut(f64)) {}
+    /// A notice to log; the loop drains these after every sample.
+    fn take_notice(&mut self) -> Option<Notice> {
         None
     }
 }
@@ -65,13 +165,4 @@ impl Outer for ConstantReference {
     fn sample(&mut self, _: u64, _: f64, _: &Measurement, _: &Servo) -> Setpoint {
         Setpoint::Values(self.values)
     }
-}
-
-/// The outer controller a configuration asks for.
-pub fn from_config(cfg: &Config) -> Result<Box<dyn Outer>, ProblemError> {
-    Ok(match &cfg.controller {
-        ControllerSpec::Free => Box::new(Free),
-        ControllerSpec::Pd { reference } => Box::new(ConstantReference::new(reference)),
-        ControllerSpec::Mpc(spec) => Box::new(MpcController::new(cfg, spec)?),
-    })
 }

@@ -7,7 +7,79 @@
 
 use evompc_drivers::{Command, Measurement, MAX_AXES};
 
-use crate::config::{FilterSpec, LawSpec, PdSpec, ServoSpec, VelocitySource};
+use serde::Deserialize;
+
+/// Where a loop's rate comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum VelocitySource {
+    /// The driver's own rate (the board's estimate; the simulated plant's true rate).
+    #[serde(alias = "plant", alias = "board")]
+    Measured,
+    /// The dirty-derivative filter of eq. 26-27 on the measured position.
+    Filter,
+}
+
+/// One inner PD loop, on actuator `i` for the `i`-th entry.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PdSpec {
+    /// Index of the measured coordinate.
+    pub channel: usize,
+    /// Proportional gain.
+    pub kp: f64,
+    /// Derivative gain.
+    pub kd: f64,
+    /// Where the rate comes from.
+    pub velocity: VelocitySource,
+}
+
+/// The inner law.
+#[derive(Debug, Clone, PartialEq)]
+pub enum LawSpec {
+    /// The setpoint is the torque.
+    Direct,
+    /// One PD per actuator.
+    Pd(Vec<PdSpec>),
+}
+
+/// The dirty-derivative filter coefficients at the servo period.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FilterSpec {
+    /// Pole a.
+    pub a: f64,
+    /// Gain b (1/s).
+    pub b: f64,
+    /// The time constant, when the filter was given by one (so it can be re-discretised
+    /// for a longer step after an overrun).
+    pub tau: Option<f64>,
+}
+
+impl FilterSpec {
+    /// The filter s/(τ s + 1) discretised at period `t`: a = exp(−T/τ), b = (1 − a)/T.
+    pub fn from_tau(tau: f64, t: f64) -> Self {
+        let a = (-t / tau).exp();
+        FilterSpec {
+            a,
+            b: (1.0 - a) / t,
+            tau: Some(tau),
+        }
+    }
+}
+
+/// Servo loop settings.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ServoSpec {
+    /// The inner law.
+    pub law: LawSpec,
+    /// Velocity filter.
+    pub filter: FilterSpec,
+    /// Default velocity source.
+    pub velocity: VelocitySource,
+    /// |u_i| bounds (N·m), one per actuator.
+    pub torque_limit: Vec<Option<f64>>,
+    /// |du_i/dt| bounds (N·m/s), one per actuator.
+    pub rate_limit: Vec<Option<f64>>,
+}
 
 /// The dirty-derivative filter v(k) = a·v(k−1) + b·(x(k) − x(k−1)) on every coordinate.
 #[derive(Debug, Clone)]
@@ -92,6 +164,9 @@ pub enum Setpoint {
     /// Hold where we are: a PD loop keeps its reference r still (ṙ = 0, no further
     /// integration); a direct law keeps its last values. The daemon's "hold" safe action.
     Freeze,
+    /// The PD loops regulate to these references (ṙ = 0) whatever the reference mode: the
+    /// inner PD alone, the plan-health "pd" fallback. A direct law commands zero.
+    Regulate([f64; MAX_AXES]),
 }
 
 /// What one tick produced, for telemetry.
@@ -99,8 +174,6 @@ pub enum Setpoint {
 pub struct TickOutput {
     /// The saturated command sent to the driver.
     pub command: Command,
-    /// The command before saturation.
-    pub unsaturated: [f64; MAX_AXES],
     /// The PD references r in force during this tick.
     pub reference: [f64; MAX_AXES],
     /// The PD reference rates ṙ in force during this tick.
@@ -238,9 +311,19 @@ impl Servo {
             }
         }
         let mut raw = [0.0; MAX_AXES];
-        let frozen = self.setpoint == Setpoint::Freeze;
+        // Neither a frozen nor a regulated reference follows the outer controller's values.
+        let frozen = matches!(self.setpoint, Setpoint::Freeze | Setpoint::Regulate(_));
         let values = match self.setpoint {
             Setpoint::Off => None,
+            Setpoint::Regulate(r) => {
+                if matches!(self.law, LawSpec::Direct) {
+                    None
+                } else {
+                    self.r[..n].copy_from_slice(&r[..n]);
+                    self.r_dot[..n].iter_mut().for_each(|x| *x = 0.0);
+                    Some(r)
+                }
+            }
             Setpoint::Values(v) => {
                 self.last_values = v;
                 Some(v)
@@ -278,7 +361,6 @@ impl Servo {
         self.last_u = command.torque;
         let out = TickOutput {
             command,
-            unsaturated: raw,
             reference: self.r,
             reference_rate: self.r_dot,
         };
@@ -308,7 +390,6 @@ impl Servo {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::LawSpec;
 
     fn spec(law: LawSpec, torque: Option<f64>, rate: Option<f64>) -> ServoSpec {
         ServoSpec {

@@ -1,20 +1,24 @@
-//! The closed loop on a virtual clock: driver → servo → driver every T_servo, the outer
-//! controller every T_s, a telemetry row every T_s, as fast as the CPU allows.
+//! `evompc sim`: the control loop ([`crate::control`]) on the virtual clock, as fast as
+//! the CPU allows, with telemetry and a [`Summary`].
 //!
-//! Invariant: time is an integer tick count times T_servo (no accumulated float drift),
-//! and the loop is a pure function of the configuration and the seed, so every run of an
-//! experiment is repeatable bit for bit.
+//! Invariant: time is an integer tick count times T_servo (no accumulated float drift) and
+//! nothing reads the wall clock, so a run is a pure function of the configuration and the
+//! seed: every run of an experiment is repeatable bit for bit, and with
+//! [`RunOptions::threaded`] the daemon's optimizer thread and hand-over, run in lock-step,
+//! give the same telemetry to the byte.
 
-use std::path::PathBuf;
-
-use evompc_drivers::sim::{SimDriver, SimOptions};
-use evompc_drivers::{Driver, DriverError, Measurement};
+use evompc_drivers::DriverError;
 use evompc_model::Model;
 
-use crate::config::{Config, TaskSpec};
-use crate::outer::{self, Outer};
-use crate::servo::Servo;
-use crate::telemetry::{CsvSink, Recorder, Row, Schema, TelemetryError, TooManyColumns};
+pub use crate::app::RunOptions;
+use crate::app::{self, AssembleError, Overrides, Planning};
+use crate::clock::Clock;
+use crate::config::Config;
+use crate::control::Control;
+use crate::events::{Event, EventSink, StopReason};
+use crate::mpc::threaded::OptimizerSettings;
+use crate::outer::Outer;
+use crate::telemetry::{CsvSink, Row, Schema, Summary, TelemetryError};
 
 /// Why a simulation stopped early.
 #[derive(Debug, thiserror::Error)]
@@ -33,115 +37,12 @@ pub enum SimError {
     /// The telemetry could not be written.
     #[error(transparent)]
     Telemetry(#[from] TelemetryError),
-    /// The schema is too wide.
-    #[error(transparent)]
-    Schema(#[from] TooManyColumns),
     /// Options out of range.
     #[error("{0}")]
     Invalid(String),
-    /// The MPC could not be set up.
+    /// The loop could not be built.
     #[error(transparent)]
-    Mpc(#[from] crate::mpc::problem::ProblemError),
-}
-
-/// Statistics of a run over the samples k = 0..N at T_s, both ends included.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Summary {
-    /// Number of samples (N + 1).
-    pub samples: usize,
-    /// Simulated time (s).
-    pub duration: f64,
-    /// Mean of the task error (rad for regulation, m for the rectangle).
-    pub mean_error: f64,
-    /// Largest task error.
-    pub max_error: f64,
-    /// Mean |u_i| (N·m), per actuator.
-    pub mean_abs_u: Vec<f64>,
-    /// Largest u_i (N·m).
-    pub max_u: Vec<f64>,
-    /// Smallest u_i (N·m).
-    pub min_u: Vec<f64>,
-    /// Largest |u_i(k) − u_i(k−1)| between samples (N·m).
-    pub max_du: Vec<f64>,
-    /// Largest |q̇_i| over the samples (rad/s).
-    pub max_abs_rate: Vec<f64>,
-}
-
-/// Accumulates a [`Summary`] sample by sample.
-#[derive(Debug, Clone)]
-struct Stats {
-    n: usize,
-    sum_err: f64,
-    max_err: f64,
-    sum_abs_u: Vec<f64>,
-    max_u: Vec<f64>,
-    min_u: Vec<f64>,
-    max_du: Vec<f64>,
-    last_u: Vec<f64>,
-    has_last_u: bool,
-    max_rate: Vec<f64>,
-}
-
-impl Stats {
-    fn new(inputs: usize, dof: usize) -> Self {
-        Stats {
-            n: 0,
-            sum_err: 0.0,
-            max_err: 0.0,
-            sum_abs_u: vec![0.0; inputs],
-            max_u: vec![f64::NEG_INFINITY; inputs],
-            min_u: vec![f64::INFINITY; inputs],
-            max_du: vec![0.0; inputs],
-            last_u: vec![0.0; inputs],
-            has_last_u: false,
-            max_rate: vec![0.0; dof],
-        }
-    }
-
-    fn add(&mut self, err: f64, u: &[f64], rates: &[f64]) {
-        self.n += 1;
-        self.sum_err += err;
-        self.max_err = self.max_err.max(err);
-        for (i, &v) in u.iter().enumerate() {
-            self.sum_abs_u[i] += v.abs();
-            self.max_u[i] = self.max_u[i].max(v);
-            self.min_u[i] = self.min_u[i].min(v);
-            if self.has_last_u {
-                self.max_du[i] = self.max_du[i].max((v - self.last_u[i]).abs());
-            }
-        }
-        self.last_u.copy_from_slice(u);
-        self.has_last_u = true;
-        for (m, r) in self.max_rate.iter_mut().zip(rates) {
-            *m = m.max(r.abs());
-        }
-    }
-
-    fn finish(self, duration: f64) -> Summary {
-        let n = self.n.max(1) as f64;
-        Summary {
-            samples: self.n,
-            duration,
-            mean_error: self.sum_err / n,
-            max_error: self.max_err,
-            mean_abs_u: self.sum_abs_u.iter().map(|s| s / n).collect(),
-            max_u: self.max_u,
-            min_u: self.min_u,
-            max_du: self.max_du,
-            max_abs_rate: self.max_rate,
-        }
-    }
-}
-
-/// Options of one simulated run.
-#[derive(Debug, Clone, Default)]
-pub struct RunOptions {
-    /// Simulated time (s).
-    pub duration: f64,
-    /// Telemetry CSV path, if any.
-    pub telemetry: Option<PathBuf>,
-    /// Keep every telemetry row in memory (for tests and experiments).
-    pub keep_rows: bool,
+    Assemble(#[from] AssembleError),
 }
 
 /// The result of a run.
@@ -153,140 +54,140 @@ pub struct Outcome {
     pub schema: Schema,
     /// The rows, if `keep_rows` was set.
     pub rows: Vec<Row>,
+    /// Why the loop ended before the duration, if it did (a non-finite command, a
+    /// plan-health stop).
+    pub stopped: Option<StopReason>,
+}
+
+/// The simulator's event sink: rows to the CSV and, if asked, to memory; timings ignored.
+struct InlineSink {
+    csv: Option<CsvSink>,
+    rows: Option<Vec<Row>>,
+    error: Option<TelemetryError>,
+}
+
+impl EventSink for InlineSink {
+    fn push(&mut self, e: Event) {
+        if let Event::Row(row) = e {
+            if let (Some(s), None) = (self.csv.as_mut(), &self.error) {
+                if let Err(err) = s.write(&row) {
+                    self.error = Some(err);
+                }
+            }
+            if let Some(r) = self.rows.as_mut() {
+                r.push(row);
+            }
+        }
+    }
 }
 
 /// A closed loop ready to run on the virtual clock.
 pub struct Simulation {
     cfg: Config,
-    plant: Box<dyn Model>,
-    initial: Vec<f64>,
-    outer: Box<dyn Outer>,
+    overrides: Overrides,
 }
 
 impl Simulation {
     /// The loop a configuration describes, with its `[plant]` as the simulated rig.
-    pub fn new(cfg: &Config) -> Result<Self, SimError> {
-        Ok(Simulation {
-            plant: cfg.plant.build(),
-            initial: cfg.plant.initial.clone(),
-            outer: outer::from_config(cfg)?,
+    pub fn new(cfg: &Config) -> Self {
+        Simulation {
             cfg: cfg.clone(),
-        })
+            overrides: Overrides::default(),
+        }
     }
 
     /// Replaces the simulated plant with a model of the caller's own, from `initial`.
     /// This is how a user's crate runs its own plant without editing evompc.
     pub fn with_plant(mut self, plant: Box<dyn Model>, initial: Vec<f64>) -> Self {
-        self.plant = plant;
-        self.initial = initial;
+        self.overrides.plant = Some((plant, initial));
         self
     }
 
     /// Replaces the outer controller.
     pub fn with_outer(mut self, outer: Box<dyn Outer>) -> Self {
-        self.outer = outer;
+        self.overrides.outer = Some(outer);
         self
     }
 
     /// Runs for `opts.duration` simulated seconds.
     pub fn run(self, opts: &RunOptions) -> Result<Outcome, SimError> {
-        let Simulation {
-            cfg,
-            plant,
-            initial,
-            mut outer,
-        } = self;
-        if !(opts.duration >= 0.0 && opts.duration.is_finite()) {
+        let Simulation { cfg, overrides } = self;
+        let duration = opts.duration.or(cfg.duration).unwrap_or(10.0);
+        if !(duration >= 0.0 && duration.is_finite()) {
             return Err(SimError::Invalid(format!(
-                "duration must be a finite number >= 0, got {}",
-                opts.duration
+                "duration must be a finite number >= 0, got {duration}"
             )));
         }
-        let inputs = plant.input_dim();
-        let dof = plant.dof();
-        if let TaskSpec::Regulate { channel, .. } = cfg.task {
-            if channel >= plant.state_dim() {
-                return Err(SimError::Invalid(format!(
-                    "task channel {channel} is outside the plant state"
-                )));
-            }
-        }
-        let recorder = Recorder::new(plant.as_ref(), &cfg, outer.as_ref())?;
-        let schema = recorder.schema().clone();
-        let mut driver = SimDriver::new(
-            plant,
-            SimOptions {
-                max_substep: cfg.plant.substep,
-                initial,
-            },
-        )
-        .and_then(|d| {
-            let mut realism = cfg.sim_realism.clone();
-            realism.seed = cfg.seed;
-            d.with_realism(realism)
-        })
-        .map_err(|source| SimError::Driver {
-            name: "sim".into(),
-            t: 0.0,
-            source,
-        })?;
-        let mut servo = Servo::new(
-            &cfg.servo,
-            cfg.timing.servo_period,
-            inputs,
-            outer.reference_mode(),
-        );
-        let mut sink = match &opts.telemetry {
-            Some(p) => Some(CsvSink::create(p, &schema)?),
-            None => None,
-        };
         let derr = |t: f64, source| SimError::Driver {
             name: "sim".into(),
             t,
             source,
         };
+        let driver = app::sim_driver(&cfg, overrides.plant.as_ref()).map_err(|e| derr(0.0, e))?;
+        let planning = match (&cfg.controller, opts.threaded) {
+            (crate::config::ControllerSpec::Mpc(m), true) => Planning::Threaded {
+                settings: OptimizerSettings {
+                    generations: Some(m.generations),
+                    ..OptimizerSettings::default()
+                },
+                lockstep: true,
+            },
+            _ => Planning::Inline,
+        };
+        // The schema is known only once the loop is assembled; the sink opens the CSV then.
+        let sink = InlineSink {
+            csv: None,
+            rows: opts.keep_rows.then(Vec::new),
+            error: None,
+        };
+        let a = app::assemble(&cfg, driver, overrides, sink, Clock::Virtual, planning)?;
+        let mut control = a.control;
+        if let Some(p) = opts.telemetry.as_ref().or(cfg.telemetry.as_ref()) {
+            control.sink_mut().csv = Some(CsvSink::create(p, &a.schema)?);
+        }
+        let optimizer = a
+            .optimizer
+            .map(|side| std::thread::spawn(move || side.run()));
 
         let period = cfg.timing.servo_period;
         let ratio = u64::from(cfg.timing.servo_per_sample);
         let ts = cfg.timing.sample_period();
-        let samples = (opts.duration / ts + 1e-9).floor() as u64;
+        let samples = (duration / ts + 1e-9).floor() as u64;
         let ticks = samples * ratio;
-        let mut stats = Stats::new(inputs, dof);
-        let mut rows = Vec::new();
-        let mut meas = Measurement::default();
-        driver.arm(0.0).map_err(|e| derr(0.0, e))?;
+        control.arm(0.0).map_err(|e| derr(0.0, e))?;
+        let mut stopped = None;
         for i in 0..=ticks {
-            let t = i as f64 * period;
-            driver.read(t, &mut meas).map_err(|e| derr(t, e))?;
-            let at_sample = i % ratio == 0;
-            if at_sample {
-                let sp = outer.sample(i / ratio, t, &meas, &servo);
-                servo.set_setpoint(sp);
+            match control.tick(i, 0) {
+                Control::Continue => {}
+                Control::Fault(e) => return Err(derr(i as f64 * period, e)),
+                Control::Stop(r) => {
+                    stopped = Some(control.finish(i as f64 * period, r));
+                    break;
+                }
             }
-            let tick = servo.tick(&meas);
-            driver.write(t, &tick.command).map_err(|e| derr(t, e))?;
-            if at_sample {
-                let x = driver.plant_state().unwrap_or(&[]);
-                let (row, err) = recorder.row(t, x, &tick, outer.as_ref());
-                stats.add(err, &tick.command.torque[..inputs], &x[dof..2 * dof]);
-                if let Some(s) = sink.as_mut() {
-                    s.write(&row)?;
-                }
-                if opts.keep_rows {
-                    rows.push(row);
-                }
+            if let Some(e) = control.sink_mut().error.take() {
+                return Err(e.into());
             }
         }
-        driver
-            .safe_stop(ticks as f64 * period)
-            .map_err(|e| derr(ticks as f64 * period, e))?;
-        if let Some(s) = sink.as_mut() {
+        if stopped.is_none() {
+            control.finish(ticks as f64 * period, StopReason::Duration);
+        }
+        let summary = control.summary(samples as f64 * ts);
+        let sink = control.sink_mut();
+        if let Some(s) = sink.csv.as_mut() {
             s.flush()?;
         }
+        let rows = sink.rows.take().unwrap_or_default();
+        drop(control);
+        if let Some(t) = optimizer {
+            // The link was dropped with the loop, which cancels the optimizer.
+            let _ = t.join();
+        }
         Ok(Outcome {
-            summary: stats.finish(samples as f64 * ts),
-            schema,
+            summary,
+            schema: a.schema,
             rows,
+            stopped,
         })
     }
 }

@@ -1,7 +1,19 @@
 //! The control task: the reference each output should follow and the error measure the
 //! summaries and the MPC's Ē* use.
 
-use crate::config::TaskSpec;
+/// What the control error is measured against.
+#[derive(Debug, Clone, PartialEq)]
+pub enum TaskSpec {
+    /// |x[channel] − target|.
+    Regulate {
+        /// State index.
+        channel: usize,
+        /// Target value.
+        target: f64,
+    },
+    /// Plant 2's rectangular tip reference; the error is the Euclidean tip error.
+    Rectangle,
+}
 
 /// Plant 2's rectangle (plants.md): centred on the base, 0.84 m × 0.42 m, clockwise from
 /// (0.42, −0.21), 4 s a side; it repeats every 16 s.

@@ -1,4 +1,5 @@
-//! Telemetry rows (one per T_s sample) and the CSV writer.
+//! Telemetry: rows (one per T_s sample), the [`Recorder`] that builds them, the CSV writer,
+//! and the run [`Summary`] (mean and max task error, torque statistics).
 //!
 //! A [`Row`] is a fixed-size `Copy` value so that the daemon can pass rows from the servo
 //! thread through a preallocated ring without allocating; the [`Schema`] (column names)
@@ -9,9 +10,9 @@ use std::fs::File;
 use evompc_drivers::{Measurement, MAX_AXES};
 use evompc_model::Model;
 
-use crate::config::{Config, LawSpec, TaskSpec};
 use crate::outer::Outer;
-use crate::servo::{Servo, TickOutput};
+use crate::servo::{LawSpec, Servo, TickOutput, VelocitySource};
+use crate::task::TaskSpec;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
@@ -150,8 +151,14 @@ pub struct Recorder {
 }
 
 impl Recorder {
-    /// The recorder for `plant` under `cfg`, with the outer controller's extra columns.
-    pub fn new(plant: &dyn Model, cfg: &Config, outer: &dyn Outer) -> Result<Self, TooManyColumns> {
+    /// The recorder for `plant` under the task and inner law, with the outer controller's
+    /// extra columns.
+    pub fn new(
+        plant: &dyn Model,
+        task: &TaskSpec,
+        law: &LawSpec,
+        outer: &dyn Outer,
+    ) -> Result<Self, TooManyColumns> {
         let inputs = plant.input_dim();
         let mut columns: Vec<String> = vec!["t".into()];
         columns.extend(plant.state_names().iter().map(|s| s.to_string()));
@@ -161,12 +168,12 @@ impl Recorder {
             columns.extend(plant.input_names().iter().map(|s| s.to_string()));
         }
         columns.extend(plant.output_names().iter().map(|s| s.to_string()));
-        if cfg.task.reference_outputs(0.0).is_some() {
+        if task.reference_outputs(0.0).is_some() {
             columns.extend(["x_ref".to_string(), "y_ref".to_string()]);
         }
         // The PD references the servo actually followed (φ_d of the MBPC, r_s of the
         // shaper), so a run shows command and response side by side.
-        let pd_loops = match &cfg.servo.law {
+        let pd_loops = match law {
             LawSpec::Pd(loops) => {
                 for p in loops {
                     columns.push(format!("ref_{}", plant.state_names()[p.channel]));
@@ -181,10 +188,15 @@ impl Recorder {
             outputs: plant.output_names().len().min(2 * MAX_AXES),
             dof: plant.dof(),
             model: plant.boxed_clone(),
-            task: cfg.task.clone(),
+            task: task.clone(),
             inputs,
             pd_loops,
         })
+    }
+
+    /// Coordinates of the plant.
+    pub fn dof(&self) -> usize {
+        self.dof
     }
 
     /// The column names.
@@ -202,7 +214,7 @@ impl Recorder {
     ) {
         for c in 0..self.dof.min(MAX_AXES) {
             out[c] = meas.pos[c];
-            out[self.dof + c] = servo.rate(meas, c, crate::config::VelocitySource::Measured);
+            out[self.dof + c] = servo.rate(meas, c, VelocitySource::Measured);
         }
     }
 
@@ -226,7 +238,99 @@ impl Recorder {
         tick.reference[..self.pd_loops]
             .iter()
             .for_each(|v| row.push(*v));
-        outer.values(&mut row);
+        outer.values(&mut |v| row.push(v));
         (row, err)
+    }
+}
+
+/// Statistics of a run over the samples k = 0..N at T_s, both ends included.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Summary {
+    /// Number of samples (N + 1).
+    pub samples: usize,
+    /// Simulated time (s).
+    pub duration: f64,
+    /// Mean of the task error (rad for regulation, m for the rectangle).
+    pub mean_error: f64,
+    /// Largest task error.
+    pub max_error: f64,
+    /// Mean |u_i| (N·m), per actuator.
+    pub mean_abs_u: Vec<f64>,
+    /// Largest u_i (N·m).
+    pub max_u: Vec<f64>,
+    /// Smallest u_i (N·m).
+    pub min_u: Vec<f64>,
+    /// Largest |u_i(k) − u_i(k−1)| between samples (N·m).
+    pub max_du: Vec<f64>,
+    /// Largest |q̇_i| over the samples (rad/s).
+    pub max_abs_rate: Vec<f64>,
+}
+
+/// Accumulates a [`Summary`] sample by sample (buffers sized once).
+#[derive(Debug, Clone)]
+pub struct SummaryStats {
+    n: usize,
+    sum_err: f64,
+    max_err: f64,
+    sum_abs_u: Vec<f64>,
+    max_u: Vec<f64>,
+    min_u: Vec<f64>,
+    max_du: Vec<f64>,
+    last_u: Vec<f64>,
+    has_last_u: bool,
+    max_rate: Vec<f64>,
+}
+
+impl SummaryStats {
+    /// Empty statistics for `inputs` actuators and `dof` coordinates.
+    pub fn new(inputs: usize, dof: usize) -> Self {
+        SummaryStats {
+            n: 0,
+            sum_err: 0.0,
+            max_err: 0.0,
+            sum_abs_u: vec![0.0; inputs],
+            max_u: vec![f64::NEG_INFINITY; inputs],
+            min_u: vec![f64::INFINITY; inputs],
+            max_du: vec![0.0; inputs],
+            last_u: vec![0.0; inputs],
+            has_last_u: false,
+            max_rate: vec![0.0; dof],
+        }
+    }
+
+    /// Adds one sample. Never allocates.
+    pub fn add(&mut self, err: f64, u: &[f64], rates: &[f64]) {
+        self.n += 1;
+        self.sum_err += err;
+        self.max_err = self.max_err.max(err);
+        for (i, &v) in u.iter().enumerate() {
+            self.sum_abs_u[i] += v.abs();
+            self.max_u[i] = self.max_u[i].max(v);
+            self.min_u[i] = self.min_u[i].min(v);
+            if self.has_last_u {
+                self.max_du[i] = self.max_du[i].max((v - self.last_u[i]).abs());
+            }
+        }
+        self.last_u.copy_from_slice(u);
+        self.has_last_u = true;
+        for (m, r) in self.max_rate.iter_mut().zip(rates) {
+            *m = m.max(r.abs());
+        }
+    }
+
+    /// The summary of the samples so far.
+    pub fn finish(&self, duration: f64) -> Summary {
+        let n = self.n.max(1) as f64;
+        Summary {
+            samples: self.n,
+            duration,
+            mean_error: self.sum_err / n,
+            max_error: self.max_err,
+            mean_abs_u: self.sum_abs_u.iter().map(|s| s / n).collect(),
+            max_u: self.max_u.clone(),
+            min_u: self.min_u.clone(),
+            max_du: self.max_du.clone(),
+            max_abs_rate: self.max_rate.clone(),
+        }
     }
 }

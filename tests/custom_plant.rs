@@ -80,20 +80,18 @@ fn a_users_plant_runs_in_the_closed_loop() {
             .unwrap();
     assert_eq!(cfg.plant.initial, vec![0.5, 0.0]);
     let free = Simulation::new(&cfg)
-        .unwrap()
         .with_outer(Box::new(evompc::outer::Free))
         .run(&RunOptions {
-            duration: 5.0,
+            duration: Some(5.0),
             keep_rows: true,
             ..RunOptions::default()
         })
         .unwrap();
     // The same model can also replace a configured plant directly.
     let pd = Simulation::new(&cfg)
-        .unwrap()
         .with_plant(Box::new(cart), vec![0.5, 0.0])
         .run(&RunOptions {
-            duration: 5.0,
+            duration: Some(5.0),
             keep_rows: true,
             ..RunOptions::default()
         })

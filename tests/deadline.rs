@@ -6,7 +6,7 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use evompc::config::{Config, ControllerSpec};
-use evompc::mpc::controller::{Planner, Schedule, Snapshot};
+use evompc::mpc::planner::{Planner, Schedule, Snapshot};
 use evompc::mpc::Limits;
 
 fn planner(name: &str) -> (Planner, Snapshot) {

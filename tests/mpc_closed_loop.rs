@@ -18,11 +18,10 @@ fn config_text(name: &str) -> String {
 
 fn run_text(text: &str, duration: f64, seed: u64) -> Outcome {
     let mut cfg = Config::parse(text, Path::new("test.toml")).unwrap();
-    cfg.seed = seed;
+    cfg.set_seed(seed);
     Simulation::new(&cfg)
-        .unwrap()
         .run(&RunOptions {
-            duration,
+            duration: Some(duration),
             keep_rows: true,
             ..RunOptions::default()
         })

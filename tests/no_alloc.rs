@@ -1,16 +1,25 @@
-//! The servo tick allocates nothing after start-up, and it never waits on the optimizer.
-//! A counting global allocator counts allocations made by the thread that runs the ticks
-//! (other threads — the optimizer, the event consumer — are free to allocate).
+//! The servo thread allocates nothing after start-up and never waits on the optimizer.
+//! A counting global allocator counts the allocations made by the thread that runs the
+//! daemon's own servo loop (`daemon::servo::run`); the optimizer and the event consumer
+//! are free to allocate. The run covers plan hand-overs, a driver fault and a reconnect.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 use std::path::Path;
-use std::sync::atomic::Ordering;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::Arc;
 use std::time::Duration;
 
+use evompc::app::{self, Overrides, Planning};
+use evompc::clock::{now_ns, Clock};
 use evompc::config::Config;
-use evompc::daemon::events::Event;
-use evompc::daemon::{assemble, mpc, rt};
+use evompc::daemon::servo::{self, Reopened};
+use evompc::daemon::signals::Shared;
+use evompc::daemon::supervisor::reconnect_rings;
+use evompc::events::{Event, RingSink, StopReason};
+use evompc::mpc::threaded::OptimizerSettings;
+use evompc::outer::Notice;
+use evompc_drivers::Driver;
 
 struct Counting;
 
@@ -26,10 +35,6 @@ fn bump() {
     }
 }
 
-fn count() -> u64 {
-    COUNT.with(|n| n.get())
-}
-
 // SAFETY: forwards to the system allocator; only counts.
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
@@ -37,6 +42,7 @@ unsafe impl GlobalAlloc for Counting {
         unsafe { System.alloc(layout) }
     }
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        bump();
         unsafe { System.dealloc(ptr, layout) }
     }
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
@@ -57,115 +63,174 @@ fn config(name: &str) -> Config {
     .unwrap()
 }
 
-/// Runs `ticks` servo ticks of `name` on the real-time schedule with the optimizer thread
-/// live (or stalled) and an event consumer draining; returns the allocations made by the
-/// ticking thread after the first `warmup` ticks, and the plans the servo accepted.
-fn count_tick_allocations(
+#[derive(Default)]
+struct Seen {
+    plans_accepted: u64,
+    faults: u64,
+    reconnects: u64,
+}
+
+/// What the run did and how many allocations (and frees) the servo thread made.
+struct Counted {
+    allocations: u64,
+    reason: StopReason,
+    seen: Seen,
+}
+
+/// Runs `name` for `seconds` through the daemon's servo loop on its real schedule with
+/// the optimizer thread live (or stalled: it never takes a snapshot). With `fault_at`,
+/// the simulated link goes away then and the test, standing in for the supervisor,
+/// closes it and hands back a fresh armed driver.
+fn run_counted(
     name: &str,
-    ticks: u64,
-    warmup: u64,
+    seconds: f64,
     stalled_optimizer: bool,
-) -> (u64, u64) {
+    fault_at: Option<f64>,
+) -> Counted {
     let cfg = config(name);
-    let mut a = assemble(&cfg).unwrap();
-    let stop = a.stop.clone();
-    let mut optimizer = None;
-    let mut stalled = None;
-    if let Some((planner, links, timing)) = a.optimizer.take() {
-        if stalled_optimizer {
-            // Holds the channel ends but never reads a snapshot: the worst optimizer.
-            stalled = Some((planner, links));
-        } else {
-            let stop = stop.clone();
-            optimizer = Some(std::thread::spawn(move || {
-                mpc::optimizer_loop(planner, links, timing, stop)
-            }));
-        }
-    }
-    let mut events = a.events;
-    let drain_stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let ds = drain_stop.clone();
+    let sim = cfg.driver.sim.open().unwrap();
+    let faults = sim.faults();
+    let dropped = Arc::new(AtomicU64::new(0));
+    let (tx, mut events) = rtrb::RingBuffer::new(1 << 15);
+    let a = app::assemble(
+        &cfg,
+        Box::new(sim),
+        Overrides::default(),
+        RingSink::new(tx, dropped),
+        Clock::Monotonic,
+        Planning::Threaded {
+            settings: OptimizerSettings::default(),
+            lockstep: false,
+        },
+    )
+    .unwrap();
+    let mut control = a.control;
+    // The worst optimizer holds its ends but never reads a snapshot.
+    let (optimizer, stalled) = match (a.optimizer, stalled_optimizer) {
+        (Some(side), false) => (Some(std::thread::spawn(move || side.run())), None),
+        (side, _) => (None, side),
+    };
+    let done = Arc::new(AtomicBool::new(false));
+    let d = done.clone();
     let drainer = std::thread::spawn(move || {
-        let mut accepted = 0u64;
-        while !ds.load(Ordering::Relaxed) {
+        let mut seen = Seen::default();
+        while !d.load(Ordering::Relaxed) || !events.is_empty() {
             while let Ok(e) = events.pop() {
-                if let Event::Plan { accepted: true, .. } = e {
-                    accepted += 1;
+                match e {
+                    Event::Notice(Notice::Plan { accepted: true, .. }) => seen.plans_accepted += 1,
+                    Event::Fault { .. } => seen.faults += 1,
+                    Event::Reconnected { .. } => seen.reconnects += 1,
+                    _ => {}
                 }
             }
             std::thread::sleep(Duration::from_micros(200));
         }
-        accepted
+        seen
     });
-    let start = rt::now_ns() + 1_000_000;
-    mpc::START_NS.store(start, Ordering::Relaxed);
-    let mut core = a.core;
-    core.arm(0.0).unwrap();
-    let period = cfg.timing.servo_period;
-    let mut counted = 0;
-    let period_ns = (period * 1e9).round() as i64;
-    for i in 0..ticks {
-        if i == warmup {
-            COUNT.with(|n| n.set(0));
-            COUNTING.with(|c| c.set(true));
-        }
-        // The daemon's own schedule: absolute deadlines, so plans arrive on time.
-        rt::sleep_until_ns(start + i as i64 * period_ns);
-        let c = core.tick(i, 0);
-        assert_eq!(c, evompc::daemon::servo::Control::Continue, "tick {i}");
-        counted = count();
-    }
+    let (mut ends, supervisor_side) = reconnect_rings(1);
+    let spare = cfg.driver.sim.clone();
+    let start = now_ns() + 2_000_000;
+    let (mut retired, mut install) = supervisor_side.into_rings();
+    let supervisor = fault_at.map(|at| {
+        std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_secs_f64(at + 0.002));
+            faults.disconnect.store(true, Ordering::Relaxed);
+            loop {
+                if let Ok(old) = retired.pop() {
+                    drop(old);
+                    let mut d = spare.open().unwrap();
+                    d.arm((now_ns() - start) as f64 * 1e-9).unwrap();
+                    let d: Box<dyn Driver> = Box::new(d);
+                    let _ = install.push(Reopened::Driver(d, 1));
+                    return;
+                }
+                std::thread::sleep(Duration::from_millis(5));
+            }
+        })
+    });
+    control.arm(0.0).unwrap();
+    control.start(start);
+    let shared = Shared::default();
+    let heartbeat = AtomicU64::new(0);
+    let last_tick = (seconds / cfg.timing.servo_period).round() as u64;
+    COUNT.with(|n| n.set(0));
+    COUNTING.with(|c| c.set(true));
+    let reason = servo::run(
+        &mut control,
+        start,
+        last_tick,
+        &shared,
+        &heartbeat,
+        Some(&mut ends),
+    );
     COUNTING.with(|c| c.set(false));
-    stop.store(1, Ordering::Relaxed);
-    drop(core);
+    let allocations = COUNT.with(|n| n.get());
+    drop(control);
     drop(stalled);
     if let Some(t) = optimizer {
         t.join().unwrap();
     }
-    drain_stop.store(true, Ordering::Relaxed);
-    let accepted = drainer.join().unwrap();
-    (counted, accepted)
+    if let Some(s) = supervisor {
+        s.join().unwrap();
+    }
+    done.store(true, Ordering::Relaxed);
+    let seen = drainer.join().unwrap();
+    Counted {
+        allocations,
+        reason,
+        seen,
+    }
 }
 
 #[test]
-fn servo_ticks_do_not_allocate_with_the_mpc() {
-    // 3000 ticks at 1 ms: 37 intervals, plans received, swapped in and played.
-    let (n, accepted) = count_tick_allocations("beam.toml", 3000, 200, false);
-    assert_eq!(n, 0, "allocations in the servo tick");
+fn servo_loop_does_not_allocate_with_the_mpc_across_a_fault_and_a_reconnect() {
+    // 3 s at 1 ms: 37 intervals, plans received, swapped in and played; the link is lost
+    // at 1.5 s and comes back.
+    let c = run_counted("beam.toml", 3.0, false, Some(1.5));
+    assert_eq!(c.reason, StopReason::Duration);
+    assert_eq!(c.allocations, 0, "allocations or frees on the servo thread");
     assert!(
-        accepted > 10,
-        "the plan hand-over was exercised ({accepted} plans)"
+        c.seen.plans_accepted > 10,
+        "the plan hand-over was exercised ({} plans)",
+        c.seen.plans_accepted
     );
+    assert_eq!((c.seen.faults, c.seen.reconnects), (1, 1));
 }
 
 #[test]
-fn servo_ticks_do_not_allocate_with_pd_or_free() {
-    // These run the servo at T_s = 40 ms: 50 ticks are 2 s.
-    assert_eq!(count_tick_allocations("beam-pd.toml", 50, 5, false).0, 0);
-    assert_eq!(count_tick_allocations("beam-free.toml", 50, 5, false).0, 0);
+fn servo_loop_does_not_allocate_with_pd_or_free() {
+    // These run the servo at T_s = 40 ms: 2 s are 50 ticks.
+    for name in ["beam-pd.toml", "beam-free.toml"] {
+        let c = run_counted(name, 2.0, false, None);
+        assert_eq!(c.reason, StopReason::Duration, "{name}");
+        assert_eq!(c.allocations, 0, "{name}");
+    }
 }
 
 #[test]
 fn servo_never_waits_on_a_stalled_optimizer() {
-    // If any tick blocked on the optimizer this would hang; the watchdog below fails it.
+    // If any tick blocked on the optimizer this would hang; the timeout below fails it.
     let (tx, rx) = std::sync::mpsc::channel();
     std::thread::spawn(move || {
-        let (n, accepted) = count_tick_allocations("beam.toml", 1000, 100, true);
-        let _ = tx.send((n, accepted));
+        let c = run_counted("beam.toml", 1.0, true, None);
+        let _ = tx.send(c);
     });
-    let (n, accepted) = rx
+    let c = rx
         .recv_timeout(Duration::from_secs(60))
         .expect("servo ticks completed without waiting for the optimizer");
-    assert_eq!(n, 0);
-    assert_eq!(accepted, 0, "a stalled optimizer delivers nothing");
+    assert_eq!(c.allocations, 0);
+    assert_eq!(
+        c.seen.plans_accepted, 0,
+        "a stalled optimizer delivers nothing"
+    );
 }
 
 #[test]
 fn the_counter_does_see_allocations() {
     COUNTING.with(|c| c.set(true));
-    let before = count();
+    let before = COUNT.with(|n| n.get());
     let b = std::hint::black_box(Box::new([0u8; 64]));
-    let after = count();
+    let after = COUNT.with(|n| n.get());
     COUNTING.with(|c| c.set(false));
     drop(b);
     assert!(after > before);

@@ -10,8 +10,8 @@ use std::sync::Mutex;
 use std::time::Duration;
 
 use evompc::config::Config;
-use evompc::daemon::events::StopReason;
 use evompc::daemon::{run, ExitCode, RunOptions};
+use evompc::events::StopReason;
 use evompc_drivers::ErrorKind;
 use support::Emulator;
 
@@ -134,6 +134,7 @@ fn closed_loop_through_the_serial_path_damps_like_the_simulated_driver() {
             duration: Some(12.0),
             telemetry: Some(tel.clone()),
             stats_json: None,
+            ..RunOptions::default()
         },
     )
     .unwrap();
@@ -148,6 +149,7 @@ fn closed_loop_through_the_serial_path_damps_like_the_simulated_driver() {
             duration: Some(12.0),
             telemetry: Some(tel_sim.clone()),
             stats_json: None,
+            ..RunOptions::default()
         },
     )
     .unwrap();
@@ -193,6 +195,7 @@ fn with_fault(name: &str, fault: impl FnOnce(&Emulator) + Send) -> FaultRun {
                 duration: Some(6.0),
                 telemetry: Some(tel.clone()),
                 stats_json: None,
+                ..RunOptions::default()
             },
         )
         .unwrap()
@@ -356,12 +359,7 @@ fn missing_device_at_start_names_the_port_and_never_falls_back_silently() {
     assert_eq!(err.exit_code(), ExitCode::Setup);
     // With the fallback asked for (loudly logged), the simulated driver runs instead.
     let mut cfg = pd_config("/dev/evompc-no-such-device");
-    if let evompc::config::DriverSpec::Odrive {
-        fallback_to_sim, ..
-    } = &mut cfg.driver
-    {
-        *fallback_to_sim = true;
-    }
+    cfg.driver.fallback_to_sim = true;
     let out = run(
         &cfg,
         &RunOptions {
@@ -396,7 +394,7 @@ fn reconnects_and_rearms_with_backoff_when_configured() {
         &emu.path,
         "on_fault = \"reconnect\"\nreconnect_attempts = 20",
     );
-    assert_eq!(cfg.reconnect_attempts, 20);
+    assert_eq!(cfg.driver.reconnect_attempts, 20);
     let out = std::thread::scope(|s| {
         s.spawn(|| {
             std::thread::sleep(Duration::from_millis(1000));
@@ -410,6 +408,7 @@ fn reconnects_and_rearms_with_backoff_when_configured() {
                 duration: Some(5.0),
                 telemetry: Some(tel.clone()),
                 stats_json: None,
+                ..RunOptions::default()
             },
         )
         .unwrap()

@@ -4,14 +4,14 @@
 use std::path::Path;
 
 use evompc::config::Config;
-use evompc::sim::{RunOptions, Simulation, Summary};
+use evompc::sim::{RunOptions, Simulation};
+use evompc::telemetry::Summary;
 
 fn run(config: &str, duration: f64) -> Summary {
     let cfg = Config::load(Path::new(env!("CARGO_MANIFEST_DIR")).join(config)).unwrap();
     Simulation::new(&cfg)
-        .unwrap()
         .run(&RunOptions {
-            duration,
+            duration: Some(duration),
             ..RunOptions::default()
         })
         .unwrap()
@@ -54,9 +54,8 @@ fn robot_free_stays_at_rest_on_the_first_corner() {
     let cfg =
         Config::load(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/robot-free.toml")).unwrap();
     let out = Simulation::new(&cfg)
-        .unwrap()
         .run(&RunOptions {
-            duration: 1.0,
+            duration: Some(1.0),
             keep_rows: true,
             ..RunOptions::default()
         })

@@ -1,10 +1,13 @@
 //! The hardware abstraction of evompc and every driver behind it.
 //!
 //! The servo loop sees only [`Driver`]: arm, read timestamped measurements, write torque
-//! commands, safe-stop, report health. Errors carry an [`ErrorKind`] the loop acts on
+//! commands, safe-stop. Errors carry an [`ErrorKind`] the loop acts on
 //! without parsing text. Only this crate knows about serial ports; the simulated driver
 //! ([`sim::SimDriver`]) is a first-class backend that integrates a plant [`Model`] in step
 //! with the caller's clock, so the whole daemon runs without hardware.
+//!
+//! Which board a configuration names is a [`DriverSpec`]; [`open`] is the one place that
+//! turns it into a running [`Driver`], so no other crate names a board.
 //!
 //! Invariant: `read`, `write` and `safe_stop` never allocate on their success path, so
 //! they may run inside the real-time servo tick.
@@ -94,13 +97,6 @@ pub enum ErrorKind {
     NotArmed,
 }
 
-impl ErrorKind {
-    /// Whether retrying the same operation may succeed without re-arming.
-    pub fn is_transient(self) -> bool {
-        matches!(self, ErrorKind::Timeout)
-    }
-}
-
 /// A driver failure: its kind and a human-readable cause.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[error("{kind:?}: {detail}")]
@@ -134,19 +130,6 @@ impl DriverError {
     }
 }
 
-/// Coarse driver state for the daemon's status and watchdog decisions.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Health {
-    /// Not armed: actuators idle.
-    Idle,
-    /// Armed and exchanging data normally.
-    Armed,
-    /// Armed, but recent transient errors were seen.
-    Degraded,
-    /// Stopped after a fault; actuators commanded safe.
-    Faulted,
-}
-
 /// A rig: sensors and actuators behind one link.
 ///
 /// Times are seconds on the caller's clock (virtual in experiments, monotonic in the
@@ -166,12 +149,99 @@ pub trait Driver: Send {
     fn write(&mut self, now: f64, cmd: &Command) -> Result<(), DriverError>;
     /// Zero torque, then idle. Must be safe to call in any state, repeatedly.
     fn safe_stop(&mut self, now: f64) -> Result<(), DriverError>;
-    /// Current health.
-    fn health(&self) -> Health;
     /// The simulated plant's true state, where there is one (telemetry of experiments).
     fn plant_state(&self) -> Option<&[f64]> {
         None
     }
     /// The last command that actually reached the actuators (for tests and audits).
     fn last_command(&self) -> Command;
+}
+
+/// The simulated rig a configuration describes: the plant model, its integration and its
+/// realism (also what `fallback = "sim"` falls back to).
+#[derive(Debug, Clone)]
+pub struct SimSpec {
+    /// The plant model.
+    pub plant: Box<dyn Model>,
+    /// Sub-step and initial state.
+    pub options: sim::SimOptions,
+    /// Quantisation, noise, latency, board-like velocity.
+    pub realism: sim::Realism,
+}
+
+impl SimSpec {
+    /// A fresh simulated driver.
+    pub fn open(&self) -> Result<sim::SimDriver, DriverError> {
+        sim::SimDriver::new(self.plant.clone(), self.options.clone())?
+            .with_realism(self.realism.clone())
+    }
+}
+
+/// Which board drives the rig.
+#[derive(Debug, Clone)]
+pub enum Board {
+    /// The simulated driver playing [`DriverSpec::sim`].
+    Sim,
+    /// An ODrive over its ASCII protocol.
+    Odrive(odrive::OdriveOptions),
+}
+
+/// The driver a configuration asks for.
+#[derive(Debug, Clone)]
+pub struct DriverSpec {
+    /// The board.
+    pub board: Board,
+    /// The simulated rig (the board for [`Board::Sim`]; the fallback otherwise).
+    pub sim: SimSpec,
+    /// Use the simulated driver if the board cannot be opened at start.
+    pub fallback_to_sim: bool,
+    /// Reopen attempts after a run-time fault (0: a fault ends the run). Only boards
+    /// reconnect; a simulated fault is final.
+    pub reconnect_attempts: u32,
+}
+
+/// A driver just opened, and why it is the simulated one if the board was asked for.
+pub struct Opened {
+    /// The driver.
+    pub driver: Box<dyn Driver>,
+    /// The board's error, when `fallback_to_sim` replaced it with the simulated driver.
+    pub fell_back: Option<DriverError>,
+}
+
+/// Opens the driver `spec` names (not armed).
+pub fn open(spec: &DriverSpec) -> Result<Opened, DriverError> {
+    match &spec.board {
+        Board::Sim => Ok(Opened {
+            driver: Box::new(spec.sim.open()?),
+            fell_back: None,
+        }),
+        Board::Odrive(o) => match odrive::open(o.clone()) {
+            Ok(d) => Ok(Opened {
+                driver: Box::new(d),
+                fell_back: None,
+            }),
+            Err(e) if spec.fallback_to_sim => Ok(Opened {
+                driver: Box::new(spec.sim.open()?),
+                fell_back: Some(e),
+            }),
+            Err(e) => Err(e),
+        },
+    }
+}
+
+/// Reopens the board after a run-time fault (never falls back to the simulator), or
+/// `None` when this driver does not reconnect.
+pub fn reopen(spec: &DriverSpec) -> Option<Result<Box<dyn Driver>, DriverError>> {
+    match &spec.board {
+        Board::Sim => None,
+        Board::Odrive(o) => Some(odrive::open(o.clone()).map(|d| Box::new(d) as Box<dyn Driver>)),
+    }
+}
+
+/// Checks the link to the board: a human-readable report, or `None` for the simulator.
+pub fn probe(spec: &DriverSpec) -> Result<Option<String>, DriverError> {
+    match &spec.board {
+        Board::Sim => Ok(None),
+        Board::Odrive(o) => odrive::open(o.clone())?.probe().map(Some),
+    }
 }

@@ -15,7 +15,7 @@ use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 use rand_pcg::Pcg64Mcg;
 
-use crate::{Command, Driver, DriverError, ErrorKind, Health, Measurement, MAX_AXES};
+use crate::{Command, Driver, DriverError, ErrorKind, Measurement, MAX_AXES};
 
 /// What real hardware adds to a measurement; all off by default.
 #[derive(Debug, Clone, PartialEq)]
@@ -77,7 +77,6 @@ pub struct SimDriver {
     u: Vec<f64>,
     max_substep: f64,
     armed: bool,
-    health: Health,
     last: Command,
     realism: Realism,
     rng: Pcg64Mcg,
@@ -127,7 +126,6 @@ impl SimDriver {
             u: vec![0.0; m],
             max_substep: opts.max_substep,
             armed: false,
-            health: Health::Idle,
             last: Command::zero(m),
             model,
             rng: Pcg64Mcg::seed_from_u64(1),
@@ -232,26 +230,22 @@ impl Driver for SimDriver {
     fn arm(&mut self, now: f64) -> Result<(), DriverError> {
         self.advance_to(now);
         self.armed = true;
-        self.health = Health::Armed;
         Ok(())
     }
     fn read(&mut self, now: f64, out: &mut Measurement) -> Result<(), DriverError> {
         if self.faults.disconnect.load(Ordering::Relaxed) {
-            self.health = Health::Faulted;
             return Err(DriverError::new(
                 ErrorKind::Lost,
                 "simulated device disconnected",
             ));
         }
         if self.faults.stall.load(Ordering::Relaxed) {
-            self.health = Health::Degraded;
             return Err(DriverError::new(
                 ErrorKind::Timeout,
                 "simulated device stalled",
             ));
         }
         if self.faults.garbage.load(Ordering::Relaxed) {
-            self.health = Health::Faulted;
             return Err(DriverError::new(
                 ErrorKind::BadData,
                 "simulated device sent garbage",
@@ -272,7 +266,6 @@ impl Driver for SimDriver {
             out.pos[0] = f64::NAN;
         }
         if !out.is_finite() {
-            self.health = Health::Faulted;
             return Err(DriverError::new(
                 ErrorKind::BadData,
                 "measurement is NaN or not finite",
@@ -309,11 +302,7 @@ impl Driver for SimDriver {
         self.u.iter_mut().for_each(|v| *v = 0.0);
         self.last = Command::zero(self.u.len());
         self.armed = false;
-        self.health = Health::Idle;
         Ok(())
-    }
-    fn health(&self) -> Health {
-        self.health
     }
     fn plant_state(&self) -> Option<&[f64]> {
         Some(&self.x)

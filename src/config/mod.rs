@@ -6,129 +6,25 @@
 //! model, names resolve), so nothing downstream re-checks it; every rejection names the
 //! file, the line and the key.
 
-pub mod mpc;
-pub mod raw;
+mod mpc;
+mod raw;
+mod source;
 
-use std::ops::Range;
+pub use source::ConfigError;
+use source::Source;
+
 use std::path::{Path, PathBuf};
 
 use evompc_model::{ArmParams, BeamParams, BeamPendulum, BeamReduced, Model, TwoLinkArm};
 use toml::Spanned;
 
-pub use mpc::{MpcSpec, OptimizerSpec};
-pub use raw::{
-    ControllerKind, DriverKind, ExhaustedAction, FeedbackKind, HorizonKind, LawKind, PlantKind,
-    RealignSource, SetpointKind, TaskKind, VelocitySource,
-};
-use raw::{RawConfig, RawPlant};
+use raw::{ControllerKind, DriverKind, LawKind, RawConfig, RawPlant, TaskKind};
+pub use raw::{PlantKind, RtPolicy};
 
-/// A configuration that could not be loaded.
-#[derive(Debug, thiserror::Error)]
-pub enum ConfigError {
-    /// The file could not be read.
-    #[error("{path}: cannot read: {source}")]
-    Io {
-        /// The file.
-        path: String,
-        /// Why.
-        source: std::io::Error,
-    },
-    /// The file is not valid TOML.
-    #[error("{path}:{line}:{column}: TOML syntax: {message}")]
-    Syntax {
-        /// The file.
-        path: String,
-        /// 1-based line.
-        line: usize,
-        /// 1-based column.
-        column: usize,
-        /// What is wrong.
-        message: String,
-    },
-    /// The file says something invalid.
-    #[error("{path}:{line}:{column}: key `{key}`: {message}")]
-    Invalid {
-        /// The file.
-        path: String,
-        /// 1-based line.
-        line: usize,
-        /// 1-based column.
-        column: usize,
-        /// Dotted key path (`servo.pd[0].kp`).
-        key: String,
-        /// What is wrong.
-        message: String,
-    },
-}
-
-impl ConfigError {
-    /// The line the error points at, if it points at one.
-    pub fn line(&self) -> Option<usize> {
-        match self {
-            ConfigError::Invalid { line, .. } | ConfigError::Syntax { line, .. } => Some(*line),
-            ConfigError::Io { .. } => None,
-        }
-    }
-    /// The key the error names, if any.
-    pub fn key(&self) -> Option<&str> {
-        match self {
-            ConfigError::Invalid { key, .. } => Some(key),
-            ConfigError::Io { .. } | ConfigError::Syntax { .. } => None,
-        }
-    }
-}
-
-/// Source text plus its name, to turn byte spans into `file:line:column` errors.
-pub(crate) struct Source<'a> {
-    name: &'a str,
-    text: &'a str,
-}
-
-impl Source<'_> {
-    pub(crate) fn error(
-        &self,
-        span: Option<Range<usize>>,
-        key: &str,
-        message: impl Into<String>,
-    ) -> ConfigError {
-        let offset = span.map(|s| s.start).unwrap_or(0).min(self.text.len());
-        let before = &self.text[..offset];
-        let line = before.matches('\n').count() + 1;
-        let column = before.rfind('\n').map(|i| offset - i).unwrap_or(offset + 1);
-        ConfigError::Invalid {
-            path: self.name.to_string(),
-            line,
-            column,
-            key: key.to_string(),
-            message: message.into(),
-        }
-    }
-    fn syntax(&self, span: Option<Range<usize>>, message: &str) -> ConfigError {
-        match self.error(span, "", message) {
-            ConfigError::Invalid {
-                path,
-                line,
-                column,
-                message,
-                ..
-            } => ConfigError::Syntax {
-                path,
-                line,
-                column,
-                message,
-            },
-            other => other,
-        }
-    }
-    pub(crate) fn at<T>(
-        &self,
-        spanned: &Spanned<T>,
-        key: &str,
-        message: impl Into<String>,
-    ) -> ConfigError {
-        self.error(Some(spanned.span()), key, message)
-    }
-}
+use crate::mpc::{MpcSpec, SafeLaw};
+use crate::servo::{FilterSpec, LawSpec, PdSpec, ServoSpec, VelocitySource};
+use crate::task::TaskSpec;
+use evompc_drivers::{Board, DriverSpec, SimSpec};
 
 /// A caller-supplied model inside a [`PlantSpec`]; compared by name, since models carry
 /// no equality of their own.
@@ -189,69 +85,8 @@ impl Timing {
     }
 }
 
-/// One inner PD loop, on actuator `i` for the `i`-th entry.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct PdSpec {
-    /// Index of the measured coordinate.
-    pub channel: usize,
-    /// Proportional gain.
-    pub kp: f64,
-    /// Derivative gain.
-    pub kd: f64,
-    /// Where the rate comes from.
-    pub velocity: VelocitySource,
-}
-
-/// The inner law.
-#[derive(Debug, Clone, PartialEq)]
-pub enum LawSpec {
-    /// The setpoint is the torque.
-    Direct,
-    /// One PD per actuator.
-    Pd(Vec<PdSpec>),
-}
-
-/// The dirty-derivative filter coefficients at the servo period.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct FilterSpec {
-    /// Pole a.
-    pub a: f64,
-    /// Gain b (1/s).
-    pub b: f64,
-    /// The time constant, when the filter was given by one (so it can be re-discretised
-    /// for a longer step after an overrun).
-    pub tau: Option<f64>,
-}
-
-impl FilterSpec {
-    /// The filter s/(τ s + 1) discretised at period `t`: a = exp(−T/τ), b = (1 − a)/T.
-    pub fn from_tau(tau: f64, t: f64) -> Self {
-        let a = (-t / tau).exp();
-        FilterSpec {
-            a,
-            b: (1.0 - a) / t,
-            tau: Some(tau),
-        }
-    }
-}
-
-/// Servo loop settings.
-#[derive(Debug, Clone, PartialEq)]
-pub struct ServoSpec {
-    /// The inner law.
-    pub law: LawSpec,
-    /// Velocity filter.
-    pub filter: FilterSpec,
-    /// Default velocity source.
-    pub velocity: VelocitySource,
-    /// |u_i| bounds (N·m), one per actuator.
-    pub torque_limit: Vec<Option<f64>>,
-    /// |du_i/dt| bounds (N·m/s), one per actuator.
-    pub rate_limit: Vec<Option<f64>>,
-}
-
 /// The outer controller.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone)]
 pub enum ControllerSpec {
     /// Zero torque throughout.
     Free,
@@ -264,49 +99,21 @@ pub enum ControllerSpec {
     Mpc(Box<MpcSpec>),
 }
 
-/// What the control error is measured against.
-#[derive(Debug, Clone, PartialEq)]
-pub enum TaskSpec {
-    /// |x[channel] − target|.
-    Regulate {
-        /// State index.
-        channel: usize,
-        /// Target value.
-        target: f64,
-    },
-    /// Plant 2's rectangular tip reference; the error is the Euclidean tip error.
-    Rectangle,
-}
-
-/// The driver to run against.
-#[derive(Debug, Clone, PartialEq)]
-pub enum DriverSpec {
-    /// The simulated driver playing `Config::plant`.
-    Sim,
-    /// An ODrive board; `fallback_to_sim` only if the config asks for it.
-    Odrive {
-        /// Driver options.
-        options: evompc_drivers::odrive::OdriveOptions,
-        /// Use the simulated driver if the board cannot be opened at start.
-        fallback_to_sim: bool,
-    },
-}
-
 /// The real-time daemon's settings.
 #[derive(Debug, Clone, PartialEq)]
 pub struct DaemonSpec {
     /// SCHED_FIFO priority of the servo thread, if any.
     pub servo_priority: Option<u8>,
-    /// SCHED_FIFO priority of the optimizer thread, if any.
+    /// Real-time priority of the optimizer thread, if any (below the servo's).
     pub optimizer_priority: Option<u8>,
+    /// Its policy.
+    pub optimizer_policy: RtPolicy,
     /// CPU pinning of the servo thread.
     pub servo_cpu: Option<usize>,
-    /// CPU pinning of the optimizer thread.
-    pub optimizer_cpu: Option<usize>,
+    /// CPUs the optimizer thread may run on (empty: any).
+    pub optimizer_cpus: Vec<usize>,
     /// `mlockall` at start.
     pub lock_memory: bool,
-    /// Safe action when no plan covers a sample.
-    pub on_plan_exhausted: raw::ExhaustedAction,
     /// Deadline-miss log path.
     pub deadline_log: Option<PathBuf>,
     /// Seconds between summary lines.
@@ -322,7 +129,7 @@ pub struct DaemonSpec {
 }
 
 /// A validated configuration.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone)]
 pub struct Config {
     /// Where it was read from.
     pub path: PathBuf,
@@ -350,10 +157,6 @@ pub struct Config {
     pub daemon: DaemonSpec,
     /// `[daemon] duration`: stop the daemon after this long (s).
     pub daemon_duration: Option<f64>,
-    /// `[driver.sim]`: quantisation, noise, latency, board-like velocity.
-    pub sim_realism: evompc_drivers::sim::Realism,
-    /// Reconnect attempts after a run-time driver fault (0: exit on the first fault).
-    pub reconnect_attempts: u32,
 }
 
 impl Config {
@@ -361,6 +164,12 @@ impl Config {
     /// for the daemon, else run until a signal.
     pub fn duration_for_daemon(&self) -> Option<f64> {
         self.daemon_duration
+    }
+
+    /// Sets the seed of every random choice: the optimizer's and the simulated rig's.
+    pub fn set_seed(&mut self, seed: u64) {
+        self.seed = seed;
+        self.driver.sim.realism.seed = seed;
     }
 
     /// Reads and validates a configuration file.
@@ -467,10 +276,10 @@ impl Config {
             ControllerKind::Mpc => ControllerSpec::Mpc(Box::new(mpc::mpc_spec(
                 &raw,
                 src,
-                model.as_ref(),
+                model.as_ref().map(|m| (m.build(), m.substep)),
                 plant_model.as_ref(),
                 &servo,
-                &timing,
+                timing.sample_period(),
                 &raw.controller.kind,
             )?)),
         };
@@ -487,7 +296,15 @@ impl Config {
                 plant.initial = vec![th, ph, 0.0, 0.0];
             }
         }
-        let driver = driver_spec(&raw, src, plant_model.as_ref(), timing.servo_period)?;
+        let seed = raw.run.seed.unwrap_or(1);
+        let driver = driver_spec(&raw, src, &plant, timing.servo_period, seed)?;
+        let daemon = daemon_spec(&raw, src, &servo)?;
+        let mut controller = controller;
+        if let ControllerSpec::Mpc(m) = &mut controller {
+            m.on_exhausted = raw.daemon.on_plan_exhausted;
+            m.health = daemon.1;
+        }
+        let daemon = daemon.0;
 
         Ok(Config {
             path: path.to_path_buf(),
@@ -500,23 +317,9 @@ impl Config {
             driver,
             telemetry: raw.logging.telemetry.map(PathBuf::from),
             duration: raw.run.duration.map(|d| d.0),
-            seed: raw.run.seed.unwrap_or(1),
-            daemon: daemon_spec(&raw.daemon),
+            seed,
+            daemon,
             daemon_duration: raw.daemon.duration.map(|d| d.0),
-            reconnect_attempts: match raw.driver.on_fault {
-                raw::OnFault::Exit => 0,
-                raw::OnFault::Reconnect => raw.driver.reconnect_attempts.unwrap_or(20).max(1),
-            },
-            sim_realism: {
-                let r = raw.driver.sim.unwrap_or_default();
-                evompc_drivers::sim::Realism {
-                    counts_per_turn: r.counts_per_turn,
-                    noise: r.noise.map(|v| v.0).unwrap_or(0.0),
-                    latency: r.latency.map(|v| v.0).unwrap_or(0.0),
-                    board_velocity_tau: r.board_velocity_tau.map(|v| v.0),
-                    seed: raw.run.seed.unwrap_or(1),
-                }
-            },
         })
     }
 }
@@ -524,13 +327,55 @@ impl Config {
 fn driver_spec(
     raw: &RawConfig,
     src: &Source<'_>,
+    plant_spec: &PlantSpec,
+    period: f64,
+    seed: u64,
+) -> Result<DriverSpec, ConfigError> {
+    let r = raw.driver.sim.clone().unwrap_or_default();
+    let sim = SimSpec {
+        plant: plant_spec.build(),
+        options: evompc_drivers::sim::SimOptions {
+            max_substep: plant_spec.substep,
+            initial: plant_spec.initial.clone(),
+        },
+        realism: evompc_drivers::sim::Realism {
+            counts_per_turn: r.counts_per_turn,
+            noise: r.noise.map(|v| v.0).unwrap_or(0.0),
+            latency: r.latency.map(|v| v.0).unwrap_or(0.0),
+            board_velocity_tau: r.board_velocity_tau.map(|v| v.0),
+            seed,
+        },
+    };
+    let board = board(raw, src, plant_spec.build().as_ref(), period)?;
+    let reconnect_attempts = match (&board, raw.driver.on_fault) {
+        (_, raw::OnFault::Exit) => 0,
+        (Board::Sim, raw::OnFault::Reconnect) => {
+            return Err(src.error(
+                None,
+                "driver.on_fault",
+                "\"reconnect\" needs a board; the simulated driver's faults are final",
+            ))
+        }
+        (_, raw::OnFault::Reconnect) => raw.driver.reconnect_attempts.unwrap_or(20).max(1),
+    };
+    Ok(DriverSpec {
+        board,
+        sim,
+        fallback_to_sim: raw.driver.fallback == raw::Fallback::Sim,
+        reconnect_attempts,
+    })
+}
+
+fn board(
+    raw: &RawConfig,
+    src: &Source<'_>,
     plant: &dyn Model,
     period: f64,
-) -> Result<DriverSpec, ConfigError> {
-    use evompc_drivers::odrive::{ChannelMap, OdriveOptions};
+) -> Result<Board, ConfigError> {
+    use evompc_drivers::odrive::{self, ChannelMap, OdriveOptions};
     use std::time::Duration;
     match raw.driver.kind {
-        DriverKind::Sim => Ok(DriverSpec::Sim),
+        DriverKind::Sim => Ok(Board::Sim),
         DriverKind::Odrive => {
             let Some(o) = &raw.driver.odrive else {
                 return Err(src.error(
@@ -571,9 +416,7 @@ fn driver_spec(
                 coordinates.push(map(c, &format!("driver.odrive.coordinate[{i}]"))?);
             }
             let timeout = r.timeout.map(|v| v.0).unwrap_or(0.02);
-            // A tolerated timeout costs the timeout plus half of it for the resync; the
-            // board watchdog must outlast that, plus the servo periods around it.
-            let minimum = 1.5 * timeout + 3.0 * period;
+            let minimum = odrive::minimum_watchdog(timeout, period);
             // The default (twice the minimum) is always long enough; a given value may not be.
             if let Some(w) = r
                 .watchdog_timeout
@@ -591,42 +434,91 @@ fn driver_spec(
                 .as_ref()
                 .map(|v| v.get_ref().0)
                 .unwrap_or(2.0 * minimum);
-            Ok(DriverSpec::Odrive {
-                options: OdriveOptions {
-                    port: r.port.clone(),
-                    baud: r.baud.unwrap_or(115_200),
-                    timeout: Duration::from_secs_f64(timeout),
-                    coordinates,
-                    motor: map(&r.motor, "driver.odrive.motor")?,
-                    watchdog_timeout,
-                    error_poll_period: r.error_poll_period.map(|v| v.0).unwrap_or(0.1),
-                    tolerated_timeouts: r.tolerated_timeouts.unwrap_or(1),
-                    max_angle: r.max_angle.map(|v| v.0).unwrap_or(100.0),
-                    arm_timeout: Duration::from_secs(2),
-                },
-                fallback_to_sim: raw.driver.fallback == raw::Fallback::Sim,
-            })
+            Ok(Board::Odrive(OdriveOptions {
+                port: r.port.clone(),
+                baud: r.baud.unwrap_or(115_200),
+                timeout: Duration::from_secs_f64(timeout),
+                coordinates,
+                motor: map(&r.motor, "driver.odrive.motor")?,
+                watchdog_timeout,
+                error_poll_period: r.error_poll_period.map(|v| v.0).unwrap_or(0.1),
+                tolerated_timeouts: r.tolerated_timeouts.unwrap_or(1),
+                max_angle: r.max_angle.map(|v| v.0).unwrap_or(100.0),
+                arm_timeout: Duration::from_secs(2),
+            }))
         }
     }
 }
 
-fn daemon_spec(d: &raw::RawDaemon) -> DaemonSpec {
+fn daemon_spec(
+    raw: &RawConfig,
+    src: &Source<'_>,
+    servo: &ServoSpec,
+) -> Result<(DaemonSpec, crate::mpc::PlanHealthSpec), ConfigError> {
+    let d = &raw.daemon;
     // 0 means "no real-time priority", which is also the default.
-    let prio = |p: Option<raw::RtPriority>| p.map(|v| v.0).filter(|&v| v > 0);
-    DaemonSpec {
-        servo_priority: prio(d.servo_priority),
-        optimizer_priority: prio(d.optimizer_priority),
-        servo_cpu: d.servo_cpu,
-        optimizer_cpu: d.optimizer_cpu,
-        lock_memory: d.lock_memory.unwrap_or(true),
-        on_plan_exhausted: d.on_plan_exhausted,
-        deadline_log: d.deadline_log.as_ref().map(PathBuf::from),
-        summary_interval: d.summary_interval.map(|v| v.0).unwrap_or(10.0),
-        max_generations: d.max_generations,
-        optimizer_delay: d.optimizer_delay.map(|v| v.0).unwrap_or(0.0),
-        optimizer_delay_after: d.optimizer_delay_after.map(|v| v.0).unwrap_or(0.0),
-        fail_optimizer_after: d.fail_optimizer_after.map(|v| v.0),
+    let servo_priority = d.servo_priority.map(|v| v.0).filter(|&v| v > 0);
+    let optimizer_priority = d
+        .optimizer_priority
+        .as_ref()
+        .map(|v| v.get_ref().0)
+        .filter(|&v| v > 0);
+    if let (Some(o), Some(s), Some(span)) =
+        (optimizer_priority, servo_priority, &d.optimizer_priority)
+    {
+        if o >= s {
+            return Err(src.at(
+                span,
+                "daemon.optimizer_priority",
+                format!("must be below servo_priority ({s}): the servo preempts the optimizer, never the reverse"),
+            ));
+        }
     }
+    let mut optimizer_cpus: Vec<usize> = d.optimizer_cpu.into_iter().collect();
+    if let Some(set) = &d.optimizer_cpus {
+        if d.optimizer_cpu.is_some() {
+            return Err(src.at(
+                set,
+                "daemon.optimizer_cpus",
+                "give optimizer_cpu or optimizer_cpus, not both",
+            ));
+        }
+        if set.get_ref().is_empty() {
+            return Err(src.at(set, "daemon.optimizer_cpus", "needs at least one CPU"));
+        }
+        optimizer_cpus = set.get_ref().clone();
+    }
+    let fallback = d
+        .fallback
+        .as_ref()
+        .map(|f| *f.get_ref())
+        .unwrap_or_default();
+    if let (Some(f), LawSpec::Direct) = (&d.fallback, &servo.law) {
+        if *f.get_ref() == SafeLaw::Pd {
+            return Err(src.at(f, "daemon.fallback", "\"pd\" needs servo.law = \"pd\""));
+        }
+    }
+    let health = crate::mpc::PlanHealthSpec {
+        max_bad_intervals: d.max_bad_intervals.filter(|&n| n > 0),
+        fallback,
+    };
+    Ok((
+        DaemonSpec {
+            servo_priority,
+            optimizer_priority,
+            optimizer_policy: d.optimizer_policy,
+            servo_cpu: d.servo_cpu,
+            optimizer_cpus,
+            lock_memory: d.lock_memory.unwrap_or(true),
+            deadline_log: d.deadline_log.as_ref().map(PathBuf::from),
+            summary_interval: d.summary_interval.map(|v| v.0).unwrap_or(10.0),
+            max_generations: d.max_generations,
+            optimizer_delay: d.optimizer_delay.map(|v| v.0).unwrap_or(0.0),
+            optimizer_delay_after: d.optimizer_delay_after.map(|v| v.0).unwrap_or(0.0),
+            fail_optimizer_after: d.fail_optimizer_after.map(|v| v.0),
+        },
+        health,
+    ))
 }
 
 fn parse_raw(src: &Source<'_>) -> Result<RawConfig, ConfigError> {

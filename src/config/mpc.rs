@@ -6,54 +6,18 @@ use evompc_model::Model;
 use toml::Spanned;
 
 use super::raw::{
-    FeedbackKind, HorizonKind, NormKind, OptimizerKind, RandomRegionKind, RawConfig, RawMpc,
-    RawReference, RealignSource, SetpointKind,
+    HorizonKind, NormKind, OptimizerKind, RandomRegionKind, RawConfig, RawMpc, RawReference,
+    RealignSource, SetpointKind,
 };
-use super::{ConfigError, LawSpec, PlantSpec, ServoSpec, Source, Timing};
+use super::source::{ConfigError, Source};
 use crate::mpc::ea::{EaSettings, RandomRegion};
 use crate::mpc::grad::GradSettings;
 use crate::mpc::problem::{
     Cost, IncrementTerm, InnerPrediction, InputBlock, Norm, Output, PenaltyTerm, Reference,
     TrackTerm,
 };
-
-/// Which optimizer, with its settings.
-#[derive(Debug, Clone, PartialEq)]
-pub enum OptimizerSpec {
-    /// The EA.
-    Ea(EaSettings),
-    /// The gradient baseline.
-    Grad(GradSettings),
-}
-
-/// A validated `[mpc]`.
-#[derive(Debug, Clone, PartialEq)]
-pub struct MpcSpec {
-    /// The prediction model.
-    pub model: PlantSpec,
-    /// The optimizer.
-    pub optimizer: OptimizerSpec,
-    /// Horizon reading.
-    pub horizon: HorizonKind,
-    /// H.
-    pub interval: u32,
-    /// K per T_c on the virtual clock.
-    pub generations: u32,
-    /// How the servo reads the sequence.
-    pub setpoint: SetpointKind,
-    /// Realignment or output correction.
-    pub feedback: FeedbackKind,
-    /// Source of every model state at realignment.
-    pub realign: Vec<RealignSource>,
-    /// Decision blocks.
-    pub blocks: Vec<InputBlock>,
-    /// Cost.
-    pub cost: Cost,
-    /// The inner loop in the prediction, if any.
-    pub inner: Option<InnerPrediction>,
-    /// Daemon: stop the search this long before the end of T_c (s).
-    pub deadline_margin: f64,
-}
+use crate::mpc::{MpcSpec, OptimizerSpec};
+use crate::servo::{LawSpec, ServoSpec, VelocitySource};
 
 fn norm(n: NormKind) -> Norm {
     match n {
@@ -65,24 +29,23 @@ fn norm(n: NormKind) -> Norm {
 pub(super) fn mpc_spec(
     raw: &RawConfig,
     src: &Source<'_>,
-    model: Option<&PlantSpec>,
+    model: Option<(Box<dyn Model>, f64)>,
     plant: &dyn Model,
     servo: &ServoSpec,
-    timing: &Timing,
+    ts: f64,
     kind_span: &Spanned<super::ControllerKind>,
 ) -> Result<MpcSpec, ConfigError> {
     let Some(mpc_s) = &raw.mpc else {
         return Err(src.at(kind_span, "controller.kind", "\"mpc\" needs an [mpc] table"));
     };
     let mpc: &RawMpc = mpc_s.get_ref();
-    let Some(model_spec) = model else {
+    let Some((m, model_substep)) = model else {
         return Err(src.at(
             kind_span,
             "controller.kind",
             "\"mpc\" needs a [model] table (the prediction model)",
         ));
     };
-    let m = model_spec.build();
     let names = m.state_names();
     let dof = m.dof();
     if dof != plant.dof() {
@@ -275,7 +238,6 @@ pub(super) fn mpc_spec(
                 "needs one PD loop per model input",
             ));
         }
-        let ts = timing.sample_period();
         Some(InnerPrediction {
             pd: loops.clone(),
             torque_limit: servo
@@ -299,8 +261,8 @@ pub(super) fn mpc_spec(
                 RealignSource::Measured
             } else {
                 match servo.velocity {
-                    super::VelocitySource::Measured => RealignSource::Measured,
-                    super::VelocitySource::Filter => RealignSource::Filter,
+                    VelocitySource::Measured => RealignSource::Measured,
+                    VelocitySource::Filter => RealignSource::Filter,
                 }
             }
         })
@@ -396,7 +358,8 @@ pub(super) fn mpc_spec(
     };
 
     Ok(MpcSpec {
-        model: model_spec.clone(),
+        model: m.clone(),
+        model_substep,
         optimizer,
         horizon: mpc.horizon,
         interval,
@@ -408,5 +371,8 @@ pub(super) fn mpc_spec(
         cost,
         inner,
         deadline_margin: mpc.deadline_margin.map(|d| d.0).unwrap_or(0.002),
+        // Set from `[daemon]` by the caller.
+        on_exhausted: Default::default(),
+        health: Default::default(),
     })
 }

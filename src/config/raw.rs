@@ -10,6 +10,11 @@ use std::collections::BTreeMap;
 use serde::Deserialize;
 use toml::Spanned;
 
+pub use crate::mpc::{
+    ExhaustedAction, FeedbackKind, HorizonKind, RealignSource, SafeLaw, SetpointKind,
+};
+pub use crate::servo::VelocitySource;
+
 macro_rules! checked_f64 {
     ($(#[$doc:meta])* $name:ident, $ok:expr, $what:literal) => {
         $(#[$doc])*
@@ -167,17 +172,6 @@ pub struct RawTiming {
     pub servo_period: Positive,
     /// T_s (s), an integer multiple of T_servo; defaults to T_servo.
     pub sample_period: Option<Spanned<Positive>>,
-}
-
-/// Where a loop's rate comes from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum VelocitySource {
-    /// The driver's own rate (the board's estimate; the simulated plant's true rate).
-    #[serde(alias = "plant", alias = "board")]
-    Measured,
-    /// The dirty-derivative filter of eq. 26-27 on the measured position.
-    Filter,
 }
 
 /// The inner law.
@@ -344,7 +338,7 @@ pub struct RawDriver {
 }
 
 /// `[driver.sim]`.
-#[derive(Debug, Default, Deserialize)]
+#[derive(Debug, Clone, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RawSimRealism {
     /// Encoder counts per turn.
@@ -422,51 +416,6 @@ pub enum OptimizerKind {
     Ea,
     /// The projected-gradient baseline.
     Grad,
-}
-
-/// How the horizon relates to the committed samples (experiments.md).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
-#[serde(rename_all = "kebab-case")]
-pub enum HorizonKind {
-    /// The committed H samples are predicted once; candidates cover N_u samples after.
-    #[default]
-    Extend,
-    /// Candidates cover N_u samples from now; their first H genes are the commitment.
-    Pinned,
-}
-
-/// How the servo reads the MPC's sequence.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
-#[serde(rename_all = "kebab-case")]
-pub enum SetpointKind {
-    /// The value is held: a torque (law none) or a PD reference r_s.
-    #[default]
-    Hold,
-    /// The value is an acceleration r̈ (the MBPC's φ̈_d); the servo integrates r, ṙ.
-    Acceleration,
-}
-
-/// How measurements enter the model at each interval.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
-#[serde(rename_all = "kebab-case")]
-pub enum FeedbackKind {
-    /// Realign the model state to the measured/estimated state (section 6.2.1).
-    #[default]
-    Realign,
-    /// A parallel model corrected by the current output error (eq. 21).
-    OutputCorrection,
-}
-
-/// Where one model state is realigned from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum RealignSource {
-    /// The driver's position, or its rate (the filter's where the driver has none).
-    Measured,
-    /// The servo's velocity filter (rates only).
-    Filter,
-    /// The servo's commanded reference r or ṙ of the PD loop on that coordinate.
-    Reference,
 }
 
 /// How random chromosomes are drawn.
@@ -641,17 +590,6 @@ pub struct RawPenalty {
     pub weight: Option<NonNegative>,
 }
 
-/// What the servo does when no plan covers the current sample.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
-#[serde(rename_all = "kebab-case")]
-pub enum ExhaustedAction {
-    /// Hold the last setpoint (a PD reference stands still).
-    #[default]
-    Hold,
-    /// Command zero torque.
-    ZeroTorque,
-}
-
 /// A SCHED_FIFO priority, 0..=99 (0: normal scheduling).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 #[serde(try_from = "u8")]
@@ -677,7 +615,7 @@ pub struct RawDaemon {
     /// SCHED_FIFO priority of the servo thread (1..=99); 0 = normal scheduling.
     pub servo_priority: Option<RtPriority>,
     /// SCHED_FIFO priority of the optimizer thread; 0 = normal scheduling.
-    pub optimizer_priority: Option<RtPriority>,
+    pub optimizer_priority: Option<Spanned<RtPriority>>,
     /// CPU to pin the servo thread to.
     pub servo_cpu: Option<usize>,
     /// CPU to pin the optimizer thread to.
@@ -702,4 +640,25 @@ pub struct RawDaemon {
     pub fail_optimizer_after: Option<NonNegative>,
     /// Stop after this long (s); default: run until a signal.
     pub duration: Option<Positive>,
+    /// Scheduling policy of the optimizer thread when it has a priority.
+    #[serde(default)]
+    pub optimizer_policy: RtPolicy,
+    /// CPUs the optimizer thread may run on (a set; `optimizer_cpu` is one CPU).
+    pub optimizer_cpus: Option<Spanned<Vec<usize>>>,
+    /// Plan health: consecutive intervals without an on-time plan before the fallback
+    /// (0 disables the policy).
+    pub max_bad_intervals: Option<u32>,
+    /// Plan health: the safe law then in force.
+    pub fallback: Option<Spanned<SafeLaw>>,
+}
+
+/// A real-time scheduling policy.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum RtPolicy {
+    /// SCHED_FIFO.
+    #[default]
+    Fifo,
+    /// SCHED_RR.
+    Rr,
 }

@@ -93,6 +93,7 @@ pub fn bench(cfg: &Config, duration: f64, out: Option<PathBuf>) -> Result<Value,
             duration: Some(duration),
             telemetry: None,
             stats_json: Some(stats_path.clone()),
+            ..RunOptions::default()
         },
     )?;
     let _ = std::fs::remove_file(&stats_path);

@@ -5,7 +5,9 @@
 use hdrhistogram::Histogram;
 use serde_json::{json, Value};
 
-use super::rt::{self, now_ns, sleep_until_ns, RtReport};
+use super::rt::{self, RtReport};
+use crate::clock::{now_ns, sleep_until_ns};
+use crate::config::RtPolicy;
 
 /// The result of a latency run.
 pub struct LatencyReport {
@@ -24,7 +26,11 @@ pub struct LatencyReport {
 /// Runs the loop for `duration` seconds at `period`.
 pub fn measure(period: f64, duration: f64, priority: u8, cpu: Option<usize>) -> LatencyReport {
     let _ = rt::lock_memory();
-    let report = rt::setup_current_thread((priority > 0).then_some(priority), cpu);
+    let report = rt::setup_current_thread(
+        (priority > 0).then_some(priority),
+        RtPolicy::Fifo,
+        &cpu.into_iter().collect::<Vec<_>>(),
+    );
     for w in &report.warnings {
         tracing::warn!("{w}");
     }
@@ -69,10 +75,10 @@ impl LatencyReport {
                 .priority
                 .map(|p| p.to_string())
                 .unwrap_or_else(|| "none (SCHED_OTHER)".into()),
-            self.rt
-                .cpu
-                .map(|c| c.to_string())
-                .unwrap_or_else(|| "unpinned".into()),
+            match self.rt.cpus.as_slice() {
+                [] => "unpinned".to_string(),
+                c => format!("{c:?}"),
+            },
             if self.preempt_rt { "yes" } else { "no" },
         );
         s += &format!(
@@ -125,7 +131,7 @@ impl LatencyReport {
             "period_us": self.period * 1e6,
             "cycles": self.hist.len(),
             "priority": self.rt.priority,
-            "cpu": self.rt.cpu,
+            "cpus": self.rt.cpus,
             "preempt_rt": self.preempt_rt,
             "wake_latency_us": {
                 "min": self.hist.min() as f64 / 1000.0,

@@ -15,7 +15,9 @@ use std::time::{Duration, Instant};
 use hdrhistogram::Histogram;
 use serde_json::{json, Value};
 
-use super::events::{Event, MissKind, StopReason, TickTimes};
+use super::signals::Shared;
+use crate::events::{Event, StopReason, TickTimes};
+use crate::outer::{MissKind, Notice};
 use crate::telemetry::{CsvSink, Schema, TelemetryError};
 
 /// Where the logger writes.
@@ -42,10 +44,8 @@ pub struct LoggerConfig {
 pub struct LoggerFlags {
     /// The servo loop has ended: drain and finish.
     pub done: Arc<AtomicBool>,
-    /// Finish now without draining (second SIGINT).
-    pub abort: Arc<AtomicBool>,
-    /// SIGHUP: reopen the deadline-miss log.
-    pub reopen: Arc<AtomicBool>,
+    /// Abort (second SIGINT) and reopen (SIGHUP) requests.
+    pub shared: Arc<Shared>,
     /// Events dropped by a full ring.
     pub dropped: Arc<AtomicU64>,
 }
@@ -111,6 +111,8 @@ pub struct Stats {
     misses_exhausted: u64,
     stop: Option<(f64, StopReason, Vec<f64>)>,
     reconnects: u64,
+    faults: u64,
+    fallback: Option<(f64, u32, &'static str)>,
 }
 
 impl Stats {
@@ -135,6 +137,8 @@ impl Stats {
             misses_exhausted: 0,
             stop: None,
             reconnects: 0,
+            faults: 0,
+            fallback: None,
         }
     }
 
@@ -240,6 +244,13 @@ impl Stats {
                 "optimizer_busy": self.misses_busy,
                 "plan_exhausted": self.misses_exhausted,
             },
+            "plan_health": {
+                "fallbacks": u64::from(self.fallback.is_some()),
+                "t": self.fallback.map(|f| f.0),
+                "bad_intervals": self.fallback.map(|f| f.1),
+                "law": self.fallback.map(|f| f.2),
+            },
+            "driver_faults": self.faults,
             "reconnects": self.reconnects,
             "telemetry_rows": self.rows,
             "last_row_t": self.last_row_t,
@@ -258,6 +269,7 @@ pub fn reason_text(r: &StopReason) -> String {
         StopReason::Fault(e) => format!("driver fault: {e}"),
         StopReason::NonFinite => "non-finite command".into(),
         StopReason::Internal(s) => format!("internal: {s}"),
+        StopReason::PlanHealth => "plan health: the fallback law is \"stop\"".into(),
     }
 }
 
@@ -346,10 +358,10 @@ pub fn logger_loop(
     let mut last_summary = Instant::now();
     let mut last_flush = Instant::now();
     loop {
-        if flags.abort.load(Ordering::Relaxed) {
+        if flags.shared.abort.load(Ordering::Relaxed) {
             break;
         }
-        if flags.reopen.swap(false, Ordering::Relaxed) {
+        if flags.shared.reopen.swap(false, Ordering::Relaxed) {
             if let (Some(l), Some(p)) = (log.as_mut(), cfg.deadline_log.as_ref()) {
                 l.flush()?;
                 *l = MissLog::open(p)?;
@@ -449,7 +461,61 @@ fn handle(
                 )
             });
         }
-        Event::Plan {
+        Event::Notice(n) => notice(cfg, n, stats, log, throttle)?,
+        Event::Fault { t, cause } => {
+            stats.faults += 1;
+            tracing::error!("driver fault at t = {t:.3} s: {cause}; actuator commanded safe; reopening the link");
+            if let Some(l) = log {
+                l.write(&json!({"t": t, "kind": "driver_fault", "cause": cause.to_string()}))?;
+            }
+        }
+        Event::Reconnected {
+            t,
+            attempts,
+            outage,
+        } => {
+            stats.reconnects += 1;
+            tracing::warn!("reconnected and re-armed at t = {t:.3} s after {attempts} attempt(s), {outage:.2} s without control");
+            if let Some(l) = log {
+                l.write(
+                    &json!({"t": t, "kind": "reconnect", "attempts": attempts, "outage_s": outage}),
+                )?;
+            }
+        }
+        Event::Stopped {
+            t,
+            reason,
+            last_command,
+        } => {
+            match &reason {
+                StopReason::Fault(e) => tracing::error!(
+                    "servo stopped at t = {t:.3} s: driver fault: {e}; actuator commanded safe"
+                ),
+                StopReason::NonFinite | StopReason::PlanHealth => tracing::error!(
+                    "servo stopped at t = {t:.3} s: {}; actuator commanded safe",
+                    reason_text(&reason)
+                ),
+                r => tracing::info!(
+                    "servo stopped at t = {t:.3} s: {}; actuator commanded safe",
+                    reason_text(r)
+                ),
+            }
+            stats.stop = Some((t, reason, last_command.torque[..last_command.n].to_vec()));
+        }
+    }
+    Ok(())
+}
+
+fn notice(
+    cfg: &LoggerConfig,
+    n: Notice,
+    stats: &mut Stats,
+    log: Option<&mut MissLog>,
+    throttle: &mut Throttle,
+) -> Result<(), LoggerError> {
+    let us = |ns: i64| ns as f64 / 1000.0;
+    match n {
+        Notice::Plan {
             accepted,
             slack_ns,
             generations,
@@ -462,7 +528,7 @@ fn handle(
             stats.generations.push(generations);
             stats.slack_ns.push(slack_ns);
         }
-        Event::Miss {
+        Notice::Miss {
             kind,
             t,
             sample,
@@ -496,36 +562,24 @@ fn handle(
                 ),
             });
         }
-        Event::Reconnected {
+        Notice::Fallback {
             t,
-            cause,
-            attempts,
-            outage,
+            sample,
+            bad_intervals,
+            law,
         } => {
-            stats.reconnects += 1;
-            tracing::warn!("driver fault at t = {t:.3} s ({cause}); actuator was commanded safe; reconnected and re-armed after {attempts} attempt(s), {outage:.2} s without control");
+            stats.fallback = Some((t, bad_intervals, law.as_str()));
+            tracing::error!(
+                "ALARM plan health: {bad_intervals} consecutive intervals without an on-time plan at t = {t:.3} s; the MPC is off, safe law \"{}\" in force for the rest of the run",
+                law.as_str()
+            );
             if let Some(l) = log {
-                l.write(&json!({"t": t, "kind": "reconnect", "cause": cause.to_string(), "attempts": attempts, "outage_s": outage}))?;
+                l.write(&json!({
+                    "t": t, "kind": "plan_health_fallback", "sample": sample,
+                    "interval": sample / cfg.interval.max(1),
+                    "bad_intervals": bad_intervals, "law": law.as_str(),
+                }))?;
             }
-        }
-        Event::Stopped {
-            t,
-            reason,
-            last_command,
-        } => {
-            match &reason {
-                StopReason::Fault(e) => tracing::error!(
-                    "servo stopped at t = {t:.3} s: driver fault: {e}; actuator commanded safe"
-                ),
-                StopReason::NonFinite => tracing::error!(
-                    "servo stopped at t = {t:.3} s: non-finite command; actuator commanded safe"
-                ),
-                r => tracing::info!(
-                    "servo stopped at t = {t:.3} s: {}; actuator commanded safe",
-                    reason_text(r)
-                ),
-            }
-            stats.stop = Some((t, reason, last_command.torque[..last_command.n].to_vec()));
         }
     }
     Ok(())

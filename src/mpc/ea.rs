@@ -12,7 +12,7 @@ use rand::{RngExt, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 
 use super::problem::{Problem, Start};
-use super::{Limits, Status};
+use super::search::{Limits, Optimizer, Status};
 
 /// Where the random chromosomes of each interval are drawn.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -448,6 +448,26 @@ impl Ea {
     }
 }
 
+impl Optimizer for Ea {
+    fn start_interval(&mut self, problem: &Problem, start: &Start, shift: usize, pinned: usize) {
+        Ea::start_interval(self, problem, start, shift, pinned);
+    }
+    fn pin(&mut self, problem: &Problem, start: &Start, committed_du: &[f64]) {
+        Ea::pin(self, problem, start, committed_du);
+    }
+    fn solve(&mut self, problem: &mut Problem, start: &Start, limits: &Limits) -> Status {
+        Ea::solve(self, problem, start, limits)
+    }
+    fn best_increments(&self, problem: &Problem, out: &mut [f64]) {
+        let h = problem.horizon();
+        for (b, blk) in problem.blocks().iter().enumerate() {
+            for j in 0..h {
+                out[b * h + j] = blk.decode(self.best()[b * h + j]);
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -512,7 +532,16 @@ mod tests {
     }
 
     proptest! {
-        #![proptest_config(ProptestConfig::with_cases(64))]
+        // Regressions are kept beside this file (src/mpc/ea.proptest-regressions).
+        #![proptest_config(ProptestConfig {
+            cases: 64,
+            failure_persistence: Some(Box::new(
+                proptest::test_runner::FileFailurePersistence::SourceParallel(
+                    "proptest-regressions",
+                ),
+            )),
+            ..ProptestConfig::default()
+        })]
 
         #[test]
         fn genes_stay_inside_rate_and_amplitude_bounds(

@@ -7,7 +7,7 @@
 //! gradient step, the unit the chapter's Tables 6 and 13 compare against EA generations.
 
 use super::problem::{Problem, Start};
-use super::{Limits, Optimizer, Status};
+use super::search::{Limits, Optimizer, Status};
 
 /// Step-size and difference settings.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -1,116 +1,144 @@
 //! The evolutionary MPC: the problem ([`problem`]), the chapter's EA ([`ea`]), the
-//! gradient baseline ([`grad`]) and the receding-horizon controller with intermittent
-//! feedback that runs them in the loop ([`controller`]).
-//!
-//! Both optimizers share one shape (OpEn's): a problem with its rollout buffers, an
-//! optimizer whose cache is allocated once, [`Limits`] on generations and wall time, and a
-//! [`Status`] out. Both are anytime: they always hold a best-so-far sequence.
+//! gradient baseline ([`grad`]), one interval's planning ([`planner`]) and the
+//! receding-horizon controller with intermittent feedback that runs it in the loop
+//! ([`receding`]); here, the validated settings ([`MpcSpec`]) and the search [`Limits`].
+//! The search itself ([`search`]: limits, status, the optimizer trait) is a leaf that the
+//! optimizers and planners import; this module only gathers the validated settings.
 
-pub mod controller;
 pub mod ea;
 pub mod grad;
+pub mod planner;
 pub mod problem;
+pub mod receding;
+pub mod search;
+pub mod threaded;
 
-use std::time::Instant;
+use evompc_model::Model;
+use serde::Deserialize;
 
-use problem::{Problem, Start};
+pub use crate::outer::SafeLaw;
 
-/// When a search stops: after `max_generations` cycles, at `deadline`, or whichever
-/// comes first.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Limits {
-    /// Generations (EA) or gradient steps (baseline) per interval.
-    pub max_generations: Option<u32>,
-    /// Wall-clock deadline.
-    pub deadline: Option<Instant>,
+use ea::EaSettings;
+use grad::GradSettings;
+use problem::{Cost, InnerPrediction, InputBlock};
+pub use search::{Limits, Optimizer, Status};
+
+/// Which optimizer, with its settings.
+#[derive(Debug, Clone, PartialEq)]
+pub enum OptimizerSpec {
+    /// The EA.
+    Ea(EaSettings),
+    /// The gradient baseline.
+    Grad(GradSettings),
 }
 
-impl Limits {
-    /// A fixed number of cycles (experiments: deterministic).
-    pub fn generations(k: u32) -> Self {
-        Limits {
-            max_generations: Some(k),
-            deadline: None,
-        }
-    }
-    /// A wall-clock deadline (the daemon).
-    pub fn deadline(at: Instant) -> Self {
-        Limits {
-            max_generations: None,
-            deadline: Some(at),
-        }
-    }
-    /// Adds a cap on cycles.
-    pub fn with_max_generations(mut self, k: u32) -> Self {
-        self.max_generations = Some(k);
-        self
-    }
-    /// Whether the deadline has passed.
-    #[inline]
-    pub fn expired(&self) -> bool {
-        self.deadline.is_some_and(|d| Instant::now() >= d)
-    }
-    /// Whether another cycle may start after `done`.
-    #[inline]
-    pub fn more_generations(&self, done: u32) -> bool {
-        // Without any limit the search would never end: treat it as zero cycles.
-        let cap = match (self.max_generations, self.deadline) {
-            (Some(k), _) => done < k,
-            (None, Some(_)) => true,
-            (None, None) => false,
-        };
-        cap && !self.expired()
-    }
-}
-
-/// What one interval's search did.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Status {
-    /// Completed cycles (generations or gradient steps).
+/// A validated `[mpc]`.
+#[derive(Debug, Clone)]
+pub struct MpcSpec {
+    /// The prediction model.
+    pub model: Box<dyn Model>,
+    /// Its longest RK4 sub-step (s).
+    pub model_substep: f64,
+    /// The optimizer.
+    pub optimizer: OptimizerSpec,
+    /// Horizon reading.
+    pub horizon: HorizonKind,
+    /// H.
+    pub interval: u32,
+    /// K per T_c on the virtual clock.
     pub generations: u32,
-    /// Rollouts (cost evaluations) spent.
-    pub rollouts: u32,
-    /// J of the best sequence.
-    pub best_cost: f64,
-    /// Ē* of the best sequence (eq. 16).
-    pub mean_abs_error: f64,
-    /// The mutation scale α after the search (1 for the gradient baseline).
-    pub alpha: f64,
-    /// Whether the deadline cut the search.
-    pub deadline_hit: bool,
+    /// How the servo reads the sequence.
+    pub setpoint: SetpointKind,
+    /// Realignment or output correction.
+    pub feedback: FeedbackKind,
+    /// Source of every model state at realignment.
+    pub realign: Vec<RealignSource>,
+    /// Decision blocks.
+    pub blocks: Vec<InputBlock>,
+    /// Cost.
+    pub cost: Cost,
+    /// The inner loop in the prediction, if any.
+    pub inner: Option<InnerPrediction>,
+    /// Daemon: stop the search this long before the end of T_c (s).
+    pub deadline_margin: f64,
+    /// What the servo does when no plan covers a sample.
+    pub on_exhausted: ExhaustedAction,
+    /// When repeated misses hand control to a declared safe law.
+    pub health: PlanHealthSpec,
 }
 
-/// An optimizer the controller can drive: one interval at a time, with heredity.
-pub trait Optimizer: Send {
-    /// Prepares the search of a new interval: shift the previous solution by `shift`
-    /// samples (heredity / warm start) and pin its first `pinned` samples.
-    fn start_interval(&mut self, problem: &Problem, start: &Start, shift: usize, pinned: usize);
-    /// Overwrites the pinned samples of every candidate with the increments actually
-    /// committed (block after block, `pinned` values each), so that the search is
-    /// consistent with what the servo plays even if an earlier plan was discarded.
-    fn pin(&mut self, problem: &Problem, start: &Start, committed_du: &[f64]);
-    /// Searches until `limits`.
-    fn solve(&mut self, problem: &mut Problem, start: &Start, limits: &Limits) -> Status;
-    /// The best sequence's increments Δu, block after block (`problem.genes()` values).
-    fn best_increments(&self, problem: &Problem, out: &mut [f64]);
+/// How the horizon relates to the committed samples (experiments.md).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum HorizonKind {
+    /// The committed H samples are predicted once; candidates cover N_u samples after.
+    #[default]
+    Extend,
+    /// Candidates cover N_u samples from now; their first H genes are the commitment.
+    Pinned,
 }
 
-impl Optimizer for ea::Ea {
-    fn start_interval(&mut self, problem: &Problem, start: &Start, shift: usize, pinned: usize) {
-        ea::Ea::start_interval(self, problem, start, shift, pinned);
-    }
-    fn pin(&mut self, problem: &Problem, start: &Start, committed_du: &[f64]) {
-        ea::Ea::pin(self, problem, start, committed_du);
-    }
-    fn solve(&mut self, problem: &mut Problem, start: &Start, limits: &Limits) -> Status {
-        ea::Ea::solve(self, problem, start, limits)
-    }
-    fn best_increments(&self, problem: &Problem, out: &mut [f64]) {
-        let h = problem.horizon();
-        for (b, blk) in problem.blocks().iter().enumerate() {
-            for j in 0..h {
-                out[b * h + j] = blk.decode(self.best()[b * h + j]);
-            }
+/// How the servo reads the MPC's sequence.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum SetpointKind {
+    /// The value is held: a torque (law none) or a PD reference r_s.
+    #[default]
+    Hold,
+    /// The value is an acceleration r̈ (the MBPC's φ̈_d); the servo integrates r, ṙ.
+    Acceleration,
+}
+
+/// How measurements enter the model at each interval.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum FeedbackKind {
+    /// Realign the model state to the measured/estimated state (section 6.2.1).
+    #[default]
+    Realign,
+    /// A parallel model corrected by the current output error (eq. 21).
+    OutputCorrection,
+}
+
+/// Where one model state is realigned from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RealignSource {
+    /// The driver's position, or its rate (the filter's where the driver has none).
+    Measured,
+    /// The servo's velocity filter (rates only).
+    Filter,
+    /// The servo's commanded reference r or ṙ of the PD loop on that coordinate.
+    Reference,
+}
+
+/// What the servo does when no plan covers the current sample.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum ExhaustedAction {
+    /// Hold the last setpoint (a PD reference stands still).
+    #[default]
+    Hold,
+    /// Command zero torque.
+    ZeroTorque,
+}
+
+/// The plan-health policy: after `max_bad_intervals` consecutive intervals without an
+/// on-time plan (late, skipped because the optimizer was busy, or exhausted), control
+/// passes to `fallback` for the rest of the run and an alarm is raised.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PlanHealthSpec {
+    /// Consecutive bad intervals tolerated; `None` disables the policy.
+    pub max_bad_intervals: Option<u32>,
+    /// The law then in force.
+    pub fallback: SafeLaw,
+}
+
+impl Default for PlanHealthSpec {
+    fn default() -> Self {
+        PlanHealthSpec {
+            max_bad_intervals: None,
+            fallback: SafeLaw::Hold,
         }
     }
 }

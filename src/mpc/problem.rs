@@ -7,7 +7,7 @@
 
 use evompc_model::{Model, Rk4};
 
-use crate::config::PdSpec;
+use crate::servo::PdSpec;
 use crate::task::rectangle;
 
 /// One decision block: the increments of one input over its horizon.

@@ -62,7 +62,11 @@ impl Emulator {
         let handle = std::thread::spawn(move || {
             // A board is not at the mercy of the host's scheduler: run the emulator at a
             // real-time priority where the OS allows (below the servo's 80).
-            let _ = evompc::daemon::rt::setup_current_thread(Some(70), None);
+            let _ = evompc::daemon::rt::setup_current_thread(
+                Some(70),
+                evompc::config::RtPolicy::Fifo,
+                &[],
+            );
             let mut emu = State::new(theta0);
             // Keep our slave end open so the master never sees a hang-up before the
             // driver opens it.

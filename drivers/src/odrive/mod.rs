@@ -17,7 +17,7 @@ use std::time::{Duration, Instant};
 
 use codec::{parse_feedback, parse_reply, Line, LineReader, Reply};
 
-use crate::{Command, Driver, DriverError, ErrorKind, Health, Measurement, MAX_AXES};
+use crate::{Command, Driver, DriverError, ErrorKind, Measurement, MAX_AXES};
 
 /// A byte link to the board.
 pub trait Link: Send {
@@ -87,6 +87,12 @@ impl ChannelMap {
     }
 }
 
+/// The shortest board watchdog (s) that a tolerated timeout cannot trip: one timeout plus
+/// half of it for the resync, plus the servo periods around it.
+pub fn minimum_watchdog(timeout: f64, servo_period: f64) -> f64 {
+    1.5 * timeout + 3.0 * servo_period
+}
+
 /// Driver settings (from `[driver.odrive]`).
 #[derive(Debug, Clone, PartialEq)]
 pub struct OdriveOptions {
@@ -148,7 +154,6 @@ pub struct OdriveDriver<L: Link> {
     have_meas: bool,
     last_poll: f64,
     armed: bool,
-    health: Health,
     last: Command,
 }
 
@@ -232,7 +237,6 @@ impl<L: Link> OdriveDriver<L> {
             have_meas: false,
             last_poll: f64::NEG_INFINITY,
             armed: false,
-            health: Health::Idle,
             last: Command::zero(1),
             opts,
         })
@@ -356,7 +360,6 @@ impl<L: Link> OdriveDriver<L> {
         if err == 0 {
             return Ok(());
         }
-        self.health = Health::Faulted;
         // Fault path: gather the sub-errors for the log.
         let motor = self
             .read_property(format_args!("r axis{m}.motor.error"))
@@ -444,7 +447,6 @@ impl<L: Link> Driver for OdriveDriver<L> {
         }
         self.check_errors()?;
         self.armed = true;
-        self.health = Health::Armed;
         Ok(())
     }
     fn read(&mut self, now: f64, out: &mut Measurement) -> Result<(), DriverError> {
@@ -463,12 +465,10 @@ impl<L: Link> Driver for OdriveDriver<L> {
                     self.consecutive_timeouts += 1;
                     if self.consecutive_timeouts <= self.opts.tolerated_timeouts && self.have_meas {
                         // One late reply: reuse the last sample rather than stop the rig.
-                        self.health = Health::Degraded;
                         *out = self.last_meas;
                         out.t = now;
                         return Ok(());
                     }
-                    self.health = Health::Faulted;
                     let c = self.counters;
                     return Err(DriverError::with_detail(
                         ErrorKind::Lost,
@@ -479,12 +479,10 @@ impl<L: Link> Driver for OdriveDriver<L> {
                     ));
                 }
                 Err(e) => {
-                    self.health = Health::Faulted;
                     return Err(e);
                 }
             }
             let Some((turns, vel)) = parse_feedback(self.reply_text()) else {
-                self.health = Health::Faulted;
                 return Err(DriverError::new(
                     ErrorKind::BadData,
                     "feedback reply is not \"POS VEL\"",
@@ -492,7 +490,6 @@ impl<L: Link> Driver for OdriveDriver<L> {
             };
             let (q, qd) = (c.angle(turns), c.rate(vel));
             if !q.is_finite() || !qd.is_finite() || q.abs() > self.opts.max_angle {
-                self.health = Health::Faulted;
                 return Err(DriverError::new(
                     ErrorKind::BadData,
                     "measurement is NaN or out of range",
@@ -502,9 +499,6 @@ impl<L: Link> Driver for OdriveDriver<L> {
             m.vel[i] = qd;
         }
         self.consecutive_timeouts = 0;
-        if self.health == Health::Degraded {
-            self.health = Health::Armed;
-        }
         if now - self.last_poll >= self.opts.error_poll_period {
             self.last_poll = now;
             self.check_errors()?;
@@ -538,13 +532,7 @@ impl<L: Link> Driver for OdriveDriver<L> {
         if a.is_ok() {
             self.last = Command::zero(1);
         }
-        if self.health != Health::Faulted {
-            self.health = Health::Idle;
-        }
         a.and(b)
-    }
-    fn health(&self) -> Health {
-        self.health
     }
     fn last_command(&self) -> Command {
         self.last

@@ -5,7 +5,7 @@
 // criterion_group! generates an undocumented public function.
 #![allow(missing_docs)]
 
-#[path = "../tests/support/mod.rs"]
+#[path = "../support/mod.rs"]
 mod support;
 
 use std::time::Duration;

@@ -9,7 +9,7 @@ use std::path::Path;
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use evompc::config::{Config, ControllerSpec};
-use evompc::mpc::controller::{Planner, Schedule, Snapshot};
+use evompc::mpc::planner::{Planner, Schedule, Snapshot};
 use evompc::mpc::Limits;
 
 const CONFIGS: [&str; 3] = ["beam-mbpc.toml", "beam-shaper.toml", "robot-mpc.toml"];

@@ -1,26 +1,19 @@
-//! The receding-horizon controller with intermittent feedback (section 6.2.1, Note 3 and
-//! experiments.md): every T_c = H·T_s it realigns the model to the measurement, plans
-//! around the H committed samples (`extend` or `pinned`), runs the optimizer, and
-//! schedules the best sequence; between boundaries it plays the schedule sample by sample.
+//! One interval's planning (section 6.2.1, Note 3 and experiments.md): from the
+//! realignment [`Snapshot`] taken at a T_c = H·T_s boundary, plan around the H committed
+//! samples (`extend` or `pinned`), run the optimizer, and write the best sequence into a
+//! [`Schedule`]. Where the planning runs (inline on the virtual clock, or on the daemon's
+//! optimizer thread) is the business of [`super::receding`].
 //!
-//! The planning step ([`Planner`]) is separate from the playback ([`Schedule`]) so that
-//! the simulator runs them back to back on the virtual clock while the daemon runs the
-//! planner on its optimizer thread.
-//!
-//! Invariant: after construction, neither planning nor playback allocates.
+//! Invariant: after [`Planner::new`], [`Planner::plan`] never allocates.
 
 use evompc_drivers::{Measurement, MAX_AXES};
 
 use super::ea::Ea;
 use super::grad::Grad;
 use super::problem::{Output, Problem, ProblemError, Start};
-use super::{Limits, Optimizer, Status};
-use crate::config::{
-    Config, FeedbackKind, HorizonKind, MpcSpec, OptimizerSpec, RealignSource, SetpointKind,
-};
-use crate::outer::Outer;
-use crate::servo::{ReferenceMode, Servo, Setpoint};
-use crate::telemetry::Row;
+use super::search::{Limits, Optimizer, Status};
+use super::{FeedbackKind, HorizonKind, MpcSpec, OptimizerSpec, RealignSource};
+use crate::servo::{Servo, VelocitySource};
 
 /// Absolute setpoints for consecutive samples from `start` on.
 #[derive(Debug, Clone)]
@@ -74,6 +67,10 @@ pub struct Snapshot {
     pub tau_prev: [f64; MAX_AXES],
     /// Committed setpoints for the H samples from the boundary on.
     pub committed: [[f64; MAX_AXES]; MAX_COMMIT],
+    /// Monotonic time (ns) by which a plan must be handed back, for a planner that runs
+    /// on the wall clock; `None` on the virtual clock, where K generations bound the
+    /// search. Each snapshot carries its own, so no clock origin is shared between runs.
+    pub deadline_ns: Option<i64>,
 }
 
 impl Snapshot {
@@ -86,6 +83,7 @@ impl Snapshot {
             u_prev: [0.0; MAX_AXES],
             tau_prev: [0.0; MAX_AXES],
             committed: [[0.0; MAX_AXES]; MAX_COMMIT],
+            deadline_ns: None,
         }
     }
 }
@@ -105,9 +103,7 @@ pub fn realign(spec: &MpcSpec, meas: &Measurement, servo: &Servo, x: &mut [f64])
         let is_rate = s >= dof;
         x[s] = match (src, is_rate) {
             (RealignSource::Measured, false) => meas.pos[coord],
-            (RealignSource::Measured, true) => {
-                servo.rate(meas, coord, crate::config::VelocitySource::Measured)
-            }
+            (RealignSource::Measured, true) => servo.rate(meas, coord, VelocitySource::Measured),
             (RealignSource::Filter, _) => servo.filtered_rates()[coord],
             (RealignSource::Reference, rate) => {
                 let (r, r_dot) = servo.reference_of_channel(coord);
@@ -148,7 +144,7 @@ impl std::fmt::Debug for Planner {
 impl Planner {
     /// A planner for `spec` at sample period `ts`, optimizer seeded with `seed`.
     pub fn new(spec: &MpcSpec, ts: f64, seed: u64) -> Result<Self, ProblemError> {
-        let model = spec.model.build();
+        let model = spec.model.clone();
         if model.state_dim() > 2 * MAX_AXES || spec.interval as usize > MAX_COMMIT {
             return Err(ProblemError(format!(
                 "at most {} states and H <= {MAX_COMMIT} are supported",
@@ -160,7 +156,7 @@ impl Planner {
         let m = model.input_dim();
         let problem = Problem::new(
             model,
-            spec.model.substep,
+            spec.model_substep,
             ts,
             spec.blocks.clone(),
             spec.cost.clone(),
@@ -310,200 +306,5 @@ impl Planner {
         self.parallel.t = snap.t;
         self.problem
             .predict_committed(&mut self.parallel, &self.committed);
-    }
-}
-
-/// The servo side of the MPC: which schedule is in force at each sample, and what is
-/// committed for the next interval. Plans arrive as whole [`Schedule`] buffers that are
-/// swapped in (never copied or allocated).
-#[derive(Debug, Clone)]
-pub struct Playback {
-    active: Schedule,
-    pending: Schedule,
-    has_pending: bool,
-    last_sp: [f64; MAX_AXES],
-    inputs: usize,
-}
-
-impl Playback {
-    /// Playback for plans of up to `capacity` samples of `inputs` values; until the first
-    /// plan the setpoint is held at zero.
-    pub fn new(capacity: usize, inputs: usize) -> Self {
-        Playback {
-            active: Schedule::with_capacity(capacity, inputs),
-            pending: Schedule::with_capacity(capacity, inputs),
-            has_pending: false,
-            last_sp: [0.0; MAX_AXES],
-            inputs,
-        }
-    }
-
-    /// Promotes the pending plan once sample `k` reaches its start.
-    pub fn advance(&mut self, k: u64) {
-        if self.has_pending && k >= self.pending.start {
-            std::mem::swap(&mut self.active, &mut self.pending);
-            self.has_pending = false;
-        }
-    }
-
-    /// The planned value for sample `k`, if a plan covers it.
-    pub fn planned(&self, k: u64) -> Option<[f64; MAX_AXES]> {
-        let src = if self.has_pending && k >= self.pending.start {
-            self.pending.at(k)
-        } else {
-            self.active.at(k)
-        }?;
-        let mut v = self.last_sp;
-        v[..self.inputs].copy_from_slice(src);
-        Some(v)
-    }
-
-    /// The value for sample `k`: planned, else the last one held.
-    pub fn value_at(&self, k: u64) -> [f64; MAX_AXES] {
-        self.planned(k).unwrap_or(self.last_sp)
-    }
-
-    /// Records the setpoint actually applied at the current sample.
-    pub fn applied(&mut self, sp: [f64; MAX_AXES]) {
-        self.last_sp = sp;
-    }
-
-    /// The setpoint applied last.
-    pub fn last(&self) -> [f64; MAX_AXES] {
-        self.last_sp
-    }
-
-    /// Fills a snapshot's base input and its `h` committed samples from sample `k` on.
-    pub fn commit(&self, k: u64, h: usize, snap: &mut Snapshot) {
-        snap.u_prev = self.last_sp;
-        for j in 0..h.min(MAX_COMMIT) {
-            snap.committed[j] = self.value_at(k + j as u64);
-        }
-    }
-
-    /// Installs `plan` by swapping buffers; `plan` then holds the buffer to recycle.
-    pub fn install(&mut self, plan: &mut Schedule, now_k: u64) {
-        std::mem::swap(&mut self.pending, plan);
-        self.has_pending = true;
-        self.advance(now_k);
-    }
-
-    /// The end (exclusive) of the sample range the plans cover.
-    pub fn covered_until(&self) -> u64 {
-        let a = self.active.end();
-        if self.has_pending {
-            a.max(self.pending.end())
-        } else {
-            a
-        }
-    }
-}
-
-/// The MPC as an outer controller on the virtual clock: at each interval boundary it
-/// plans with K cycles (the chapter's "K generations per T_c") and schedules the result.
-pub struct MpcController {
-    planner: Planner,
-    generations: u32,
-    playback: Playback,
-    scratch: Schedule,
-    inputs: usize,
-    status: Option<Status>,
-    snap: Snapshot,
-}
-
-impl MpcController {
-    /// The controller a configuration describes.
-    pub fn new(cfg: &Config, spec: &MpcSpec) -> Result<Self, ProblemError> {
-        let planner = Planner::new(spec, cfg.timing.sample_period(), cfg.seed)?;
-        let inputs = spec.blocks.len();
-        let cap = planner.plan_len();
-        Ok(MpcController {
-            generations: spec.generations,
-            playback: Playback::new(cap, inputs),
-            scratch: Schedule::with_capacity(cap, inputs),
-            inputs,
-            status: None,
-            snap: Snapshot::empty(),
-            planner,
-        })
-    }
-
-    /// The status of the last planning step.
-    pub fn status(&self) -> Option<Status> {
-        self.status
-    }
-
-    /// The planner (for experiments that trace predictions).
-    pub fn planner_mut(&mut self) -> &mut Planner {
-        &mut self.planner
-    }
-}
-
-/// The MPC's telemetry columns: α, J, generations, then the setpoint(s).
-pub fn status_columns(inputs: usize) -> Vec<String> {
-    let mut c = vec![
-        "alpha".to_string(),
-        "cost".to_string(),
-        "generations".to_string(),
-    ];
-    if inputs == 1 {
-        c.push("setpoint".into());
-    } else {
-        c.extend((1..=inputs).map(|i| format!("setpoint{i}")));
-    }
-    c
-}
-
-/// The values of [`status_columns`].
-pub fn status_values(status: Option<Status>, setpoint: &[f64], row: &mut Row) {
-    row.push(status.map(|s| s.alpha).unwrap_or(f64::NAN));
-    row.push(status.map(|s| s.best_cost).unwrap_or(f64::NAN));
-    row.push(status.map(|s| f64::from(s.generations)).unwrap_or(0.0));
-    setpoint.iter().for_each(|v| row.push(*v));
-}
-
-impl Outer for MpcController {
-    fn reference_mode(&self) -> ReferenceMode {
-        match self.planner.spec.setpoint {
-            SetpointKind::Hold => ReferenceMode::Hold,
-            SetpointKind::Acceleration => ReferenceMode::Acceleration,
-        }
-    }
-
-    fn sample(&mut self, k: u64, t: f64, meas: &Measurement, servo: &Servo) -> Setpoint {
-        self.playback.advance(k);
-        let h = u64::from(self.planner.spec.interval);
-        if k % h == 0 {
-            self.snap.k = k;
-            self.snap.t = t;
-            realign(&self.planner.spec, meas, servo, &mut self.snap.x);
-            self.snap.tau_prev = servo.last_command();
-            self.playback.commit(k, h as usize, &mut self.snap);
-            let limits = Limits::generations(self.generations);
-            let status = self.planner.plan(&self.snap, &limits, &mut self.scratch);
-            self.status = Some(status);
-            self.playback.install(&mut self.scratch, k);
-        }
-        let v = self.playback.value_at(k);
-        self.playback.applied(v);
-        Setpoint::Values(v)
-    }
-
-    fn columns(&self) -> Vec<String> {
-        let mut c = vec![
-            "alpha".to_string(),
-            "cost".to_string(),
-            "generations".to_string(),
-        ];
-        if self.inputs == 1 {
-            c.push("setpoint".into());
-        } else {
-            c.extend((1..=self.inputs).map(|i| format!("setpoint{i}")));
-        }
-        c
-    }
-
-    fn values(&self, row: &mut Row) {
-        status_values(self.status, &self.playback.last()[..self.inputs], row);
     }
 }

@@ -1,14 +1,17 @@
-//! What the real-time threads tell the logger: events pushed into a preallocated
-//! single-producer ring (rtrb) and drained off the real-time path.
+//! What the control loop reports: [`Event`]s pushed into an [`EventSink`]. The daemon's
+//! sink is a preallocated single-producer ring (rtrb) drained by the logger thread off the
+//! real-time path; the simulator's consumes them inline.
 //!
-//! Invariant: pushing never blocks or allocates; when the ring is full the event is
-//! dropped and counted, so a stalled logger can never stall the servo.
+//! Invariant: events are fixed-size values, and [`RingSink::push`] never blocks or
+//! allocates; when the ring is full the event is dropped and counted, so a stalled logger
+//! can never stall the servo.
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 
 use evompc_drivers::{Command, DriverError};
 
+use crate::outer::Notice;
 use crate::telemetry::Row;
 
 /// Durations of one servo tick's phases (ns).
@@ -24,28 +27,6 @@ pub struct TickTimes {
     pub write_ns: i64,
 }
 
-/// Why the MPC's plan did not take effect as scheduled.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum MissKind {
-    /// A plan arrived after its first new sample had started; it was discarded.
-    LatePlan,
-    /// The optimizer was still busy at an interval boundary; that interval was skipped.
-    OptimizerBusy,
-    /// No plan covered the sample: the safe action took over.
-    PlanExhausted,
-}
-
-impl MissKind {
-    /// Name used in the deadline-miss log.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            MissKind::LatePlan => "late_plan",
-            MissKind::OptimizerBusy => "optimizer_busy",
-            MissKind::PlanExhausted => "plan_exhausted",
-        }
-    }
-}
-
 /// Why the servo loop ended.
 #[derive(Debug, Clone, PartialEq)]
 pub enum StopReason {
@@ -59,6 +40,8 @@ pub enum StopReason {
     NonFinite,
     /// Another thread died.
     Internal(&'static str),
+    /// The plan-health policy's declared safe law was "stop".
+    PlanHealth,
 }
 
 /// One event from the real-time side.
@@ -81,42 +64,20 @@ pub enum Event {
     },
     /// A telemetry row.
     Row(Row),
-    /// A plan reached the servo.
-    Plan {
-        /// Interval boundary sample it was planned at.
-        k: u64,
-        /// Whether it took effect (else it came late).
-        accepted: bool,
-        /// Deadline minus arrival (ns); negative when late.
-        slack_ns: i64,
-        /// Generations done.
-        generations: u32,
-        /// Rollouts done.
-        rollouts: u32,
-        /// Best J.
-        cost: f64,
-    },
-    /// A deadline miss of the MPC.
-    Miss {
-        /// What kind.
-        kind: MissKind,
-        /// Time since start (s).
-        t: f64,
-        /// Sample index.
-        sample: u64,
-        /// Interval index (sample / H).
-        interval: u64,
-        /// Lateness (ns), where one applies.
-        lateness_ns: i64,
-        /// Generations of the plan involved.
-        generations: u32,
-    },
-    /// The driver faulted and was reopened and re-armed.
-    Reconnected {
+    /// What the outer controller reported (plans, misses, a plan-health alarm).
+    Notice(Notice),
+    /// The driver faulted at run time; the actuator was commanded safe and the link was
+    /// handed to the supervisor to reopen.
+    Fault {
         /// Time of the fault (s).
         t: f64,
         /// The fault.
         cause: DriverError,
+    },
+    /// The driver faulted and was reopened and re-armed.
+    Reconnected {
+        /// Time control resumed (s).
+        t: f64,
         /// Attempts it took.
         attempts: u32,
         /// Seconds without control.
@@ -133,20 +94,29 @@ pub enum Event {
     },
 }
 
-/// The producer end with its drop counter.
-pub struct EventSink {
+/// Where the loop's events go.
+pub trait EventSink: Send {
+    /// Takes one event. Must not block or allocate.
+    fn push(&mut self, e: Event);
+}
+
+/// The daemon's sink: the producer end of the event ring, with its drop counter.
+pub struct RingSink {
     tx: rtrb::Producer<Event>,
     dropped: Arc<AtomicU64>,
 }
 
-impl EventSink {
+impl RingSink {
     /// Wraps a ring producer; `dropped` counts events lost to a full ring.
     pub fn new(tx: rtrb::Producer<Event>, dropped: Arc<AtomicU64>) -> Self {
-        EventSink { tx, dropped }
+        RingSink { tx, dropped }
     }
+}
+
+impl EventSink for RingSink {
     /// Pushes without blocking; counts the event as dropped if the ring is full.
     #[inline]
-    pub fn push(&mut self, e: Event) {
+    fn push(&mut self, e: Event) {
         if self.tx.push(e).is_err() {
             self.dropped.fetch_add(1, Ordering::Relaxed);
         }

@@ -1,0 +1,114 @@
+//! Where a configuration error is: [`ConfigError`] and the [`Source`] that turns byte
+//! spans into `file:line:column`.
+
+use std::ops::Range;
+
+use toml::Spanned;
+
+/// A configuration that could not be loaded.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("{path}: cannot read: {source}")]
+    Io {
+        /// The file.
+        path: String,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// The file is not valid TOML.
+    #[error("{path}:{line}:{column}: TOML syntax: {message}")]
+    Syntax {
+        /// The file.
+        path: String,
+        /// 1-based line.
+        line: usize,
+        /// 1-based column.
+        column: usize,
+        /// What is wrong.
+        message: String,
+    },
+    /// The file says something invalid.
+    #[error("{path}:{line}:{column}: key `{key}`: {message}")]
+    Invalid {
+        /// The file.
+        path: String,
+        /// 1-based line.
+        line: usize,
+        /// 1-based column.
+        column: usize,
+        /// Dotted key path (`servo.pd[0].kp`).
+        key: String,
+        /// What is wrong.
+        message: String,
+    },
+}
+
+impl ConfigError {
+    /// The line the error points at, if it points at one.
+    pub fn line(&self) -> Option<usize> {
+        match self {
+            ConfigError::Invalid { line, .. } | ConfigError::Syntax { line, .. } => Some(*line),
+            ConfigError::Io { .. } => None,
+        }
+    }
+    /// The key the error names, if any.
+    pub fn key(&self) -> Option<&str> {
+        match self {
+            ConfigError::Invalid { key, .. } => Some(key),
+            ConfigError::Io { .. } | ConfigError::Syntax { .. } => None,
+        }
+    }
+}
+
+/// Source text plus its name, to turn byte spans into `file:line:column` errors.
+pub(crate) struct Source<'a> {
+    pub(crate) name: &'a str,
+    pub(crate) text: &'a str,
+}
+
+impl Source<'_> {
+    pub(crate) fn error(
+        &self,
+        span: Option<Range<usize>>,
+        key: &str,
+        message: impl Into<String>,
+    ) -> ConfigError {
+        let offset = span.map(|s| s.start).unwrap_or(0).min(self.text.len());
+        let before = &self.text[..offset];
+        let line = before.matches('\n').count() + 1;
+        let column = before.rfind('\n').map(|i| offset - i).unwrap_or(offset + 1);
+        ConfigError::Invalid {
+            path: self.name.to_string(),
+            line,
+            column,
+            key: key.to_string(),
+            message: message.into(),
+        }
+    }
+    pub(crate) fn syntax(&self, span: Option<Range<usize>>, message: &str) -> ConfigError {
+        match self.error(span, "", message) {
+            ConfigError::Invalid {
+                path,
+                line,
+                column,
+                message,
+                ..
+            } => ConfigError::Syntax {
+                path,
+                line,
+                column,
+                message,
+            },
+            other => other,
+        }
+    }
+    pub(crate) fn at<T>(
+        &self,
+        spanned: &Spanned<T>,
+        key: &str,
+        message: impl Into<String>,
+    ) -> ConfigError {
+        self.error(Some(spanned.span()), key, message)
+    }
+}

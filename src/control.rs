@@ -1,0 +1,277 @@
+//! The control loop's tick, the one implementation that the simulator and the daemon
+//! share: read the driver, take the outer controller's setpoint at each T_s sample
+//! (zero-order hold), run the servo's inner law, refuse a non-finite command, write, and
+//! report a telemetry row per sample and the tick's phase times as [`Event`]s.
+//!
+//! What differs between the two is outside: the simulator calls [`ControlLoop::tick`]
+//! for consecutive tick indices on the [`Clock::Virtual`] clock; the daemon's servo
+//! thread calls it on absolute deadlines of the [`Clock::Monotonic`] clock and may skip
+//! indices after an overrun (the tick accounts for the time that really passed).
+//!
+//! Invariant: after [`ControlLoop::new`] a tick never allocates, blocks, logs or does I/O
+//! other than the driver's own; every way out of the loop ([`ControlLoop::finish`], a
+//! fault, a non-finite command, a plan-health stop, even a panic through `Drop`)
+//! commands the actuator safe within the tick it happens in.
+
+use evompc_drivers::{Command, Driver, DriverError, Measurement, MAX_AXES};
+
+use crate::clock::Clock;
+use crate::events::{Event, EventSink, StopReason, TickTimes};
+use crate::outer::Outer;
+use crate::servo::Servo;
+use crate::telemetry::{Recorder, Summary, SummaryStats};
+
+/// What a tick decided.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Control {
+    /// Keep going.
+    Continue,
+    /// The driver failed; the actuator has been commanded safe. The caller either ends
+    /// the run ([`ControlLoop::finish`]) or hands the link over for a reconnect
+    /// ([`ControlLoop::take_driver`]).
+    Fault(DriverError),
+    /// The loop must end for this reason; the actuator has been commanded safe.
+    Stop(StopReason),
+}
+
+/// The parts of a closed loop, assembled once by the composition root (`app`).
+pub struct ControlLoop<E: EventSink> {
+    driver: Option<Box<dyn Driver>>,
+    servo: Servo,
+    outer: Box<dyn Outer>,
+    recorder: Recorder,
+    events: E,
+    clock: Clock,
+    ratio: u64,
+    period: f64,
+    inputs: usize,
+    meas: Measurement,
+    state: [f64; 2 * MAX_AXES],
+    last_sample: Option<u64>,
+    last_tick: Option<u64>,
+    last_times: TickTimes,
+    safe: bool,
+    summary: SummaryStats,
+}
+
+impl<E: EventSink> ControlLoop<E> {
+    /// A loop at `period` seconds per tick, `servo_per_sample` ticks per T_s.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        driver: Box<dyn Driver>,
+        servo: Servo,
+        outer: Box<dyn Outer>,
+        recorder: Recorder,
+        events: E,
+        clock: Clock,
+        period: f64,
+        servo_per_sample: u32,
+    ) -> Self {
+        let inputs = driver.inputs();
+        let summary = SummaryStats::new(inputs, recorder.dof());
+        ControlLoop {
+            driver: Some(driver),
+            servo,
+            outer,
+            recorder,
+            events,
+            clock,
+            ratio: u64::from(servo_per_sample.max(1)),
+            period,
+            inputs,
+            meas: Measurement::default(),
+            state: [0.0; 2 * MAX_AXES],
+            last_sample: None,
+            last_tick: None,
+            last_times: TickTimes::default(),
+            safe: true,
+            summary,
+        }
+    }
+
+    /// On the wall clock: tick 0 is at monotonic time `origin_ns` (the outer controller
+    /// derives its deadlines from it).
+    pub fn start(&mut self, origin_ns: i64) {
+        self.outer.start(origin_ns);
+    }
+
+    /// Arms the driver at time `t`.
+    pub fn arm(&mut self, t: f64) -> Result<(), DriverError> {
+        let d = self.driver.as_mut().ok_or(UNPLUGGED)?;
+        d.arm(t)?;
+        self.safe = false;
+        Ok(())
+    }
+
+    /// The last sample index played, if any.
+    pub fn last_sample(&self) -> Option<u64> {
+        self.last_sample
+    }
+
+    /// The servo period (s).
+    pub fn period(&self) -> f64 {
+        self.period
+    }
+
+    /// The driver, if the loop has one (tests inspect its last command).
+    pub fn driver(&self) -> Option<&dyn Driver> {
+        self.driver.as_deref()
+    }
+
+    /// The phase times of the last tick (the deadline-miss log reports them on overrun).
+    pub fn last_times(&self) -> TickTimes {
+        self.last_times
+    }
+
+    /// Pushes an event from the loop's runner (overruns, reconnects).
+    pub fn report(&mut self, e: Event) {
+        self.events.push(e);
+    }
+
+    /// Task error and torque statistics over the samples so far, spanning `duration`.
+    pub fn summary(&self, duration: f64) -> Summary {
+        self.summary.finish(duration)
+    }
+
+    /// The event sink (the simulator reads its rows back).
+    pub fn sink_mut(&mut self) -> &mut E {
+        &mut self.events
+    }
+
+    /// Zero torque, then the driver's own safe stop. Idempotent; errors are ignored
+    /// because there is nothing safer left to do.
+    fn command_safe(&mut self, t: f64) {
+        if self.safe {
+            return;
+        }
+        self.safe = true;
+        if let Some(d) = self.driver.as_mut() {
+            // A zero command first (a board that ignores idle requests still stops
+            // pushing), then the driver's own safe stop.
+            let _ = d.write(t, &Command::zero(self.inputs));
+            let _ = d.safe_stop(t);
+        }
+    }
+
+    /// Ends the run at time `t`: actuator safe, then the stop reported.
+    pub fn finish(&mut self, t: f64, reason: StopReason) -> StopReason {
+        self.command_safe(t);
+        let last_command = self
+            .driver
+            .as_ref()
+            .map(|d| d.last_command())
+            .unwrap_or(Command::zero(self.inputs));
+        self.events.push(Event::Stopped {
+            t,
+            reason: reason.clone(),
+            last_command,
+        });
+        reason
+    }
+
+    /// Takes the faulted driver out of the loop (already commanded safe) so that another
+    /// thread can close and reopen it; the loop then has no link until
+    /// [`ControlLoop::install_driver`].
+    pub fn take_driver(&mut self) -> Option<Box<dyn Driver>> {
+        self.command_safe(0.0);
+        self.driver.take()
+    }
+
+    /// Installs a reopened, armed driver; the velocity filters start afresh.
+    pub fn install_driver(&mut self, d: Box<dyn Driver>) {
+        self.driver = Some(d);
+        self.servo.reset_filter();
+        self.safe = false;
+    }
+
+    /// One servo period at tick index `i` (time `i·T_servo`), woken `wake_ns` late.
+    pub fn tick(&mut self, i: u64, wake_ns: i64) -> Control {
+        let t = i as f64 * self.period;
+        let Some(driver) = self.driver.as_mut() else {
+            return Control::Fault(UNPLUGGED);
+        };
+        let t0 = self.clock.now_ns();
+        if let Err(e) = driver.read(t, &mut self.meas) {
+            self.command_safe(t);
+            return Control::Fault(e);
+        }
+        let t1 = self.clock.now_ns();
+        let k = i / self.ratio;
+        // A sample's nominal time: the tick that opens it may be a later one after an
+        // overrun skipped cycles; with consecutive ticks this is exactly `t`.
+        let t_sample = (k * self.ratio) as f64 * self.period;
+        let at_sample = self.last_sample != Some(k);
+        if at_sample {
+            self.last_sample = Some(k);
+            let sp = self.outer.sample(k, t_sample, &self.meas, &self.servo);
+            self.servo.set_setpoint(sp);
+            while let Some(n) = self.outer.take_notice() {
+                self.events.push(Event::Notice(n));
+            }
+            if self.outer.halt() {
+                self.command_safe(t);
+                return Control::Stop(StopReason::PlanHealth);
+            }
+        }
+        // More than one period since the last tick after an overrun (or a reconnect).
+        let steps = self
+            .last_tick
+            .map(|l| i.saturating_sub(l).clamp(1, u64::from(u32::MAX)) as u32)
+            .unwrap_or(1);
+        self.last_tick = Some(i);
+        let out = self.servo.tick_after(&self.meas, steps);
+        if !out.command.torque[..self.inputs]
+            .iter()
+            .all(|v| v.is_finite())
+        {
+            self.command_safe(t);
+            return Control::Stop(StopReason::NonFinite);
+        }
+        let t2 = self.clock.now_ns();
+        let Some(driver) = self.driver.as_mut() else {
+            return Control::Fault(UNPLUGGED);
+        };
+        if let Err(e) = driver.write(t, &out.command) {
+            self.command_safe(t);
+            return Control::Fault(e);
+        }
+        let t3 = self.clock.now_ns();
+        if at_sample {
+            let x: &[f64] = match driver.plant_state() {
+                Some(x) => x,
+                None => {
+                    self.recorder
+                        .state_from_measurement(&self.meas, &self.servo, &mut self.state);
+                    &self.state[..2 * self.meas.dof]
+                }
+            };
+            let dof = self.recorder.dof();
+            let (row, err) = self.recorder.row(t_sample, x, &out, self.outer.as_ref());
+            self.summary
+                .add(err, &out.command.torque[..self.inputs], &x[dof..2 * dof]);
+            self.events.push(Event::Row(row));
+        }
+        self.last_times = TickTimes {
+            wake_ns,
+            read_ns: t1 - t0,
+            compute_ns: t2 - t1,
+            write_ns: t3 - t2,
+        };
+        self.events.push(Event::Tick(self.last_times));
+        Control::Continue
+    }
+}
+
+/// The loop's answer while it has no driver (between a fault and a reconnect).
+const UNPLUGGED: DriverError = DriverError::new(
+    evompc_drivers::ErrorKind::Lost,
+    "no driver: the link is being reopened",
+);
+
+impl<E: EventSink> Drop for ControlLoop<E> {
+    fn drop(&mut self) {
+        // Reached on a panic unwinding out of the servo thread, too: the actuator must not
+        // be left driving.
+        self.command_safe(0.0);
+    }
+}

@@ -1,0 +1,115 @@
+//! The daemon's shared stop state and its signal thread: SIGTERM and a first SIGINT
+//! request a safe stop, a second SIGINT stops at once, SIGHUP reopens the deadline-miss
+//! log. The handlers are installed before the configuration is read, so a signal at any
+//! moment of start-up is a stop, never the default action.
+//!
+//! Invariant: a stop request reaches the servo (a flag it reads every tick) and the
+//! optimizer (its cancel flag, read before every rollout, and an unpark) at once.
+
+use std::sync::atomic::{AtomicBool, AtomicU8, Ordering};
+use std::sync::{Arc, OnceLock};
+use std::thread::{JoinHandle, Thread};
+
+/// Stop request levels.
+pub const RUN: u8 = 0;
+/// SIGTERM / first SIGINT / a failure elsewhere: stop safely, flush, exit.
+pub const STOP: u8 = 1;
+/// Second SIGINT: stop safely now, exit without waiting for the logger.
+pub const STOP_NOW: u8 = 2;
+
+/// What the daemon's threads share.
+#[derive(Debug, Default)]
+pub struct Shared {
+    /// [`RUN`], [`STOP`] or [`STOP_NOW`].
+    pub stop: AtomicU8,
+    /// SIGHUP: reopen the deadline-miss log.
+    pub reopen: AtomicBool,
+    /// Finish the logger without draining (second SIGINT).
+    pub abort: AtomicBool,
+    optimizer: OnceLock<(Arc<AtomicBool>, Arc<OnceLock<Thread>>)>,
+}
+
+impl Shared {
+    /// Requests a safe stop (idempotent; a stronger request is never weakened).
+    pub fn request_stop(&self) {
+        let _ = self
+            .stop
+            .compare_exchange(RUN, STOP, Ordering::Relaxed, Ordering::Relaxed);
+        self.cancel_optimizer();
+    }
+
+    /// Whether a stop was requested.
+    pub fn stopping(&self) -> bool {
+        self.stop.load(Ordering::Relaxed) != RUN
+    }
+
+    /// Registers the optimizer's cancel flag and thread slot.
+    pub fn set_optimizer(&self, cancel: Arc<AtomicBool>, thread: Arc<OnceLock<Thread>>) {
+        let _ = self.optimizer.set((cancel, thread));
+        if self.stopping() {
+            self.cancel_optimizer();
+        }
+    }
+
+    /// Cancels the optimizer's search and wakes it.
+    pub fn cancel_optimizer(&self) {
+        if let Some((cancel, thread)) = self.optimizer.get() {
+            cancel.store(true, Ordering::Relaxed);
+            if let Some(t) = thread.get() {
+                t.unpark();
+            }
+        }
+    }
+
+    fn on_signal(&self, sig: i32) {
+        use signal_hook::consts::{SIGHUP, SIGINT};
+        match sig {
+            SIGHUP => self.reopen.store(true, Ordering::Relaxed),
+            SIGINT if self.stopping() => {
+                self.stop.store(STOP_NOW, Ordering::Relaxed);
+                self.abort.store(true, Ordering::Relaxed);
+                self.cancel_optimizer();
+            }
+            _ => self.request_stop(),
+        }
+    }
+}
+
+/// The signal thread; [`SignalThread::close`] ends it.
+pub struct SignalThread {
+    /// The state the signals act on.
+    pub shared: Arc<Shared>,
+    handle: signal_hook::iterator::Handle,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl SignalThread {
+    /// Installs the handlers and starts the thread.
+    pub fn install() -> std::io::Result<Self> {
+        use signal_hook::consts::{SIGHUP, SIGINT, SIGTERM};
+        let mut signals = signal_hook::iterator::Signals::new([SIGTERM, SIGINT, SIGHUP])?;
+        let handle = signals.handle();
+        let shared = Arc::new(Shared::default());
+        let s = shared.clone();
+        let thread = std::thread::Builder::new()
+            .name("evompc-signals".into())
+            .spawn(move || {
+                for sig in signals.forever() {
+                    s.on_signal(sig);
+                }
+            })?;
+        Ok(SignalThread {
+            shared,
+            handle,
+            thread: Some(thread),
+        })
+    }
+
+    /// Uninstalls the handlers and joins the thread.
+    pub fn close(mut self) {
+        self.handle.close();
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}

@@ -1,0 +1,202 @@
+//! The supervisor, on the main thread while the daemon runs: it feeds systemd's watchdog
+//! only while the servo provably makes progress, tells a thread's death (a panic) from
+//! its orderly exit, and after a driver fault closes the faulted link, reopens and
+//! re-arms the board with backoff (0.2 s doubling to 5 s) and hands it back to the servo
+//! through a ring — all the slow, blocking work that must not run on the servo thread.
+//!
+//! Invariant: only a panic, or a thread that returns while the run goes on, is reported
+//! as a death; an exit the daemon asked for (a stop, the servo's end) never is.
+
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use evompc_drivers::{Driver, DriverError, DriverSpec};
+use rtrb::{Consumer, Producer, RingBuffer};
+
+use super::servo::{ReconnectEnds, Reopened};
+use super::signals::Shared;
+
+/// The supervisor's ends of the reconnect rings.
+pub struct Reconnector {
+    retired: Consumer<Box<dyn Driver>>,
+    install: Producer<Reopened>,
+    attempts: u32,
+    state: Option<Reopening>,
+}
+
+struct Reopening {
+    attempt: u32,
+    next: Instant,
+    backoff: Duration,
+    last: Option<DriverError>,
+}
+
+/// Both ends of the reconnect rings, for a driver that reconnects `attempts` times.
+pub fn reconnect_rings(attempts: u32) -> (ReconnectEnds, Reconnector) {
+    let (retire, retired) = RingBuffer::new(1);
+    let (install_tx, install_rx) = RingBuffer::new(1);
+    (
+        ReconnectEnds {
+            retire,
+            install: install_rx,
+        },
+        Reconnector {
+            retired,
+            install: install_tx,
+            attempts,
+            state: None,
+        },
+    )
+}
+
+impl Reconnector {
+    /// The raw rings, for a caller that reopens drivers itself (tests).
+    pub fn into_rings(self) -> (Consumer<Box<dyn Driver>>, Producer<Reopened>) {
+        (self.retired, self.install)
+    }
+
+    /// One step: take a faulted driver, or make the next attempt when it is due.
+    /// `now_t` is the loop's time for arming.
+    pub fn step(&mut self, spec: &DriverSpec, now_t: f64, stopping: bool) {
+        if let Ok(old) = self.retired.pop() {
+            // Closing first: serial devices are opened exclusively.
+            drop(old);
+            self.state = Some(Reopening {
+                attempt: 0,
+                next: Instant::now() + Duration::from_millis(200),
+                backoff: Duration::from_millis(200),
+                last: None,
+            });
+        }
+        let Some(st) = self.state.as_mut() else {
+            return;
+        };
+        if stopping || Instant::now() < st.next {
+            return;
+        }
+        st.attempt += 1;
+        let result = match evompc_drivers::reopen(spec) {
+            Some(Ok(mut d)) => match d.arm(now_t) {
+                Ok(()) => Ok(d),
+                Err(e) => {
+                    let _ = d.safe_stop(now_t);
+                    Err(e)
+                }
+            },
+            Some(Err(e)) => Err(e),
+            None => Err(DriverError::new(
+                evompc_drivers::ErrorKind::Setup,
+                "this driver does not reconnect",
+            )),
+        };
+        match result {
+            Ok(d) => {
+                let _ = self.install.push(Reopened::Driver(d, st.attempt));
+                self.state = None;
+            }
+            Err(e) if st.attempt >= self.attempts => {
+                let _ = self.install.push(Reopened::GaveUp(e));
+                self.state = None;
+            }
+            Err(e) => {
+                tracing::warn!("reconnect attempt {} failed: {e}", st.attempt);
+                st.last = Some(e);
+                st.backoff = (st.backoff * 2).min(Duration::from_secs(5));
+                st.next = Instant::now() + st.backoff;
+            }
+        }
+    }
+}
+
+/// A watched thread panicked.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("{0} thread panicked")]
+pub struct Panicked(pub &'static str);
+
+/// A thread the supervisor watches.
+pub struct Watched<T> {
+    /// For messages.
+    pub name: &'static str,
+    handle: Option<JoinHandle<T>>,
+    result: Option<T>,
+}
+
+impl<T> Watched<T> {
+    /// Watches `handle`.
+    pub fn new(name: &'static str, handle: JoinHandle<T>) -> Self {
+        Watched {
+            name,
+            handle: Some(handle),
+            result: None,
+        }
+    }
+
+    /// Joins the thread if it has ended: `Err` if it panicked.
+    pub fn poll(&mut self) -> Result<(), Panicked> {
+        if self.handle.as_ref().is_some_and(|h| h.is_finished()) {
+            return self.join();
+        }
+        Ok(())
+    }
+
+    /// Waits for the thread: `Err` if it panicked.
+    pub fn join(&mut self) -> Result<(), Panicked> {
+        match self.handle.take().map(|h| h.join()) {
+            Some(Ok(v)) => {
+                self.result = Some(v);
+                Ok(())
+            }
+            Some(Err(_)) => Err(Panicked(self.name)),
+            None => Ok(()),
+        }
+    }
+
+    /// Whether it has been joined.
+    pub fn ended(&self) -> bool {
+        self.handle.is_none()
+    }
+
+    /// What it returned, once joined.
+    pub fn take(&mut self) -> Option<T> {
+        self.result.take()
+    }
+}
+
+/// Feeds systemd's watchdog while the servo's heartbeat advances.
+pub struct Watchdog {
+    every: Option<Duration>,
+    last_beat: u64,
+    last_ping: Instant,
+}
+
+impl Watchdog {
+    /// From `WATCHDOG_USEC`, if systemd set it.
+    pub fn from_env() -> Self {
+        Watchdog {
+            every: sd_notify::watchdog_enabled().map(|wd| wd / 2),
+            last_beat: 0,
+            last_ping: Instant::now(),
+        }
+    }
+
+    /// Pings if due and the servo made progress since the last ping.
+    pub fn step(&mut self, heartbeat: &AtomicU64) {
+        let Some(every) = self.every else { return };
+        if self.last_ping.elapsed() >= every {
+            let beat = heartbeat.load(Ordering::Relaxed);
+            if beat != self.last_beat {
+                let _ = sd_notify::notify(&[sd_notify::NotifyState::Watchdog]);
+                self.last_beat = beat;
+            }
+            self.last_ping = Instant::now();
+        }
+    }
+}
+
+/// Requests a safe stop for a dead thread; returns the reason to report.
+pub fn thread_died(shared: &Shared, why: &'static str) -> &'static str {
+    tracing::error!("{why}; stopping safely");
+    shared.request_stop();
+    why
+}

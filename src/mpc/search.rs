@@ -1,0 +1,105 @@
+//! One interval's search, independent of the optimizer: the [`Limits`] it runs under
+//! (generations, a wall-clock deadline, a cancel flag), the [`Status`] it reports, and
+//! the [`Optimizer`] trait the EA and the gradient baseline implement (OpEn's shape: a
+//! problem, a cache allocated once, `solve` under limits).
+//!
+//! Invariant: optimizers are anytime — after at least one rollout they hold a best
+//! sequence with a known cost — and read the limits before every rollout, so a deadline
+//! or a cancel is overrun by at most one rollout.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Instant;
+
+use super::problem::{Problem, Start};
+
+/// When a search stops: after `max_generations` cycles, at `deadline`, when `cancel` is
+/// raised, or whichever comes first.
+#[derive(Debug, Clone, Default)]
+pub struct Limits {
+    /// Generations (EA) or gradient steps (baseline) per interval.
+    pub max_generations: Option<u32>,
+    /// Wall-clock deadline.
+    pub deadline: Option<Instant>,
+    /// Raised to abandon the search (the daemon is stopping). Read before every rollout,
+    /// like the deadline, so a stop is seen within one rollout.
+    pub cancel: Option<Arc<AtomicBool>>,
+}
+
+impl Limits {
+    /// A fixed number of cycles (experiments: deterministic).
+    pub fn generations(k: u32) -> Self {
+        Limits {
+            max_generations: Some(k),
+            ..Limits::default()
+        }
+    }
+    /// A wall-clock deadline (the daemon).
+    pub fn deadline(at: Instant) -> Self {
+        Limits {
+            deadline: Some(at),
+            ..Limits::default()
+        }
+    }
+    /// Adds a cap on cycles.
+    pub fn with_max_generations(mut self, k: u32) -> Self {
+        self.max_generations = Some(k);
+        self
+    }
+    /// Adds a cancel flag.
+    pub fn with_cancel(mut self, flag: Arc<AtomicBool>) -> Self {
+        self.cancel = Some(flag);
+        self
+    }
+    /// Whether the deadline has passed or the search was cancelled.
+    #[inline]
+    pub fn expired(&self) -> bool {
+        self.cancel
+            .as_ref()
+            .is_some_and(|c| c.load(Ordering::Relaxed))
+            || self.deadline.is_some_and(|d| Instant::now() >= d)
+    }
+    /// Whether another cycle may start after `done`.
+    #[inline]
+    pub fn more_generations(&self, done: u32) -> bool {
+        // Without any limit the search would never end: treat it as zero cycles.
+        let cap = match (self.max_generations, self.deadline) {
+            (Some(k), _) => done < k,
+            (None, Some(_)) => true,
+            (None, None) => false,
+        };
+        cap && !self.expired()
+    }
+}
+
+/// What one interval's search did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Status {
+    /// Completed cycles (generations or gradient steps).
+    pub generations: u32,
+    /// Rollouts (cost evaluations) spent.
+    pub rollouts: u32,
+    /// J of the best sequence.
+    pub best_cost: f64,
+    /// Ē* of the best sequence (eq. 16).
+    pub mean_abs_error: f64,
+    /// The mutation scale α after the search (1 for the gradient baseline).
+    pub alpha: f64,
+    /// Whether the deadline cut the search.
+    pub deadline_hit: bool,
+}
+
+/// An optimizer the controller can drive: one interval at a time, with heredity.
+pub trait Optimizer: Send {
+    /// Prepares the search of a new interval: shift the previous solution by `shift`
+    /// samples (heredity / warm start) and pin its first `pinned` samples.
+    fn start_interval(&mut self, problem: &Problem, start: &Start, shift: usize, pinned: usize);
+    /// Overwrites the pinned samples of every candidate with the increments actually
+    /// committed (block after block, `pinned` values each), so that the search is
+    /// consistent with what the servo plays even if an earlier plan was discarded.
+    fn pin(&mut self, problem: &Problem, start: &Start, committed_du: &[f64]);
+    /// Searches until `limits`.
+    fn solve(&mut self, problem: &mut Problem, start: &Start, limits: &Limits) -> Status;
+    /// The best sequence's increments Δu, block after block (`problem.genes()` values).
+    fn best_increments(&self, problem: &Problem, out: &mut [f64]);
+}

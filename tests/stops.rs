@@ -1,0 +1,354 @@
+//! Stopping the daemon the way systemd and users do, and what must never block it: 50
+//! SIGTERMs at random moments (from the first milliseconds on, with stdout and stderr
+//! piped, closed or at /dev/null) all exit 0 with zero torque last and the telemetry
+//! complete; a 5 s sample period still stops within 200 ms; a starved optimizer trips the
+//! plan-health fallback; the servo thread never waits on a futex; two daemons in one
+//! process do not share a clock origin.
+
+use std::os::unix::process::CommandExt;
+use std::path::Path;
+use std::process::{Child, Stdio};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+mod common;
+use common::{assert_one_row_per_sample, beam_config, evompc, read_rows, scratch};
+
+fn kill(child: &Child, sig: i32) {
+    // SAFETY: kill(2) on our own child's pid.
+    unsafe { libc::kill(child.id() as i32, sig) };
+}
+
+fn stats(path: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+#[derive(Clone, Copy, Debug)]
+enum Outputs {
+    Piped,
+    Closed,
+    DevNull,
+}
+
+/// Deterministic moments (s after spawn): ten in the first 100 ms (start-up, arming),
+/// the rest spread over 2.5 s, so every phase of T_c = 80 ms is hit.
+fn moments() -> Vec<f64> {
+    let mut x: u64 = 0x2545_f491_4f6c_dd1d;
+    let mut next = move || {
+        x ^= x << 13;
+        x ^= x >> 7;
+        x ^= x << 17;
+        (x >> 11) as f64 / (1u64 << 53) as f64
+    };
+    (0..50)
+        .map(|i| {
+            if i < 10 {
+                0.1 * next()
+            } else {
+                0.1 + 2.4 * next()
+            }
+        })
+        .collect()
+}
+
+#[test]
+fn fifty_sigterms_at_random_moments_all_stop_safely_with_exit_0() {
+    let (cfg, _log) = beam_config("storm", "");
+    for (i, at) in moments().into_iter().enumerate() {
+        let outputs = [Outputs::Piped, Outputs::Closed, Outputs::DevNull][i % 3];
+        let (tel, st) = (
+            scratch(&format!("storm{i}.csv")),
+            scratch(&format!("storm{i}.json")),
+        );
+        let _ = std::fs::remove_file(&tel);
+        let _ = std::fs::remove_file(&st);
+        let mut cmd = evompc();
+        cmd.args(["run", "--config"])
+            .arg(&cfg)
+            .args(["--duration", "30", "--telemetry"])
+            .arg(&tel)
+            .arg("--stats-json")
+            .arg(&st);
+        match outputs {
+            Outputs::Piped => {
+                cmd.stdout(Stdio::piped()).stderr(Stdio::piped());
+            }
+            Outputs::DevNull => {
+                cmd.stdout(Stdio::null()).stderr(Stdio::null());
+            }
+            Outputs::Closed => {
+                // SAFETY: close(2) of the child's own stdout/stderr between fork and exec.
+                unsafe {
+                    cmd.pre_exec(|| {
+                        libc::close(1);
+                        libc::close(2);
+                        Ok(())
+                    });
+                }
+            }
+        }
+        let child = cmd.spawn().unwrap();
+        std::thread::sleep(Duration::from_secs_f64(at));
+        kill(&child, libc::SIGTERM);
+        let out = child.wait_with_output().unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        let what = format!("run {i}: SIGTERM at {at:.3} s, {outputs:?}: {stderr}");
+        assert_eq!(out.status.code(), Some(0), "{what}");
+        assert!(
+            !stderr.contains("died") && !stderr.contains("panicked"),
+            "{what}"
+        );
+        let s = stats(&st);
+        assert!(
+            s["stop"]["reason"].as_str().unwrap().starts_with("signal"),
+            "{what}: {}",
+            s["stop"]
+        );
+        assert_eq!(s["run"]["exit_code"], 0, "{what}");
+        if let Some(t_stop) = s["stop"]["t"].as_f64() {
+            // Armed: zero torque last, and a row for every sample up to the stop.
+            assert_eq!(
+                s["stop"]["last_command"],
+                serde_json::json!([0.0]),
+                "{what}"
+            );
+            let (header, rows) = read_rows(&tel);
+            assert_eq!(header[0], "t", "{what}: the CSV holds telemetry only");
+            assert_one_row_per_sample(&rows, 0.04);
+            let last = rows.last().map(|r| r[0]).unwrap_or(0.0);
+            assert!(
+                t_stop - last < 0.04 + 1e-9,
+                "{what}: rows end at {last}, stop at {t_stop}"
+            );
+            assert_eq!(
+                s["telemetry_rows"].as_u64(),
+                Some(rows.len() as u64),
+                "{what}"
+            );
+        }
+    }
+}
+
+#[test]
+fn a_stop_does_not_wait_for_a_long_interval() {
+    // T_s = 5 s, H = 2: the optimizer searches for ~10 s per interval; it must see the stop
+    // within a rollout, not at the end of its interval.
+    let (cfg, _log) = beam_config("long", "");
+    let text = std::fs::read_to_string(&cfg)
+        .unwrap()
+        .replace("sample_period = 0.04", "sample_period = 5.0")
+        .replace("max_generations = 400\n", "");
+    std::fs::write(&cfg, text).unwrap();
+    let child = evompc()
+        .args(["run", "--config"])
+        .arg(&cfg)
+        .args(["--duration", "60"])
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(1500));
+    kill(&child, libc::SIGTERM);
+    let sent = Instant::now();
+    let out = child.wait_with_output().unwrap();
+    let took = sent.elapsed();
+    assert_eq!(
+        out.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        took < Duration::from_millis(200),
+        "exit {took:?} after SIGTERM"
+    );
+}
+
+fn starved(name: &str, fallback: &str) -> (std::process::Output, Value, std::path::PathBuf) {
+    // From t = 1 s on the optimizer sleeps 250 ms per interval of 80 ms: every plan late.
+    let (cfg, log) = beam_config(
+        name,
+        &format!(
+            "optimizer_delay = 0.25\noptimizer_delay_after = 1.0\nmax_bad_intervals = 4\nfallback = \"{fallback}\""
+        ),
+    );
+    let (tel, st) = (
+        scratch(&format!("{name}.csv")),
+        scratch(&format!("{name}.json")),
+    );
+    let out = evompc()
+        .args(["run", "--config"])
+        .arg(&cfg)
+        .args(["--duration", "4", "--telemetry"])
+        .arg(&tel)
+        .arg("--stats-json")
+        .arg(&st)
+        .output()
+        .unwrap();
+    let text = std::fs::read_to_string(&log).unwrap_or_default();
+    assert!(
+        text.lines()
+            .any(|l| l.contains("\"kind\":\"plan_health_fallback\"")),
+        "the miss log records the alarm: {text}"
+    );
+    (out, stats(&st), tel)
+}
+
+#[test]
+fn a_starved_optimizer_hands_control_to_the_inner_pd() {
+    let (out, s, tel) = starved("health-pd", "pd");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(0), "{stderr}");
+    assert!(stderr.contains("ALARM plan health"), "{stderr}");
+    let h = &s["plan_health"];
+    assert_eq!(h["fallbacks"], 1);
+    assert_eq!(h["law"], "pd");
+    assert_eq!(h["bad_intervals"], 4);
+    let t_alarm = h["t"].as_f64().unwrap();
+    assert!((1.0..2.0).contains(&t_alarm), "alarm at {t_alarm}");
+    // From the alarm on, the PD regulates φ to zero: its reference is exactly 0.
+    let (header, rows) = read_rows(&tel);
+    let r = header.iter().position(|h| h == "ref_phi").unwrap();
+    let after: Vec<&Vec<f64>> = rows.iter().filter(|row| row[0] >= t_alarm).collect();
+    assert!(after.len() > 50);
+    assert!(
+        after.iter().all(|row| row[r] == 0.0),
+        "ref_phi after the alarm"
+    );
+    assert!(rows.iter().any(|row| row[0] < t_alarm && row[r] != 0.0));
+}
+
+#[test]
+fn a_starved_optimizer_with_fallback_stop_ends_the_run_with_exit_5() {
+    let (out, s, _) = starved("health-stop", "stop");
+    assert_eq!(
+        out.status.code(),
+        Some(5),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(s["plan_health"]["law"], "stop");
+    assert!(s["stop"]["reason"]
+        .as_str()
+        .unwrap()
+        .contains("plan health"));
+    assert_eq!(s["stop"]["last_command"], serde_json::json!([0.0]));
+    assert!(s["stop"]["t"].as_f64().unwrap() < 2.0);
+    assert_eq!(s["run"]["exit_code"], 5);
+}
+
+fn servo_tid(pid: u32) -> Option<u32> {
+    for e in std::fs::read_dir(format!("/proc/{pid}/task")).ok()? {
+        let e = e.ok()?;
+        let comm = std::fs::read_to_string(e.path().join("comm")).unwrap_or_default();
+        if comm.trim() == "evompc-servo" {
+            return e.file_name().to_str()?.parse().ok();
+        }
+    }
+    None
+}
+
+#[test]
+fn the_servo_thread_never_waits_on_a_futex() {
+    if std::process::Command::new("strace")
+        .arg("-V")
+        .output()
+        .is_err()
+    {
+        // .ci/run installs strace; a developer machine without it skips, saying so.
+        eprintln!("strace not installed: skipped");
+        return;
+    }
+    let (cfg, _log) = beam_config("futex", "");
+    let mut child = evompc()
+        .args(["run", "--config"])
+        .arg(&cfg)
+        .args(["--duration", "8"])
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(1500));
+    let tid = servo_tid(child.id()).expect("the servo thread is named evompc-servo");
+    // Steady state: 2.5 s of hand-overs (about 30 plans) under the tracer.
+    let trace = scratch("futex.trace");
+    let status = std::process::Command::new("timeout")
+        .args([
+            "-s",
+            "INT",
+            "2.5",
+            "strace",
+            "-f",
+            "-e",
+            "trace=futex",
+            "-o",
+        ])
+        .arg(&trace)
+        .args(["-p", &child.id().to_string()])
+        .stderr(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(status.code().is_some());
+    assert!(child.wait().unwrap().success());
+    let text = std::fs::read_to_string(&trace).unwrap();
+    let servo: Vec<&str> = text
+        .lines()
+        .filter(|l| l.split_whitespace().next() == Some(&tid.to_string()))
+        .collect();
+    let waits: Vec<&&str> = servo.iter().filter(|l| l.contains("FUTEX_WAIT")).collect();
+    assert!(waits.is_empty(), "the servo thread waited: {waits:?}");
+    let wakes = servo.iter().filter(|l| l.contains("FUTEX_WAKE")).count();
+    assert!(
+        wakes > 5,
+        "the servo woke the optimizer at hand-overs ({wakes} wakes)\n{text}"
+    );
+}
+
+#[test]
+fn two_daemons_in_one_process_keep_their_own_clocks() {
+    use evompc::config::Config;
+    use evompc::daemon::{run, ExitCode, RunOptions};
+    // No generation cap: each optimizer searches until its own deadline, so a shared
+    // clock origin would make the first daemon's plans all late.
+    let configs: Vec<Config> = ["twin-a", "twin-b"]
+        .iter()
+        .map(|n| {
+            let (p, _) = beam_config(n, "");
+            let text = std::fs::read_to_string(&p)
+                .unwrap()
+                .replace("max_generations = 400\n", "");
+            std::fs::write(&p, text).unwrap();
+            Config::load(&p).unwrap()
+        })
+        .collect();
+    let outs: Vec<_> = std::thread::scope(|s| {
+        let handles: Vec<_> = configs
+            .iter()
+            .enumerate()
+            .map(|(i, cfg)| {
+                s.spawn(move || {
+                    std::thread::sleep(Duration::from_millis(700 * i as u64));
+                    run(
+                        cfg,
+                        &RunOptions {
+                            duration: Some(3.0),
+                            ..RunOptions::default()
+                        },
+                    )
+                    .unwrap()
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    for (i, o) in outs.iter().enumerate() {
+        assert_eq!(o.exit_code, ExitCode::Ok, "daemon {i}: {:?}", o.reason);
+        let plans = o.stats["optimizer"]["plans"].as_u64().unwrap();
+        let on_time = o.stats["optimizer"]["plans_on_time"].as_u64().unwrap();
+        assert!(plans >= 30, "daemon {i}: {plans} plans");
+        assert!(
+            on_time * 10 >= plans * 8,
+            "daemon {i}: {on_time} of {plans} plans on time"
+        );
+        assert_eq!(o.stats["telemetry_rows"].as_u64(), Some(76), "daemon {i}");
+    }
+}
