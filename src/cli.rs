@@ -183,68 +183,86 @@ fn run(cli: Cli) -> anyhow::Result<u8> {
             priority,
             cpu,
             json,
-        } => {
-            let report = crate::daemon::latency::measure(period, duration, priority, cpu);
-            print!("{}", report.text());
-            if let Some(p) = json {
-                std::fs::write(&p, serde_json::to_string_pretty(&report.json())?)
-                    .with_context(|| format!("writing {}", p.display()))?;
-            }
-            Ok(0)
-        }
+        } => latency(period, duration, priority, cpu, json),
         Command::Sim {
             config,
             duration,
             seed,
             telemetry,
-        } => {
-            let mut cfg = Config::load(&config)?;
-            if let Some(s) = seed {
-                cfg.set_seed(s);
-            }
-            let opts = RunOptions {
-                duration,
-                telemetry,
-                ..RunOptions::default()
-            };
-            let outcome = Simulation::new(&cfg)
-                .run(&opts)
-                .with_context(|| format!("simulating {}", config.display()))?;
-            print_summary(&cfg, &outcome.summary);
-            if let Some(p) = opts.telemetry.as_ref().or(cfg.telemetry.as_ref()) {
-                println!("telemetry: {}", p.display());
-            }
-            Ok(0)
-        }
+        } => sim(&config, duration, seed, telemetry),
         Command::Bench {
             config,
             duration,
             json,
         } => {
-            let cfg = Config::load(&config)?;
-            crate::daemon::bench::bench(&cfg, duration, json)?;
+            crate::daemon::bench::bench(&Config::load(&config)?, duration, json)?;
             Ok(0)
         }
-        Command::Probe { config } => {
-            let cfg = Config::load(&config)?;
-            match crate::drivers::probe(&cfg.driver)? {
-                Some(report) => println!("{report}"),
-                None => println!("{}: driver \"sim\": no hardware to probe", config.display()),
-            }
-            Ok(0)
-        }
-        Command::CheckConfig { file } => {
-            let cfg = Config::load(&file)?;
-            println!(
-                "{}: ok (plant {}, T_servo {} s, T_s {} s)",
-                file.display(),
-                cfg.plant.build().name(),
-                cfg.timing.servo_period,
-                cfg.timing.sample_period()
-            );
-            Ok(0)
-        }
+        Command::Probe { config } => probe(&config),
+        Command::CheckConfig { file } => check_config(&file),
     }
+}
+
+fn latency(
+    period: f64,
+    duration: f64,
+    priority: u8,
+    cpu: Option<usize>,
+    json: Option<PathBuf>,
+) -> anyhow::Result<u8> {
+    let report = crate::daemon::latency::measure(period, duration, priority, cpu);
+    print!("{}", report.text());
+    if let Some(p) = json {
+        std::fs::write(&p, serde_json::to_string_pretty(&report.json())?)
+            .with_context(|| format!("writing {}", p.display()))?;
+    }
+    Ok(0)
+}
+
+fn sim(
+    config: &std::path::Path,
+    duration: Option<f64>,
+    seed: Option<u64>,
+    telemetry: Option<PathBuf>,
+) -> anyhow::Result<u8> {
+    let mut cfg = Config::load(config)?;
+    if let Some(s) = seed {
+        cfg.set_seed(s);
+    }
+    let opts = RunOptions {
+        duration,
+        telemetry,
+        ..RunOptions::default()
+    };
+    let outcome = Simulation::new(&cfg)
+        .run(&opts)
+        .with_context(|| format!("simulating {}", config.display()))?;
+    print_summary(&cfg, &outcome.summary);
+    if let Some(p) = opts.telemetry.as_ref().or(cfg.telemetry.as_ref()) {
+        println!("telemetry: {}", p.display());
+    }
+    Ok(0)
+}
+
+fn probe(config: &std::path::Path) -> anyhow::Result<u8> {
+    let cfg = Config::load(config)?;
+    match crate::drivers::probe(&cfg.driver)? {
+        Some(report) => println!("{report}"),
+        None => println!("{}: driver \"sim\": no hardware to probe", config.display()),
+    }
+    Ok(0)
+}
+
+fn check_config(file: &std::path::Path) -> anyhow::Result<u8> {
+    let cfg = Config::load(file)?;
+    println!(
+        "{}: ok (plant {}, T_servo {} s, T_s {} s)",
+        file.display(),
+        cfg.plant.build().name(),
+        cfg.timing.servo_period,
+        cfg.timing.sample_period()
+    );
+    Ok(0)
 }
 
 /// `evompc run`: the signal handlers go in first, so that a signal at any moment of

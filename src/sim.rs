@@ -14,7 +14,7 @@ pub use crate::app::RunOptions;
 use crate::app::{self, AssembleError, Overrides, Planning};
 use crate::clock::Clock;
 use crate::config::Config;
-use crate::control::Control;
+use crate::control::{Control, ControlLoop};
 use crate::events::{Event, EventSink, StopReason};
 use crate::mpc::threaded::OptimizerSettings;
 use crate::outer::Outer;
@@ -124,16 +124,7 @@ impl Simulation {
             source,
         };
         let driver = app::sim_driver(&cfg, overrides.plant.as_ref()).map_err(|e| derr(0.0, e))?;
-        let planning = match (&cfg.controller, opts.threaded) {
-            (crate::config::ControllerSpec::Mpc(m), true) => Planning::Threaded {
-                settings: OptimizerSettings {
-                    generations: Some(m.generations),
-                    ..OptimizerSettings::default()
-                },
-                lockstep: true,
-            },
-            _ => Planning::Inline,
-        };
+        let planning = planning(&cfg, opts.threaded);
         // The schema is known only once the loop is assembled; the sink opens the CSV then.
         let sink = InlineSink {
             csv: None,
@@ -149,29 +140,13 @@ impl Simulation {
             .optimizer
             .map(|side| std::thread::spawn(move || side.run()));
 
-        let period = cfg.timing.servo_period;
-        let ratio = u64::from(cfg.timing.servo_per_sample);
         let ts = cfg.timing.sample_period();
         let samples = (duration / ts + 1e-9).floor() as u64;
-        let ticks = samples * ratio;
         control.arm(0.0).map_err(|e| derr(0.0, e))?;
-        let mut stopped = None;
-        for i in 0..=ticks {
-            match control.tick(i, 0) {
-                Control::Continue => {}
-                Control::Fault(e) => return Err(derr(i as f64 * period, e)),
-                Control::Stop(r) => {
-                    stopped = Some(control.finish(i as f64 * period, r));
-                    break;
-                }
-            }
-            if let Some(e) = control.sink_mut().error.take() {
-                return Err(e.into());
-            }
-        }
-        if stopped.is_none() {
-            control.finish(ticks as f64 * period, StopReason::Duration);
-        }
+        let stopped = run_ticks(
+            &mut control,
+            samples * u64::from(cfg.timing.servo_per_sample),
+        )?;
         let summary = control.summary(samples as f64 * ts);
         let sink = control.sink_mut();
         if let Some(s) = sink.csv.as_mut() {
@@ -190,4 +165,46 @@ impl Simulation {
             stopped,
         })
     }
+}
+
+/// Inline on the virtual clock, or (asked for) the daemon's optimizer thread in
+/// lock-step with K generations.
+fn planning(cfg: &Config, threaded: bool) -> Planning {
+    match (&cfg.controller, threaded) {
+        (crate::config::ControllerSpec::Mpc(m), true) => Planning::Threaded {
+            settings: OptimizerSettings {
+                generations: Some(m.generations),
+                ..OptimizerSettings::default()
+            },
+            lockstep: true,
+        },
+        _ => Planning::Inline,
+    }
+}
+
+/// Ticks `0..=ticks` on the virtual clock; the stop reason if the loop ended early.
+fn run_ticks(
+    control: &mut ControlLoop<InlineSink>,
+    ticks: u64,
+) -> Result<Option<StopReason>, SimError> {
+    let period = control.period();
+    for i in 0..=ticks {
+        let t = i as f64 * period;
+        match control.tick(i, 0) {
+            Control::Continue => {}
+            Control::Fault(source) => {
+                return Err(SimError::Driver {
+                    name: "sim".into(),
+                    t,
+                    source,
+                })
+            }
+            Control::Stop(r) => return Ok(Some(control.finish(t, r))),
+        }
+        if let Some(e) = control.sink_mut().error.take() {
+            return Err(e.into());
+        }
+    }
+    control.finish(ticks as f64 * period, StopReason::Duration);
+    Ok(None)
 }

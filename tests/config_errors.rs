@@ -122,3 +122,73 @@ fn missing_file_names_the_path() {
         "{err}"
     );
 }
+
+fn lab_job() -> String {
+    std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/beam.toml")).unwrap()
+}
+
+fn line_of(text: &str, needle: &str) -> usize {
+    text.lines().position(|l| l.starts_with(needle)).unwrap() + 1
+}
+
+#[test]
+fn a_real_time_optimizer_must_leave_a_tenth_of_t_c_idle() {
+    // The default optimizer priority (servo − 10) is real-time too.
+    let text = lab_job()
+        .replace("deadline_margin = 0.008", "deadline_margin = 0.003")
+        .replace("optimizer_priority = 70", "");
+    expect_error(
+        &text,
+        line_of(&text, "[mpc]"),
+        "mpc.deadline_margin",
+        "10 % of T_c",
+    );
+    // At normal priority a small margin is fine.
+    let ok = text.replace(
+        "servo_priority = 80",
+        "servo_priority = 80\noptimizer_priority = 0",
+    );
+    let cfg = parse(&ok).unwrap();
+    assert_eq!(cfg.daemon.optimizer_priority, None);
+    let cfg = parse(&lab_job()).unwrap();
+    assert_eq!(cfg.daemon.optimizer_priority, Some(70));
+}
+
+#[test]
+fn the_optimizer_runs_below_the_servo() {
+    let text = lab_job().replace("optimizer_priority = 70", "optimizer_priority = 85");
+    let line = line_of(&text, "optimizer_priority");
+    expect_error(
+        &text,
+        line,
+        "daemon.optimizer_priority",
+        "below servo_priority (80)",
+    );
+}
+
+#[test]
+fn plan_health_and_cpu_set_keys_are_checked() {
+    let pd_fallback = format!("{GOOD}\n[daemon]\nfallback = \"pd\"\n")
+        .replace("law = \"pd\"", "law = \"none\"")
+        .replace("[[servo.pd]]\nchannel = \"phi\"\nkp = 5.0\nkd = 0.6\n", "")
+        .replace("kind = \"pd\"", "kind = \"free\"");
+    let line = line_of(&pd_fallback, "fallback");
+    expect_error(
+        &pd_fallback,
+        line,
+        "daemon.fallback",
+        "needs servo.law = \"pd\"",
+    );
+    let both = format!("{GOOD}\n[daemon]\noptimizer_cpu = 1\noptimizer_cpus = [0, 1]\n");
+    let line = line_of(&both, "optimizer_cpus");
+    expect_error(&both, line, "daemon.optimizer_cpus", "not both");
+    let cfg = parse(&format!("{GOOD}\n[daemon]\noptimizer_cpus = [0, 1]\n")).unwrap();
+    assert_eq!(cfg.daemon.optimizer_cpus, vec![0, 1]);
+}
+
+#[test]
+fn reconnect_needs_a_board() {
+    let text = format!("{GOOD}\n[driver]\nkind = \"sim\"\non_fault = \"reconnect\"\n");
+    let line = line_of(&text, "on_fault");
+    expect_error(&text, line, "driver.on_fault", "needs a board");
+}

@@ -9,7 +9,9 @@ use std::time::{Duration, Instant};
 use serde_json::Value;
 
 mod common;
-use common::{assert_one_row_per_sample, beam_config, evompc, read_rows, scratch};
+use common::{
+    assert_one_row_per_sample, beam_config, evompc, evompc_run, kill, read_rows, scratch,
+};
 
 const FREE_10S: f64 = 0.05795;
 
@@ -17,10 +19,8 @@ const FREE_10S: f64 = 0.05795;
 fn daemon_damps_the_beam_in_real_time() {
     let (cfg, log) = beam_config("damp", "");
     let (tel, stats) = (scratch("damp.csv"), scratch("damp.json"));
-    let out = evompc()
-        .args(["run", "--config"])
-        .arg(&cfg)
-        .args(["--duration", "12", "--telemetry"])
+    let out = evompc_run(&cfg, "12")
+        .args(["--telemetry"])
         .arg(&tel)
         .arg("--stats-json")
         .arg(&stats)
@@ -86,10 +86,8 @@ fn slow_optimizer_misses_are_logged_counted_and_survived() {
         "optimizer_delay = 0.25\noptimizer_delay_after = 1.0",
     );
     let (tel, stats) = (scratch("slow.csv"), scratch("slow.json"));
-    let out = evompc()
-        .args(["run", "--config"])
-        .arg(&cfg)
-        .args(["--duration", "4", "--telemetry"])
+    let out = evompc_run(&cfg, "4")
+        .args(["--telemetry"])
         .arg(&tel)
         .arg("--stats-json")
         .arg(&stats)
@@ -146,10 +144,8 @@ fn slow_optimizer_misses_are_logged_counted_and_survived() {
 fn sigterm_stops_safely_and_keeps_all_telemetry() {
     let (cfg, _log) = beam_config("term", "");
     let (tel, stats) = (scratch("term.csv"), scratch("term.json"));
-    let mut child = evompc()
-        .args(["run", "--config"])
-        .arg(&cfg)
-        .args(["--duration", "60", "--telemetry"])
+    let mut child = evompc_run(&cfg, "60")
+        .args(["--telemetry"])
         .arg(&tel)
         .arg("--stats-json")
         .arg(&stats)
@@ -157,8 +153,7 @@ fn sigterm_stops_safely_and_keeps_all_telemetry() {
         .spawn()
         .unwrap();
     std::thread::sleep(Duration::from_millis(2500));
-    // SAFETY: kill(2) on our own child's pid.
-    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    kill(&child, libc::SIGTERM);
     let sent = Instant::now();
     let status = child.wait().unwrap();
     assert!(sent.elapsed() < Duration::from_secs(5));
@@ -202,10 +197,8 @@ fn a_broken_config_exits_with_the_setup_code() {
 fn a_dying_optimizer_thread_stops_the_rig_safely_with_exit_4() {
     let (cfg, _log) = beam_config("panic", "fail_optimizer_after = 1.0");
     let stats = scratch("panic.json");
-    let out = evompc()
-        .args(["run", "--config"])
-        .arg(&cfg)
-        .args(["--duration", "10", "--stats-json"])
+    let out = evompc_run(&cfg, "10")
+        .args(["--stats-json"])
         .arg(&stats)
         .output()
         .unwrap();
@@ -230,18 +223,11 @@ fn sighup_reopens_the_deadline_log() {
     // Misses start at t = 1.5 s; the log is moved away at 1 s, as logrotate does, then
     // SIGHUP: the records after it land in a new file at the configured path.
     let (cfg, log) = beam_config("hup", "optimizer_delay = 0.25\noptimizer_delay_after = 1.5");
-    let mut child = evompc()
-        .args(["run", "--config"])
-        .arg(&cfg)
-        .args(["--duration", "4"])
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut child = evompc_run(&cfg, "4").stderr(Stdio::null()).spawn().unwrap();
     std::thread::sleep(Duration::from_millis(1000));
     let rotated = log.with_extension("jsonl.1");
     let _ = std::fs::rename(&log, &rotated);
-    // SAFETY: kill(2) on our own child's pid.
-    unsafe { libc::kill(child.id() as i32, libc::SIGHUP) };
+    kill(&child, libc::SIGHUP);
     assert!(child.wait().unwrap().success());
     let text = std::fs::read_to_string(&log).expect("reopened at the configured path");
     assert!(

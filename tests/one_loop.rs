@@ -4,20 +4,19 @@
 //! writes telemetry byte-identical to `evompc sim` with the inline planner.
 
 use std::path::Path;
-use std::process::Command;
 
 use evompc::config::Config;
 use evompc::sim::{RunOptions, Simulation};
 
 mod common;
-use common::scratch;
+use common::{evompc, scratch};
 
 fn assert_threaded_equals_inline(name: &str, duration: f64) {
     let config = Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("config")
         .join(name);
     let inline = scratch(&format!("{name}.inline.csv"));
-    let out = Command::new(env!("CARGO_BIN_EXE_evompc"))
+    let out = evompc()
         .args(["sim", "--config"])
         .arg(&config)
         .args(["--duration", &duration.to_string(), "--telemetry"])

@@ -72,3 +72,46 @@ fn robot_free_stays_at_rest_on_the_first_corner() {
     let last = out.rows.last().unwrap().as_slice();
     assert!((last[xr] - (0.42 - 0.21)).abs() < 1e-9);
 }
+
+/// The figures `evompc sim` prints for every shipped MPC configuration (seed 1, each
+/// config's own duration), pinned to the last printed digit: any change to the loop, the
+/// hand-over or the EA that moves a result shows here.
+#[test]
+fn mpc_figures_are_unchanged_to_the_printed_digit() {
+    // (config, duration, mean |error|, max |error|, mean |u| per actuator in N·m)
+    let cases: [(&str, f64, &str, &str, &[&str]); 4] = [
+        (
+            "config/beam-mbpc.toml",
+            10.0,
+            "0.01620",
+            "0.10000",
+            &["5.16186"],
+        ),
+        (
+            "config/beam-shaper.toml",
+            15.0,
+            "0.01861",
+            "0.10000",
+            &["0.09954"],
+        ),
+        (
+            "config/robot-mpc.toml",
+            16.0,
+            "0.00564",
+            "0.03924",
+            &["1.54033", "0.58867"],
+        ),
+        ("config/beam.toml", 10.0, "0.04459", "0.10000", &["0.06951"]),
+    ];
+    for (config, duration, mean, max, mean_u) in cases {
+        let s = run(config, duration);
+        assert_eq!(
+            format!("{:.5}", s.mean_error),
+            mean,
+            "{config}: mean |error|"
+        );
+        assert_eq!(format!("{:.5}", s.max_error), max, "{config}: max |error|");
+        let got: Vec<String> = s.mean_abs_u.iter().map(|u| format!("{u:.5}")).collect();
+        assert_eq!(got, mean_u, "{config}: mean |u|");
+    }
+}

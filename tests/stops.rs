@@ -7,18 +7,16 @@
 
 use std::os::unix::process::CommandExt;
 use std::path::Path;
-use std::process::{Child, Stdio};
+use std::process::Stdio;
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
 mod common;
-use common::{assert_one_row_per_sample, beam_config, evompc, read_rows, scratch};
-
-fn kill(child: &Child, sig: i32) {
-    // SAFETY: kill(2) on our own child's pid.
-    unsafe { libc::kill(child.id() as i32, sig) };
-}
+use common::{
+    assert_one_row_per_sample, beam_config, evompc, evompc_run, futex_calls, kill, read_rows,
+    scratch, servo_tid, strace_available,
+};
 
 fn stats(path: &Path) -> Value {
     serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
@@ -140,10 +138,7 @@ fn a_stop_does_not_wait_for_a_long_interval() {
         .replace("sample_period = 0.04", "sample_period = 5.0")
         .replace("max_generations = 400\n", "");
     std::fs::write(&cfg, text).unwrap();
-    let child = evompc()
-        .args(["run", "--config"])
-        .arg(&cfg)
-        .args(["--duration", "60"])
+    let child = evompc_run(&cfg, "60")
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
@@ -176,10 +171,8 @@ fn starved(name: &str, fallback: &str) -> (std::process::Output, Value, std::pat
         scratch(&format!("{name}.csv")),
         scratch(&format!("{name}.json")),
     );
-    let out = evompc()
-        .args(["run", "--config"])
-        .arg(&cfg)
-        .args(["--duration", "4", "--telemetry"])
+    let out = evompc_run(&cfg, "4")
+        .args(["--telemetry"])
         .arg(&tel)
         .arg("--stats-json")
         .arg(&st)
@@ -237,51 +230,20 @@ fn a_starved_optimizer_with_fallback_stop_ends_the_run_with_exit_5() {
     assert_eq!(s["run"]["exit_code"], 5);
 }
 
-fn servo_tid(pid: u32) -> Option<u32> {
-    for e in std::fs::read_dir(format!("/proc/{pid}/task")).ok()? {
-        let e = e.ok()?;
-        let comm = std::fs::read_to_string(e.path().join("comm")).unwrap_or_default();
-        if comm.trim() == "evompc-servo" {
-            return e.file_name().to_str()?.parse().ok();
-        }
-    }
-    None
-}
-
 #[test]
 fn the_servo_thread_never_waits_on_a_futex() {
-    if std::process::Command::new("strace")
-        .arg("-V")
-        .output()
-        .is_err()
-    {
-        // .ci/run installs strace; a developer machine without it skips, saying so.
-        eprintln!("strace not installed: skipped");
+    if !strace_available() {
         return;
     }
     let (cfg, _log) = beam_config("futex", "");
-    let mut child = evompc()
-        .args(["run", "--config"])
-        .arg(&cfg)
-        .args(["--duration", "8"])
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut child = evompc_run(&cfg, "8").stderr(Stdio::null()).spawn().unwrap();
     std::thread::sleep(Duration::from_millis(1500));
     let tid = servo_tid(child.id()).expect("the servo thread is named evompc-servo");
     // Steady state: 2.5 s of hand-overs (about 30 plans) under the tracer.
     let trace = scratch("futex.trace");
     let status = std::process::Command::new("timeout")
-        .args([
-            "-s",
-            "INT",
-            "2.5",
-            "strace",
-            "-f",
-            "-e",
-            "trace=futex",
-            "-o",
-        ])
+        .args(["-s", "INT", "2.5", "strace", "--seccomp-bpf", "-f"])
+        .args(["-e", "trace=futex", "-o"])
         .arg(&trace)
         .args(["-p", &child.id().to_string()])
         .stderr(Stdio::null())
@@ -289,17 +251,11 @@ fn the_servo_thread_never_waits_on_a_futex() {
         .unwrap();
     assert!(status.code().is_some());
     assert!(child.wait().unwrap().success());
-    let text = std::fs::read_to_string(&trace).unwrap();
-    let servo: Vec<&str> = text
-        .lines()
-        .filter(|l| l.split_whitespace().next() == Some(&tid.to_string()))
-        .collect();
-    let waits: Vec<&&str> = servo.iter().filter(|l| l.contains("FUTEX_WAIT")).collect();
+    let (waits, wakes) = futex_calls(&trace, tid);
     assert!(waits.is_empty(), "the servo thread waited: {waits:?}");
-    let wakes = servo.iter().filter(|l| l.contains("FUTEX_WAKE")).count();
     assert!(
         wakes > 5,
-        "the servo woke the optimizer at hand-overs ({wakes} wakes)\n{text}"
+        "the servo woke the optimizer at hand-overs ({wakes} wakes)"
     );
 }
 

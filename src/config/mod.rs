@@ -208,84 +208,20 @@ impl Config {
         path: &Path,
         custom: Option<CustomModel>,
     ) -> Result<Config, ConfigError> {
-        let plant = plant_spec(&raw.plant, src, "plant", custom.as_ref())?;
+        let mut plant = plant_spec(&raw.plant, src, "plant", custom.as_ref())?;
         let model = raw
             .model
             .as_ref()
             .map(|m| plant_spec(m, src, "model", custom.as_ref()))
             .transpose()?;
         let plant_model = plant.build();
-
-        let servo_period = raw.timing.servo_period.0;
-        let servo_per_sample = match &raw.timing.sample_period {
-            None => 1,
-            Some(ts) => {
-                let ratio = ts.get_ref().0 / servo_period;
-                let n = ratio.round();
-                if n < 1.0 || (ratio - n).abs() > 1e-6 * n {
-                    return Err(src.at(
-                        ts,
-                        "timing.sample_period",
-                        format!(
-                            "must be an integer multiple of timing.servo_period ({servo_period} s), got {} s",
-                            ts.get_ref().0
-                        ),
-                    ));
-                }
-                n as u32
-            }
-        };
-        let timing = Timing {
-            servo_period,
-            servo_per_sample,
-        };
-
-        let servo = servo_spec(&raw, src, plant_model.as_ref(), servo_period)?;
-
-        let controller = match raw.controller.kind.get_ref() {
-            ControllerKind::Free => ControllerSpec::Free,
-            ControllerKind::Pd => {
-                let loops = match &servo.law {
-                    LawSpec::Pd(l) => l.len(),
-                    LawSpec::Direct => {
-                        return Err(src.at(
-                            &raw.controller.kind,
-                            "controller.kind",
-                            "\"pd\" needs servo.law = \"pd\" with [[servo.pd]] loops",
-                        ))
-                    }
-                };
-                let reference = match &raw.controller.reference {
-                    None => vec![0.0; loops],
-                    Some(r) if r.get_ref().len() == loops => {
-                        r.get_ref().iter().map(|v| v.0).collect()
-                    }
-                    Some(r) => {
-                        return Err(src.at(
-                            r,
-                            "controller.reference",
-                            format!(
-                                "needs {loops} entries (one per [[servo.pd]]), got {}",
-                                r.get_ref().len()
-                            ),
-                        ))
-                    }
-                };
-                ControllerSpec::Pd { reference }
-            }
-            ControllerKind::Mpc => ControllerSpec::Mpc(Box::new(mpc::mpc_spec(
-                &raw,
-                src,
-                model.as_ref().map(|m| (m.build(), m.substep)),
-                plant_model.as_ref(),
-                &servo,
-                timing.sample_period(),
-                &raw.controller.kind,
-            )?)),
-        };
-
+        let timing = timing_spec(&raw, src)?;
+        let servo = servo_spec(&raw, src, plant_model.as_ref(), timing.servo_period)?;
+        // Validated whatever the controller: a `[daemon]` key is wrong or right on its own.
+        let health = plan_health(&raw, src, &servo)?;
+        let controller =
+            controller_spec(&raw, src, model.as_ref(), &plant, &servo, &timing, health)?;
         let task = task_spec(&raw, src, plant_model.as_ref())?;
-        let mut plant = plant;
         if plant.kind == PlantKind::Arm
             && raw.plant.initial.is_none()
             && task == TaskSpec::Rectangle
@@ -297,30 +233,110 @@ impl Config {
             }
         }
         let seed = raw.run.seed.unwrap_or(1);
-        let driver = driver_spec(&raw, src, &plant, timing.servo_period, seed)?;
-        let daemon = daemon_spec(&raw, src, &servo)?;
-        let mut controller = controller;
-        if let ControllerSpec::Mpc(m) = &mut controller {
-            m.on_exhausted = raw.daemon.on_plan_exhausted;
-            m.health = daemon.1;
-        }
-        let daemon = daemon.0;
-
+        let daemon = daemon_spec(&raw, src)?;
+        check_rt_optimizer(&raw, src, &daemon, &controller, &timing)?;
         Ok(Config {
             path: path.to_path_buf(),
+            driver: driver_spec(&raw, src, &plant, timing.servo_period, seed)?,
+            daemon,
             plant,
             model,
             timing,
             servo,
             controller,
             task,
-            driver,
             telemetry: raw.logging.telemetry.map(PathBuf::from),
             duration: raw.run.duration.map(|d| d.0),
             seed,
-            daemon,
             daemon_duration: raw.daemon.duration.map(|d| d.0),
         })
+    }
+}
+
+fn timing_spec(raw: &RawConfig, src: &Source<'_>) -> Result<Timing, ConfigError> {
+    let servo_period = raw.timing.servo_period.0;
+    let servo_per_sample = match &raw.timing.sample_period {
+        None => 1,
+        Some(ts) => {
+            let ratio = ts.get_ref().0 / servo_period;
+            let n = ratio.round();
+            if n < 1.0 || (ratio - n).abs() > 1e-6 * n {
+                return Err(src.at(
+                    ts,
+                    "timing.sample_period",
+                    format!(
+                        "must be an integer multiple of timing.servo_period ({servo_period} s), got {} s",
+                        ts.get_ref().0
+                    ),
+                ));
+            }
+            n as u32
+        }
+    };
+    Ok(Timing {
+        servo_period,
+        servo_per_sample,
+    })
+}
+
+fn controller_spec(
+    raw: &RawConfig,
+    src: &Source<'_>,
+    model: Option<&PlantSpec>,
+    plant: &PlantSpec,
+    servo: &ServoSpec,
+    timing: &Timing,
+    health: crate::mpc::PlanHealthSpec,
+) -> Result<ControllerSpec, ConfigError> {
+    Ok(match raw.controller.kind.get_ref() {
+        ControllerKind::Free => ControllerSpec::Free,
+        ControllerKind::Pd => ControllerSpec::Pd {
+            reference: pd_reference(raw, src, servo)?,
+        },
+        ControllerKind::Mpc => {
+            let mut spec = mpc::mpc_spec(
+                raw,
+                src,
+                model.map(|m| (m.build(), m.substep)),
+                plant.build().as_ref(),
+                servo,
+                timing.sample_period(),
+                &raw.controller.kind,
+            )?;
+            spec.on_exhausted = raw.daemon.on_plan_exhausted;
+            spec.health = health;
+            ControllerSpec::Mpc(Box::new(spec))
+        }
+    })
+}
+
+/// `[controller] reference` of `kind = "pd"`: one constant per PD loop.
+fn pd_reference(
+    raw: &RawConfig,
+    src: &Source<'_>,
+    servo: &ServoSpec,
+) -> Result<Vec<f64>, ConfigError> {
+    let loops = match &servo.law {
+        LawSpec::Pd(l) => l.len(),
+        LawSpec::Direct => {
+            return Err(src.at(
+                &raw.controller.kind,
+                "controller.kind",
+                "\"pd\" needs servo.law = \"pd\" with [[servo.pd]] loops",
+            ))
+        }
+    };
+    match &raw.controller.reference {
+        None => Ok(vec![0.0; loops]),
+        Some(r) if r.get_ref().len() == loops => Ok(r.get_ref().iter().map(|v| v.0).collect()),
+        Some(r) => Err(src.at(
+            r,
+            "controller.reference",
+            format!(
+                "needs {loops} entries (one per [[servo.pd]]), got {}",
+                r.get_ref().len()
+            ),
+        )),
     }
 }
 
@@ -347,16 +363,18 @@ fn driver_spec(
         },
     };
     let board = board(raw, src, plant_spec.build().as_ref(), period)?;
-    let reconnect_attempts = match (&board, raw.driver.on_fault) {
-        (_, raw::OnFault::Exit) => 0,
-        (Board::Sim, raw::OnFault::Reconnect) => {
-            return Err(src.error(
-                None,
-                "driver.on_fault",
-                "\"reconnect\" needs a board; the simulated driver's faults are final",
-            ))
+    let reconnect_attempts = match &raw.driver.on_fault {
+        Some(f) if matches!(f.get_ref(), raw::OnFault::Reconnect) => {
+            if matches!(board, Board::Sim) {
+                return Err(src.at(
+                    f,
+                    "driver.on_fault",
+                    "\"reconnect\" needs a board; the simulated driver's faults are final",
+                ));
+            }
+            raw.driver.reconnect_attempts.unwrap_or(20).max(1)
         }
-        (_, raw::OnFault::Reconnect) => raw.driver.reconnect_attempts.unwrap_or(20).max(1),
+        _ => 0,
     };
     Ok(DriverSpec {
         board,
@@ -450,19 +468,19 @@ fn board(
     }
 }
 
-fn daemon_spec(
-    raw: &RawConfig,
-    src: &Source<'_>,
-    servo: &ServoSpec,
-) -> Result<(DaemonSpec, crate::mpc::PlanHealthSpec), ConfigError> {
+fn daemon_spec(raw: &RawConfig, src: &Source<'_>) -> Result<DaemonSpec, ConfigError> {
     let d = &raw.daemon;
     // 0 means "no real-time priority", which is also the default.
     let servo_priority = d.servo_priority.map(|v| v.0).filter(|&v| v > 0);
-    let optimizer_priority = d
-        .optimizer_priority
-        .as_ref()
-        .map(|v| v.get_ref().0)
-        .filter(|&v| v > 0);
+    // Measured under load (docs/daemon.md): at normal priority a starved optimizer had 32
+    // of 659 plans on time, at SCHED_FIFO below the servo 741 of 750. So by default it
+    // runs 10 below the servo; `optimizer_priority = 0` asks for normal scheduling.
+    let optimizer_priority = match &d.optimizer_priority {
+        Some(p) => Some(p.get_ref().0).filter(|&v| v > 0),
+        None => servo_priority
+            .map(|s| s.saturating_sub(10))
+            .filter(|&v| v > 0),
+    };
     if let (Some(o), Some(s), Some(span)) =
         (optimizer_priority, servo_priority, &d.optimizer_priority)
     {
@@ -488,6 +506,60 @@ fn daemon_spec(
         }
         optimizer_cpus = set.get_ref().clone();
     }
+    Ok(DaemonSpec {
+        servo_priority,
+        optimizer_priority,
+        optimizer_policy: d.optimizer_policy,
+        servo_cpu: d.servo_cpu,
+        optimizer_cpus,
+        lock_memory: d.lock_memory.unwrap_or(true),
+        deadline_log: d.deadline_log.as_ref().map(PathBuf::from),
+        summary_interval: d.summary_interval.map(|v| v.0).unwrap_or(10.0),
+        max_generations: d.max_generations,
+        optimizer_delay: d.optimizer_delay.map(|v| v.0).unwrap_or(0.0),
+        optimizer_delay_after: d.optimizer_delay_after.map(|v| v.0).unwrap_or(0.0),
+        fail_optimizer_after: d.fail_optimizer_after.map(|v| v.0),
+    })
+}
+
+/// A real-time optimizer runs until each deadline, and Linux lets real-time threads have
+/// at most `sched_rt_runtime_us` (95 % by default) of a CPU per second before it freezes
+/// every real-time thread on that CPU — the servo's too, if it shares it — for the rest of
+/// the second. So at a real-time priority the search must leave a tenth of every T_c idle.
+fn check_rt_optimizer(
+    raw: &RawConfig,
+    src: &Source<'_>,
+    daemon: &DaemonSpec,
+    controller: &ControllerSpec,
+    timing: &Timing,
+) -> Result<(), ConfigError> {
+    let (Some(prio), ControllerSpec::Mpc(m)) = (daemon.optimizer_priority, controller) else {
+        return Ok(());
+    };
+    let tc = timing.sample_period() * f64::from(m.interval);
+    if m.deadline_margin >= 0.1 * tc - 1e-12 {
+        return Ok(());
+    }
+    let msg = format!(
+        "with the optimizer at real-time priority {prio}, must be at least 10 % of T_c = {tc} s \
+         ({} s), got {} s: a search that fills its CPU trips the kernel's RT throttling, which \
+         freezes the servo too; raise it, or set [daemon] optimizer_priority = 0",
+        0.1 * tc,
+        m.deadline_margin
+    );
+    Err(match &raw.mpc {
+        Some(table) => src.at(table, "mpc.deadline_margin", msg),
+        None => src.error(None, "mpc.deadline_margin", msg),
+    })
+}
+
+/// `[daemon] max_bad_intervals` and `fallback`: the MPC's plan-health policy.
+fn plan_health(
+    raw: &RawConfig,
+    src: &Source<'_>,
+    servo: &ServoSpec,
+) -> Result<crate::mpc::PlanHealthSpec, ConfigError> {
+    let d = &raw.daemon;
     let fallback = d
         .fallback
         .as_ref()
@@ -498,27 +570,10 @@ fn daemon_spec(
             return Err(src.at(f, "daemon.fallback", "\"pd\" needs servo.law = \"pd\""));
         }
     }
-    let health = crate::mpc::PlanHealthSpec {
+    Ok(crate::mpc::PlanHealthSpec {
         max_bad_intervals: d.max_bad_intervals.filter(|&n| n > 0),
         fallback,
-    };
-    Ok((
-        DaemonSpec {
-            servo_priority,
-            optimizer_priority,
-            optimizer_policy: d.optimizer_policy,
-            servo_cpu: d.servo_cpu,
-            optimizer_cpus,
-            lock_memory: d.lock_memory.unwrap_or(true),
-            deadline_log: d.deadline_log.as_ref().map(PathBuf::from),
-            summary_interval: d.summary_interval.map(|v| v.0).unwrap_or(10.0),
-            max_generations: d.max_generations,
-            optimizer_delay: d.optimizer_delay.map(|v| v.0).unwrap_or(0.0),
-            optimizer_delay_after: d.optimizer_delay_after.map(|v| v.0).unwrap_or(0.0),
-            fail_optimizer_after: d.fail_optimizer_after.map(|v| v.0),
-        },
-        health,
-    ))
+    })
 }
 
 fn parse_raw(src: &Source<'_>) -> Result<RawConfig, ConfigError> {
@@ -647,9 +702,24 @@ fn servo_spec(
     model: &dyn Model,
     servo_period: f64,
 ) -> Result<ServoSpec, ConfigError> {
-    let inputs = model.input_dim();
-    let dof = model.dof();
-    let names = model.state_names();
+    let (velocity, filter) = velocity_spec(raw, src, servo_period)?;
+    let law = law_spec(raw, src, model, velocity)?;
+    let (torque_limit, rate_limit) = limits_spec(raw, src, model.input_dim())?;
+    Ok(ServoSpec {
+        law,
+        filter,
+        velocity,
+        torque_limit,
+        rate_limit,
+    })
+}
+
+/// `[servo.velocity]`: the default rate source and the filter at T_servo.
+fn velocity_spec(
+    raw: &RawConfig,
+    src: &Source<'_>,
+    servo_period: f64,
+) -> Result<(VelocitySource, FilterSpec), ConfigError> {
     let (velocity, filter) = match &raw.servo.velocity {
         None => (
             VelocitySource::Filter,
@@ -676,6 +746,19 @@ fn servo_spec(
             (source, filter)
         }
     };
+    Ok((velocity, filter))
+}
+
+/// `servo.law` and its `[[servo.pd]]` loops, channels resolved against the model.
+fn law_spec(
+    raw: &RawConfig,
+    src: &Source<'_>,
+    model: &dyn Model,
+    velocity: VelocitySource,
+) -> Result<LawSpec, ConfigError> {
+    let inputs = model.input_dim();
+    let dof = model.dof();
+    let names = model.state_names();
     let law = match raw.servo.law {
         LawKind::None => LawSpec::Direct,
         LawKind::Pd => {
@@ -718,6 +801,16 @@ fn servo_spec(
             LawSpec::Pd(loops)
         }
     };
+    Ok(law)
+}
+
+/// `[servo.limits]`: amplitude and rate bounds, one per actuator.
+#[allow(clippy::type_complexity)]
+fn limits_spec(
+    raw: &RawConfig,
+    src: &Source<'_>,
+    inputs: usize,
+) -> Result<(Vec<Option<f64>>, Vec<Option<f64>>), ConfigError> {
     let per_input = |v: &Option<Spanned<Vec<raw::Positive>>>,
                      key: &str|
      -> Result<Vec<Option<f64>>, ConfigError> {
@@ -736,19 +829,12 @@ fn servo_spec(
             )),
         }
     };
-    let (torque_limit, rate_limit) = match &raw.servo.limits {
+    Ok(match &raw.servo.limits {
         None => (vec![None; inputs], vec![None; inputs]),
         Some(l) => (
             per_input(&l.torque, "servo.limits.torque")?,
             per_input(&l.rate, "servo.limits.rate")?,
         ),
-    };
-    Ok(ServoSpec {
-        law,
-        filter,
-        velocity,
-        torque_limit,
-        rate_limit,
     })
 }
 

@@ -25,6 +25,13 @@ fn norm(n: NormKind) -> Norm {
         NormKind::Square => Norm::Square,
     }
 }
+/// What every part of `[mpc]` is validated against.
+struct Ctx<'a> {
+    src: &'a Source<'a>,
+    mpc: &'a RawMpc,
+    span: &'a Spanned<RawMpc>,
+    model: &'a dyn Model,
+}
 
 pub(super) fn mpc_spec(
     raw: &RawConfig,
@@ -46,7 +53,6 @@ pub(super) fn mpc_spec(
             "\"mpc\" needs a [model] table (the prediction model)",
         ));
     };
-    let names = m.state_names();
     let dof = m.dof();
     if dof != plant.dof() {
         return Err(src.at(
@@ -64,7 +70,41 @@ pub(super) fn mpc_spec(
         Some(h) => return Err(src.at(h, "mpc.interval", "H must be >= 1")),
     };
     let generations = mpc.generations.as_ref().map(|k| *k.get_ref()).unwrap_or(8);
+    let c = Ctx {
+        src,
+        mpc,
+        span: mpc_s,
+        model: m.as_ref(),
+    };
+    let blocks = blocks(&c, interval)?;
+    let cost = cost(&c, blocks.len(), blocks[0].horizon)?;
+    let inner = inner(&c, servo, ts)?;
+    let realign = realign(&c, servo)?;
+    let optimizer = optimizer(&c)?;
 
+    Ok(MpcSpec {
+        model: m.clone(),
+        model_substep,
+        optimizer,
+        horizon: mpc.horizon,
+        interval,
+        generations,
+        setpoint: mpc.setpoint,
+        feedback: mpc.feedback,
+        realign,
+        blocks,
+        cost,
+        inner,
+        deadline_margin: mpc.deadline_margin.map(|d| d.0).unwrap_or(0.002),
+        // Set from `[daemon]` by the caller.
+        on_exhausted: Default::default(),
+        health: Default::default(),
+    })
+}
+
+/// `[[mpc.input]]`: one decision block per model input.
+fn blocks(c: &Ctx<'_>, interval: u32) -> Result<Vec<InputBlock>, ConfigError> {
+    let (src, mpc, mpc_s, m) = (c.src, c.mpc, c.span, c.model);
     if mpc.input.len() != m.input_dim() {
         return Err(src.at(
             mpc_s,
@@ -123,7 +163,13 @@ pub(super) fn mpc_spec(
             format!("\"pinned\" needs N_u > H (N_u = {horizon_len}, H = {interval})"),
         ));
     }
+    Ok(blocks)
+}
 
+/// `[[mpc.track]]`: the tracked outputs and their references.
+fn track(c: &Ctx<'_>) -> Result<Vec<TrackTerm>, ConfigError> {
+    let (src, mpc, mpc_s, m) = (c.src, c.mpc, c.span, c.model);
+    let names = m.state_names();
     let outputs = m.output_names();
     let mut track = Vec::new();
     for (i, t) in mpc.track.iter().enumerate() {
@@ -169,10 +215,18 @@ pub(super) fn mpc_spec(
     if track.is_empty() {
         return Err(src.at(mpc_s, "mpc.track", "needs at least one [[mpc.track]] term"));
     }
+    Ok(track)
+}
+
+/// The cost: tracking, increment and penalty terms.
+fn cost(c: &Ctx<'_>, inputs: usize, horizon_len: usize) -> Result<Cost, ConfigError> {
+    let (src, mpc, mpc_s, m) = (c.src, c.mpc, c.span, c.model);
+    let names = m.state_names();
+    let track = track(c)?;
     let mut increments = Vec::new();
     for (i, t) in mpc.increment.iter().enumerate() {
         let r = t.get_ref();
-        if r.input as usize >= blocks.len() {
+        if r.input as usize >= inputs {
             return Err(src.at(
                 t,
                 &format!("mpc.increment[{i}].input"),
@@ -215,7 +269,12 @@ pub(super) fn mpc_spec(
     if cost.from > horizon_len {
         return Err(src.at(mpc_s, "mpc.cost_from", "must not exceed N_u"));
     }
+    Ok(cost)
+}
 
+/// `predict_inner`: the servo's PD loops inside the prediction (the reference shaper).
+fn inner(c: &Ctx<'_>, servo: &ServoSpec, ts: f64) -> Result<Option<InnerPrediction>, ConfigError> {
+    let (src, mpc, mpc_s, m) = (c.src, c.mpc, c.span, c.model);
     let pd_loops = match &servo.law {
         LawSpec::Pd(l) => Some(l),
         LawSpec::Direct => None,
@@ -254,7 +313,18 @@ pub(super) fn mpc_spec(
     } else {
         None
     };
+    Ok(inner)
+}
 
+/// `realign`: where each model state comes from at an interval boundary.
+fn realign(c: &Ctx<'_>, servo: &ServoSpec) -> Result<Vec<RealignSource>, ConfigError> {
+    let (src, mpc, m) = (c.src, c.mpc, c.model);
+    let names = m.state_names();
+    let dof = m.dof();
+    let pd_loops = match &servo.law {
+        LawSpec::Pd(l) => Some(l),
+        LawSpec::Direct => None,
+    };
     let mut realign: Vec<RealignSource> = (0..names.len())
         .map(|s| {
             if s < dof {
@@ -305,7 +375,12 @@ pub(super) fn mpc_spec(
             realign[s] = *source;
         }
     }
+    Ok(realign)
+}
 
+/// The optimizer and its settings.
+fn optimizer(c: &Ctx<'_>) -> Result<OptimizerSpec, ConfigError> {
+    let (src, mpc, mpc_s) = (c.src, c.mpc, c.span);
     let optimizer = match mpc.optimizer {
         OptimizerKind::Ea => {
             let mut s = EaSettings::chapter(None);
@@ -356,23 +431,5 @@ pub(super) fn mpc_spec(
             OptimizerSpec::Grad(g)
         }
     };
-
-    Ok(MpcSpec {
-        model: m.clone(),
-        model_substep,
-        optimizer,
-        horizon: mpc.horizon,
-        interval,
-        generations,
-        setpoint: mpc.setpoint,
-        feedback: mpc.feedback,
-        realign,
-        blocks,
-        cost,
-        inner,
-        deadline_margin: mpc.deadline_margin.map(|d| d.0).unwrap_or(0.002),
-        // Set from `[daemon]` by the caller.
-        on_exhausted: Default::default(),
-        health: Default::default(),
-    })
+    Ok(optimizer)
 }

@@ -327,8 +327,7 @@ pub struct RawDriver {
     #[serde(default)]
     pub fallback: Fallback,
     /// What a driver fault at run time does.
-    #[serde(default)]
-    pub on_fault: OnFault,
+    pub on_fault: Option<Spanned<OnFault>>,
     /// Reconnect attempts before giving up (with `on_fault = "reconnect"`).
     pub reconnect_attempts: Option<u32>,
     /// `[driver.odrive]`.

@@ -74,29 +74,16 @@ pub fn parse_cyclictest(text: &str) -> Option<Cyclic> {
 }
 
 /// Runs the daemon on `cfg` for `duration` s with cyclictest beside it at the servo's
-/// priority and period; returns the report.
+/// priority and period; prints and returns the report.
 pub fn bench(cfg: &Config, duration: f64, out: Option<PathBuf>) -> Result<Value, DaemonError> {
-    let period_us = (cfg.timing.servo_period * 1e6).round() as u64;
-    let prio = cfg.daemon.servo_priority.unwrap_or(0);
-    let cyclic = Command::new("cyclictest")
-        .args(["-m", "-q", "-t", "1", "-h", "5000"])
-        .arg(format!("-p{prio}"))
-        .arg(format!("-i{period_us}"))
-        .arg(format!("-D{}s", duration.ceil() as u64))
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn();
-    let stats_path = std::env::temp_dir().join(format!("evompc-bench-{}.json", std::process::id()));
+    let cyclic = spawn_cyclictest(cfg, duration);
     let outcome = run(
         cfg,
         &RunOptions {
             duration: Some(duration),
-            telemetry: None,
-            stats_json: Some(stats_path.clone()),
             ..RunOptions::default()
         },
     )?;
-    let _ = std::fs::remove_file(&stats_path);
     let cyclic = match cyclic {
         Ok(child) => child
             .wait_with_output()
@@ -107,14 +94,41 @@ pub fn bench(cfg: &Config, duration: f64, out: Option<PathBuf>) -> Result<Value,
             None
         }
     };
-    let s = &outcome.stats;
-    let report = json!({
+    let report = report(cfg, duration, &outcome.stats, cyclic.as_ref());
+    print_report(&report);
+    if let Some(p) = out {
+        std::fs::write(
+            &p,
+            serde_json::to_string_pretty(&report).unwrap_or_default(),
+        )
+        .map_err(|e| DaemonError::Io(format!("{}: {e}", p.display())))?;
+    }
+    Ok(report)
+}
+
+fn spawn_cyclictest(cfg: &Config, duration: f64) -> std::io::Result<std::process::Child> {
+    Command::new("cyclictest")
+        .args(["-m", "-q", "-t", "1", "-h", "5000"])
+        .arg(format!("-p{}", cfg.daemon.servo_priority.unwrap_or(0)))
+        .arg(format!(
+            "-i{}",
+            (cfg.timing.servo_period * 1e6).round() as u64
+        ))
+        .arg(format!("-D{}s", duration.ceil() as u64))
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+}
+
+/// The report document from the daemon's stats and cyclictest's figures.
+fn report(cfg: &Config, duration: f64, s: &Value, cyclic: Option<&Cyclic>) -> Value {
+    json!({
         "config": cfg.path.display().to_string(),
         "duration_s": duration,
-        "servo_period_us": period_us,
-        "priority": prio,
+        "servo_period_us": (cfg.timing.servo_period * 1e6).round() as u64,
+        "priority": cfg.daemon.servo_priority.unwrap_or(0),
         "evompc_wake_latency_us": s["servo"]["wake_latency_us"],
-        "cyclictest_latency_us": cyclic.as_ref().map(|c| json!({"p50": c.p50, "p99": c.p99, "max": c.max, "count": c.count})),
+        "cyclictest_latency_us": cyclic.map(|c| json!({"p50": c.p50, "p99": c.p99, "max": c.max, "count": c.count})),
         "tick_us": s["servo"]["tick_us"],
         "read_us": s["servo"]["read_us"],
         "compute_us": s["servo"]["compute_us"],
@@ -125,50 +139,35 @@ pub fn bench(cfg: &Config, duration: f64, out: Option<PathBuf>) -> Result<Value,
         "slack_at_handover_us": s["optimizer"]["slack_at_handover_us"],
         "misses": s["misses"],
         "preempt_rt": s["run"]["preempt_rt"],
-    });
+        "optimizer_rt": s["run"]["rt"]["optimizer"],
+    })
+}
+
+fn print_report(report: &Value) {
     let f = |v: &Value, k: &str| {
         v[k].as_f64()
             .map(|x| format!("{x:.1}"))
             .unwrap_or_else(|| "-".into())
     };
-    let w = &report["evompc_wake_latency_us"];
-    let c = &report["cyclictest_latency_us"];
-    let t = &report["tick_us"];
-    let g = &report["generations_per_interval"];
     println!("{:<34} {:>8} {:>8} {:>8}", "", "p50", "p99", "max");
-    println!(
-        "{:<34} {:>8} {:>8} {:>8}",
-        "evompc servo wake latency (µs)",
-        f(w, "p50"),
-        f(w, "p99"),
-        f(w, "max")
-    );
-    println!(
-        "{:<34} {:>8} {:>8} {:>8}",
-        "cyclictest, same run (µs)",
-        f(c, "p50"),
-        f(c, "p99"),
-        f(c, "max")
-    );
-    println!(
-        "{:<34} {:>8} {:>8} {:>8}",
-        "servo tick read+compute+write (µs)",
-        f(t, "p50"),
-        f(t, "p99"),
-        f(t, "max")
-    );
+    for (name, key) in [
+        ("evompc servo wake latency (µs)", "evompc_wake_latency_us"),
+        ("cyclictest, same run (µs)", "cyclictest_latency_us"),
+        ("servo tick read+compute+write (µs)", "tick_us"),
+    ] {
+        let v = &report[key];
+        println!(
+            "{name:<34} {:>8} {:>8} {:>8}",
+            f(v, "p50"),
+            f(v, "p99"),
+            f(v, "max")
+        );
+    }
+    let g = &report["generations_per_interval"];
     println!(
         "optimizer generations per T_c ({} ms): min {} median {} max {}; overruns {}",
         report["interval_ms"], g["min"], g["median"], g["max"], report["overruns"]
     );
-    if let Some(p) = out {
-        std::fs::write(
-            &p,
-            serde_json::to_string_pretty(&report).unwrap_or_default(),
-        )
-        .map_err(|e| DaemonError::Io(format!("{}: {e}", p.display())))?;
-    }
-    Ok(report)
 }
 
 #[cfg(test)]

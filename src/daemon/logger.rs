@@ -335,51 +335,80 @@ impl Throttle {
     }
 }
 
+/// The logger's files and its warning throttle.
+struct Outputs {
+    csv: Option<CsvSink>,
+    log: Option<MissLog>,
+    throttle: Throttle,
+}
+
+impl Outputs {
+    fn open(cfg: &LoggerConfig) -> Result<Self, LoggerError> {
+        Ok(Outputs {
+            csv: match &cfg.telemetry {
+                Some(p) => Some(CsvSink::create(p, &cfg.schema)?),
+                None => None,
+            },
+            log: match &cfg.deadline_log {
+                Some(p) => Some(MissLog::open(p)?),
+                None => None,
+            },
+            throttle: Throttle {
+                last: None,
+                suppressed: 0,
+            },
+        })
+    }
+
+    /// Appends a record to the deadline-miss log, if there is one.
+    fn record(&mut self, v: &Value) -> Result<(), LoggerError> {
+        match self.log.as_mut() {
+            Some(l) => l.write(v),
+            None => Ok(()),
+        }
+    }
+
+    fn flush(&mut self) -> Result<(), LoggerError> {
+        if let Some(s) = self.csv.as_mut() {
+            s.flush()?;
+        }
+        if let Some(l) = self.log.as_mut() {
+            l.flush()?;
+        }
+        Ok(())
+    }
+
+    /// SIGHUP: the miss log was moved away (logrotate); start a new one at its path.
+    fn reopen(&mut self, cfg: &LoggerConfig) -> Result<(), LoggerError> {
+        if let (Some(l), Some(p)) = (self.log.as_mut(), cfg.deadline_log.as_ref()) {
+            l.flush()?;
+            *l = MissLog::open(p)?;
+            tracing::info!("reopened {}", p.display());
+        }
+        Ok(())
+    }
+}
+
 /// Drains `rx` until the servo is done, then returns the statistics.
 pub fn logger_loop(
     cfg: LoggerConfig,
     mut rx: rtrb::Consumer<Event>,
     flags: LoggerFlags,
 ) -> Result<Stats, LoggerError> {
-    let mut sink = match &cfg.telemetry {
-        Some(p) => Some(CsvSink::create(p, &cfg.schema)?),
-        None => None,
-    };
-    let mut log = match &cfg.deadline_log {
-        Some(p) => Some(MissLog::open(p)?),
-        None => None,
-    };
+    let mut out = Outputs::open(&cfg)?;
     let mut stats = Stats::new();
-    let mut throttle = Throttle {
-        last: None,
-        suppressed: 0,
-    };
     let summary_every = Duration::from_secs_f64(cfg.summary_interval);
     let mut last_summary = Instant::now();
     let mut last_flush = Instant::now();
-    loop {
-        if flags.shared.abort.load(Ordering::Relaxed) {
-            break;
-        }
+    while !flags.shared.abort.load(Ordering::Relaxed) {
         if flags.shared.reopen.swap(false, Ordering::Relaxed) {
-            if let (Some(l), Some(p)) = (log.as_mut(), cfg.deadline_log.as_ref()) {
-                l.flush()?;
-                *l = MissLog::open(p)?;
-                tracing::info!("reopened {}", p.display());
-            }
+            out.reopen(&cfg)?;
         }
         let done = flags.done.load(Ordering::Acquire);
         let mut n = 0;
         while let Ok(e) = rx.pop() {
             n += 1;
-            handle(
-                &cfg,
-                e,
-                &mut stats,
-                sink.as_mut(),
-                log.as_mut(),
-                &mut throttle,
-            )?;
+            handle(&cfg, e, &mut stats, &mut out)?;
         }
         if last_summary.elapsed() >= summary_every {
             tracing::info!("{}", stats.one_line());
@@ -387,12 +416,7 @@ pub fn logger_loop(
         }
         if last_flush.elapsed() >= Duration::from_secs(1) {
             // Bounded data loss on a crash: at most a second of telemetry.
-            if let Some(s) = sink.as_mut() {
-                s.flush()?;
-            }
-            if let Some(l) = log.as_mut() {
-                l.flush()?;
-            }
+            out.flush()?;
             last_flush = Instant::now();
         }
         if done && n == 0 {
@@ -402,12 +426,7 @@ pub fn logger_loop(
             std::thread::sleep(Duration::from_millis(2));
         }
     }
-    if let Some(s) = sink.as_mut() {
-        s.flush()?;
-    }
-    if let Some(l) = log.as_mut() {
-        l.flush()?;
-    }
+    out.flush()?;
     tracing::info!("{}", stats.one_line());
     let dropped = flags.dropped.load(Ordering::Relaxed);
     if dropped > 0 {
@@ -420,17 +439,14 @@ fn handle(
     cfg: &LoggerConfig,
     e: Event,
     stats: &mut Stats,
-    sink: Option<&mut CsvSink>,
-    log: Option<&mut MissLog>,
-    throttle: &mut Throttle,
+    out: &mut Outputs,
 ) -> Result<(), LoggerError> {
-    let us = |ns: i64| ns as f64 / 1000.0;
     match e {
         Event::Tick(t) => stats.tick(&t),
         Event::Row(row) => {
             stats.rows += 1;
             stats.last_row_t = row.as_slice().first().copied();
-            if let Some(s) = sink {
+            if let Some(s) = out.csv.as_mut() {
                 s.write(&row)?;
             }
         }
@@ -440,34 +456,12 @@ fn handle(
             missed,
             late_ns,
             times,
-        } => {
-            stats.overruns += 1;
-            stats.missed_cycles += missed;
-            let sample = (t / cfg.sample_period).floor() as u64;
-            if let Some(l) = log {
-                l.write(&json!({
-                    "t": t, "kind": "overrun", "tick": tick, "sample": sample,
-                    "interval": sample / cfg.interval.max(1),
-                    "lateness_us": us(late_ns), "missed_cycles": missed,
-                    "generations": null,
-                    "read_us": us(times.read_ns), "compute_us": us(times.compute_ns), "write_us": us(times.write_ns),
-                }))?;
-            }
-            throttle.warn(|| {
-                format!(
-                    "servo overrun at t = {t:.3} s: woke {:.0} µs late, {missed} cycle(s) of {:.0} µs skipped",
-                    us(late_ns),
-                    cfg.servo_period * 1e6
-                )
-            });
-        }
-        Event::Notice(n) => notice(cfg, n, stats, log, throttle)?,
+        } => overrun(cfg, stats, out, (t, tick, missed, late_ns), times)?,
+        Event::Notice(n) => notice(cfg, n, stats, out)?,
         Event::Fault { t, cause } => {
             stats.faults += 1;
             tracing::error!("driver fault at t = {t:.3} s: {cause}; actuator commanded safe; reopening the link");
-            if let Some(l) = log {
-                l.write(&json!({"t": t, "kind": "driver_fault", "cause": cause.to_string()}))?;
-            }
+            out.record(&json!({"t": t, "kind": "driver_fault", "cause": cause.to_string()}))?;
         }
         Event::Reconnected {
             t,
@@ -476,29 +470,24 @@ fn handle(
         } => {
             stats.reconnects += 1;
             tracing::warn!("reconnected and re-armed at t = {t:.3} s after {attempts} attempt(s), {outage:.2} s without control");
-            if let Some(l) = log {
-                l.write(
-                    &json!({"t": t, "kind": "reconnect", "attempts": attempts, "outage_s": outage}),
-                )?;
-            }
+            out.record(
+                &json!({"t": t, "kind": "reconnect", "attempts": attempts, "outage_s": outage}),
+            )?;
         }
         Event::Stopped {
             t,
             reason,
             last_command,
         } => {
-            match &reason {
-                StopReason::Fault(e) => tracing::error!(
-                    "servo stopped at t = {t:.3} s: driver fault: {e}; actuator commanded safe"
-                ),
-                StopReason::NonFinite | StopReason::PlanHealth => tracing::error!(
-                    "servo stopped at t = {t:.3} s: {}; actuator commanded safe",
-                    reason_text(&reason)
-                ),
-                r => tracing::info!(
+            let log = |r: &StopReason| {
+                format!(
                     "servo stopped at t = {t:.3} s: {}; actuator commanded safe",
                     reason_text(r)
-                ),
+                )
+            };
+            match &reason {
+                StopReason::Duration | StopReason::Signal(_) => tracing::info!("{}", log(&reason)),
+                _ => tracing::error!("{}", log(&reason)),
             }
             stats.stop = Some((t, reason, last_command.torque[..last_command.n].to_vec()));
         }
@@ -506,14 +495,77 @@ fn handle(
     Ok(())
 }
 
+/// A servo overrun: counted, logged with the previous tick's phase times, warned about.
+fn overrun(
+    cfg: &LoggerConfig,
+    stats: &mut Stats,
+    out: &mut Outputs,
+    (t, tick, missed, late_ns): (f64, u64, u64, i64),
+    times: TickTimes,
+) -> Result<(), LoggerError> {
+    let us = |ns: i64| ns as f64 / 1000.0;
+    stats.overruns += 1;
+    stats.missed_cycles += missed;
+    let sample = (t / cfg.sample_period).floor() as u64;
+    out.record(&json!({
+        "t": t, "kind": "overrun", "tick": tick, "sample": sample,
+        "interval": sample / cfg.interval.max(1),
+        "lateness_us": us(late_ns), "missed_cycles": missed,
+        "generations": null,
+        "read_us": us(times.read_ns), "compute_us": us(times.compute_ns), "write_us": us(times.write_ns),
+    }))?;
+    out.throttle.warn(|| {
+        format!(
+            "servo overrun at t = {t:.3} s: woke {:.0} µs late, {missed} cycle(s) of {:.0} µs skipped",
+            us(late_ns),
+            cfg.servo_period * 1e6
+        )
+    });
+    Ok(())
+}
+
+/// An MPC deadline miss: counted, logged, warned about (throttled).
+fn miss(
+    stats: &mut Stats,
+    out: &mut Outputs,
+    kind: MissKind,
+    (t, sample, interval): (f64, u64, u64),
+    lateness_ns: i64,
+    generations: u32,
+) -> Result<(), LoggerError> {
+    let us = |ns: i64| ns as f64 / 1000.0;
+    match kind {
+        MissKind::LatePlan => stats.misses_late += 1,
+        MissKind::OptimizerBusy => stats.misses_busy += 1,
+        MissKind::PlanExhausted => stats.misses_exhausted += 1,
+    }
+    out.record(&json!({
+        "t": t, "kind": kind.as_str(), "sample": sample, "interval": interval,
+        "lateness_us": us(lateness_ns), "missed_cycles": null,
+        "generations": generations,
+        "read_us": null, "compute_us": null, "write_us": null,
+    }))?;
+    out.throttle.warn(|| match kind {
+                MissKind::LatePlan => format!(
+                    "deadline miss at t = {t:.3} s (interval {interval}): plan {:.0} µs late after {generations} generations; playing the previous plan's tail",
+                    us(lateness_ns)
+                ),
+                MissKind::OptimizerBusy => format!(
+                    "deadline miss at t = {t:.3} s (interval {interval}): optimizer still busy, interval skipped"
+                ),
+                MissKind::PlanExhausted => format!(
+                    "deadline miss at t = {t:.3} s (interval {interval}): no plan covers this sample; safe action in force"
+                ),
+            });
+    Ok(())
+}
+
 fn notice(
     cfg: &LoggerConfig,
     n: Notice,
     stats: &mut Stats,
-    log: Option<&mut MissLog>,
-    throttle: &mut Throttle,
+    out: &mut Outputs,
 ) -> Result<(), LoggerError> {
-    let us = |ns: i64| ns as f64 / 1000.0;
     match n {
         Notice::Plan {
             accepted,
@@ -535,33 +587,14 @@ fn notice(
             interval,
             lateness_ns,
             generations,
-        } => {
-            match kind {
-                MissKind::LatePlan => stats.misses_late += 1,
-                MissKind::OptimizerBusy => stats.misses_busy += 1,
-                MissKind::PlanExhausted => stats.misses_exhausted += 1,
-            }
-            if let Some(l) = log {
-                l.write(&json!({
-                    "t": t, "kind": kind.as_str(), "sample": sample, "interval": interval,
-                    "lateness_us": us(lateness_ns), "missed_cycles": null,
-                    "generations": generations,
-                    "read_us": null, "compute_us": null, "write_us": null,
-                }))?;
-            }
-            throttle.warn(|| match kind {
-                MissKind::LatePlan => format!(
-                    "deadline miss at t = {t:.3} s (interval {interval}): plan {:.0} µs late after {generations} generations; playing the previous plan's tail",
-                    us(lateness_ns)
-                ),
-                MissKind::OptimizerBusy => format!(
-                    "deadline miss at t = {t:.3} s (interval {interval}): optimizer still busy, interval skipped"
-                ),
-                MissKind::PlanExhausted => format!(
-                    "deadline miss at t = {t:.3} s (interval {interval}): no plan covers this sample; safe action in force"
-                ),
-            });
-        }
+        } => miss(
+            stats,
+            out,
+            kind,
+            (t, sample, interval),
+            lateness_ns,
+            generations,
+        )?,
         Notice::Fallback {
             t,
             sample,
@@ -573,13 +606,11 @@ fn notice(
                 "ALARM plan health: {bad_intervals} consecutive intervals without an on-time plan at t = {t:.3} s; the MPC is off, safe law \"{}\" in force for the rest of the run",
                 law.as_str()
             );
-            if let Some(l) = log {
-                l.write(&json!({
-                    "t": t, "kind": "plan_health_fallback", "sample": sample,
-                    "interval": sample / cfg.interval.max(1),
-                    "bad_intervals": bad_intervals, "law": law.as_str(),
-                }))?;
-            }
+            out.record(&json!({
+                "t": t, "kind": "plan_health_fallback", "sample": sample,
+                "interval": sample / cfg.interval.max(1),
+                "bad_intervals": bad_intervals, "law": law.as_str(),
+            }))?;
         }
     }
     Ok(())

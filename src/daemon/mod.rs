@@ -25,7 +25,7 @@ use evompc_drivers::DriverError;
 use serde_json::{json, Value};
 
 pub use crate::app::RunOptions;
-use crate::app::{self, AssembleError, Overrides, Planning};
+use crate::app::{self, AssembleError, Assembly, Overrides, Planning};
 use crate::clock::{now_ns, Clock};
 use crate::config::{Config, RtPolicy};
 use crate::control::ControlLoop;
@@ -124,12 +124,68 @@ pub fn run_with(
     }
     let mlocked =
         cfg.daemon.lock_memory && rt::lock_memory().map_err(|w| tracing::warn!("{w}")).is_ok();
+    let dropped = Arc::new(AtomicU64::new(0));
+    let (a, rx) = open_and_assemble(cfg, &dropped)?;
+    let interval = a.interval;
+    let mut run = start_threads(cfg, opts, a, rx, shared, &dropped)?;
+    let start_ns = match run.armed.recv() {
+        Ok(Ok(start)) => {
+            tracing::info!(
+                "armed: servo at {:.3} ms, T_s = {:.3} ms",
+                cfg.timing.servo_period * 1e3,
+                cfg.timing.sample_period() * 1e3
+            );
+            let _ = sd_notify::notify(&[sd_notify::NotifyState::Ready]);
+            Some(start)
+        }
+        Ok(Err(e)) => {
+            shutdown(&mut run.threads, shared, &run.flags);
+            return Err(DaemonError::Driver(e));
+        }
+        // Stopped before arming.
+        Err(_) => None,
+    };
+    let internal = supervise(cfg, &mut run, shared, start_ns);
+    let _ = sd_notify::notify(&[sd_notify::NotifyState::Stopping]);
+    let (reason, summary) = shutdown(&mut run.threads, shared, &run.flags);
+    let reason = match (internal, reason) {
+        (Some(why), StopReason::Signal(_)) => StopReason::Internal(why),
+        (_, r) => r,
+    };
+    let exit_code = exit_code(&reason, shared);
+    let settings = json!({
+        "config": cfg.path.display().to_string(),
+        "servo_period_us": cfg.timing.servo_period * 1e6,
+        "sample_period_us": cfg.timing.sample_period() * 1e6,
+        "interval_samples": interval,
+        "preempt_rt": preempt_rt,
+        "mlockall": mlocked,
+        "rt": run.threads.rt,
+        "exit_code": exit_code as u8,
+    });
+    let dropped = dropped.load(Ordering::Relaxed);
+    let stats = stats_document(&mut run.threads, &summary, dropped, settings);
+    if let Some(p) = &opts.stats_json {
+        let text = serde_json::to_string_pretty(&stats).unwrap_or_default();
+        std::fs::write(p, text).map_err(|e| DaemonError::Io(format!("{}: {e}", p.display())))?;
+    }
+    Ok(RunOutcome {
+        reason,
+        exit_code,
+        stats,
+    })
+}
+
+/// Opens the driver and assembles the loop with the threaded planner; returns the loop
+/// and the logger's end of the event ring.
+fn open_and_assemble(
+    cfg: &Config,
+    dropped: &Arc<AtomicU64>,
+) -> Result<(Assembly<RingSink>, rtrb::Consumer<crate::events::Event>), DaemonError> {
     let opened = evompc_drivers::open(&cfg.driver)?;
     if let Some(e) = &opened.fell_back {
         tracing::error!("{e}; FALLING BACK TO THE SIMULATED DRIVER as [driver] fallback = \"sim\" asks: no hardware is being controlled");
     }
-    let heartbeat = Arc::new(AtomicU64::new(0));
-    let dropped = Arc::new(AtomicU64::new(0));
     let (tx, rx) = rtrb::RingBuffer::new(1 << 15);
     let d = &cfg.daemon;
     let settings = OptimizerSettings {
@@ -149,6 +205,26 @@ pub fn run_with(
             lockstep: false,
         },
     )?;
+    Ok((a, rx))
+}
+
+/// A started daemon: its threads and what the supervisor needs.
+struct Running {
+    threads: Threads,
+    flags: LoggerFlags,
+    heartbeat: Arc<AtomicU64>,
+    reconnector: Option<Reconnector>,
+    armed: crossbeam_channel::Receiver<Result<i64, DriverError>>,
+}
+
+fn start_threads(
+    cfg: &Config,
+    opts: &RunOptions,
+    a: Assembly<RingSink>,
+    rx: rtrb::Consumer<crate::events::Event>,
+    shared: &Arc<Shared>,
+    dropped: &Arc<AtomicU64>,
+) -> Result<Running, DaemonError> {
     let flags = LoggerFlags {
         done: Arc::new(AtomicBool::new(false)),
         shared: shared.clone(),
@@ -157,8 +233,8 @@ pub fn run_with(
     let logger_cfg = LoggerConfig {
         telemetry: opts.telemetry.clone().or_else(|| cfg.telemetry.clone()),
         schema: a.schema.clone(),
-        deadline_log: d.deadline_log.clone(),
-        summary_interval: d.summary_interval,
+        deadline_log: cfg.daemon.deadline_log.clone(),
+        summary_interval: cfg.daemon.summary_interval,
         servo_period: cfg.timing.servo_period,
         interval: a.interval,
         sample_period: cfg.timing.sample_period(),
@@ -180,7 +256,8 @@ pub fn run_with(
         .optimizer
         .map(|side| spawn_optimizer(cfg, side, shared, rt_tx.clone()))
         .transpose()?;
-    let (armed_tx, armed_rx) = crossbeam_channel::bounded::<Result<i64, DriverError>>(1);
+    let (armed_tx, armed) = crossbeam_channel::bounded::<Result<i64, DriverError>>(1);
+    let heartbeat = Arc::new(AtomicU64::new(0));
     let servo = spawn_servo(
         cfg,
         opts,
@@ -198,50 +275,12 @@ pub fn run_with(
         rt: serde_json::Map::new(),
     };
     collect_rt_reports(&rt_rx, &mut threads);
-    let start_ns = match armed_rx.recv() {
-        Ok(Ok(start)) => {
-            tracing::info!(
-                "armed: servo at {:.3} ms, T_s = {:.3} ms",
-                cfg.timing.servo_period * 1e3,
-                cfg.timing.sample_period() * 1e3
-            );
-            let _ = sd_notify::notify(&[sd_notify::NotifyState::Ready]);
-            Some(start)
-        }
-        Ok(Err(e)) => {
-            shutdown(&mut threads, shared, &flags);
-            return Err(DaemonError::Driver(e));
-        }
-        // Stopped before arming.
-        Err(_) => None,
-    };
-    let internal = supervise(cfg, &mut threads, shared, &heartbeat, reconnector, start_ns);
-    let _ = sd_notify::notify(&[sd_notify::NotifyState::Stopping]);
-    let (reason, summary) = shutdown(&mut threads, shared, &flags);
-    let reason = match (internal, reason) {
-        (Some(why), StopReason::Signal(_)) => StopReason::Internal(why),
-        (_, r) => r,
-    };
-    let exit_code = exit_code(&reason, shared);
-    let run = json!({
-        "config": cfg.path.display().to_string(),
-        "servo_period_us": cfg.timing.servo_period * 1e6,
-        "sample_period_us": cfg.timing.sample_period() * 1e6,
-        "interval_samples": a.interval,
-        "preempt_rt": preempt_rt,
-        "mlockall": mlocked,
-        "rt": threads.rt,
-        "exit_code": exit_code as u8,
-    });
-    let stats = stats_document(&mut threads, &summary, dropped.load(Ordering::Relaxed), run);
-    if let Some(p) = &opts.stats_json {
-        let text = serde_json::to_string_pretty(&stats).unwrap_or_default();
-        std::fs::write(p, text).map_err(|e| DaemonError::Io(format!("{}: {e}", p.display())))?;
-    }
-    Ok(RunOutcome {
-        reason,
-        exit_code,
-        stats,
+    Ok(Running {
+        threads,
+        flags,
+        heartbeat,
+        reconnector,
+        armed,
     })
 }
 
@@ -345,17 +384,21 @@ fn collect_rt_reports(
 /// The main thread while the servo runs; returns the name of a thread that died.
 fn supervise(
     cfg: &Config,
-    threads: &mut Threads,
+    run: &mut Running,
     shared: &Shared,
-    heartbeat: &AtomicU64,
-    mut reconnector: Option<Reconnector>,
     start_ns: Option<i64>,
 ) -> Option<&'static str> {
+    let Running {
+        threads,
+        heartbeat,
+        reconnector,
+        ..
+    } = run;
     let mut watchdog = Watchdog::from_env();
     let mut internal = None;
     while !threads.servo.ended() {
         std::thread::sleep(Duration::from_millis(20));
-        watchdog.step(heartbeat);
+        watchdog.step(heartbeat.as_ref());
         if let (Some(r), Some(start)) = (reconnector.as_mut(), start_ns) {
             r.step(
                 &cfg.driver,

@@ -53,8 +53,10 @@ pub fn run(
         let late = now_ns() - scheduled;
         let mut wake = late;
         if late >= period_ns {
-            // Skip the cycles we slept through instead of running them back to back.
-            let missed = (late / period_ns) as u64;
+            // Skip the cycles we slept through instead of running them back to back, but
+            // never past the last one: the run's final sample is always played and
+            // recorded, late if need be.
+            let missed = ((late / period_ns) as u64).min(last_tick.saturating_sub(i));
             control.report(Event::Overrun {
                 t: i as f64 * period,
                 tick: i,

@@ -3,7 +3,7 @@
 #![allow(dead_code)]
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::process::{Child, Command};
 
 pub fn scratch(name: &str) -> PathBuf {
     let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("daemon");
@@ -20,12 +20,15 @@ pub fn beam_config(name: &str, daemon_extra: &str) -> (PathBuf, PathBuf) {
     let _ = std::fs::remove_file(&log);
     let text = text.replace(
         "deadline_log = \"deadline-misses.jsonl\"",
-        // A cap keeps three concurrent daemons from saturating two cores.
+        // A cap keeps three concurrent daemons from saturating two cores, and normal
+        // scheduling keeps their optimizers from starving the other tests that run
+        // beside them (the shipped real-time default is measured by `evompc bench`).
         &format!(
             "deadline_log = \"{}\"\nmax_generations = 400\n{daemon_extra}",
             log.display()
         ),
     );
+    let text = text.replace("optimizer_priority = 70", "optimizer_priority = 0");
     let path = scratch(&format!("{name}.toml"));
     std::fs::write(&path, text).unwrap();
     (path, log)
@@ -60,4 +63,62 @@ pub fn assert_one_row_per_sample(rows: &[Vec<f64>], ts: f64) {
             r[0]
         );
     }
+}
+
+/// The TID of the daemon's servo thread (it is named `evompc-servo`).
+pub fn servo_tid(pid: u32) -> Option<u32> {
+    for e in std::fs::read_dir(format!("/proc/{pid}/task")).ok()? {
+        let e = e.ok()?;
+        let comm = std::fs::read_to_string(e.path().join("comm")).unwrap_or_default();
+        if comm.trim() == "evompc-servo" {
+            return e.file_name().to_str()?.parse().ok();
+        }
+    }
+    None
+}
+
+/// Whether strace is installed (.ci/run installs it); says so when it is not.
+pub fn strace_available() -> bool {
+    let ok = Command::new("strace").arg("-V").output().is_ok();
+    if !ok {
+        eprintln!("strace not installed: skipped");
+    }
+    ok
+}
+
+/// The lines of an `strace -f -o FILE` trace made by thread `tid`, and by the others.
+pub fn trace_lines(trace: &Path, tid: u32) -> (Vec<String>, Vec<String>) {
+    let text = std::fs::read_to_string(trace).unwrap();
+    let tid = tid.to_string();
+    text.lines()
+        .map(String::from)
+        .partition(|l| l.split_whitespace().next() == Some(tid.as_str()))
+}
+
+/// The FUTEX_WAIT calls (their lines) and the number of FUTEX_WAKE calls that thread
+/// `tid` made in an `strace -f -e trace=futex -o FILE` trace.
+pub fn futex_calls(trace: &Path, tid: u32) -> (Vec<String>, usize) {
+    let (mine, _) = trace_lines(trace, tid);
+    let waits = mine
+        .iter()
+        .filter(|l| l.contains("FUTEX_WAIT"))
+        .map(|l| l.to_string())
+        .collect();
+    let wakes = mine.iter().filter(|l| l.contains("FUTEX_WAKE")).count();
+    (waits, wakes)
+}
+
+/// `evompc run --config CFG --duration SECONDS`, from the crate root.
+pub fn evompc_run(cfg: &Path, seconds: &str) -> Command {
+    let mut c = evompc();
+    c.args(["run", "--config"])
+        .arg(cfg)
+        .args(["--duration", seconds]);
+    c
+}
+
+/// Sends `sig` to a child process.
+pub fn kill(child: &Child, sig: i32) {
+    // SAFETY: kill(2) on our own child's pid.
+    unsafe { libc::kill(child.id() as i32, sig) };
 }

@@ -52,6 +52,11 @@ pub struct Emulator {
 impl Emulator {
     /// Starts an emulator with the beam at `theta0` rad.
     pub fn start(theta0: f64) -> Emulator {
+        // A board runs from its own flash, never paged. This process holds the emulator
+        // (and the daemons run in-process): lock it in memory as the daemon locks itself,
+        // or a kernel that pages out cold code (DAMON pageout, reclaim) stalls either
+        // thread for tens of ms at a major fault and the board watchdog fires.
+        let _ = evompc::daemon::rt::lock_memory();
         let (mut master, slave) = TTYPort::pair().expect("pty pair");
         let path = slave.name().expect("pty name");
         master.set_timeout(Duration::from_millis(1)).unwrap();
@@ -61,7 +66,9 @@ impl Emulator {
         let (f, l, s) = (faults.clone(), log.clone(), stop.clone());
         let handle = std::thread::spawn(move || {
             // A board is not at the mercy of the host's scheduler: run the emulator at a
-            // real-time priority where the OS allows (below the servo's 80).
+            // real-time priority where the OS allows (below the servo's 80). The tests run
+            // the daemon's optimizer at normal priority beside it, as the host's CPU is
+            // not a real board's.
             let _ = evompc::daemon::rt::setup_current_thread(
                 Some(70),
                 evompc::config::RtPolicy::Fifo,
@@ -101,6 +108,7 @@ impl Emulator {
                         }
                     }
                 }
+                emu.check_watchdog(&f);
             }
         });
         Emulator {
@@ -173,6 +181,19 @@ impl State {
         }
     }
 
+    /// The board watchdog: checked after the pending input was handled, as a board that
+    /// reads its port continuously would (a host stall of this thread is not the
+    /// daemon's silence).
+    fn check_watchdog(&mut self, f: &Faults) {
+        let fed_ago = self.last_feed.elapsed().as_secs_f64();
+        let expire = f.expire_watchdog.load(Ordering::Relaxed);
+        if self.closed_loop && self.watchdog && (fed_ago > self.watchdog_timeout || expire) {
+            self.axis_error[0] |= 0x800;
+            self.closed_loop = false;
+            self.torque = 0.0;
+        }
+    }
+
     fn advance(&mut self, f: &Faults) {
         let now = Instant::now();
         let dt = now.duration_since(self.t).as_secs_f64();
@@ -180,13 +201,6 @@ impl State {
             let u = if self.closed_loop { self.torque } else { 0.0 };
             self.rk.advance(&self.plant, &mut self.x, &[u], dt, 1e-3);
             self.t = now;
-        }
-        let fed_ago = now.duration_since(self.last_feed).as_secs_f64();
-        let expire = f.expire_watchdog.load(Ordering::Relaxed);
-        if self.closed_loop && self.watchdog && (fed_ago > self.watchdog_timeout || expire) {
-            self.axis_error[0] |= 0x800;
-            self.closed_loop = false;
-            self.torque = 0.0;
         }
         if f.error_flag.load(Ordering::Relaxed) && self.axis_error[0] & 0x40 == 0 {
             self.axis_error[0] |= 0x40;

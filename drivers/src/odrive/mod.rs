@@ -269,25 +269,34 @@ impl<L: Link> OdriveDriver<L> {
                     return Ok(true);
                 }
             }
-            if Instant::now() >= deadline {
-                return Ok(false);
-            }
+            // Read before looking at the clock: after the thread was held off past the
+            // deadline, a reply that has arrived meanwhile is still taken, never
+            // declared late. The read itself waits at most the link's timeout.
             let n = self
                 .link
                 .read_some(&mut self.rx)
                 .map_err(|e| lost(e, &self.opts.port))?;
             self.rx_start = 0;
             self.rx_end = n;
+            if n == 0 && Instant::now() >= deadline {
+                return Ok(false);
+            }
         }
     }
 
     /// LF, wait, flush: the board answers the empty line with "unknown command", which
-    /// the flush discards along with whatever half line was pending.
+    /// the flush discards along with whatever half line was pending. The watchdog is fed
+    /// first (`u`, which has no reply): a query that timed out has already cost one
+    /// timeout without a command, and the wait must not add a second.
     fn resync(&mut self) -> Result<(), DriverError> {
         self.counters.resyncs += 1;
         self.link
             .write_all(b"\n")
             .map_err(|e| lost(e, &self.opts.port))?;
+        if self.armed {
+            let m = self.opts.motor.axis;
+            self.send(format_args!("u {m}"))?;
+        }
         std::thread::sleep(self.opts.timeout);
         self.link
             .discard_input()
