@@ -269,18 +269,15 @@ impl<L: Link> OdriveDriver<L> {
                     return Ok(true);
                 }
             }
-            // Read before looking at the clock: after the thread was held off past the
-            // deadline, a reply that has arrived meanwhile is still taken, never
-            // declared late. The read itself waits at most the link's timeout.
+            if Instant::now() >= deadline {
+                return Ok(false);
+            }
             let n = self
                 .link
                 .read_some(&mut self.rx)
                 .map_err(|e| lost(e, &self.opts.port))?;
             self.rx_start = 0;
             self.rx_end = n;
-            if n == 0 && Instant::now() >= deadline {
-                return Ok(false);
-            }
         }
     }
 
