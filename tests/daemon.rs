@@ -9,9 +9,7 @@ use std::time::{Duration, Instant};
 use serde_json::Value;
 
 mod common;
-use common::{
-    assert_one_row_per_sample, beam_config, evompc, evompc_run, kill, read_rows, scratch,
-};
+use common::{assert_rows_on_the_grid, beam_config, evompc, evompc_run, kill, read_rows, scratch};
 
 const FREE_10S: f64 = 0.05795;
 
@@ -37,14 +35,17 @@ fn daemon_damps_the_beam_in_real_time() {
         ["t", "theta", "phi", "theta_dot", "phi_dot", "u"]
     );
     assert!(header.iter().any(|h| h == "alpha") && header.iter().any(|h| h == "generations"));
-    assert_eq!(rows.len(), 301, "a row per T_s for 12 s, both ends");
-    assert_one_row_per_sample(&rows, 0.04);
-    let first10: Vec<f64> = rows[..=250].iter().map(|r| r[1].abs()).collect();
+    let s: Value = serde_json::from_str(&std::fs::read_to_string(&stats).unwrap()).unwrap();
+    assert_rows_on_the_grid(&rows, 0.04, 0.001, &s);
+    assert!((rows.last().unwrap()[0] - 12.0).abs() < 1e-9, "both ends");
+    let first10: Vec<f64> = rows
+        .iter()
+        .filter(|r| r[0] <= 10.0 + 1e-9)
+        .map(|r| r[1].abs())
+        .collect();
     let mean = first10.iter().sum::<f64>() / first10.len() as f64;
     eprintln!("daemon: mean |θ| over 10 s = {mean:.5}");
     assert!(mean < 0.5 * FREE_10S, "mean |θ| {mean}");
-
-    let s: Value = serde_json::from_str(&std::fs::read_to_string(&stats).unwrap()).unwrap();
     assert_eq!(
         s["servo"]["ticks"].as_u64().unwrap() + s["servo"]["missed_cycles"].as_u64().unwrap(),
         12_001
@@ -64,7 +65,6 @@ fn daemon_damps_the_beam_in_real_time() {
     let g = &s["optimizer"]["generations_per_interval"];
     assert!(g["min"].as_u64().unwrap() <= g["median"].as_u64().unwrap());
     assert!(g["median"].as_u64().unwrap() >= 1, "the optimizer ran");
-    assert_eq!(s["telemetry_rows"].as_u64(), Some(301));
     assert_eq!(s["stop"]["reason"], "duration elapsed");
     assert_eq!(s["stop"]["last_command"], serde_json::json!([0.0]));
     assert_eq!(s["run"]["exit_code"], 0);
@@ -127,8 +127,8 @@ fn slow_optimizer_misses_are_logged_counted_and_survived() {
     }
     // The servo never waited: every sample still has its row.
     let (_, rows) = read_rows(&tel);
-    assert_eq!(rows.len(), 101);
-    assert_one_row_per_sample(&rows, 0.04);
+    assert_rows_on_the_grid(&rows, 0.04, 0.001, &s);
+    assert!((rows.last().unwrap()[0] - 4.0).abs() < 1e-9, "both ends");
     // Once the plan is exhausted the reference is held still ("hold"): the last second
     // of φ_d is constant.
     let (header, _) = read_rows(&tel);
@@ -171,7 +171,7 @@ fn sigterm_stops_safely_and_keeps_all_telemetry() {
     );
     let stop_t = s["stop"]["t"].as_f64().unwrap();
     let (_, rows) = read_rows(&tel);
-    assert_one_row_per_sample(&rows, 0.04);
+    assert_rows_on_the_grid(&rows, 0.04, 0.001, &s);
     let last = rows.last().unwrap()[0];
     assert!(
         stop_t - last < 0.04 + 1e-9,

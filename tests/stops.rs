@@ -14,7 +14,7 @@ use serde_json::Value;
 
 mod common;
 use common::{
-    assert_one_row_per_sample, beam_config, evompc, evompc_run, futex_calls, kill, read_rows,
+    assert_rows_on_the_grid, beam_config, evompc, evompc_run, futex_calls, kill, read_rows,
     scratch, servo_tid, strace_available,
 };
 
@@ -113,16 +113,15 @@ fn fifty_sigterms_at_random_moments_all_stop_safely_with_exit_0() {
             );
             let (header, rows) = read_rows(&tel);
             assert_eq!(header[0], "t", "{what}: the CSV holds telemetry only");
-            assert_one_row_per_sample(&rows, 0.04);
+            assert_rows_on_the_grid(&rows, 0.04, 0.001, &s);
             let last = rows.last().map(|r| r[0]).unwrap_or(0.0);
+            // A sample whose ticks an overrun skipped was never played and has no row;
+            // only then may the rows end more than one sample before the stop.
+            let skipped = s["servo"]["missed_cycles"].as_u64().unwrap_or(0) > 0;
+            let allowed = if skipped { 2.0 * 0.04 } else { 0.04 };
             assert!(
-                t_stop - last < 0.04 + 1e-9,
+                t_stop - last < allowed + 1e-9,
                 "{what}: rows end at {last}, stop at {t_stop}"
-            );
-            assert_eq!(
-                s["telemetry_rows"].as_u64(),
-                Some(rows.len() as u64),
-                "{what}"
             );
         }
     }
@@ -306,5 +305,34 @@ fn two_daemons_in_one_process_keep_their_own_clocks() {
             "daemon {i}: {on_time} of {plans} plans on time"
         );
         assert_eq!(o.stats["telemetry_rows"].as_u64(), Some(76), "daemon {i}");
+    }
+}
+
+#[test]
+fn sigquit_and_sigusr_stop_safely_like_sigterm() {
+    // Their default action would kill the daemon with the actuator still driving.
+    let (cfg, _log) = beam_config("sigquit", "");
+    for (i, sig) in [libc::SIGQUIT, libc::SIGUSR1, libc::SIGUSR2]
+        .into_iter()
+        .enumerate()
+    {
+        let st = scratch(&format!("sigquit{i}.json"));
+        let child = evompc_run(&cfg, "30")
+            .arg("--stats-json")
+            .arg(&st)
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(Duration::from_millis(1200));
+        kill(&child, sig);
+        let out = child.wait_with_output().unwrap();
+        assert_eq!(out.status.code(), Some(0), "signal {sig}");
+        let s = stats(&st);
+        assert!(s["stop"]["reason"].as_str().unwrap().starts_with("signal"));
+        assert_eq!(
+            s["stop"]["last_command"],
+            serde_json::json!([0.0]),
+            "signal {sig}"
+        );
     }
 }

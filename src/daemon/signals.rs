@@ -1,6 +1,7 @@
-//! The daemon's shared stop state and its signal thread: SIGTERM and a first SIGINT
-//! request a safe stop, a second SIGINT stops at once, SIGHUP reopens the deadline-miss
-//! log. The handlers are installed before the configuration is read, so a signal at any
+//! The daemon's shared stop state and its signal thread: SIGTERM, a first SIGINT, and
+//! SIGQUIT, SIGUSR1 and SIGUSR2 (whose default action would kill the process with the
+//! actuator still driving) request a safe stop; a second SIGINT stops at once; SIGHUP
+//! reopens the deadline-miss log. The handlers are installed before the configuration is read, so a signal at any
 //! moment of start-up is a stop, never the default action.
 //!
 //! Invariant: a stop request reaches the servo (a flag it reads every tick) and the
@@ -86,8 +87,10 @@ pub struct SignalThread {
 impl SignalThread {
     /// Installs the handlers and starts the thread.
     pub fn install() -> std::io::Result<Self> {
-        use signal_hook::consts::{SIGHUP, SIGINT, SIGTERM};
-        let mut signals = signal_hook::iterator::Signals::new([SIGTERM, SIGINT, SIGHUP])?;
+        use signal_hook::consts::{SIGHUP, SIGINT, SIGQUIT, SIGTERM, SIGUSR1, SIGUSR2};
+        let mut signals = signal_hook::iterator::Signals::new([
+            SIGTERM, SIGINT, SIGHUP, SIGQUIT, SIGUSR1, SIGUSR2,
+        ])?;
         let handle = signals.handle();
         let shared = Arc::new(Shared::default());
         let s = shared.clone();
