@@ -213,7 +213,6 @@ impl Stats {
         let slack = if s.is_empty() {
             json!(null)
         } else {
-            let us = |v: i64| v as f64 / 1000.0;
             json!({"min": us(s[0]), "p50": us(s[s.len() / 2]), "max": us(s[s.len() - 1])})
         };
         let (stop_t, reason, last) = match &self.stop {
@@ -259,6 +258,11 @@ impl Stats {
             "run": extra,
         })
     }
+}
+
+/// Nanoseconds in µs, for the logs.
+fn us(ns: i64) -> f64 {
+    ns as f64 / 1000.0
 }
 
 /// A human-readable stop reason.
@@ -503,7 +507,6 @@ fn overrun(
     (t, tick, missed, late_ns): (f64, u64, u64, i64),
     times: TickTimes,
 ) -> Result<(), LoggerError> {
-    let us = |ns: i64| ns as f64 / 1000.0;
     stats.overruns += 1;
     stats.missed_cycles += missed;
     let sample = (t / cfg.sample_period).floor() as u64;
@@ -533,7 +536,6 @@ fn miss(
     lateness_ns: i64,
     generations: u32,
 ) -> Result<(), LoggerError> {
-    let us = |ns: i64| ns as f64 / 1000.0;
     match kind {
         MissKind::LatePlan => stats.misses_late += 1,
         MissKind::OptimizerBusy => stats.misses_busy += 1,

@@ -29,7 +29,6 @@ struct Reopening {
     attempt: u32,
     next: Instant,
     backoff: Duration,
-    last: Option<DriverError>,
 }
 
 /// Both ends of the reconnect rings, for a driver that reconnects `attempts` times.
@@ -66,7 +65,6 @@ impl Reconnector {
                 attempt: 0,
                 next: Instant::now() + Duration::from_millis(200),
                 backoff: Duration::from_millis(200),
-                last: None,
             });
         }
         let Some(st) = self.state.as_mut() else {
@@ -101,7 +99,6 @@ impl Reconnector {
             }
             Err(e) => {
                 tracing::warn!("reconnect attempt {} failed: {e}", st.attempt);
-                st.last = Some(e);
                 st.backoff = (st.backoff * 2).min(Duration::from_secs(5));
                 st.next = Instant::now() + st.backoff;
             }

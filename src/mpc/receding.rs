@@ -229,7 +229,6 @@ pub struct MpcOuter {
     last_boundary: Option<u64>,
     origin_ns: Option<i64>,
     health: Health,
-    halt: bool,
     queue: [Option<Notice>; 4],
     inputs: usize,
 }
@@ -257,7 +256,6 @@ impl MpcOuter {
                 fresh_plan: false,
                 fallen_back: None,
             },
-            halt: false,
             queue: Default::default(),
             inputs,
             spec: spec.clone(),
@@ -323,7 +321,6 @@ impl MpcOuter {
                     bad_intervals: self.health.bad,
                     law,
                 });
-                self.halt = law == SafeLaw::Stop;
                 return false;
             }
         }
@@ -408,7 +405,7 @@ impl Outer for MpcOuter {
     }
 
     fn halt(&self) -> bool {
-        self.halt
+        self.health.fallen_back == Some(SafeLaw::Stop)
     }
 
     fn columns(&self) -> Vec<String> {
