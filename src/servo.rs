@@ -350,8 +350,8 @@ impl Servo {
         let mut command = Command::zero(n);
         for i in 0..n {
             let max_step = self.rate_limit[i] * dt;
-            let stepped = raw[i].clamp(self.last_u[i] - max_step, self.last_u[i] + max_step);
-            let u = stepped.clamp(-self.torque_limit[i], self.torque_limit[i]);
+            let stepped = saturate(raw[i], self.last_u[i] - max_step, self.last_u[i] + max_step);
+            let u = saturate(stepped, -self.torque_limit[i], self.torque_limit[i]);
             command.torque[i] = u;
         }
         // A free (Off) servo commands exact zeros: the rate limit must not delay a stop.
@@ -384,6 +384,19 @@ impl Servo {
         let y = meas.pos[pd.channel];
         let y_dot = self.rate(meas, pd.channel, pd.velocity);
         pd.kp * (self.r[i] - y) + pd.kd * (self.r_dot[i] - y_dot)
+    }
+}
+
+/// `v` limited to [lo, hi]. Unlike `f64::clamp` it never panics: a NaN anywhere comes
+/// out as NaN (or `v`), for the caller's non-finite guard to see, since a diverging
+/// prediction or a faulty reading must end in a safe stop, not an abort.
+pub(crate) fn saturate(v: f64, lo: f64, hi: f64) -> f64 {
+    if v < lo {
+        lo
+    } else if v > hi {
+        hi
+    } else {
+        v
     }
 }
 

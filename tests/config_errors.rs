@@ -139,7 +139,7 @@ fn a_real_time_optimizer_must_leave_a_tenth_of_t_c_idle() {
         .replace("optimizer_priority = 70", "");
     expect_error(
         &text,
-        line_of(&text, "[mpc]"),
+        line_of(&text, "deadline_margin"),
         "mpc.deadline_margin",
         "10 % of T_c",
     );

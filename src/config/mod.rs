@@ -6,6 +6,7 @@
 //! model, names resolve), so nothing downstream re-checks it; every rejection names the
 //! file, the line and the key.
 
+mod bounds;
 mod mpc;
 mod raw;
 mod source;
@@ -65,6 +66,38 @@ impl PlantSpec {
             // `plant_spec` refuses a custom kind without a model, so this is unreachable
             // from a validated Config; a stand-in keeps `build` total.
             (PlantKind::Custom, None) => Box::new(BeamPendulum::new(self.beam)),
+        }
+    }
+}
+
+impl PlantSpec {
+    /// The parameters of the built-in model it names, as `beam.M = 1.2` (the keys of
+    /// `[plant.beam]` / `[plant.arm]`); none for a custom model.
+    pub fn parameters(&self) -> Vec<(&'static str, f64)> {
+        let b = &self.beam;
+        let a = &self.arm;
+        match self.kind {
+            PlantKind::Beam | PlantKind::BeamReduced => vec![
+                ("beam.M", b.big_m),
+                ("beam.m", b.m),
+                ("beam.L", b.big_l),
+                ("beam.l", b.l),
+                ("beam.K1", b.k1),
+                ("beam.C1d", b.c1d),
+                ("beam.C2d", b.c2d),
+                ("beam.Ccou", b.c_cou),
+            ],
+            PlantKind::Arm => vec![
+                ("arm.l1", a.l1),
+                ("arm.l2", a.l2),
+                ("arm.b2", a.b2),
+                ("arm.I1", a.i1),
+                ("arm.I2", a.i2),
+                ("arm.I3", a.i3),
+                ("arm.m2", a.m2),
+                ("arm.m3", a.m3),
+            ],
+            PlantKind::Custom => Vec::new(),
         }
     }
 }
@@ -197,7 +230,7 @@ impl Config {
         custom: Option<Box<dyn Model>>,
     ) -> Result<Config, ConfigError> {
         let name = path.display().to_string();
-        let src = Source { name: &name, text };
+        let src = Source::new(&name, text);
         let raw = parse_raw(&src)?;
         Self::from_raw(raw, &src, path, custom.map(CustomModel))
     }
@@ -234,8 +267,7 @@ impl Config {
         }
         let seed = raw.run.seed.unwrap_or(1);
         let daemon = daemon_spec(&raw, src)?;
-        check_rt_optimizer(&raw, src, &daemon, &controller, &timing)?;
-        Ok(Config {
+        let cfg = Config {
             path: path.to_path_buf(),
             driver: driver_spec(&raw, src, &plant, timing.servo_period, seed)?,
             daemon,
@@ -249,14 +281,34 @@ impl Config {
             duration: raw.run.duration.map(|d| d.0),
             seed,
             daemon_duration: raw.daemon.duration.map(|d| d.0),
-        })
+        };
+        bounds::check(&cfg, src)?;
+        check_rt_optimizer(src, &cfg.daemon, &cfg.controller, &cfg.timing)?;
+        Ok(cfg)
     }
 }
 
 fn timing_spec(raw: &RawConfig, src: &Source<'_>) -> Result<Timing, ConfigError> {
+    use bounds::{MAX_SAMPLE_PERIOD, MAX_SERVO_PERIOD, MIN_SERVO_PERIOD};
     let servo_period = raw.timing.servo_period.0;
+    if !(MIN_SERVO_PERIOD..=MAX_SERVO_PERIOD).contains(&servo_period) {
+        return Err(src.key(
+            "timing.servo_period",
+            format!("must be in [{MIN_SERVO_PERIOD}, {MAX_SERVO_PERIOD}] s, got {servo_period} s: below 100 µs no Linux thread wakes on time"),
+        ));
+    }
     let servo_per_sample = match &raw.timing.sample_period {
         None => 1,
+        Some(ts) if ts.get_ref().0 > MAX_SAMPLE_PERIOD => {
+            return Err(src.at(
+                ts,
+                "timing.sample_period",
+                format!(
+                    "must be at most {MAX_SAMPLE_PERIOD} s, got {} s",
+                    ts.get_ref().0
+                ),
+            ))
+        }
         Some(ts) => {
             let ratio = ts.get_ref().0 / servo_period;
             let n = ratio.round();
@@ -434,6 +486,32 @@ fn board(
                 coordinates.push(map(c, &format!("driver.odrive.coordinate[{i}]"))?);
             }
             let timeout = r.timeout.map(|v| v.0).unwrap_or(0.02);
+            if timeout > 1.0 {
+                return Err(src.key(
+                    "driver.odrive.timeout",
+                    format!("must be at most 1 s, got {timeout} s"),
+                ));
+            }
+            for (key, v, max) in [
+                (
+                    "watchdog_timeout",
+                    r.watchdog_timeout.as_ref().map(|w| w.get_ref().0),
+                    10.0,
+                ),
+                ("error_poll_period", r.error_poll_period.map(|v| v.0), 10.0),
+                (
+                    "tolerated_timeouts",
+                    r.tolerated_timeouts.map(f64::from),
+                    100.0,
+                ),
+            ] {
+                if let Some(v) = v.filter(|&v| v > max) {
+                    return Err(src.key(
+                        &format!("driver.odrive.{key}"),
+                        format!("must be at most {max}, got {v}"),
+                    ));
+                }
+            }
             let minimum = odrive::minimum_watchdog(timeout, period);
             // The default (twice the minimum) is always long enough; a given value may not be.
             if let Some(w) = r
@@ -527,7 +605,6 @@ fn daemon_spec(raw: &RawConfig, src: &Source<'_>) -> Result<DaemonSpec, ConfigEr
 /// every real-time thread on that CPU — the servo's too, if it shares it — for the rest of
 /// the second. So at a real-time priority the search must leave a tenth of every T_c idle.
 fn check_rt_optimizer(
-    raw: &RawConfig,
     src: &Source<'_>,
     daemon: &DaemonSpec,
     controller: &ControllerSpec,
@@ -547,10 +624,7 @@ fn check_rt_optimizer(
         0.1 * tc,
         m.deadline_margin
     );
-    Err(match &raw.mpc {
-        Some(table) => src.at(table, "mpc.deadline_margin", msg),
-        None => src.error(None, "mpc.deadline_margin", msg),
-    })
+    Err(src.key("mpc.deadline_margin", msg))
 }
 
 /// `[daemon] max_bad_intervals` and `fallback`: the MPC's plan-health policy.

@@ -3,6 +3,7 @@
 
 use std::ops::Range;
 
+use toml::de::DeTable;
 use toml::Spanned;
 
 /// A configuration that could not be loaded.
@@ -65,9 +66,51 @@ impl ConfigError {
 pub(crate) struct Source<'a> {
     pub(crate) name: &'a str,
     pub(crate) text: &'a str,
+    /// The document with every key's and value's span, to point a check that relates
+    /// several keys at the one it names.
+    doc: Option<Spanned<DeTable<'a>>>,
 }
 
-impl Source<'_> {
+impl<'a> Source<'a> {
+    /// `text` named `name`; the document is parsed here once more, for its spans.
+    pub(crate) fn new(name: &'a str, text: &'a str) -> Self {
+        Source {
+            name,
+            text,
+            doc: DeTable::parse(text).ok(),
+        }
+    }
+
+    /// The span of the value at `key` (`mpc.input[0].horizon`), or where the file says it
+    /// is absent: its nearest enclosing table or array element that the file has.
+    fn span_of(&self, key: &str) -> Option<Range<usize>> {
+        let doc = self.doc.as_ref()?;
+        let mut best = None;
+        let mut table: &DeTable<'_> = doc.get_ref();
+        for part in key.split('.') {
+            let (name, indices) = match part.find('[') {
+                Some(i) => (&part[..i], &part[i..]),
+                None => (part, ""),
+            };
+            let mut here = table.get(name);
+            for index in indices.split(['[', ']']).filter(|s| !s.is_empty()) {
+                here = here.and_then(|h| h.get_ref().as_array()?.get(index.parse::<usize>().ok()?));
+            }
+            let Some(v) = here else { break };
+            best = Some(v.span());
+            match v.get_ref().as_table() {
+                Some(t) => table = t,
+                None => break,
+            }
+        }
+        best
+    }
+
+    /// An error at `key`, positioned by [`Self::span_of`].
+    pub(crate) fn key(&self, key: &str, message: impl Into<String>) -> ConfigError {
+        self.error(self.span_of(key), key, message)
+    }
+
     pub(crate) fn error(
         &self,
         span: Option<Range<usize>>,

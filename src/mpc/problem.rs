@@ -7,7 +7,7 @@
 
 use evompc_model::{Model, Rk4};
 
-use crate::servo::PdSpec;
+use crate::servo::{saturate, PdSpec};
 use crate::task::rectangle;
 
 /// One decision block: the increments of one input over its horizon.
@@ -201,9 +201,12 @@ impl Predictor {
                 for (i, pd) in inner.pd.iter().enumerate() {
                     // The prediction uses the model's own rates: it has no sensor noise.
                     let raw = pd.kp * (sp[i] - x[pd.channel]) - pd.kd * x[dof + pd.channel];
-                    let stepped =
-                        raw.clamp(tau[i] - inner.step_limit[i], tau[i] + inner.step_limit[i]);
-                    let t = stepped.clamp(-inner.torque_limit[i], inner.torque_limit[i]);
+                    let stepped = saturate(
+                        raw,
+                        tau[i] - inner.step_limit[i],
+                        tau[i] + inner.step_limit[i],
+                    );
+                    let t = saturate(stepped, -inner.torque_limit[i], inner.torque_limit[i]);
                     tau[i] = t;
                     self.model_in[i] = t;
                 }

@@ -1,0 +1,520 @@
+//! The ranges that keep a structurally valid [`Config`] meaningful and finite: periods,
+//! RK4 sub-steps against the model's fastest pole, horizons against H, the search's
+//! margin against T_c, sizes against [`MEMORY_BUDGET`] and the simulator's work against
+//! [`WORK_BUDGET`], magnitudes that cannot overflow.
+//!
+//! Invariant: a [`Config`] that passes [`check`] can be simulated and run without a
+//! panic, a hang or an allocation beyond the budget; docs/configuration.md lists the same
+//! ranges, key by key.
+
+use evompc_model::linear::{fastest_pole, input_jacobian, RK4_STABLE_STEP};
+
+use super::source::{ConfigError, Source};
+use super::{Config, ControllerSpec, PlantKind, PlantSpec};
+use crate::mpc::planner::MAX_COMMIT;
+use crate::mpc::{HorizonKind, MpcSpec, OptimizerSpec};
+use crate::servo::LawSpec;
+use crate::task::TaskSpec;
+
+/// Shortest servo period (s): below it Linux cannot wake a thread on time.
+pub const MIN_SERVO_PERIOD: f64 = 1e-4;
+/// Longest servo period (s).
+pub const MAX_SERVO_PERIOD: f64 = 1.0;
+/// Longest sample period T_s (s).
+pub const MAX_SAMPLE_PERIOD: f64 = 10.0;
+/// Most RK4 sub-steps per period (plant: per T_servo; model: per T_s).
+pub const MAX_SUBSTEPS: f64 = 1000.0;
+/// Largest magnitude of a physical number (parameters, states, references, bounds,
+/// gains, weights): squares and sums of such numbers stay far from overflow.
+pub const MAX_MAGNITUDE: f64 = 1e6;
+/// Largest initial angle of a built-in plant (rad): a turn either way.
+pub const MAX_ANGLE: f64 = std::f64::consts::TAU;
+/// Largest initial rate of a built-in plant (rad/s).
+pub const MAX_RATE: f64 = 100.0;
+/// Bytes the optimizer's population and rollout buffers may take (they are mlocked).
+pub const MEMORY_BUDGET: f64 = 256.0 * 1024.0 * 1024.0;
+/// RK4 steps of the prediction model per simulated second on the virtual clock (K
+/// generations of N rollouts per T_c): about 5 s of CPU per simulated second in a release
+/// build, 600 times what the shipped configs need.
+pub const WORK_BUDGET: f64 = 1e8;
+/// Longest simulated run (s).
+pub const MAX_SIM_DURATION: f64 = 3600.0;
+/// Longest daemon run given as a number (s); without one it runs until a signal.
+pub const MAX_RUN_DURATION: f64 = 1e9;
+/// Shortest and longest summary interval (s).
+pub const SUMMARY_INTERVAL: (f64, f64) = (1.0, 86_400.0);
+/// Largest population, N_u, levels L and generation counts.
+pub const MAX_POPULATION: usize = 100_000;
+/// Largest N_u.
+pub const MAX_HORIZON: usize = 10_000;
+/// Largest L.
+pub const MAX_LEVELS: u32 = 1_000_000;
+
+/// Checks every range of `cfg`; errors point at the key in `src`.
+pub(super) fn check(cfg: &Config, src: &Source<'_>) -> Result<(), ConfigError> {
+    let t_servo = cfg.timing.servo_period;
+    let ts = cfg.timing.sample_period();
+    check_plant(&cfg.plant, src, "plant", t_servo, "T_servo")?;
+    if let Some(model) = &cfg.model {
+        check_plant(model, src, "model", ts, "T_s")?;
+    }
+    check_servo(cfg, src)?;
+    match &cfg.controller {
+        ControllerSpec::Free => {}
+        ControllerSpec::Pd { reference } => {
+            let limit = match cfg.plant.kind {
+                PlantKind::Custom => MAX_MAGNITUDE,
+                _ => MAX_ANGLE,
+            };
+            for (i, r) in reference.iter().enumerate() {
+                if !within(*r, limit) {
+                    return Err(src.key(
+                        &format!("controller.reference[{i}]"),
+                        format!("must be within ±{limit} rad, got {r}"),
+                    ));
+                }
+            }
+        }
+        ControllerSpec::Mpc(m) => check_mpc(m, cfg, src)?,
+    }
+    check_task(cfg, src)?;
+    check_durations(cfg, src)?;
+    check_daemon(cfg, src)?;
+    check_sim_driver(cfg, src)
+}
+
+/// |v| ≤ limit, false for NaN.
+fn within(v: f64, limit: f64) -> bool {
+    v.abs() <= limit
+}
+
+fn magnitudes(src: &Source<'_>, key: &str, values: &[f64]) -> Result<(), ConfigError> {
+    for (i, v) in values.iter().enumerate() {
+        if !within(*v, MAX_MAGNITUDE) {
+            return Err(src.key(
+                &format!("{key}[{i}]"),
+                format!("must be finite with |value| <= {MAX_MAGNITUDE:e}, got {v}"),
+            ));
+        }
+    }
+    Ok(())
+}
+
+fn magnitude(src: &Source<'_>, key: &str, v: f64) -> Result<(), ConfigError> {
+    if v.abs() <= MAX_MAGNITUDE {
+        Ok(())
+    } else {
+        Err(src.key(
+            key,
+            format!("must be finite with |value| <= {MAX_MAGNITUDE:e}, got {v}"),
+        ))
+    }
+}
+
+/// The sub-step that `advance` really takes over `period`.
+fn effective_step(period: f64, substep: f64) -> f64 {
+    period / (period / substep).ceil().max(1.0)
+}
+
+/// Sub-steps, parameters and the initial state of `[plant]` or `[model]`.
+fn check_plant(
+    p: &PlantSpec,
+    src: &Source<'_>,
+    table: &str,
+    period: f64,
+    period_name: &str,
+) -> Result<(), ConfigError> {
+    let model = p.build();
+    let names = model.state_names();
+    let dof = model.dof();
+    for (i, v) in p.initial.iter().enumerate() {
+        let key = format!("{table}.initial.{}", names[i]);
+        let limit = match (p.kind, i < dof) {
+            (PlantKind::Custom, _) => MAX_MAGNITUDE,
+            (_, true) => MAX_ANGLE,
+            (_, false) => MAX_RATE,
+        };
+        if !within(*v, limit) {
+            return Err(src.key(
+                &key,
+                format!("must be within ±{limit} (a state the rig can be in), got {v}"),
+            ));
+        }
+    }
+    for (name, v) in p.parameters() {
+        magnitude(src, &format!("{table}.{name}"), v)?;
+    }
+    let key = format!("{table}.substep");
+    if period / p.substep > MAX_SUBSTEPS {
+        return Err(src.key(
+            &key,
+            format!(
+                "{} s would take more than {MAX_SUBSTEPS} RK4 sub-steps per {period_name} = {period} s; use at least {} s",
+                p.substep,
+                period / MAX_SUBSTEPS
+            ),
+        ));
+    }
+    let h = effective_step(period, p.substep);
+    let zero = vec![0.0; model.state_dim()];
+    let u0 = vec![0.0; model.input_dim()];
+    for (x, at) in [(&p.initial, "the initial state"), (&zero, "rest")] {
+        let Some(pole) = fastest_pole(model.as_ref(), x, &u0) else {
+            return Err(src.key(
+                &format!("{table}.initial"),
+                format!("{}'s dynamics are not finite at {at}", model.name()),
+            ));
+        };
+        if pole * h > RK4_STABLE_STEP {
+            return Err(src.key(
+                &key,
+                format!(
+                    "RK4 steps of {h} s (the longest that divides {period_name} = {period} s) diverge: \
+                     {}'s fastest pole at {at} is {pole:.1} 1/s, so the sub-step must be at most {:.3e} s",
+                    model.name(),
+                    RK4_STABLE_STEP / pole
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
+fn check_servo(cfg: &Config, src: &Source<'_>) -> Result<(), ConfigError> {
+    let s = &cfg.servo;
+    if let LawSpec::Pd(loops) = &s.law {
+        for (i, l) in loops.iter().enumerate() {
+            for (name, v) in [("kp", l.kp), ("kd", l.kd)] {
+                let key = format!("servo.pd[{i}].{name}");
+                if v < 0.0 {
+                    return Err(src.key(
+                        &key,
+                        format!("must be >= 0, got {v} (the law is τ = kp (r − y) + kd (ṙ − ẏ); an actuator mounted the other way is a driver sign = -1)"),
+                    ));
+                }
+                magnitude(src, &key, v)?;
+            }
+        }
+    }
+    if let LawSpec::Pd(loops) = &s.law {
+        check_pd_stability(cfg, loops, src)?;
+    }
+    if s.filter.a.abs() >= 1.0 {
+        return Err(src.key(
+            "servo.velocity.a",
+            format!("the filter pole must satisfy |a| < 1, got {}", s.filter.a),
+        ));
+    }
+    magnitude(
+        src,
+        "servo.velocity.b",
+        s.filter.b * cfg.timing.servo_period,
+    )?;
+    for (key, limits) in [
+        ("servo.limits.torque", &s.torque_limit),
+        ("servo.limits.rate", &s.rate_limit),
+    ] {
+        let given: Vec<f64> = limits.iter().map(|l| l.unwrap_or(0.0)).collect();
+        magnitudes(src, key, &given)?;
+    }
+    Ok(())
+}
+
+/// A PD loop sampled at T_servo with a zero-order hold diverges when its gains are too
+/// high for the actuator's authority b = ∂q̈/∂u: on q̈ = b u the loop's transition matrix
+/// has an eigenvalue outside the unit circle. A torque limit bounds the loop instead.
+fn check_pd_stability(
+    cfg: &Config,
+    loops: &[crate::servo::PdSpec],
+    src: &Source<'_>,
+) -> Result<(), ConfigError> {
+    let model = cfg.plant.build();
+    let u0 = vec![0.0; model.input_dim()];
+    let Some(b) = input_jacobian(model.as_ref(), &cfg.plant.initial, &u0) else {
+        return Ok(());
+    };
+    let t = cfg.timing.servo_period;
+    for (i, l) in loops.iter().enumerate() {
+        if cfg.servo.torque_limit.get(i).copied().flatten().is_some() {
+            continue;
+        }
+        let gain = b[(model.dof() + l.channel, i)];
+        let (p, d) = (l.kp * gain * t * t / 2.0, l.kd * gain * t);
+        // [[1 − p, T(1 − d/2)], [−2p/T, 1 − d]]: trace and determinant of the loop.
+        let trace = 2.0 - p - d;
+        let det = (1.0 - p) * (1.0 - d) + p * (2.0 - d);
+        let disc = trace * trace - 4.0 * det;
+        let radius = if disc >= 0.0 {
+            (trace.abs() + disc.sqrt()) / 2.0
+        } else {
+            det.sqrt()
+        };
+        if radius.is_nan() || radius > 1.0 + 1e-9 {
+            return Err(src.key(
+                &format!("servo.pd[{i}].kp"),
+                format!(
+                    "kp = {}, kd = {} at T_servo = {t} s diverge on {} (authority {gain:.3} 1/(N·m·s²) on its {}): \
+                     lower the gains, shorten servo_period, or set servo.limits.torque",
+                    l.kp,
+                    l.kd,
+                    model.name(),
+                    model.state_names()[l.channel]
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
+fn check_task(cfg: &Config, src: &Source<'_>) -> Result<(), ConfigError> {
+    match cfg.task {
+        TaskSpec::Rectangle => {
+            let model = cfg.plant.build();
+            if !model.output_names().starts_with(&["x", "y"]) {
+                return Err(src.key(
+                    "task.kind",
+                    format!(
+                        "\"rectangle\" tracks a tip position, and {} has no outputs x, y (the arm has); use \"regulate\"",
+                        model.name()
+                    ),
+                ));
+            }
+            Ok(())
+        }
+        TaskSpec::Regulate { target, .. } => magnitude(src, "task.target", target),
+    }
+}
+
+fn check_mpc(m: &MpcSpec, cfg: &Config, src: &Source<'_>) -> Result<(), ConfigError> {
+    let ts = cfg.timing.sample_period();
+    let h = m.interval as usize;
+    let tc = ts * h as f64;
+    if h > MAX_COMMIT {
+        return Err(src.key(
+            "mpc.interval",
+            format!("H must be at most {MAX_COMMIT}, got {h}"),
+        ));
+    }
+    let model = m.model.as_ref();
+    if model.state_dim() > 2 * evompc_drivers::MAX_AXES {
+        return Err(src.key(
+            "model.kind",
+            format!(
+                "the prediction model has {} states; at most {} are supported",
+                model.state_dim(),
+                2 * evompc_drivers::MAX_AXES
+            ),
+        ));
+    }
+    if m.generations == 0 {
+        return Err(src.key(
+            "mpc.generations",
+            "K must be at least 1: with none the plan is the previous one, shifted, forever",
+        ));
+    }
+    if m.deadline_margin > 0.5 * tc {
+        return Err(src.key(
+            "mpc.deadline_margin",
+            format!(
+                "must be at most half of T_c = {tc} s, got {} s: the search needs the rest",
+                m.deadline_margin
+            ),
+        ));
+    }
+    let nu = m.blocks[0].horizon;
+    if nu > MAX_HORIZON {
+        return Err(src.key(
+            "mpc.input[0].horizon",
+            format!("N_u must be at most {MAX_HORIZON}, got {nu}"),
+        ));
+    }
+    if m.horizon == HorizonKind::Extend && nu < h {
+        return Err(src.key(
+            "mpc.input[0].horizon",
+            format!(
+                "N_u = {nu} is shorter than H = {h}: with horizon = \"extend\" a plan must cover the next interval, or the servo runs out of it every T_c"
+            ),
+        ));
+    }
+    for (i, b) in m.blocks.iter().enumerate() {
+        magnitudes(src, &format!("mpc.input[{i}].du"), &[b.du_min, b.du_max])?;
+        if let Some((lo, hi)) = b.u_bounds {
+            magnitudes(src, &format!("mpc.input[{i}].u"), &[lo, hi])?;
+        }
+        if b.levels > MAX_LEVELS {
+            return Err(src.key(
+                &format!("mpc.input[{i}].levels"),
+                format!("L must be at most {MAX_LEVELS}, got {}", b.levels),
+            ));
+        }
+    }
+    for (i, t) in m.cost.track.iter().enumerate() {
+        if let crate::mpc::problem::Reference::Constant(r) = t.reference {
+            magnitude(src, &format!("mpc.track[{i}].reference"), r)?;
+        }
+        magnitude(src, &format!("mpc.track[{i}].weight"), t.weight)?;
+    }
+    for (i, t) in m.cost.increments.iter().enumerate() {
+        magnitude(src, &format!("mpc.increment[{i}].weight"), t.weight)?;
+    }
+    for (i, p) in m.cost.penalties.iter().enumerate() {
+        magnitude(src, &format!("mpc.penalty[{i}].bound"), p.bound)?;
+        magnitude(src, &format!("mpc.penalty[{i}].weight"), p.weight)?;
+    }
+    let inputs = m.blocks.len() as f64;
+    match &m.optimizer {
+        OptimizerSpec::Ea(e) => {
+            if e.population > MAX_POPULATION {
+                return Err(src.key(
+                    "mpc.ea.population",
+                    format!("N must be at most {MAX_POPULATION}, got {}", e.population),
+                ));
+            }
+            if let Some(b) = m.blocks.iter().find(|b| e.mutation_range > b.levels) {
+                return Err(src.key(
+                    "mpc.ea.mutation_range",
+                    format!(
+                        "Δx = {} exceeds the L = {} levels of an input",
+                        e.mutation_range, b.levels
+                    ),
+                ));
+            }
+        }
+        OptimizerSpec::Grad(g) => {
+            if g.max_backtracks > 100 {
+                return Err(src.key(
+                    "mpc.grad.max_backtracks",
+                    format!("must be at most 100, got {}", g.max_backtracks),
+                ));
+            }
+        }
+    }
+    let (candidates, rollout) = (candidates(m), rollout_len(m));
+    // The EA keeps three gene arrays (population, offspring, scratch) of i32 plus costs;
+    // the gradient a handful of f64 vectors of all genes.
+    let genes = nu as f64 * inputs;
+    let bytes = match &m.optimizer {
+        OptimizerSpec::Ea(e) => e.population as f64 * (3.0 * 4.0 * genes + 6.0 * 8.0),
+        OptimizerSpec::Grad(_) => 8.0 * 8.0 * genes,
+    };
+    if bytes > MEMORY_BUDGET {
+        return Err(src.key(
+            match m.optimizer {
+                OptimizerSpec::Ea(_) => "mpc.ea.population",
+                OptimizerSpec::Grad(_) => "mpc.input[0].horizon",
+            },
+            format!(
+                "the search would need about {:.0} MiB (population × N_u × inputs genes), over the budget of {:.0} MiB",
+                bytes / 1048576.0,
+                MEMORY_BUDGET / 1048576.0
+            ),
+        ));
+    }
+    let substeps = (ts / m.model_substep).ceil();
+    let work = sim_work(m, ts);
+    if work > WORK_BUDGET {
+        return Err(src.key(
+            "mpc.generations",
+            format!(
+                "K = {} generations of {candidates} rollouts of {rollout} samples × {substeps} RK4 steps per T_c = {tc} s is {work:.2e} steps per simulated second, over the budget of {WORK_BUDGET:.0e}: lower K, N, N_u or raise model.substep",
+                m.generations
+            ),
+        ));
+    }
+    Ok(())
+}
+
+fn check_durations(cfg: &Config, src: &Source<'_>) -> Result<(), ConfigError> {
+    if let Some(d) = cfg.duration.filter(|&d| d > MAX_SIM_DURATION) {
+        return Err(src.key(
+            "run.duration",
+            format!("must be at most {MAX_SIM_DURATION} s of simulated time, got {d} s"),
+        ));
+    }
+    if let Some(d) = cfg.daemon_duration.filter(|&d| d > MAX_RUN_DURATION) {
+        return Err(src.key(
+            "daemon.duration",
+            format!(
+                "must be at most {MAX_RUN_DURATION:e} s (omit it to run until a signal), got {d} s"
+            ),
+        ));
+    }
+    Ok(())
+}
+
+fn check_daemon(cfg: &Config, src: &Source<'_>) -> Result<(), ConfigError> {
+    let d = &cfg.daemon;
+    let (lo, hi) = SUMMARY_INTERVAL;
+    if !(lo..=hi).contains(&d.summary_interval) {
+        return Err(src.key(
+            "daemon.summary_interval",
+            format!("must be in [{lo}, {hi}] s, got {} s", d.summary_interval),
+        ));
+    }
+    if d.max_generations == Some(0) {
+        return Err(src.key(
+            "daemon.max_generations",
+            "must be at least 1 (omit it to search until the deadline)",
+        ));
+    }
+    for (key, v) in [
+        ("daemon.optimizer_delay", d.optimizer_delay),
+        ("daemon.optimizer_delay_after", d.optimizer_delay_after),
+        (
+            "daemon.fail_optimizer_after",
+            d.fail_optimizer_after.unwrap_or(0.0),
+        ),
+    ] {
+        if v > MAX_SIM_DURATION {
+            return Err(src.key(
+                key,
+                format!("must be at most {MAX_SIM_DURATION} s, got {v} s"),
+            ));
+        }
+    }
+    Ok(())
+}
+
+fn check_sim_driver(cfg: &Config, src: &Source<'_>) -> Result<(), ConfigError> {
+    let r = &cfg.driver.sim.realism;
+    let t = cfg.timing.servo_period;
+    if r.latency > 0.5 * t {
+        return Err(src.key(
+            "driver.sim.latency",
+            format!(
+                "must be at most half of T_servo = {t} s, got {} s: each read waits this long",
+                r.latency
+            ),
+        ));
+    }
+    magnitude(src, "driver.sim.noise", r.noise)?;
+    if r.counts_per_turn == Some(0) {
+        return Err(src.key("driver.sim.counts_per_turn", "must be at least 1"));
+    }
+    if let Some(tau) = r.board_velocity_tau {
+        magnitude(src, "driver.sim.board_velocity_tau", tau)?;
+    }
+    Ok(())
+}
+
+/// Rollouts per generation (EA) or per gradient step.
+fn candidates(m: &MpcSpec) -> f64 {
+    match &m.optimizer {
+        OptimizerSpec::Ea(e) => e.population as f64,
+        // Forward differences: one rollout per decision variable, plus the line search.
+        OptimizerSpec::Grad(g) => {
+            m.blocks[0].horizon as f64 * m.blocks.len() as f64 + 2.0 + f64::from(g.max_backtracks)
+        }
+    }
+}
+
+/// Samples one rollout predicts.
+fn rollout_len(m: &MpcSpec) -> f64 {
+    (m.blocks[0].horizon + m.interval as usize) as f64
+}
+
+/// RK4 steps of the prediction model per simulated second on the virtual clock.
+pub(super) fn sim_work(m: &MpcSpec, ts: f64) -> f64 {
+    f64::from(m.generations) * candidates(m) * rollout_len(m) * (ts / m.model_substep).ceil()
+        / (ts * f64::from(m.interval))
+}
