@@ -50,6 +50,9 @@ pub struct RunOptions {
     pub stats_json: Option<PathBuf>,
     /// Simulator: keep every telemetry row in memory (tests and experiments).
     pub keep_rows: bool,
+    /// Overwrite existing telemetry and statistics files (otherwise an existing file is
+    /// an error, found before anything runs).
+    pub force: bool,
     /// Simulator: plan on an optimizer thread through the daemon's hand-over, the virtual
     /// clock waiting for each plan (K generations), instead of inline.
     pub threaded: bool,

@@ -30,15 +30,20 @@ pub enum Command {
         /// Configuration file.
         #[arg(long)]
         config: PathBuf,
-        /// Simulated time (s); default: the config's run.duration, else 10 s.
-        #[arg(long)]
+        /// Simulated time (seconds, or e.g. "90s"; at most an hour); default: the config's
+        /// run.duration, else 10 s.
+        #[arg(long, value_parser = sim_seconds)]
         duration: Option<f64>,
         /// Seed of every random choice; default: the config's run.seed.
         #[arg(long)]
         seed: Option<u64>,
-        /// Write one CSV row per T_s sample here.
+        /// Write one CSV row per T_s sample here ("{run}" in the name: the first free
+        /// run number).
         #[arg(long)]
         telemetry: Option<PathBuf>,
+        /// Overwrite an existing telemetry file.
+        #[arg(long)]
+        force: bool,
     },
     /// Run the controller in real time against the configured driver (the daemon).
     Run {
@@ -46,7 +51,7 @@ pub enum Command {
         #[arg(long)]
         config: PathBuf,
         /// Stop after this long (seconds, or e.g. "90s", "5min"); default: until a signal.
-        #[arg(long, value_parser = parse_seconds)]
+        #[arg(long, value_parser = run_seconds)]
         duration: Option<f64>,
         /// Write one CSV row per T_s sample here.
         #[arg(long)]
@@ -54,17 +59,21 @@ pub enum Command {
         /// Write timing statistics here at exit.
         #[arg(long)]
         stats_json: Option<PathBuf>,
+        /// Overwrite existing telemetry and statistics files (without it they are an
+        /// error before anything is armed; "{run}" in a name picks a fresh run number).
+        #[arg(long)]
+        force: bool,
     },
     /// The servo timing loop alone: print the wake-up latency histogram (like cyclictest).
     Latency {
         /// Loop period (e.g. "1ms", "250us").
-        #[arg(long, default_value = "1ms", value_parser = parse_seconds)]
+        #[arg(long, default_value = "1ms", value_parser = loop_period)]
         period: f64,
         /// How long to measure (e.g. "60s").
-        #[arg(long, default_value = "10s", value_parser = parse_seconds)]
+        #[arg(long, default_value = "10s", value_parser = measure_seconds)]
         duration: f64,
-        /// SCHED_FIFO priority (0: normal scheduling).
-        #[arg(long, default_value_t = 80)]
+        /// SCHED_FIFO priority, 0..=99 (0: normal scheduling).
+        #[arg(long, default_value_t = 80, value_parser = clap::value_parser!(u8).range(0..=99))]
         priority: u8,
         /// CPU to pin the loop to.
         #[arg(long)]
@@ -80,7 +89,7 @@ pub enum Command {
         #[arg(long, default_value = "config/beam.toml")]
         config: PathBuf,
         /// How long (e.g. "30s").
-        #[arg(long, default_value = "20s", value_parser = parse_seconds)]
+        #[arg(long, default_value = "20s", value_parser = measure_seconds)]
         duration: f64,
         /// Also write the report as JSON here.
         #[arg(long)]
@@ -103,15 +112,59 @@ pub enum Command {
 /// A duration given as plain seconds ("0.5") or with a unit ("1ms", "60s", "5min").
 fn parse_seconds(s: &str) -> Result<f64, String> {
     if let Ok(v) = s.parse::<f64>() {
-        return if v >= 0.0 && v.is_finite() {
+        return if v.is_finite() {
             Ok(v)
         } else {
-            Err(format!("{s}: must be a non-negative number of seconds"))
+            Err(format!("{}: not a finite number of seconds", shown(s)))
         };
     }
     humantime::parse_duration(s)
         .map(|d| d.as_secs_f64())
-        .map_err(|e| format!("{s}: {e}"))
+        .map_err(|e| format!("{}: {e}", shown(s)))
+}
+
+/// A bad value as the user may see it again: at most 40 characters, control characters
+/// escaped (a terminal must not act on them).
+fn shown(s: &str) -> String {
+    crate::config::ConfigError::quote(s)
+}
+
+/// Seconds in `(0, max]`.
+fn seconds_up_to(s: &str, max: f64) -> Result<f64, String> {
+    let v = parse_seconds(s)?;
+    if v > 0.0 && v <= max {
+        Ok(v)
+    } else {
+        Err(format!(
+            "{}: must be more than 0 s and at most {max} s",
+            shown(s)
+        ))
+    }
+}
+
+/// `sim --duration`: simulated seconds.
+fn sim_seconds(s: &str) -> Result<f64, String> {
+    seconds_up_to(s, crate::config::MAX_SIM_DURATION)
+}
+
+/// `run --duration`: wall-clock seconds.
+fn run_seconds(s: &str) -> Result<f64, String> {
+    seconds_up_to(s, crate::config::MAX_RUN_DURATION)
+}
+
+/// `latency --period`: from 10 µs (a zero period would spin at real-time priority) to 1 s.
+fn loop_period(s: &str) -> Result<f64, String> {
+    let v = parse_seconds(s)?;
+    if (1e-5..=1.0).contains(&v) {
+        Ok(v)
+    } else {
+        Err(format!("{}: must be from 10us to 1s", shown(s)))
+    }
+}
+
+/// `latency` and `bench --duration`: up to a day.
+fn measure_seconds(s: &str) -> Result<f64, String> {
+    seconds_up_to(s, 86_400.0)
 }
 
 /// Logs to journald when systemd runs us with a journal (JOURNAL_STREAM is set), else
@@ -129,11 +182,17 @@ fn init_logging() {
             return;
         }
     }
+    // Colour only for a person at a terminal who has not opted out (no-color.org): a file,
+    // a pipe or the journal gets plain text.
+    use std::io::IsTerminal;
+    let ansi = std::io::stderr().is_terminal()
+        && std::env::var_os("NO_COLOR").is_none_or(|v| v.is_empty());
     let _ = tracing_subscriber::registry()
         .with(filter)
         .with(
             tracing_subscriber::fmt::layer()
                 .with_writer(std::io::stderr)
+                .with_ansi(ansi)
                 .with_target(false),
         )
         .try_init();
@@ -158,15 +217,35 @@ fn reserve_standard_fds() {
 /// (docs/daemon.md lists them).
 pub fn main() -> ExitCode {
     reserve_standard_fds();
+    // A file-size limit (RLIMIT_FSIZE) must fail the write (EFBIG), which the outputs
+    // handle, not kill the process with the actuator driving.
+    // SAFETY: setting a signal's disposition to SIG_IGN before any thread exists.
+    unsafe {
+        libc::signal(libc::SIGXFSZ, libc::SIG_IGN);
+    }
     let cli = Cli::parse();
     init_logging();
     match run(cli) {
         Ok(code) => ExitCode::from(code),
         Err(e) => {
-            eprintln!("evompc: error: {e:#}");
+            eprintln!("evompc: error: {}", report(&e));
             ExitCode::from(2)
         }
     }
+}
+
+/// An error and its causes on one line, each cause once: most errors here already say
+/// their cause, and `{:#}` would repeat it (`… (os error 2): … (os error 2)`).
+fn report(e: &anyhow::Error) -> String {
+    let mut out = e.to_string();
+    for cause in e.chain().skip(1) {
+        let c = cause.to_string();
+        if !out.contains(&c) {
+            out.push_str(": ");
+            out.push_str(&c);
+        }
+    }
+    crate::config::ConfigError::clean_message(&out)
 }
 
 fn run(cli: Cli) -> anyhow::Result<u8> {
@@ -176,7 +255,8 @@ fn run(cli: Cli) -> anyhow::Result<u8> {
             duration,
             telemetry,
             stats_json,
-        } => run_daemon(&config, duration, telemetry, stats_json),
+            force,
+        } => run_daemon(&config, duration, (telemetry, stats_json), force),
         Command::Latency {
             period,
             duration,
@@ -189,7 +269,8 @@ fn run(cli: Cli) -> anyhow::Result<u8> {
             duration,
             seed,
             telemetry,
-        } => sim(&config, duration, seed, telemetry),
+            force,
+        } => sim(&config, duration, seed, telemetry, force),
         Command::Bench {
             config,
             duration,
@@ -224,6 +305,7 @@ fn sim(
     duration: Option<f64>,
     seed: Option<u64>,
     telemetry: Option<PathBuf>,
+    force: bool,
 ) -> anyhow::Result<u8> {
     let mut cfg = Config::load(config)?;
     if let Some(s) = seed {
@@ -232,6 +314,7 @@ fn sim(
     let opts = RunOptions {
         duration,
         telemetry,
+        force,
         ..RunOptions::default()
     };
     let outcome = Simulation::new(&cfg)
@@ -270,14 +353,17 @@ fn check_config(file: &std::path::Path) -> anyhow::Result<u8> {
 fn run_daemon(
     config: &std::path::Path,
     duration: Option<f64>,
-    telemetry: Option<PathBuf>,
-    stats_json: Option<PathBuf>,
+    (telemetry, stats_json): (Option<PathBuf>, Option<PathBuf>),
+    force: bool,
 ) -> anyhow::Result<u8> {
     use crate::daemon::{signals::SignalThread, ExitCode};
     let signals = SignalThread::install().context("installing signal handlers")?;
     let code = match Config::load(config) {
         Err(e) => {
-            eprintln!("evompc: error: {e}");
+            eprintln!(
+                "evompc: error: {}",
+                crate::config::ConfigError::clean_message(&e.to_string())
+            );
             ExitCode::Setup
         }
         Ok(cfg) => {
@@ -285,12 +371,16 @@ fn run_daemon(
                 duration: duration.or(cfg.duration_for_daemon()),
                 telemetry,
                 stats_json,
+                force,
                 ..RunOptions::default()
             };
             match crate::daemon::run_with(&cfg, &opts, &signals.shared) {
                 Ok(out) => out.exit_code,
                 Err(e) => {
-                    eprintln!("evompc: error: {e}");
+                    eprintln!(
+                        "evompc: error: {}",
+                        crate::config::ConfigError::clean_message(&e.to_string())
+                    );
                     e.exit_code()
                 }
             }

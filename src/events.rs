@@ -42,6 +42,8 @@ pub enum StopReason {
     Internal(&'static str),
     /// The plan-health policy's declared safe law was "stop".
     PlanHealth,
+    /// An output (telemetry, deadline log) could not be written, e.g. a full disk.
+    Output,
 }
 
 /// One event from the real-time side.

@@ -15,6 +15,7 @@ pub mod daemon;
 pub mod events;
 pub mod mpc;
 pub mod outer;
+pub mod outputs;
 pub mod servo;
 pub mod sim;
 pub mod task;

@@ -113,9 +113,10 @@ impl Simulation {
     pub fn run(self, opts: &RunOptions) -> Result<Outcome, SimError> {
         let Simulation { cfg, overrides } = self;
         let duration = opts.duration.or(cfg.duration).unwrap_or(10.0);
-        if !(duration >= 0.0 && duration.is_finite()) {
+        if !(duration > 0.0 && duration <= crate::config::MAX_SIM_DURATION) {
             return Err(SimError::Invalid(format!(
-                "duration must be a finite number >= 0, got {duration}"
+                "duration must be in (0, {}] s of simulated time, got {duration}",
+                crate::config::MAX_SIM_DURATION
             )));
         }
         let derr = |t: f64, source| SimError::Driver {
@@ -123,6 +124,12 @@ impl Simulation {
             t,
             source,
         };
+        let mut files = crate::outputs::preflight(&crate::outputs::Request {
+            config: cfg.path.clone(),
+            telemetry: opts.telemetry.clone().or_else(|| cfg.telemetry.clone()),
+            force: opts.force,
+            ..Default::default()
+        })?;
         let driver = app::sim_driver(&cfg, overrides.plant.as_ref()).map_err(|e| derr(0.0, e))?;
         let planning = planning(&cfg, opts.threaded);
         // The schema is known only once the loop is assembled; the sink opens the CSV then.
@@ -133,8 +140,8 @@ impl Simulation {
         };
         let a = app::assemble(&cfg, driver, overrides, sink, Clock::Virtual, planning)?;
         let mut control = a.control;
-        if let Some(p) = opts.telemetry.as_ref().or(cfg.telemetry.as_ref()) {
-            control.sink_mut().csv = Some(CsvSink::create(p, &a.schema)?);
+        if let Some(f) = files.telemetry.take() {
+            control.sink_mut().csv = Some(CsvSink::new(f, &a.schema)?);
         }
         let optimizer = a
             .optimizer

@@ -5,16 +5,13 @@
 //! thread through a preallocated ring without allocating; the [`Schema`] (column names)
 //! is built once at start-up.
 
-use std::fs::File;
-
 use evompc_drivers::{Measurement, MAX_AXES};
 use evompc_model::Model;
 
 use crate::outer::Outer;
+use crate::outputs::RecordFile;
 use crate::servo::{LawSpec, Servo, TickOutput, VelocitySource};
 use crate::task::TaskSpec;
-use std::io::BufWriter;
-use std::path::{Path, PathBuf};
 
 /// Most columns a row can carry.
 pub const MAX_COLUMNS: usize = 32;
@@ -83,56 +80,54 @@ impl Schema {
 }
 
 /// Failure to write telemetry.
-#[derive(Debug, thiserror::Error)]
-#[error("telemetry {path}: {source}")]
-pub struct TelemetryError {
-    /// The file.
-    pub path: PathBuf,
-    /// Why.
-    #[source]
-    pub source: csv::Error,
-}
+pub type TelemetryError = crate::outputs::OutputError;
 
-/// Writes rows to a CSV file with a header.
+/// Writes rows to a CSV file with a header, whole rows only: a write that fails (a full
+/// disk) leaves the file ending on its last complete row.
 pub struct CsvSink {
-    path: PathBuf,
-    writer: csv::Writer<BufWriter<File>>,
+    out: RecordFile,
+    line: String,
 }
 
 impl CsvSink {
-    /// Creates (truncates) `path` and writes the header.
-    pub fn create(path: &Path, schema: &Schema) -> Result<Self, TelemetryError> {
-        let err = |source| TelemetryError {
-            path: path.to_path_buf(),
-            source,
-        };
-        let file = File::create(path).map_err(|e| err(e.into()))?;
-        let mut writer = csv::Writer::from_writer(BufWriter::new(file));
-        writer.write_record(schema.columns()).map_err(err)?;
+    /// Writes the header to `out`, a fresh file from [`crate::outputs::preflight`].
+    pub fn new(mut out: RecordFile, schema: &Schema) -> Result<Self, TelemetryError> {
+        // Column names come from model state names, which may need CSV quoting.
+        let mut header = csv::Writer::from_writer(Vec::new());
+        let bytes = header
+            .write_record(schema.columns())
+            .map_err(|e| e.to_string())
+            .and_then(|()| header.into_inner().map_err(|e| e.to_string()))
+            .map_err(|e| crate::outputs::OutputError {
+                role: crate::outputs::Role::Telemetry,
+                path: out.path().to_path_buf(),
+                message: format!("cannot format the header: {e}"),
+            })?;
+        out.record(&bytes)?;
         Ok(CsvSink {
-            path: path.to_path_buf(),
-            writer,
+            out,
+            line: String::with_capacity(512),
         })
     }
 
     /// Appends one row. Rust's `{}` for f64 is the shortest text that round-trips, so a
-    /// CSV read back gives exactly the values the run produced.
+    /// CSV read back gives exactly the values the run produced; numbers need no quoting.
     pub fn write(&mut self, row: &Row) -> Result<(), TelemetryError> {
-        self.writer
-            .write_record(row.as_slice().iter().map(|v| v.to_string()))
-            .map_err(|source| TelemetryError {
-                path: self.path.clone(),
-                source,
-            })
+        use std::fmt::Write;
+        self.line.clear();
+        for (i, v) in row.as_slice().iter().enumerate() {
+            if i > 0 {
+                self.line.push(',');
+            }
+            let _ = write!(self.line, "{v}");
+        }
+        self.line.push('\n');
+        self.out.record(self.line.as_bytes())
     }
 
-    /// Flushes buffered rows through to the file (csv's flush also flushes the
-    /// underlying writer).
+    /// Writes buffered rows through to the file.
     pub fn flush(&mut self) -> Result<(), TelemetryError> {
-        self.writer.flush().map_err(|e| TelemetryError {
-            path: self.path.clone(),
-            source: e.into(),
-        })
+        self.out.flush()
     }
 }
 

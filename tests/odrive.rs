@@ -24,7 +24,10 @@ static SERIAL: Mutex<()> = Mutex::new(());
 fn scratch(name: &str) -> PathBuf {
     let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("odrive");
     std::fs::create_dir_all(&dir).unwrap();
-    dir.join(name)
+    // Fresh: outputs are never overwritten without --force.
+    let path = dir.join(name);
+    let _ = std::fs::remove_file(&path);
+    path
 }
 
 /// The board watchdog of these tests is 250 ms, not a lab's 50-60 ms. On this VM a

@@ -11,6 +11,7 @@ mod mpc;
 mod raw;
 mod source;
 
+pub use bounds::{MAX_RUN_DURATION, MAX_SIM_DURATION};
 pub use source::ConfigError;
 use source::Source;
 
@@ -205,13 +206,12 @@ impl Config {
         self.driver.sim.realism.seed = seed;
     }
 
-    /// Reads and validates a configuration file.
+    /// Reads and validates a configuration file: a regular file of at most
+    /// [`MAX_CONFIG_BYTES`], so that `/dev/zero` or a FIFO with no writer is an error, not
+    /// a memory exhaustion or a wait forever.
     pub fn load(path: impl AsRef<Path>) -> Result<Config, ConfigError> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
-            path: path.display().to_string(),
-            source,
-        })?;
+        let text = read_bounded(path)?;
         Self::parse(&text, path)
     }
 
@@ -286,6 +286,50 @@ impl Config {
         check_rt_optimizer(src, &cfg.daemon, &cfg.controller, &cfg.timing)?;
         Ok(cfg)
     }
+}
+
+/// Largest configuration file read (bytes).
+pub const MAX_CONFIG_BYTES: u64 = 1 << 20;
+
+fn read_bounded(path: &Path) -> Result<String, ConfigError> {
+    use std::io::Read;
+    use std::os::unix::fs::OpenOptionsExt;
+    let io = |source| ConfigError::Io {
+        path: path.display().to_string(),
+        source,
+    };
+    let unreadable = |reason: String| ConfigError::Unreadable {
+        path: path.display().to_string(),
+        reason,
+    };
+    // O_NONBLOCK: opening a FIFO for reading would otherwise wait for a writer.
+    let file = std::fs::OpenOptions::new()
+        .read(true)
+        .custom_flags(libc::O_NONBLOCK)
+        .open(path)
+        .map_err(io)?;
+    let meta = file.metadata().map_err(io)?;
+    if !meta.is_file() {
+        return Err(unreadable(
+            "not a regular file (a device, FIFO or directory)".into(),
+        ));
+    }
+    let mut bytes = Vec::new();
+    file.take(MAX_CONFIG_BYTES + 1)
+        .read_to_end(&mut bytes)
+        .map_err(io)?;
+    if bytes.len() as u64 > MAX_CONFIG_BYTES {
+        return Err(unreadable(format!(
+            "larger than {} KiB; a configuration is a few KiB",
+            MAX_CONFIG_BYTES / 1024
+        )));
+    }
+    String::from_utf8(bytes).map_err(|e| {
+        unreadable(format!(
+            "not UTF-8 text (invalid byte at offset {})",
+            e.utf8_error().valid_up_to()
+        ))
+    })
 }
 
 fn timing_spec(raw: &RawConfig, src: &Source<'_>) -> Result<Timing, ConfigError> {

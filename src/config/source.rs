@@ -17,6 +17,14 @@ pub enum ConfigError {
         /// Why.
         source: std::io::Error,
     },
+    /// The file is not one a configuration can be read from.
+    #[error("{path}: cannot read: {reason}")]
+    Unreadable {
+        /// The file.
+        path: String,
+        /// Why.
+        reason: String,
+    },
     /// The file is not valid TOML.
     #[error("{path}:{line}:{column}: TOML syntax: {message}")]
     Syntax {
@@ -45,19 +53,64 @@ pub enum ConfigError {
     },
 }
 
+/// Characters a terminal acts on or that reorder text (bidirectional overrides, zero-width
+/// marks): an error message shows them escaped, never raw.
+fn is_hidden(c: char) -> bool {
+    c.is_control()
+        || matches!(c, '\u{200B}'..='\u{200F}' | '\u{202A}'..='\u{202E}' | '\u{2066}'..='\u{2069}' | '\u{FEFF}')
+}
+
+/// `s` with hidden characters escaped and, beyond `max` characters, its middle cut.
+fn clean(s: &str, max: usize) -> String {
+    let escaped: String = s
+        .chars()
+        .flat_map(|c| {
+            if is_hidden(c) {
+                c.escape_unicode().collect::<Vec<_>>()
+            } else {
+                vec![c]
+            }
+        })
+        .collect();
+    let n = escaped.chars().count();
+    if n <= max {
+        return escaped;
+    }
+    let head: String = escaped.chars().take(max * 2 / 3).collect();
+    let tail: String = escaped.chars().skip(n - max / 3).collect();
+    format!(
+        "{head} … [{} characters cut] … {tail}",
+        n - head.chars().count() - max / 3
+    )
+}
+
 impl ConfigError {
+    /// A value or message as an error may repeat it: hidden characters escaped, at most
+    /// 40 characters (a 10 MB value is not echoed whole).
+    pub fn quote(s: &str) -> String {
+        clean(s, 40)
+    }
+
+    /// A whole error message for a terminal or a log: hidden characters escaped, at most
+    /// 400 characters.
+    pub fn clean_message(s: &str) -> String {
+        clean(s, 400)
+    }
+
     /// The line the error points at, if it points at one.
     pub fn line(&self) -> Option<usize> {
         match self {
             ConfigError::Invalid { line, .. } | ConfigError::Syntax { line, .. } => Some(*line),
-            ConfigError::Io { .. } => None,
+            ConfigError::Io { .. } | ConfigError::Unreadable { .. } => None,
         }
     }
     /// The key the error names, if any.
     pub fn key(&self) -> Option<&str> {
         match self {
             ConfigError::Invalid { key, .. } => Some(key),
-            ConfigError::Io { .. } | ConfigError::Syntax { .. } => None,
+            ConfigError::Io { .. }
+            | ConfigError::Unreadable { .. }
+            | ConfigError::Syntax { .. } => None,
         }
     }
 }

@@ -5,9 +5,6 @@
 //! Invariant: it never runs at real-time priority and nothing on the real-time side ever
 //! waits for it; if it falls behind, events are dropped and counted, never queued up.
 
-use std::fs::{File, OpenOptions};
-use std::io::{BufWriter, Write};
-use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -18,17 +15,14 @@ use serde_json::{json, Value};
 use super::signals::Shared;
 use crate::events::{Event, StopReason, TickTimes};
 use crate::outer::{MissKind, Notice};
-use crate::telemetry::{CsvSink, Schema, TelemetryError};
+use crate::outputs::{OutputError, RecordFile};
+use crate::telemetry::{CsvSink, Schema};
 
-/// Where the logger writes.
+/// What the logger needs to know of the run.
 #[derive(Debug, Clone)]
 pub struct LoggerConfig {
-    /// Telemetry CSV.
-    pub telemetry: Option<PathBuf>,
-    /// Its columns.
+    /// The telemetry's columns.
     pub schema: Schema,
-    /// Deadline-miss log (JSON lines).
-    pub deadline_log: Option<PathBuf>,
     /// Seconds between summary lines.
     pub summary_interval: f64,
     /// T_servo (s).
@@ -48,22 +42,6 @@ pub struct LoggerFlags {
     pub shared: Arc<Shared>,
     /// Events dropped by a full ring.
     pub dropped: Arc<AtomicU64>,
-}
-
-/// The logger could not write.
-#[derive(Debug, thiserror::Error)]
-pub enum LoggerError {
-    /// Telemetry.
-    #[error(transparent)]
-    Telemetry(#[from] TelemetryError),
-    /// The deadline-miss log.
-    #[error("deadline log {path}: {source}")]
-    Log {
-        /// The file.
-        path: PathBuf,
-        /// Why.
-        source: std::io::Error,
-    },
 }
 
 fn hist() -> Histogram<u64> {
@@ -113,6 +91,7 @@ pub struct Stats {
     reconnects: u64,
     faults: u64,
     fallback: Option<(f64, u32, &'static str)>,
+    output_error: Option<String>,
 }
 
 impl Stats {
@@ -139,6 +118,7 @@ impl Stats {
             reconnects: 0,
             faults: 0,
             fallback: None,
+            output_error: None,
         }
     }
 
@@ -164,6 +144,11 @@ impl Stats {
     /// Servo overruns.
     pub fn overruns(&self) -> u64 {
         self.overruns
+    }
+
+    /// The output that could not be written, if one failed.
+    pub fn output_error(&self) -> Option<&str> {
+        self.output_error.as_deref()
     }
 
     /// Why the servo stopped and the last command, if it reported.
@@ -255,6 +240,7 @@ impl Stats {
             "last_row_t": self.last_row_t,
             "events_dropped": dropped,
             "stop": {"t": stop_t, "reason": reason, "last_command": last},
+            "output_error": self.output_error,
             "run": extra,
         })
     }
@@ -274,40 +260,7 @@ pub fn reason_text(r: &StopReason) -> String {
         StopReason::NonFinite => "non-finite command".into(),
         StopReason::Internal(s) => format!("internal: {s}"),
         StopReason::PlanHealth => "plan health: the fallback law is \"stop\"".into(),
-    }
-}
-
-struct MissLog {
-    path: PathBuf,
-    out: BufWriter<File>,
-}
-
-impl MissLog {
-    fn open(path: &PathBuf) -> Result<Self, LoggerError> {
-        let file = OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(path)
-            .map_err(|source| LoggerError::Log {
-                path: path.clone(),
-                source,
-            })?;
-        Ok(MissLog {
-            path: path.clone(),
-            out: BufWriter::new(file),
-        })
-    }
-    fn write(&mut self, v: &Value) -> Result<(), LoggerError> {
-        writeln!(self.out, "{v}").map_err(|source| LoggerError::Log {
-            path: self.path.clone(),
-            source,
-        })
-    }
-    fn flush(&mut self) -> Result<(), LoggerError> {
-        self.out.flush().map_err(|source| LoggerError::Log {
-            path: self.path.clone(),
-            source,
-        })
+        StopReason::Output => "an output could not be written (see output_error)".into(),
     }
 }
 
@@ -339,80 +292,110 @@ impl Throttle {
     }
 }
 
-/// The logger's files and its warning throttle.
-struct Outputs {
+/// The logger's files, opened by [`crate::outputs::preflight`], and its warning throttle.
+///
+/// A file that cannot be written (a full disk) is closed on its last complete record, the
+/// failure kept for the statistics, and a safe stop requested: the run goes on no longer
+/// than it can be recorded, and every other output keeps being written.
+pub struct Outputs {
     csv: Option<CsvSink>,
-    log: Option<MissLog>,
+    log: Option<RecordFile>,
     throttle: Throttle,
+    failure: Option<String>,
+    shared: Arc<Shared>,
 }
 
 impl Outputs {
-    fn open(cfg: &LoggerConfig) -> Result<Self, LoggerError> {
-        Ok(Outputs {
-            csv: match &cfg.telemetry {
-                Some(p) => Some(CsvSink::create(p, &cfg.schema)?),
-                None => None,
-            },
-            log: match &cfg.deadline_log {
-                Some(p) => Some(MissLog::open(p)?),
-                None => None,
-            },
+    /// The outputs of a run; `schema` heads the telemetry.
+    pub fn new(
+        telemetry: Option<RecordFile>,
+        log: Option<RecordFile>,
+        schema: &Schema,
+        shared: Arc<Shared>,
+    ) -> Self {
+        let mut out = Outputs {
+            csv: None,
+            log,
             throttle: Throttle {
                 last: None,
                 suppressed: 0,
             },
-        })
+            failure: None,
+            shared,
+        };
+        if let Some(t) = telemetry {
+            match CsvSink::new(t, schema) {
+                Ok(c) => out.csv = Some(c),
+                Err(e) => out.fail(e),
+            }
+        }
+        out
+    }
+
+    fn fail(&mut self, e: OutputError) {
+        tracing::error!("{e}; stopping the run safely");
+        self.failure.get_or_insert_with(|| e.to_string());
+        self.shared.request_output_stop();
+    }
+
+    fn row(&mut self, row: &crate::telemetry::Row) {
+        if let Some(Err(e)) = self.csv.as_mut().map(|c| c.write(row)) {
+            self.csv = None;
+            self.fail(e);
+        }
     }
 
     /// Appends a record to the deadline-miss log, if there is one.
-    fn record(&mut self, v: &Value) -> Result<(), LoggerError> {
-        match self.log.as_mut() {
-            Some(l) => l.write(v),
-            None => Ok(()),
+    fn record(&mut self, v: &Value) {
+        let line = format!("{v}\n");
+        if let Some(Err(e)) = self.log.as_mut().map(|l| l.record(line.as_bytes())) {
+            self.log = None;
+            self.fail(e);
         }
     }
 
-    fn flush(&mut self) -> Result<(), LoggerError> {
-        if let Some(s) = self.csv.as_mut() {
-            s.flush()?;
+    fn flush(&mut self) {
+        if let Some(Err(e)) = self.csv.as_mut().map(|c| c.flush()) {
+            self.csv = None;
+            self.fail(e);
         }
-        if let Some(l) = self.log.as_mut() {
-            l.flush()?;
+        if let Some(Err(e)) = self.log.as_mut().map(|l| l.flush()) {
+            self.log = None;
+            self.fail(e);
         }
-        Ok(())
     }
 
     /// SIGHUP: the miss log was moved away (logrotate); start a new one at its path.
-    fn reopen(&mut self, cfg: &LoggerConfig) -> Result<(), LoggerError> {
-        if let (Some(l), Some(p)) = (self.log.as_mut(), cfg.deadline_log.as_ref()) {
-            l.flush()?;
-            *l = MissLog::open(p)?;
-            tracing::info!("reopened {}", p.display());
+    fn reopen(&mut self) {
+        if let Some(Err(e)) = self.log.as_mut().map(|l| l.reopen()) {
+            self.log = None;
+            self.fail(e);
+        } else if let Some(l) = &self.log {
+            tracing::info!("reopened {}", l.path().display());
         }
-        Ok(())
     }
 }
 
 /// Drains `rx` until the servo is done, then returns the statistics.
 pub fn logger_loop(
     cfg: LoggerConfig,
+    mut out: Outputs,
     mut rx: rtrb::Consumer<Event>,
     flags: LoggerFlags,
-) -> Result<Stats, LoggerError> {
-    let mut out = Outputs::open(&cfg)?;
+) -> Stats {
     let mut stats = Stats::new();
     let summary_every = Duration::from_secs_f64(cfg.summary_interval);
     let mut last_summary = Instant::now();
     let mut last_flush = Instant::now();
     while !flags.shared.abort.load(Ordering::Relaxed) {
         if flags.shared.reopen.swap(false, Ordering::Relaxed) {
-            out.reopen(&cfg)?;
+            out.reopen();
         }
         let done = flags.done.load(Ordering::Acquire);
         let mut n = 0;
         while let Ok(e) = rx.pop() {
             n += 1;
-            handle(&cfg, e, &mut stats, &mut out)?;
+            handle(&cfg, e, &mut stats, &mut out);
         }
         if last_summary.elapsed() >= summary_every {
             tracing::info!("{}", stats.one_line());
@@ -420,7 +403,7 @@ pub fn logger_loop(
         }
         if last_flush.elapsed() >= Duration::from_secs(1) {
             // Bounded data loss on a crash: at most a second of telemetry.
-            out.flush()?;
+            out.flush();
             last_flush = Instant::now();
         }
         if done && n == 0 {
@@ -430,29 +413,23 @@ pub fn logger_loop(
             std::thread::sleep(Duration::from_millis(2));
         }
     }
-    out.flush()?;
+    out.flush();
+    stats.output_error = out.failure.take();
     tracing::info!("{}", stats.one_line());
     let dropped = flags.dropped.load(Ordering::Relaxed);
     if dropped > 0 {
         tracing::warn!("{dropped} events were dropped because the logger fell behind");
     }
-    Ok(stats)
+    stats
 }
 
-fn handle(
-    cfg: &LoggerConfig,
-    e: Event,
-    stats: &mut Stats,
-    out: &mut Outputs,
-) -> Result<(), LoggerError> {
+fn handle(cfg: &LoggerConfig, e: Event, stats: &mut Stats, out: &mut Outputs) {
     match e {
         Event::Tick(t) => stats.tick(&t),
         Event::Row(row) => {
             stats.rows += 1;
             stats.last_row_t = row.as_slice().first().copied();
-            if let Some(s) = out.csv.as_mut() {
-                s.write(&row)?;
-            }
+            out.row(&row);
         }
         Event::Overrun {
             t,
@@ -460,12 +437,12 @@ fn handle(
             missed,
             late_ns,
             times,
-        } => overrun(cfg, stats, out, (t, tick, missed, late_ns), times)?,
-        Event::Notice(n) => notice(cfg, n, stats, out)?,
+        } => overrun(cfg, stats, out, (t, tick, missed, late_ns), times),
+        Event::Notice(n) => notice(cfg, n, stats, out),
         Event::Fault { t, cause } => {
             stats.faults += 1;
             tracing::error!("driver fault at t = {t:.3} s: {cause}; actuator commanded safe; reopening the link");
-            out.record(&json!({"t": t, "kind": "driver_fault", "cause": cause.to_string()}))?;
+            out.record(&json!({"t": t, "kind": "driver_fault", "cause": cause.to_string()}));
         }
         Event::Reconnected {
             t,
@@ -476,7 +453,7 @@ fn handle(
             tracing::warn!("reconnected and re-armed at t = {t:.3} s after {attempts} attempt(s), {outage:.2} s without control");
             out.record(
                 &json!({"t": t, "kind": "reconnect", "attempts": attempts, "outage_s": outage}),
-            )?;
+            );
         }
         Event::Stopped {
             t,
@@ -496,7 +473,6 @@ fn handle(
             stats.stop = Some((t, reason, last_command.torque[..last_command.n].to_vec()));
         }
     }
-    Ok(())
 }
 
 /// A servo overrun: counted, logged with the previous tick's phase times, warned about.
@@ -506,7 +482,7 @@ fn overrun(
     out: &mut Outputs,
     (t, tick, missed, late_ns): (f64, u64, u64, i64),
     times: TickTimes,
-) -> Result<(), LoggerError> {
+) {
     stats.overruns += 1;
     stats.missed_cycles += missed;
     let sample = (t / cfg.sample_period).floor() as u64;
@@ -516,7 +492,7 @@ fn overrun(
         "lateness_us": us(late_ns), "missed_cycles": missed,
         "generations": null,
         "read_us": us(times.read_ns), "compute_us": us(times.compute_ns), "write_us": us(times.write_ns),
-    }))?;
+    }));
     out.throttle.warn(|| {
         format!(
             "servo overrun at t = {t:.3} s: woke {:.0} µs late, {missed} cycle(s) of {:.0} µs skipped",
@@ -524,7 +500,6 @@ fn overrun(
             cfg.servo_period * 1e6
         )
     });
-    Ok(())
 }
 
 /// An MPC deadline miss: counted, logged, warned about (throttled).
@@ -535,7 +510,7 @@ fn miss(
     (t, sample, interval): (f64, u64, u64),
     lateness_ns: i64,
     generations: u32,
-) -> Result<(), LoggerError> {
+) {
     match kind {
         MissKind::LatePlan => stats.misses_late += 1,
         MissKind::OptimizerBusy => stats.misses_busy += 1,
@@ -546,7 +521,7 @@ fn miss(
         "lateness_us": us(lateness_ns), "missed_cycles": null,
         "generations": generations,
         "read_us": null, "compute_us": null, "write_us": null,
-    }))?;
+    }));
     out.throttle.warn(|| match kind {
                 MissKind::LatePlan => format!(
                     "deadline miss at t = {t:.3} s (interval {interval}): plan {:.0} µs late after {generations} generations; playing the previous plan's tail",
@@ -559,15 +534,9 @@ fn miss(
                     "deadline miss at t = {t:.3} s (interval {interval}): no plan covers this sample; safe action in force"
                 ),
             });
-    Ok(())
 }
 
-fn notice(
-    cfg: &LoggerConfig,
-    n: Notice,
-    stats: &mut Stats,
-    out: &mut Outputs,
-) -> Result<(), LoggerError> {
+fn notice(cfg: &LoggerConfig, n: Notice, stats: &mut Stats, out: &mut Outputs) {
     match n {
         Notice::Plan {
             accepted,
@@ -596,7 +565,7 @@ fn notice(
             (t, sample, interval),
             lateness_ns,
             generations,
-        )?,
+        ),
         Notice::Fallback {
             t,
             sample,
@@ -612,8 +581,7 @@ fn notice(
                 "t": t, "kind": "plan_health_fallback", "sample": sample,
                 "interval": sample / cfg.interval.max(1),
                 "bad_intervals": bad_intervals, "law": law.as_str(),
-            }))?;
+            }));
         }
     }
-    Ok(())
 }

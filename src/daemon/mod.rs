@@ -51,6 +51,8 @@ pub enum ExitCode {
     Internal = 4,
     /// The plan-health policy stopped the run (its fallback law is "stop").
     PlanHealth = 5,
+    /// An output could not be written during the run (a full disk): stopped safely.
+    Output = 6,
     /// Second SIGINT: stopped at once, telemetry not fully drained.
     Interrupted = 130,
 }
@@ -67,6 +69,9 @@ pub enum DaemonError {
     /// A file.
     #[error("{0}")]
     Io(String),
+    /// An output cannot be used (found before the driver is opened).
+    #[error(transparent)]
+    Output(#[from] crate::outputs::OutputError),
     /// A thread could not be started.
     #[error("cannot start thread: {0}")]
     Thread(std::io::Error),
@@ -97,7 +102,7 @@ type ServoResult = (StopReason, Summary);
 struct Threads {
     servo: Watched<ServoResult>,
     optimizer: Option<Watched<OptimizerExit>>,
-    logger: Watched<Result<Stats, logger::LoggerError>>,
+    logger: Watched<Stats>,
     rt: serde_json::Map<String, Value>,
 }
 
@@ -122,12 +127,27 @@ pub fn run_with(
     if !preempt_rt {
         tracing::info!("kernel is not PREEMPT_RT: expect wake-up latencies of tens of µs and occasional ms outliers");
     }
+    // Every output is opened before the driver: a bad path must not arm the rig first.
+    let mut files = crate::outputs::preflight(&crate::outputs::Request {
+        config: cfg.path.clone(),
+        telemetry: opts.telemetry.clone().or_else(|| cfg.telemetry.clone()),
+        stats: opts.stats_json.clone(),
+        miss_log: cfg.daemon.deadline_log.clone(),
+        force: opts.force,
+    })?;
     let mlocked =
         cfg.daemon.lock_memory && rt::lock_memory().map_err(|w| tracing::warn!("{w}")).is_ok();
     let dropped = Arc::new(AtomicU64::new(0));
-    let (a, rx) = open_and_assemble(cfg, &dropped)?;
+    let (a, rx) = open_and_assemble(cfg, &dropped).inspect_err(|_| files.discard_created())?;
     let interval = a.interval;
-    let mut run = start_threads(cfg, opts, a, rx, shared, &dropped)?;
+    let outputs = logger::Outputs::new(
+        files.telemetry.take(),
+        files.miss_log.take(),
+        &a.schema,
+        shared.clone(),
+    );
+    let mut run = start_threads(cfg, opts, a, (rx, outputs), shared, &dropped)
+        .inspect_err(|_| files.discard_created())?;
     let start_ns = match run.armed.recv() {
         Ok(Ok(start)) => {
             tracing::info!(
@@ -140,6 +160,7 @@ pub fn run_with(
         }
         Ok(Err(e)) => {
             shutdown(&mut run.threads, shared, &run.flags);
+            files.discard_created();
             return Err(DaemonError::Driver(e));
         }
         // Stopped before arming.
@@ -165,9 +186,9 @@ pub fn run_with(
     });
     let dropped = dropped.load(Ordering::Relaxed);
     let stats = stats_document(&mut run.threads, &summary, dropped, settings);
-    if let Some(p) = &opts.stats_json {
+    if let Some(f) = files.stats.as_mut() {
         let text = serde_json::to_string_pretty(&stats).unwrap_or_default();
-        std::fs::write(p, text).map_err(|e| DaemonError::Io(format!("{}: {e}", p.display())))?;
+        f.write(&text)?;
     }
     Ok(RunOutcome {
         reason,
@@ -221,7 +242,7 @@ fn start_threads(
     cfg: &Config,
     opts: &RunOptions,
     a: Assembly<RingSink>,
-    rx: rtrb::Consumer<crate::events::Event>,
+    (rx, outputs): (rtrb::Consumer<crate::events::Event>, logger::Outputs),
     shared: &Arc<Shared>,
     dropped: &Arc<AtomicU64>,
 ) -> Result<Running, DaemonError> {
@@ -231,9 +252,7 @@ fn start_threads(
         dropped: dropped.clone(),
     };
     let logger_cfg = LoggerConfig {
-        telemetry: opts.telemetry.clone().or_else(|| cfg.telemetry.clone()),
         schema: a.schema.clone(),
-        deadline_log: cfg.daemon.deadline_log.clone(),
         summary_interval: cfg.daemon.summary_interval,
         servo_period: cfg.timing.servo_period,
         interval: a.interval,
@@ -242,7 +261,7 @@ fn start_threads(
     let logger_flags = flags.clone();
     let logger = std::thread::Builder::new()
         .name("evompc-logger".into())
-        .spawn(move || logger::logger_loop(logger_cfg, rx, logger_flags))
+        .spawn(move || logger::logger_loop(logger_cfg, outputs, rx, logger_flags))
         .map_err(DaemonError::Thread)?;
     let (reconnect_ends, reconnector) = match cfg.driver.reconnect_attempts {
         0 => (None, None),
@@ -338,7 +357,7 @@ fn spawn_servo(
                 (reason, c.summary(samples as f64 * ts))
             };
             if shared.stopping() {
-                let r = control.finish(0.0, StopReason::Signal("SIGTERM/SIGINT"));
+                let r = control.finish(0.0, shared.stop_reason());
                 return summary(&control, r);
             }
             if let Err(e) = control.arm(0.0) {
@@ -456,6 +475,7 @@ fn exit_code(reason: &StopReason, shared: &Shared) -> ExitCode {
         StopReason::Duration | StopReason::Signal(_) => ExitCode::Ok,
         StopReason::Fault(_) | StopReason::NonFinite => ExitCode::Fault,
         StopReason::PlanHealth => ExitCode::PlanHealth,
+        StopReason::Output => ExitCode::Output,
         StopReason::Internal(_) => ExitCode::Internal,
     }
 }
@@ -468,14 +488,10 @@ fn stats_document(threads: &mut Threads, summary: &Summary, dropped: u64, run: V
         "mean_abs_u": summary.mean_abs_u,
     });
     match threads.logger.take() {
-        Some(Ok(s)) => {
+        Some(s) => {
             let mut doc = s.to_json(dropped, run);
             doc["control"] = control;
             doc
-        }
-        Some(Err(e)) => {
-            tracing::error!("logger: {e}");
-            json!({"run": run, "control": control, "error": format!("logger failed: {e}")})
         }
         None => json!({"run": run, "control": control, "error": "logger thread died"}),
     }

@@ -111,7 +111,15 @@ pub fn kernel_is_preempt_rt() -> bool {
             return true;
         }
     }
-    std::fs::read_to_string("/proc/sys/kernel/version")
-        .map(|v| v.contains("PREEMPT_RT"))
-        .unwrap_or(false)
+    // uname, not /proc/sys/kernel/version: the unit's ProcSubset=pid hides /proc/sys.
+    // SAFETY: uname fills the zeroed struct it is given; its fields are NUL-terminated.
+    unsafe {
+        let mut u: libc::utsname = std::mem::zeroed();
+        if libc::uname(&mut u) != 0 {
+            return false;
+        }
+        std::ffi::CStr::from_ptr(u.version.as_ptr())
+            .to_string_lossy()
+            .contains("PREEMPT_RT")
+    }
 }

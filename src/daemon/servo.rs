@@ -69,7 +69,7 @@ pub fn run(
         }
         let t = i.min(last_tick) as f64 * period;
         if shared.stop.load(Ordering::Relaxed) != RUN {
-            return control.finish(t, StopReason::Signal("SIGTERM/SIGINT"));
+            return control.finish(t, shared.stop_reason());
         }
         if i > last_tick {
             return control.finish(t, StopReason::Duration);

@@ -27,6 +27,8 @@ pub struct Shared {
     pub reopen: AtomicBool,
     /// Finish the logger without draining (second SIGINT).
     pub abort: AtomicBool,
+    /// An output could not be written: the stop that follows is its doing.
+    pub output_failed: AtomicBool,
     optimizer: OnceLock<(Arc<AtomicBool>, Arc<OnceLock<Thread>>)>,
 }
 
@@ -37,6 +39,21 @@ impl Shared {
             .stop
             .compare_exchange(RUN, STOP, Ordering::Relaxed, Ordering::Relaxed);
         self.cancel_optimizer();
+    }
+
+    /// Requests a safe stop because an output could not be written.
+    pub fn request_output_stop(&self) {
+        self.output_failed.store(true, Ordering::Relaxed);
+        self.request_stop();
+    }
+
+    /// Why the servo stops once [`Self::stopping`] says so.
+    pub fn stop_reason(&self) -> crate::events::StopReason {
+        if self.output_failed.load(Ordering::Relaxed) {
+            crate::events::StopReason::Output
+        } else {
+            crate::events::StopReason::Signal("SIGTERM/SIGINT")
+        }
     }
 
     /// Whether a stop was requested.

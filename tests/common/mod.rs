@@ -5,10 +5,14 @@
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command};
 
+/// A fresh path in the test's scratch directory: whatever an earlier run left there is
+/// removed (outputs are never overwritten without --force).
 pub fn scratch(name: &str) -> PathBuf {
     let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("daemon");
     std::fs::create_dir_all(&dir).unwrap();
-    dir.join(name)
+    let path = dir.join(name);
+    let _ = std::fs::remove_file(&path);
+    path
 }
 
 /// config/beam.toml with the deadline log moved to scratch and `[daemon]` extras.
