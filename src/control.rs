@@ -153,9 +153,17 @@ impl<E: EventSink> ControlLoop<E> {
         }
     }
 
+    /// Reports the board's link counters, if it has a link.
+    pub fn report_link(&mut self) {
+        if let Some(c) = self.driver.as_ref().and_then(|d| d.link_counters()) {
+            self.events.push(Event::Link(c));
+        }
+    }
+
     /// Ends the run at time `t`: actuator safe, then the stop reported.
     pub fn finish(&mut self, t: f64, reason: StopReason) -> StopReason {
         self.command_safe(t);
+        self.report_link();
         let last_command = self
             .driver
             .as_ref()

@@ -85,6 +85,8 @@ pub enum Event {
         /// Seconds without control.
         outage: f64,
     },
+    /// A serial board's link counters, about once a second and at the end.
+    Link(evompc_drivers::LinkCounters),
     /// The servo loop ended; the actuator has been commanded safe.
     Stopped {
         /// Time since start (s).

@@ -235,3 +235,112 @@ fn the_counter_does_see_allocations() {
     drop(b);
     assert!(after > before);
 }
+
+/// An ODrive that answers at once in memory, for counting the driver's own allocations:
+/// feedback, the error poll, the fence. The 1001st feedback reply is held back until the
+/// next write, as a late reply comes.
+#[derive(Default)]
+struct InstantBoard {
+    out: std::collections::VecDeque<u8>,
+    feedback: u32,
+    held: Vec<u8>,
+}
+
+impl InstantBoard {
+    fn reply(&mut self, text: &str) {
+        let cks = evompc::drivers::odrive::codec::checksum(text.as_bytes());
+        self.out.extend(format!("{text}*{cks}\r\n").bytes());
+    }
+}
+
+impl evompc::drivers::odrive::Link for InstantBoard {
+    fn write_all(&mut self, bytes: &[u8]) -> std::io::Result<()> {
+        // The board is not the driver: its own allocations are not counted.
+        let counting = COUNTING.with(|c| c.replace(false));
+        self.answer(bytes);
+        COUNTING.with(|c| c.set(counting));
+        Ok(())
+    }
+    fn read_some(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        let n = buf.len().min(self.out.len());
+        for (i, b) in self.out.drain(..n).enumerate() {
+            buf[i] = b;
+        }
+        Ok(n)
+    }
+    fn set_timeout(&mut self, _t: Duration) -> std::io::Result<()> {
+        Ok(())
+    }
+    fn discard_input(&mut self) -> std::io::Result<()> {
+        self.out.clear();
+        Ok(())
+    }
+}
+
+impl InstantBoard {
+    fn answer(&mut self, bytes: &[u8]) {
+        let held = std::mem::take(&mut self.held);
+        self.out.extend(held);
+        for line in bytes.split(|&b| b == b'\n').filter(|l| !l.is_empty()) {
+            let text = String::from_utf8_lossy(line);
+            let body = text.split('*').next().unwrap_or("").trim().to_string();
+            if body.starts_with("f ") {
+                self.feedback += 1;
+                if self.feedback == 1001 {
+                    let cks = evompc::drivers::odrive::codec::checksum(b"0.010000 0.000000");
+                    self.held = format!("0.010000 0.000000*{cks}\r\n").into_bytes();
+                } else {
+                    self.reply("0.010000 0.000000");
+                }
+            } else if body.ends_with(".current_state") {
+                self.reply("8");
+            } else if body.starts_with("r axis") || body == "r vbus_voltage" {
+                self.reply("0");
+            } else if body.starts_with("r ") {
+                self.reply("invalid property");
+            }
+        }
+    }
+}
+
+#[test]
+fn the_odrive_cycle_does_not_allocate_pipelined_or_across_a_late_reply() {
+    use evompc::drivers::odrive::{ChannelMap, OdriveDriver, OdriveOptions};
+    use evompc_drivers::{Command, Measurement};
+    let ch = |axis| ChannelMap {
+        axis,
+        sign: 1.0,
+        offset: 0.0,
+        gear: 1.0,
+    };
+    let opts = OdriveOptions {
+        port: "memory".into(),
+        baud: 115_200,
+        timeout: Duration::from_millis(2),
+        coordinates: vec![ch(1), ch(0)],
+        motor: ch(0),
+        watchdog_timeout: 0.05,
+        error_poll_period: 0.01,
+        tolerated_timeouts: 1,
+        max_angle: 100.0,
+        arm_timeout: Duration::from_secs(1),
+    };
+    let mut d = OdriveDriver::with_link(InstantBoard::default(), opts).unwrap();
+    d.arm(0.0).unwrap();
+    let mut m = Measurement::default();
+    let cmd = Command::zero(1);
+    d.read(0.0, &mut m).unwrap();
+    COUNTING.with(|c| c.set(true));
+    let before = COUNT.with(|n| n.get());
+    for i in 1..2000 {
+        let t = i as f64 * 1e-3;
+        d.read(t, &mut m).unwrap();
+        d.write(t, &cmd).unwrap();
+    }
+    let after = COUNT.with(|n| n.get());
+    COUNTING.with(|c| c.set(false));
+    assert_eq!(after - before, 0, "the pipelined cycle allocated");
+    let c = d.counters();
+    assert_eq!((c.timeouts, c.late), (1, 1), "{c:?}");
+    assert!(c.held >= 1, "{c:?}");
+}

@@ -153,6 +153,11 @@ fn assert_rows_to_the_end(r: &[Vec<f64>], end: f64) {
     );
 }
 
+fn mean_abs_theta_15s(path: &Path) -> f64 {
+    let r = rows(path);
+    r.iter().map(|row| row[1].abs()).sum::<f64>() / r.len() as f64
+}
+
 fn mean_abs_theta_10s(path: &Path) -> f64 {
     let r = rows(path);
     let v: Vec<f64> = r
@@ -655,4 +660,183 @@ fn the_servo_thread_never_waits_on_a_futex_across_a_reconnect() {
         "the port was reopened while traced"
     );
     assert!(!servo.iter().any(|l| l.contains("openat")), "{servo:?}");
+}
+
+/// config/beam-pd.toml (the beam damped by the θ PD at T_servo = T_s = 40 ms) on the
+/// emulated board.
+fn beam_pd_on_board(port: &str) -> Config {
+    let text =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/beam-pd.toml"))
+            .unwrap();
+    let text = format!(
+        "{text}\n[daemon]\nservo_priority = 80\nlock_memory = true\n{}",
+        DRIVER.replace("PORT", port)
+    );
+    Config::parse(&text, Path::new("beam-pd-odrive.toml")).unwrap()
+}
+
+/// Mean |θ| over the first 15 s (the chapter's run) of the free beam, on the simulated
+/// driver's clock.
+fn free_mean_abs_theta_15s() -> f64 {
+    let cfg =
+        Config::load(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/beam-free.toml")).unwrap();
+    let out = evompc::sim::Simulation::new(&cfg)
+        .run(&evompc::sim::RunOptions {
+            duration: Some(15.0),
+            keep_rows: true,
+            ..Default::default()
+        })
+        .unwrap();
+    let v: Vec<f64> = out.rows.iter().map(|r| r.as_slice()[1].abs()).collect();
+    v.iter().sum::<f64>() / v.len() as f64
+}
+
+/// Every θ and φ in the telemetry is a value the board sent for that axis: no reply was
+/// ever taken for another query.
+fn assert_measurements_come_from_their_own_axis(emu: &Emulator, rows: &[Vec<f64>]) {
+    let answers = emu.answers.lock().unwrap().clone();
+    let sent = |axis: usize| -> Vec<f64> {
+        answers
+            .iter()
+            .filter(|(a, _)| *a == axis)
+            .filter_map(|(_, text)| text.split_whitespace().next()?.parse::<f64>().ok())
+            .map(|turns| turns * std::f64::consts::TAU)
+            .collect()
+    };
+    let (axis1, axis0) = (sent(1), sent(0));
+    for r in rows {
+        let (theta, phi) = (r[1], r[2]);
+        assert!(
+            axis1.iter().any(|v| (v - theta).abs() < 1e-9),
+            "θ = {theta} at t = {} was never sent for axis 1",
+            r[0]
+        );
+        assert!(
+            axis0.iter().any(|v| (v - phi).abs() < 1e-9),
+            "φ = {phi} at t = {} was never sent for axis 0",
+            r[0]
+        );
+    }
+}
+
+#[test]
+fn with_1ms_replies_the_beam_job_damps_at_a_period_the_link_allows() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let emu = Emulator::start(0.1);
+    emu.faults.reply_delay_us.store(1000, Ordering::Relaxed);
+    let tel = scratch("rtt-1ms.csv");
+    let out = run(
+        &beam_pd_on_board(&emu.path),
+        &RunOptions {
+            duration: Some(15.0),
+            telemetry: Some(tel.clone()),
+            ..RunOptions::default()
+        },
+    )
+    .unwrap();
+    assert_eq!(out.exit_code, ExitCode::Ok, "{:?}", out.reason);
+    let damped = mean_abs_theta_15s(&tel);
+    let free = free_mean_abs_theta_15s();
+    eprintln!(
+        "1 ms replies at 40 ms: mean |θ| {damped:.5} (free {free:.5}); read {}; overruns {}",
+        out.stats["servo"]["read_us"], out.stats["servo"]["overruns"]
+    );
+    assert!(damped < 0.5 * free, "{damped} vs free {free}");
+    // One round trip per cycle: the read phase is one delay, not one per query.
+    let read_p50 = out.stats["servo"]["read_us"]["p50"].as_f64().unwrap();
+    assert!(
+        read_p50 < 1900.0,
+        "read p50 {read_p50} µs: more than one round trip"
+    );
+    assert_eq!(out.stats["servo"]["overruns"], 0, "{}", out.stats["servo"]);
+    assert_measurements_come_from_their_own_axis(&emu, &rows(&tel));
+}
+
+#[test]
+fn at_1ms_a_link_with_1ms_replies_is_refused_naming_the_round_trip_and_the_period_that_fits() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let emu = Emulator::start(0.1);
+    emu.faults.reply_delay_us.store(1000, Ordering::Relaxed);
+    let err = run(&pd_config(&emu.path), &RunOptions::default()).unwrap_err();
+    let msg = err.to_string();
+    assert_eq!(err.exit_code(), ExitCode::Setup, "{msg}");
+    assert!(
+        msg.contains("round trip") && msg.contains(&emu.path),
+        "{msg}"
+    );
+    let shortest: f64 = msg
+        .split("the shortest servo period this link allows is ")
+        .nth(1)
+        .and_then(|r| r.split(' ').next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no shortest period in: {msg}"));
+    assert!((1.5..10.0).contains(&shortest), "{shortest} ms: {msg}");
+    // Nothing was armed: the board never heard a closed-loop request.
+    assert!(!emu
+        .requests()
+        .iter()
+        .any(|l| l.starts_with("w axis0.requested_state 8")));
+}
+
+#[test]
+fn unsolicited_lines_and_1ms_replies_cost_nothing() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let emu = Emulator::start(0.1);
+    emu.faults.reply_delay_us.store(1000, Ordering::Relaxed);
+    emu.faults.unsolicited_every.store(40, Ordering::Relaxed);
+    let tel = scratch("unsolicited.csv");
+    let out = run(
+        &beam_pd_on_board(&emu.path),
+        &RunOptions {
+            duration: Some(15.0),
+            telemetry: Some(tel.clone()),
+            ..RunOptions::default()
+        },
+    )
+    .unwrap();
+    assert_eq!(out.exit_code, ExitCode::Ok, "{:?}", out.reason);
+    let damped = mean_abs_theta_15s(&tel);
+    assert!(damped < 0.5 * free_mean_abs_theta_15s(), "{damped}");
+    assert_measurements_come_from_their_own_axis(&emu, &rows(&tel));
+    // The board printed one line nobody asked for per 40 replies: each counted, skipped.
+    let link = &out.stats["link"];
+    let (queries, skipped) = (
+        link["queries"].as_u64().unwrap(),
+        link["unsolicited_lines"].as_u64().unwrap(),
+    );
+    assert!(skipped > 0 && skipped.abs_diff(queries / 40) <= 2, "{link}");
+    assert_eq!(link["timeouts"], 0, "{link}");
+}
+
+#[test]
+fn one_reply_50ms_late_is_survived_and_never_answers_another_query() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let emu = Emulator::start(0.1);
+    let tel = scratch("late-once.csv");
+    let cfg = pd_config(&emu.path);
+    let out = std::thread::scope(|s| {
+        s.spawn(|| {
+            std::thread::sleep(Duration::from_millis(1500));
+            emu.faults.late_once_ms.store(50, Ordering::Relaxed);
+        });
+        run(
+            &cfg,
+            &RunOptions {
+                duration: Some(4.0),
+                telemetry: Some(tel.clone()),
+                ..RunOptions::default()
+            },
+        )
+        .unwrap()
+    });
+    assert_eq!(out.exit_code, ExitCode::Ok, "{:?}", out.reason);
+    let r = rows(&tel);
+    assert_rows_to_the_end(&r, 4.0);
+    assert_measurements_come_from_their_own_axis(&emu, &r);
+    // Counted: the timeout, the late replies discarded behind the fence, the cycles held
+    // on the previous sample meanwhile.
+    let link = &out.stats["link"];
+    assert!(link["timeouts"].as_u64().unwrap() >= 1, "{link}");
+    assert!(link["late_replies"].as_u64().unwrap() >= 1, "{link}");
+    assert!(link["held_cycles"].as_u64().unwrap() >= 1, "{link}");
 }

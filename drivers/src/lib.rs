@@ -155,6 +155,11 @@ pub trait Driver: Send {
     }
     /// The last command that actually reached the actuators (for tests and audits).
     fn last_command(&self) -> Command;
+    /// A serial board's link counters since it was opened; `None` for a driver without a
+    /// link.
+    fn link_counters(&self) -> Option<LinkCounters> {
+        None
+    }
 }
 
 /// The simulated rig a configuration describes: the plant model, its integration and its
@@ -175,6 +180,27 @@ impl SimSpec {
         sim::SimDriver::new(self.plant.clone(), self.options.clone())?
             .with_realism(self.realism.clone())
     }
+}
+
+/// Counters of link trouble (reported, never fatal by themselves).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct LinkCounters {
+    /// Queries sent.
+    pub queries: u64,
+    /// Replies that timed out.
+    pub timeouts: u64,
+    /// Lines with a bad checksum or not text.
+    pub garbage: u64,
+    /// Unchecksummed or unexpected lines (debug output, late error replies).
+    pub stray: u64,
+    /// Error replies from the board.
+    pub error_replies: u64,
+    /// Resynchronisations (fences after a timeout, and the LF-wait-flush at arming).
+    pub resyncs: u64,
+    /// Late replies discarded behind a fence.
+    pub late: u64,
+    /// Cycles that reused the previous sample while a late reply was awaited.
+    pub held: u64,
 }
 
 /// Which board drives the rig.
@@ -198,6 +224,9 @@ pub struct DriverSpec {
     /// Reopen attempts after a run-time fault (0: a fault ends the run). Only boards
     /// reconnect; a simulated fault is final.
     pub reconnect_attempts: u32,
+    /// Refuse to start when the board's round trip does not fit the servo period
+    /// (otherwise warn once and run).
+    pub refuse_slow_link: bool,
 }
 
 /// A driver just opened, and why it is the simulated one if the board was asked for.
@@ -206,6 +235,16 @@ pub struct Opened {
     pub driver: Box<dyn Driver>,
     /// The board's error, when `fallback_to_sim` replaced it with the simulated driver.
     pub fell_back: Option<DriverError>,
+    /// A board's measured round trip (one cycle's queries written at once, their replies
+    /// back), the median of [`odrive::ROUND_TRIP_SAMPLES`].
+    pub round_trip: Option<std::time::Duration>,
+}
+
+/// The shortest servo period a link with this round trip fits: the read phase may take
+/// at most two thirds of the period (the law and the write need the rest), rounded up to
+/// 100 µs.
+pub fn shortest_period(round_trip: std::time::Duration) -> f64 {
+    (round_trip.as_secs_f64() * 1.5 * 1e4).ceil() / 1e4
 }
 
 /// Opens the driver `spec` names (not armed).
@@ -214,18 +253,23 @@ pub fn open(spec: &DriverSpec) -> Result<Opened, DriverError> {
         Board::Sim => Ok(Opened {
             driver: Box::new(spec.sim.open()?),
             fell_back: None,
+            round_trip: None,
         }),
-        Board::Odrive(o) => match odrive::open(o.clone()) {
-            Ok(d) => Ok(Opened {
-                driver: Box::new(d),
-                fell_back: None,
-            }),
-            Err(e) if spec.fallback_to_sim => Ok(Opened {
-                driver: Box::new(spec.sim.open()?),
-                fell_back: Some(e),
-            }),
-            Err(e) => Err(e),
-        },
+        Board::Odrive(o) => {
+            match odrive::open(o.clone()).and_then(|mut d| d.round_trip().map(|rtt| (d, rtt))) {
+                Ok((d, rtt)) => Ok(Opened {
+                    driver: Box::new(d),
+                    fell_back: None,
+                    round_trip: Some(rtt),
+                }),
+                Err(e) if spec.fallback_to_sim => Ok(Opened {
+                    driver: Box::new(spec.sim.open()?),
+                    fell_back: Some(e),
+                    round_trip: None,
+                }),
+                Err(e) => Err(e),
+            }
+        }
     }
 }
 

@@ -477,6 +477,7 @@ fn driver_spec(
         sim,
         fallback_to_sim: raw.driver.fallback == raw::Fallback::Sim,
         reconnect_attempts,
+        refuse_slow_link: raw.driver.slow_link == raw::SlowLink::Refuse,
     })
 }
 

@@ -330,10 +330,24 @@ pub struct RawDriver {
     pub on_fault: Option<Spanned<OnFault>>,
     /// Reconnect attempts before giving up (with `on_fault = "reconnect"`).
     pub reconnect_attempts: Option<u32>,
+    /// What to do when the board's measured round trip does not fit the servo period.
+    #[serde(default)]
+    pub slow_link: SlowLink,
     /// `[driver.odrive]`.
     pub odrive: Option<Spanned<RawOdrive>>,
     /// `[driver.sim]`: what real hardware adds to the simulated driver.
     pub sim: Option<RawSimRealism>,
+}
+
+/// A link too slow for the configured servo period.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum SlowLink {
+    /// Refuse to start (exit 1), naming the round trip and the shortest period that fits.
+    #[default]
+    Refuse,
+    /// Warn once and run at the configured period: the overruns are counted and logged.
+    Run,
 }
 
 /// `[driver.sim]`.

@@ -17,6 +17,7 @@ use crate::events::{Event, StopReason, TickTimes};
 use crate::outer::{MissKind, Notice};
 use crate::outputs::{OutputError, RecordFile};
 use crate::telemetry::{CsvSink, Schema};
+use evompc_drivers::LinkCounters;
 
 /// What the logger needs to know of the run.
 #[derive(Debug, Clone)]
@@ -92,6 +93,22 @@ pub struct Stats {
     faults: u64,
     fallback: Option<(f64, u32, &'static str)>,
     output_error: Option<String>,
+    /// The current link's counters, and the sum over links replaced by a reconnect.
+    link: Option<LinkCounters>,
+    link_before: LinkCounters,
+}
+
+fn add(a: LinkCounters, b: LinkCounters) -> LinkCounters {
+    LinkCounters {
+        queries: a.queries + b.queries,
+        timeouts: a.timeouts + b.timeouts,
+        garbage: a.garbage + b.garbage,
+        stray: a.stray + b.stray,
+        error_replies: a.error_replies + b.error_replies,
+        resyncs: a.resyncs + b.resyncs,
+        late: a.late + b.late,
+        held: a.held + b.held,
+    }
 }
 
 impl Stats {
@@ -119,7 +136,22 @@ impl Stats {
             faults: 0,
             fallback: None,
             output_error: None,
+            link: None,
+            link_before: LinkCounters::default(),
         }
+    }
+
+    fn link(&mut self, c: LinkCounters) {
+        // A reconnect opens a new link whose counters start again from zero.
+        if let Some(prev) = self.link.filter(|p| c.queries < p.queries) {
+            self.link_before = add(self.link_before, prev);
+        }
+        self.link = Some(c);
+    }
+
+    /// Link counters over the whole run, if the driver has a link.
+    pub fn link_total(&self) -> Option<LinkCounters> {
+        self.link.map(|c| add(self.link_before, c))
     }
 
     fn tick(&mut self, t: &TickTimes) {
@@ -167,9 +199,20 @@ impl Stats {
         let mut g = self.generations.clone();
         g.sort_unstable();
         let med = g.get(g.len() / 2).copied().unwrap_or(0);
+        let link = match self.link_total() {
+            Some(c) => format!(
+                "; link: round trip p99 {:.0} µs, {} timeouts, {} late replies, {} unsolicited lines, {} resyncs",
+                p99(&self.read),
+                c.timeouts,
+                c.late,
+                c.stray,
+                c.resyncs
+            ),
+            None => String::new(),
+        };
         format!(
             "servo: {} ticks, wake p99 {:.1} µs, tick p99 {:.1} µs, {} overruns ({} cycles missed); \
-             optimizer: {}/{} plans on time, generations/interval median {}; misses: {} late, {} busy, {} exhausted",
+             optimizer: {}/{} plans on time, generations/interval median {}; misses: {} late, {} busy, {} exhausted{link}",
             self.ticks,
             p99(&self.wake),
             p99(&self.tick),
@@ -234,6 +277,17 @@ impl Stats {
                 "bad_intervals": self.fallback.map(|f| f.1),
                 "law": self.fallback.map(|f| f.2),
             },
+            "link": self.link_total().map(|c| json!({
+                "round_trip_us": summary_us(&self.read),
+                "queries": c.queries,
+                "timeouts": c.timeouts,
+                "late_replies": c.late,
+                "unsolicited_lines": c.stray,
+                "garbage_lines": c.garbage,
+                "error_replies": c.error_replies,
+                "resyncs": c.resyncs,
+                "held_cycles": c.held,
+            })),
             "driver_faults": self.faults,
             "reconnects": self.reconnects,
             "telemetry_rows": self.rows,
@@ -444,6 +498,7 @@ fn handle(cfg: &LoggerConfig, e: Event, stats: &mut Stats, out: &mut Outputs) {
             tracing::error!("driver fault at t = {t:.3} s: {cause}; actuator commanded safe; reopening the link");
             out.record(&json!({"t": t, "kind": "driver_fault", "cause": cause.to_string()}));
         }
+        Event::Link(c) => stats.link(c),
         Event::Reconnected {
             t,
             attempts,
@@ -490,7 +545,7 @@ fn overrun(
         "t": t, "kind": "overrun", "tick": tick, "sample": sample,
         "interval": sample / cfg.interval.max(1),
         "lateness_us": us(late_ns), "missed_cycles": missed,
-        "generations": null,
+        "generations": null, "phase": slowest_phase(&times),
         "read_us": us(times.read_ns), "compute_us": us(times.compute_ns), "write_us": us(times.write_ns),
     }));
     out.throttle.warn(|| {
@@ -500,6 +555,17 @@ fn overrun(
             cfg.servo_period * 1e6
         )
     });
+}
+
+/// The phase of the tick before an overrun that took longest: where to look first.
+fn slowest_phase(t: &TickTimes) -> &'static str {
+    if t.read_ns >= t.compute_ns && t.read_ns >= t.write_ns {
+        "read"
+    } else if t.compute_ns >= t.write_ns {
+        "compute"
+    } else {
+        "write"
+    }
 }
 
 /// An MPC deadline miss: counted, logged, warned about (throttled).

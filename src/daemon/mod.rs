@@ -197,6 +197,46 @@ pub fn run_with(
     })
 }
 
+/// Says once, before arming, what the board's round trip allows, and refuses a servo
+/// period it cannot keep unless `[driver] slow_link = "run"`.
+fn check_link(cfg: &Config, rtt: Duration) -> Result<(), DaemonError> {
+    let shortest = evompc_drivers::shortest_period(rtt);
+    let period = cfg.timing.servo_period;
+    let port = match &cfg.driver.board {
+        evompc_drivers::Board::Odrive(o) => o.port.as_str(),
+        evompc_drivers::Board::Sim => "sim",
+    };
+    let measured = format!(
+        "board on {port}: round trip {:.0} µs (one cycle's queries in one write, median of {})",
+        rtt.as_secs_f64() * 1e6,
+        evompc_drivers::odrive::ROUND_TRIP_SAMPLES
+    );
+    if shortest <= period {
+        tracing::info!(
+            "{measured}: fits T_servo = {:.1} ms (shortest {:.1} ms)",
+            period * 1e3,
+            shortest * 1e3
+        );
+        return Ok(());
+    }
+    let msg = format!(
+        "{measured} does not fit T_servo = {:.1} ms: the shortest servo period this link allows is {:.1} ms; \
+         raise [timing] servo_period (keeping sample_period a multiple) or speed up the link (docs/hardware.md)",
+        period * 1e3,
+        shortest * 1e3
+    );
+    if cfg.driver.refuse_slow_link {
+        return Err(DaemonError::Driver(DriverError::with_detail(
+            evompc_drivers::ErrorKind::Setup,
+            format!("{msg}; refusing to start ([driver] slow_link = \"run\" runs anyway)"),
+        )));
+    }
+    tracing::warn!(
+        "{msg}; running anyway as [driver] slow_link = \"run\" asks: expect an overrun every cycle"
+    );
+    Ok(())
+}
+
 /// Opens the driver and assembles the loop with the threaded planner; returns the loop
 /// and the logger's end of the event ring.
 fn open_and_assemble(
@@ -206,6 +246,9 @@ fn open_and_assemble(
     let opened = evompc_drivers::open(&cfg.driver)?;
     if let Some(e) = &opened.fell_back {
         tracing::error!("{e}; FALLING BACK TO THE SIMULATED DRIVER as [driver] fallback = \"sim\" asks: no hardware is being controlled");
+    }
+    if let Some(rtt) = opened.round_trip {
+        check_link(cfg, rtt)?;
     }
     let (tx, rx) = rtrb::RingBuffer::new(1 << 15);
     let d = &cfg.daemon;

@@ -45,6 +45,7 @@ pub fn run(
 ) -> StopReason {
     let period = control.period();
     let period_ns = (period * 1e9).round() as i64;
+    let ticks_per_second = ((1.0 / period).round() as u64).max(1);
     let mut i: u64 = 0;
     let mut fault_t: Option<f64> = None;
     loop {
@@ -110,6 +111,9 @@ pub fn run(
             Control::Stop(r) => return control.finish(t, r),
         }
         heartbeat.fetch_add(1, Ordering::Relaxed);
+        if i % ticks_per_second == 0 {
+            control.report_link();
+        }
         if i == last_tick {
             return control.finish(t, StopReason::Duration);
         }

@@ -1,6 +1,8 @@
-//! Serial round-trip time per servo cycle over a pseudo-terminal: one cycle is what the
-//! servo does with an ODrive every period — `f` on each of the two measured axes (two
-//! round trips) and a `c` torque command. Run: `cargo bench --bench serial`.
+//! Serial time per servo cycle over a pseudo-terminal: one cycle is what the servo does
+//! with an ODrive every period — `f` on each of the two measured axes, written at once
+//! (one round trip), and a `c` torque command. Measured with the emulator answering at
+//! once and with every reply 1 ms late, as a USB board may: one round trip per cycle shows
+//! as a cycle of about 1 ms, not 2. Run: `cargo bench --bench serial`.
 
 // criterion_group! generates an undocumented public function.
 #![allow(missing_docs)]
@@ -15,7 +17,15 @@ use evompc::drivers::odrive::{self, ChannelMap, OdriveOptions};
 use evompc::drivers::{Command, Driver, Measurement};
 
 fn cycle(c: &mut Criterion) {
+    cycle_with_delay(c, "odrive_servo_cycle_over_pty", 0);
+    cycle_with_delay(c, "odrive_servo_cycle_over_pty_1ms_replies", 1000);
+}
+
+fn cycle_with_delay(c: &mut Criterion, name: &str, delay_us: u32) {
     let emu = support::Emulator::start(0.1);
+    emu.faults
+        .reply_delay_us
+        .store(delay_us, std::sync::atomic::Ordering::Relaxed);
     let ch = |axis| ChannelMap {
         axis,
         sign: 1.0,
@@ -39,7 +49,7 @@ fn cycle(c: &mut Criterion) {
     let mut m = Measurement::default();
     let mut cmd = Command::zero(1);
     let mut t = 0.0;
-    c.bench_function("odrive_servo_cycle_over_pty", |b| {
+    c.bench_function(name, |b| {
         b.iter(|| {
             t += 0.001;
             d.read(t, &mut m).expect("read");

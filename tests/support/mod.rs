@@ -35,6 +35,13 @@ pub struct Faults {
     pub error_flag: AtomicBool,
     /// Stop feeding time to the watchdog check: it expires as on a stalled host.
     pub expire_watchdog: AtomicBool,
+    /// Every reply leaves this many µs after its request (a USB board: 100-1000 µs).
+    pub reply_delay_us: AtomicU32,
+    /// Before every N-th reply, print a line nobody asked for (0: never).
+    pub unsolicited_every: AtomicU32,
+    /// Hold the next feedback reply back this many ms (and, replies being in order,
+    /// everything after it), then clear.
+    pub late_once_ms: AtomicU32,
 }
 
 /// The running emulator.
@@ -45,6 +52,8 @@ pub struct Emulator {
     pub faults: Arc<Faults>,
     /// Every request line received (checksum stripped), in order.
     pub log: Arc<Mutex<Vec<String>>>,
+    /// Every feedback reply sent: the axis asked and the reply text.
+    pub answers: Arc<Mutex<Vec<(usize, String)>>>,
     stop: Arc<AtomicBool>,
     handle: Option<JoinHandle<()>>,
 }
@@ -59,11 +68,13 @@ impl Emulator {
         let _ = evompc::daemon::rt::lock_memory();
         let (mut master, slave) = TTYPort::pair().expect("pty pair");
         let path = slave.name().expect("pty name");
-        master.set_timeout(Duration::from_millis(1)).unwrap();
+        master.set_timeout(Duration::from_micros(250)).unwrap();
         let faults = Arc::new(Faults::default());
         let log = Arc::new(Mutex::new(Vec::new()));
+        let answers = Arc::new(Mutex::new(Vec::new()));
         let stop = Arc::new(AtomicBool::new(false));
         let (f, l, s) = (faults.clone(), log.clone(), stop.clone());
+        let ans = answers.clone();
         let handle = std::thread::spawn(move || {
             // A board is not at the mercy of the host's scheduler: run the emulator at a
             // real-time priority where the OS allows (below the servo's 80). The tests run
@@ -80,7 +91,17 @@ impl Emulator {
             let _slave = slave;
             let mut reader = LineReader::default();
             let mut buf = [0u8; 512];
+            // Replies wait here until due, in order, as a board's USB stack sends them.
+            let mut outbox: std::collections::VecDeque<(Instant, Vec<u8>)> = Default::default();
+            let mut replies = 0u32;
             while !s.load(Ordering::Relaxed) {
+                while outbox
+                    .front()
+                    .is_some_and(|(due, _)| *due <= Instant::now())
+                {
+                    let (_, bytes) = outbox.pop_front().unwrap();
+                    let _ = master.write_all(&bytes);
+                }
                 if f.disconnect.load(Ordering::Relaxed) {
                     return; // drops both ends: the driver's next I/O fails
                 }
@@ -96,16 +117,40 @@ impl Emulator {
                 for &b in &buf[..n] {
                     // The board also ends lines on "!".
                     let b = if b == b'!' { b'\n' } else { b };
-                    if let Some(line) = reader.push(b) {
+                    let reply = if let Some(line) = reader.push(b) {
                         let line = line.to_vec();
-                        if let Some(reply) = emu.handle(&line, &f, &l) {
-                            let _ = master.write_all(&reply);
+                        let reply = emu.handle(&line, &f, &l);
+                        if let (Some(r), Some(axis)) = (&reply, feedback_axis(&line)) {
+                            let text = String::from_utf8_lossy(r);
+                            let payload = text.split('*').next().unwrap_or("").trim().to_string();
+                            ans.lock().unwrap().push((axis, payload));
                         }
-                    } else if b == b'\n' {
+                        reply.map(|r| (r, feedback_axis(&line).is_some()))
+                    } else if b == b'\n' && !f.stall.load(Ordering::Relaxed) {
                         // An empty line: the board answers "unknown command".
-                        if !f.stall.load(Ordering::Relaxed) {
-                            let _ = master.write_all(b"unknown command\r\n");
+                        Some((b"unknown command\r\n".to_vec(), false))
+                    } else {
+                        None
+                    };
+                    if let Some((bytes, feedback)) = reply {
+                        replies += 1;
+                        let every = f.unsolicited_every.load(Ordering::Relaxed);
+                        let mut due = Instant::now()
+                            + Duration::from_micros(u64::from(
+                                f.reply_delay_us.load(Ordering::Relaxed),
+                            ));
+                        if feedback {
+                            let late = f.late_once_ms.swap(0, Ordering::Relaxed);
+                            due += Duration::from_millis(u64::from(late));
                         }
+                        // In order: nothing overtakes a held-back reply.
+                        if let Some((last, _)) = outbox.back() {
+                            due = due.max(*last);
+                        }
+                        if every > 0 && replies % every == 0 {
+                            outbox.push_back((due, b"debug: encoder index found\r\n".to_vec()));
+                        }
+                        outbox.push_back((due, bytes));
                     }
                 }
                 emu.check_watchdog(&f);
@@ -115,6 +160,7 @@ impl Emulator {
             path,
             faults,
             log,
+            answers,
             stop,
             handle: Some(handle),
         }
@@ -138,6 +184,15 @@ impl Emulator {
         });
         (t, st)
     }
+}
+
+/// The axis of an `f A` request line, checksum included or not.
+fn feedback_axis(line: &[u8]) -> Option<usize> {
+    let text = std::str::from_utf8(line).ok()?;
+    let body = text.split('*').next()?;
+    let mut parts = body.split_whitespace();
+    (parts.next()? == "f").then_some(())?;
+    parts.next()?.parse().ok()
 }
 
 impl Drop for Emulator {

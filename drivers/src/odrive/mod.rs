@@ -1,9 +1,17 @@
 //! The ODrive ASCII serial driver (firmware 0.5.x subset, shared/spec/odrive-ascii.md).
 //!
-//! Per servo period: `c` (torque, feeds the board watchdog) on the motor axis and one `f`
-//! per measured coordinate; `axisN.error` is polled at a low rate. One query is outstanding
-//! at a time, with a read timeout; lines with a bad checksum, stray lines and error replies
-//! are counted; after a timeout or garbage the link is resynchronised (LF, wait, flush).
+//! Per servo period, one round trip: every query of the cycle (one `f` per measured
+//! coordinate, `axisN.error` at a low rate) goes out in one write and the replies are
+//! matched to them in order; then `c` (torque, which feeds the board watchdog) on the
+//! motor axis, which needs no reply. The board handles lines in order, so in-order
+//! matching is exact as long as no reply is late: after a timeout the driver writes a
+//! fence, a checksummed read of a property that does not exist, whose `invalid property`
+//! reply nothing else can produce, and every checksummed line before that reply is a late
+//! answer to an earlier query, discarded and counted, never taken for another coordinate.
+//! Unchecksummed lines (debug prints, since every request is checksummed) are skipped while
+//! the replies are awaited. No wait and no flush on the cycle's path: a timeout costs the
+//! cycle its timeout and nothing more, and the torque command that feeds the watchdog goes
+//! out every cycle.
 //! Units: q = sign·2π·turns/gear + offset per coordinate, torque to the motor = sign·τ/gear.
 //!
 //! Invariant: the success path of `read`/`write` formats into stack buffers and parses in
@@ -15,7 +23,7 @@ use std::f64::consts::TAU;
 use std::io;
 use std::time::{Duration, Instant};
 
-use codec::{parse_feedback, parse_reply, Line, LineReader, Reply};
+use codec::{parse_feedback, parse_reply, BoardError, Line, LineReader, Reply};
 
 use crate::{Command, Driver, DriverError, ErrorKind, Measurement, MAX_AXES};
 
@@ -119,22 +127,7 @@ pub struct OdriveOptions {
     pub arm_timeout: Duration,
 }
 
-/// Counters of link trouble (reported, never fatal by themselves).
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct LinkCounters {
-    /// Queries sent.
-    pub queries: u64,
-    /// Replies that timed out.
-    pub timeouts: u64,
-    /// Lines with a bad checksum or not text.
-    pub garbage: u64,
-    /// Unchecksummed or unexpected lines (debug output, late error replies).
-    pub stray: u64,
-    /// Error replies from the board.
-    pub error_replies: u64,
-    /// Resynchronisations.
-    pub resyncs: u64,
-}
+pub use crate::LinkCounters;
 
 /// The ODrive driver over a link.
 pub struct OdriveDriver<L: Link> {
@@ -148,14 +141,32 @@ pub struct OdriveDriver<L: Link> {
     rx_end: usize,
     reply: [u8; codec::MAX_LINE],
     reply_len: usize,
+    /// The requests of one exchange, written at once.
+    tx: [u8; TX_BYTES],
+    tx_len: usize,
+    /// The value replies of the last exchange, in request order.
+    replies: [[u8; codec::MAX_LINE]; MAX_PENDING],
+    reply_lens: [usize; MAX_PENDING],
+    /// Fences written whose reply has not come back yet.
+    fences: u32,
+    /// When the current outage began (the query that timed out was written).
+    outage_since: Option<Instant>,
     counters: LinkCounters,
-    consecutive_timeouts: u32,
     last_meas: Measurement,
     have_meas: bool,
     last_poll: f64,
     armed: bool,
     last: Command,
 }
+
+/// Queries in one exchange: a feedback query per coordinate and the error poll.
+const MAX_PENDING: usize = MAX_AXES + 1;
+const TX_BYTES: usize = 512;
+/// Exchanges timed by [`OdriveDriver::round_trip`].
+pub const ROUND_TRIP_SAMPLES: usize = 20;
+
+/// The fence: a checksummed read of a property no firmware has.
+const FENCE: &str = "r evompc_fence";
 
 fn lost(e: io::Error, port: &str) -> DriverError {
     DriverError::with_detail(ErrorKind::Lost, format!("{port}: device lost ({e})"))
@@ -194,6 +205,11 @@ pub fn open_error(port: &str, e: &serialport::Error) -> DriverError {
         serialport::ErrorKind::Io(io::ErrorKind::PermissionDenied) => format!(
             "permission denied opening {port}: add the user to the device's group (dialout) or install the udev rule of docs/hardware.md"
         ),
+        // ENOTTY from the termios calls: a file or device that is not a serial port.
+        _ if e.to_string().contains("Not a typewriter") => format!(
+            "{port} is not a serial port (it does not take terminal settings): is this the board's tty? (serial ports present: {})",
+            present_ports()
+        ),
         _ => format!("cannot open {port}: {e}"),
     };
     DriverError::with_detail(ErrorKind::Setup, detail)
@@ -231,8 +247,13 @@ impl<L: Link> OdriveDriver<L> {
             rx_end: 0,
             reply: [0; codec::MAX_LINE],
             reply_len: 0,
+            tx: [0; TX_BYTES],
+            tx_len: 0,
+            replies: [[0; codec::MAX_LINE]; MAX_PENDING],
+            reply_lens: [0; MAX_PENDING],
+            fences: 0,
+            outage_since: None,
             counters: LinkCounters::default(),
-            consecutive_timeouts: 0,
             last_meas: Measurement::default(),
             have_meas: false,
             last_poll: f64::NEG_INFINITY,
@@ -269,15 +290,17 @@ impl<L: Link> OdriveDriver<L> {
                     return Ok(true);
                 }
             }
-            if Instant::now() >= deadline {
-                return Ok(false);
-            }
             let n = self
                 .link
                 .read_some(&mut self.rx)
                 .map_err(|e| lost(e, &self.opts.port))?;
             self.rx_start = 0;
             self.rx_end = n;
+            // Past the deadline only after a read that found nothing: what already
+            // arrived is always taken.
+            if n == 0 && Instant::now() >= deadline {
+                return Ok(false);
+            }
         }
     }
 
@@ -301,34 +324,78 @@ impl<L: Link> OdriveDriver<L> {
         self.reader.reset();
         self.rx_start = 0;
         self.rx_end = 0;
+        // Whatever was owed was flushed with the input.
+        self.fences = 0;
         Ok(())
     }
 
-    /// Sends a query and waits for its checksummed reply; the payload is left in
-    /// `self.reply`. A timeout resynchronises and reports `Timeout`.
-    fn query(&mut self, args: std::fmt::Arguments<'_>) -> Result<(), DriverError> {
-        self.counters.queries += 1;
-        self.send(args)?;
+    /// Appends a request to the exchange being built.
+    fn stage(&mut self, args: std::fmt::Arguments<'_>) -> Result<(), DriverError> {
+        let bytes = self
+            .line
+            .request(args)
+            .map_err(|_| DriverError::new(ErrorKind::Setup, "request too long"))?;
+        let end = self.tx_len + bytes.len();
+        if end > TX_BYTES {
+            return Err(DriverError::new(ErrorKind::Setup, "exchange too long"));
+        }
+        self.tx[self.tx_len..end].copy_from_slice(bytes);
+        self.tx_len = end;
+        Ok(())
+    }
+
+    /// Writes the fence after a timeout: replies still owed to earlier queries arrive
+    /// before its `invalid property` and are discarded.
+    fn fence(&mut self) -> Result<(), DriverError> {
+        self.counters.resyncs += 1;
+        self.tx_len = 0;
+        self.stage(format_args!("{FENCE}"))?;
+        self.fences += 1;
+        self.link
+            .write_all(&self.tx[..self.tx_len])
+            .map_err(|e| lost(e, &self.opts.port))?;
+        self.tx_len = 0;
+        Ok(())
+    }
+
+    /// Writes the `count` staged queries at once and collects their value replies in
+    /// order into `self.replies`. A timeout writes a fence and reports `Timeout`.
+    fn exchange(&mut self, count: usize) -> Result<(), DriverError> {
+        self.counters.queries += count as u64;
+        let sent = self.link.write_all(&self.tx[..self.tx_len]);
+        self.tx_len = 0;
+        sent.map_err(|e| lost(e, &self.opts.port))?;
         let deadline = Instant::now() + self.opts.timeout;
-        loop {
+        let mut got = 0;
+        while got < count {
             if !self.next_line(deadline)? {
                 self.counters.timeouts += 1;
-                self.resync()?;
+                self.fence()?;
                 return Err(DriverError::new(
                     ErrorKind::Timeout,
-                    "no reply from the board in time",
+                    "no reply from the board within the timeout",
                 ));
             }
             match parse_reply(&self.reply[..self.reply_len]) {
+                Ok(Reply::Error {
+                    error: BoardError::InvalidProperty,
+                    checked: true,
+                }) if self.fences > 0 => self.fences -= 1,
+                // Owed to a query from before the fence: late, and for nobody now.
+                Ok(Reply::Value { checked: true, .. } | Reply::Error { checked: true, .. })
+                    if self.fences > 0 =>
+                {
+                    self.counters.late += 1
+                }
                 Ok(Reply::Value {
                     text,
                     checked: true,
                 }) => {
                     let n = text.len();
                     let start = text.as_ptr() as usize - self.reply.as_ptr() as usize;
-                    self.reply.copy_within(start..start + n, 0);
-                    self.reply_len = n;
-                    return Ok(());
+                    self.replies[got][..n].copy_from_slice(&self.reply[start..start + n]);
+                    self.reply_lens[got] = n;
+                    got += 1;
                 }
                 Ok(Reply::Error {
                     error,
@@ -337,15 +404,107 @@ impl<L: Link> OdriveDriver<L> {
                     self.counters.error_replies += 1;
                     return Err(DriverError::with_detail(
                         ErrorKind::BadData,
-                        format!("board replied \"{}\"", error.text()),
+                        format!("{}: board replied \"{}\"", self.opts.port, error.text()),
                     ));
                 }
-                // Setters are silent, so an unchecksummed line is debug output or the
-                // error reply of an earlier command: count it and keep waiting.
+                // Every request is checksummed, so an unchecksummed line is debug output
+                // or the error reply of a garbled command: count it, keep waiting.
                 Ok(_) => self.counters.stray += 1,
                 Err(_) => self.counters.garbage += 1,
             }
         }
+        Ok(())
+    }
+
+    /// Consumes what has arrived without waiting: late replies and, if it came, the
+    /// fence's. True once no fence is outstanding.
+    fn drain_to_fence(&mut self) -> Result<bool, DriverError> {
+        // Reads that return at once: the cycle must not wait here.
+        self.link
+            .set_timeout(Duration::ZERO)
+            .map_err(|e| lost(e, &self.opts.port))?;
+        let drained = self.drain_lines();
+        self.link
+            .set_timeout(self.opts.timeout)
+            .map_err(|e| lost(e, &self.opts.port))?;
+        drained
+    }
+
+    fn drain_lines(&mut self) -> Result<bool, DriverError> {
+        while self.fences > 0 && self.next_line(Instant::now())? {
+            match parse_reply(&self.reply[..self.reply_len]) {
+                Ok(Reply::Error {
+                    error: BoardError::InvalidProperty,
+                    checked: true,
+                }) => self.fences -= 1,
+                Ok(Reply::Value { checked: true, .. } | Reply::Error { checked: true, .. }) => {
+                    self.counters.late += 1
+                }
+                Ok(_) => self.counters.stray += 1,
+                Err(_) => self.counters.garbage += 1,
+            }
+        }
+        Ok(self.fences == 0)
+    }
+
+    /// The previous sample, for a cycle whose reply is late; `Lost` once the outage has
+    /// lasted (tolerated_timeouts + 2) timeouts: one to detect it, the rest for the late
+    /// reply and the fence behind it.
+    fn hold(&mut self, now: f64, out: &mut Measurement) -> Result<(), DriverError> {
+        let window = self.opts.timeout * (self.opts.tolerated_timeouts + 2);
+        let since = self.outage_since.get_or_insert_with(Instant::now);
+        if !self.have_meas || since.elapsed() > window {
+            let c = self.counters;
+            return Err(DriverError::with_detail(
+                ErrorKind::Lost,
+                format!(
+                    "board on {} stopped replying: no reply for {:.0} ms (timeout {:.0} ms, {} tolerated; {} timeouts, {} late, {} garbage and {} stray lines, {} resyncs so far)",
+                    self.opts.port,
+                    since.elapsed().as_secs_f64() * 1e3,
+                    self.opts.timeout.as_secs_f64() * 1e3,
+                    self.opts.tolerated_timeouts,
+                    c.timeouts,
+                    c.late,
+                    c.garbage,
+                    c.stray,
+                    c.resyncs
+                ),
+            ));
+        }
+        self.counters.held += 1;
+        *out = self.last_meas;
+        out.t = now;
+        Ok(())
+    }
+
+    /// One query, outside the servo cycle (arming, probing, the fault path); its reply
+    /// is left in `self.reply`.
+    fn query(&mut self, args: std::fmt::Arguments<'_>) -> Result<(), DriverError> {
+        self.tx_len = 0;
+        self.stage(args)?;
+        let what = String::from_utf8_lossy(&self.tx[..self.tx_len.saturating_sub(1)]).into_owned();
+        match self.exchange(1) {
+            Ok(()) => {
+                let n = self.reply_lens[0];
+                self.reply[..n].copy_from_slice(&self.replies[0][..n]);
+                self.reply_len = n;
+                Ok(())
+            }
+            Err(e) if e.kind() == ErrorKind::Timeout => Err(DriverError::with_detail(
+                ErrorKind::Timeout,
+                format!(
+                    "no reply from the board on {} to \"{what}\" within {:.0} ms",
+                    self.opts.port,
+                    self.opts.timeout.as_secs_f64() * 1e3
+                ),
+            )),
+            Err(e) => Err(e),
+        }
+    }
+
+    /// The text of value reply `i` of the last exchange.
+    fn reply_at(&self, i: usize) -> &str {
+        std::str::from_utf8(&self.replies[i][..self.reply_lens[i]]).unwrap_or("")
     }
 
     fn reply_text(&self) -> &str {
@@ -366,6 +525,12 @@ impl<L: Link> OdriveDriver<L> {
         if err == 0 {
             return Ok(());
         }
+        Err(self.fault_details(err))
+    }
+
+    /// The board's sub-errors for the log, once `axisN.error` reads `err` ≠ 0.
+    fn fault_details(&mut self, err: u64) -> DriverError {
+        let m = self.opts.motor.axis;
         // Fault path: gather the sub-errors for the log.
         let motor = self
             .read_property(format_args!("r axis{m}.motor.error"))
@@ -381,10 +546,36 @@ impl<L: Link> OdriveDriver<L> {
         } else {
             "axis error"
         };
-        Err(DriverError::with_detail(
+        DriverError::with_detail(
             ErrorKind::BoardFault,
             format!("board {what}: axis{m}.error = 0x{err:x} (motor 0x{:x}, encoder 0x{:x}, controller 0x{:x})", motor as u64, encoder as u64, controller as u64),
-        ))
+        )
+    }
+
+    /// The median of [`ROUND_TRIP_SAMPLES`] cycle exchanges (every coordinate's feedback
+    /// query written at once, all replies back), on a freshly resynchronised link: what
+    /// each servo cycle's read costs. The median, not the longest: one host stall must not
+    /// decide the period (it is an overrun, counted at run time).
+    pub fn round_trip(&mut self) -> Result<Duration, DriverError> {
+        self.resync()?;
+        let mut times = [Duration::ZERO; ROUND_TRIP_SAMPLES];
+        for slot in &mut times {
+            self.tx_len = 0;
+            for i in 0..self.opts.coordinates.len() {
+                let axis = self.opts.coordinates[i].axis;
+                self.stage(format_args!("f {axis}"))?;
+            }
+            let t = Instant::now();
+            self.exchange(self.opts.coordinates.len()).map_err(|e| {
+                DriverError::with_detail(
+                    e.kind(),
+                    format!("{}: measuring the round trip: {e}", self.opts.port),
+                )
+            })?;
+            *slot = t.elapsed();
+        }
+        times.sort_unstable();
+        Ok(times[ROUND_TRIP_SAMPLES / 2])
     }
 
     /// Firmware errors, bus voltage, one feedback line and the round-trip time: `evompc
@@ -406,6 +597,13 @@ impl<L: Link> OdriveDriver<L> {
             "f {m}: {} (round trip {:.0} µs)",
             self.reply_text(),
             rtt.as_secs_f64() * 1e6
+        ));
+        let rtt = self.round_trip()?;
+        lines.push(format!(
+            "cycle round trip ({} queries in one write, median of {ROUND_TRIP_SAMPLES}): {:.0} µs; shortest servo period that fits: {:.1} ms",
+            self.opts.coordinates.len(),
+            rtt.as_secs_f64() * 1e6,
+            crate::shortest_period(rtt) * 1e3
         ));
         lines.push(format!("link: {:?}", self.counters));
         Ok(lines.join("\n"))
@@ -456,7 +654,32 @@ impl<L: Link> Driver for OdriveDriver<L> {
         Ok(())
     }
     fn read(&mut self, now: f64, out: &mut Measurement) -> Result<(), DriverError> {
+        // A late reply is still owed: ask nothing new (its answer would queue behind the
+        // late one and come back stale), keep the period on the previous sample.
+        if self.fences > 0 && !self.drain_to_fence()? {
+            return self.hold(now, out);
+        }
         let n = self.opts.coordinates.len();
+        self.tx_len = 0;
+        for i in 0..n {
+            let axis = self.opts.coordinates[i].axis;
+            self.stage(format_args!("f {axis}"))?;
+        }
+        let poll = now - self.last_poll >= self.opts.error_poll_period;
+        if poll {
+            let m = self.opts.motor.axis;
+            self.stage(format_args!("r axis{m}.error"))?;
+        }
+        let asked = Instant::now();
+        match self.exchange(n + usize::from(poll)) {
+            Ok(()) => {}
+            Err(e) if e.kind() == ErrorKind::Timeout => {
+                self.outage_since.get_or_insert(asked);
+                return self.hold(now, out);
+            }
+            Err(e) => return Err(e),
+        }
+        self.outage_since = None;
         let mut m = Measurement {
             t: now,
             dof: n,
@@ -465,30 +688,7 @@ impl<L: Link> Driver for OdriveDriver<L> {
         };
         for i in 0..n {
             let c = self.opts.coordinates[i];
-            match self.query(format_args!("f {}", c.axis)) {
-                Ok(()) => {}
-                Err(e) if e.kind() == ErrorKind::Timeout => {
-                    self.consecutive_timeouts += 1;
-                    if self.consecutive_timeouts <= self.opts.tolerated_timeouts && self.have_meas {
-                        // One late reply: reuse the last sample rather than stop the rig.
-                        *out = self.last_meas;
-                        out.t = now;
-                        return Ok(());
-                    }
-                    let c = self.counters;
-                    return Err(DriverError::with_detail(
-                        ErrorKind::Lost,
-                        format!(
-                            "board stopped replying: {} consecutive timeouts ({} garbage and {} stray lines, {} resyncs so far)",
-                            self.consecutive_timeouts, c.garbage, c.stray, c.resyncs
-                        ),
-                    ));
-                }
-                Err(e) => {
-                    return Err(e);
-                }
-            }
-            let Some((turns, vel)) = parse_feedback(self.reply_text()) else {
+            let Some((turns, vel)) = parse_feedback(self.reply_at(i)) else {
                 return Err(DriverError::new(
                     ErrorKind::BadData,
                     "feedback reply is not \"POS VEL\"",
@@ -504,10 +704,17 @@ impl<L: Link> Driver for OdriveDriver<L> {
             m.pos[i] = q;
             m.vel[i] = qd;
         }
-        self.consecutive_timeouts = 0;
-        if now - self.last_poll >= self.opts.error_poll_period {
+        if poll {
             self.last_poll = now;
-            self.check_errors()?;
+            let Ok(err) = self.reply_at(n).trim().parse::<f64>() else {
+                return Err(DriverError::new(
+                    ErrorKind::BadData,
+                    "axis error reply is not a number",
+                ));
+            };
+            if err != 0.0 {
+                return Err(self.fault_details(err as u64));
+            }
         }
         self.last_meas = m;
         self.have_meas = true;
@@ -542,5 +749,8 @@ impl<L: Link> Driver for OdriveDriver<L> {
     }
     fn last_command(&self) -> Command {
         self.last
+    }
+    fn link_counters(&self) -> Option<LinkCounters> {
+        Some(self.counters)
     }
 }
