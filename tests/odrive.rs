@@ -665,14 +665,18 @@ fn the_servo_thread_never_waits_on_a_futex_across_a_reconnect() {
 /// config/beam-pd.toml (the beam damped by the θ PD at T_servo = T_s = 40 ms) on the
 /// emulated board.
 fn beam_pd_on_board(port: &str) -> Config {
+    Config::parse(&beam_pd_text(port), Path::new("beam-pd-odrive.toml")).unwrap()
+}
+
+/// The text of [`beam_pd_on_board`].
+fn beam_pd_text(port: &str) -> String {
     let text =
         std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/beam-pd.toml"))
             .unwrap();
-    let text = format!(
+    format!(
         "{text}\n[daemon]\nservo_priority = 80\nlock_memory = true\n{}",
         DRIVER.replace("PORT", port)
-    );
-    Config::parse(&text, Path::new("beam-pd-odrive.toml")).unwrap()
+    )
 }
 
 /// Mean |θ| over the first 15 s (the chapter's run) of the free beam, on the simulated
@@ -839,4 +843,52 @@ fn one_reply_50ms_late_is_survived_and_never_answers_another_query() {
     assert!(link["timeouts"].as_u64().unwrap() >= 1, "{link}");
     assert!(link["late_replies"].as_u64().unwrap() >= 1, "{link}");
     assert!(link["held_cycles"].as_u64().unwrap() >= 1, "{link}");
+}
+
+#[test]
+fn slow_down_runs_at_the_shortest_period_the_link_allows_that_divides_t_s() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let emu = Emulator::start(0.1);
+    emu.faults.reply_delay_us.store(1000, Ordering::Relaxed);
+    // The θ PD of beam-pd.toml asked for at 1 ms, which a 1 ms reply cannot keep.
+    let text = beam_pd_text(&emu.path)
+        .replace("servo_period = 0.04 ", "servo_period = 0.001 ")
+        .replace(
+            "kind = \"odrive\"",
+            "kind = \"odrive\"\nslow_link = \"slow-down\"",
+        );
+    let cfg = Config::parse(&text, Path::new("slow-down.toml")).unwrap();
+    assert_eq!(cfg.timing.servo_period, 0.001);
+    let tel = scratch("slow-down.csv");
+    let out = run(
+        &cfg,
+        &RunOptions {
+            duration: Some(3.0),
+            telemetry: Some(tel.clone()),
+            ..RunOptions::default()
+        },
+    )
+    .unwrap();
+    assert_eq!(out.exit_code, ExitCode::Ok, "{:?}", out.reason);
+    let period_us = out.stats["run"]["servo_period_us"].as_f64().unwrap();
+    let per_sample = 40_000.0 / period_us;
+    assert!(period_us >= 1500.0, "{period_us} µs");
+    assert!(
+        (per_sample - per_sample.round()).abs() < 1e-6,
+        "{period_us} µs does not divide T_s"
+    );
+    assert_eq!(out.stats["run"]["sample_period_us"], 40_000.0);
+    assert_rows_to_the_end(&rows(&tel), 3.0);
+
+    // Explicit filter coefficients belong to one period: refused, naming the key.
+    let fixed = text.replace(
+        "[controller]",
+        "[servo.velocity]\na = 0.99\nb = 10.0\n\n[controller]",
+    );
+    let cfg = Config::parse(&fixed, Path::new("slow-down-ab.toml")).unwrap();
+    let err = run(&cfg, &RunOptions::default()).unwrap_err().to_string();
+    assert!(
+        err.contains("servo.velocity.a") && err.contains("refusing to start"),
+        "{err}"
+    );
 }

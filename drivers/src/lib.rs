@@ -203,6 +203,19 @@ pub struct LinkCounters {
     pub held: u64,
 }
 
+/// What the daemon does with a board whose cycle round trip does not fit the servo
+/// period.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum SlowLink {
+    /// Refuse to start.
+    #[default]
+    Refuse,
+    /// Warn once and run at the configured period.
+    Run,
+    /// Run at the shortest period the link allows that divides T_s.
+    SlowDown,
+}
+
 /// Which board drives the rig.
 #[derive(Debug, Clone)]
 pub enum Board {
@@ -224,9 +237,8 @@ pub struct DriverSpec {
     /// Reopen attempts after a run-time fault (0: a fault ends the run). Only boards
     /// reconnect; a simulated fault is final.
     pub reconnect_attempts: u32,
-    /// Refuse to start when the board's round trip does not fit the servo period
-    /// (otherwise warn once and run).
-    pub refuse_slow_link: bool,
+    /// What to do when the board's round trip does not fit the servo period.
+    pub slow_link: SlowLink,
 }
 
 /// A driver just opened, and why it is the simulated one if the board was asked for.

@@ -167,6 +167,8 @@ pub struct DaemonSpec {
 pub struct Config {
     /// Where it was read from.
     pub path: PathBuf,
+    /// The text it was read from, to derive it again at another servo period.
+    pub text: std::sync::Arc<str>,
     /// The simulated plant.
     pub plant: PlantSpec,
     /// The prediction model (MPC).
@@ -204,6 +206,34 @@ impl Config {
     pub fn set_seed(&mut self, seed: u64) {
         self.seed = seed;
         self.driver.sim.realism.seed = seed;
+    }
+
+    /// The same file validated again with `[timing] servo_period = t`: every quantity
+    /// derived from the period (the velocity filters from their `tau`, T_s / T_servo, the
+    /// board watchdog's minimum) derived anew and every check run again, errors at the
+    /// file's own lines. Explicit filter coefficients `a`, `b` belong to one period and
+    /// are refused.
+    pub fn with_servo_period(&self, t: f64) -> Result<Config, ConfigError> {
+        let name = self.path.display().to_string();
+        let src = Source::new(&name, &self.text);
+        if src.has("servo.velocity.a") {
+            return Err(src.key(
+                "servo.velocity.a",
+                format!(
+                    "explicit filter coefficients are for T_servo = {} s and cannot follow a servo period of {t} s; give tau instead",
+                    self.timing.servo_period
+                ),
+            ));
+        }
+        let Some(span) = src.span_of("timing.servo_period") else {
+            return Err(src.key("timing.servo_period", "not found"));
+        };
+        let text = format!("{}{t}{}", &self.text[..span.start], &self.text[span.end..]);
+        Self::parse_with_plant(
+            &text,
+            &self.path,
+            self.plant.custom.as_ref().map(|c| c.0.boxed_clone()),
+        )
     }
 
     /// Reads and validates a configuration file: a regular file of at most
@@ -269,6 +299,7 @@ impl Config {
         let daemon = daemon_spec(&raw, src)?;
         let cfg = Config {
             path: path.to_path_buf(),
+            text: src.text.into(),
             driver: driver_spec(&raw, src, &plant, timing.servo_period, seed)?,
             daemon,
             plant,
@@ -477,7 +508,11 @@ fn driver_spec(
         sim,
         fallback_to_sim: raw.driver.fallback == raw::Fallback::Sim,
         reconnect_attempts,
-        refuse_slow_link: raw.driver.slow_link == raw::SlowLink::Refuse,
+        slow_link: match raw.driver.slow_link {
+            raw::SlowLink::Refuse => evompc_drivers::SlowLink::Refuse,
+            raw::SlowLink::Run => evompc_drivers::SlowLink::Run,
+            raw::SlowLink::SlowDown => evompc_drivers::SlowLink::SlowDown,
+        },
     })
 }
 

@@ -348,6 +348,9 @@ pub enum SlowLink {
     Refuse,
     /// Warn once and run at the configured period: the overruns are counted and logged.
     Run,
+    /// Run at the shortest period the link allows that divides T_s, the configuration
+    /// derived again at that period (or refused if it cannot be).
+    SlowDown,
 }
 
 /// `[driver.sim]`.

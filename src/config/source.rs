@@ -136,14 +136,27 @@ impl<'a> Source<'a> {
 
     /// The span of the value at `key` (`mpc.input[0].horizon`), or where the file says it
     /// is absent: its nearest enclosing table or array element that the file has.
-    fn span_of(&self, key: &str) -> Option<Range<usize>> {
-        let doc = self.doc.as_ref()?;
+    pub(crate) fn span_of(&self, key: &str) -> Option<Range<usize>> {
+        self.locate(key).0
+    }
+
+    /// Whether the file gives `key` itself.
+    pub(crate) fn has(&self, key: &str) -> bool {
+        self.locate(key).1
+    }
+
+    /// The span of `key` or of its nearest present ancestor, and whether it was `key`.
+    fn locate(&self, key: &str) -> (Option<Range<usize>>, bool) {
+        let Some(doc) = self.doc.as_ref() else {
+            return (None, false);
+        };
         let mut best = None;
         let mut table: &DeTable<'_> = doc.get_ref();
-        for part in key.split('.') {
+        let parts: Vec<&str> = key.split('.').collect();
+        for (depth, part) in parts.iter().enumerate() {
             let (name, indices) = match part.find('[') {
                 Some(i) => (&part[..i], &part[i..]),
-                None => (part, ""),
+                None => (*part, ""),
             };
             let mut here = table.get(name);
             for index in indices.split(['[', ']']).filter(|s| !s.is_empty()) {
@@ -151,12 +164,15 @@ impl<'a> Source<'a> {
             }
             let Some(v) = here else { break };
             best = Some(v.span());
+            if depth + 1 == parts.len() {
+                return (best, true);
+            }
             match v.get_ref().as_table() {
                 Some(t) => table = t,
                 None => break,
             }
         }
-        best
+        (best, false)
     }
 
     /// An error at `key`, positioned by [`Self::span_of`].

@@ -138,7 +138,10 @@ pub fn run_with(
     let mlocked =
         cfg.daemon.lock_memory && rt::lock_memory().map_err(|w| tracing::warn!("{w}")).is_ok();
     let dropped = Arc::new(AtomicU64::new(0));
-    let (a, rx) = open_and_assemble(cfg, &dropped).inspect_err(|_| files.discard_created())?;
+    let (slowed, a, rx) =
+        open_and_assemble(cfg, &dropped).inspect_err(|_| files.discard_created())?;
+    // The configuration derived again at the link's period, where the link asked for it.
+    let cfg = slowed.as_ref().unwrap_or(cfg);
     let interval = a.interval;
     let outputs = logger::Outputs::new(
         files.telemetry.take(),
@@ -197,9 +200,12 @@ pub fn run_with(
     })
 }
 
-/// Says once, before arming, what the board's round trip allows, and refuses a servo
-/// period it cannot keep unless `[driver] slow_link = "run"`.
-fn check_link(cfg: &Config, rtt: Duration) -> Result<(), DaemonError> {
+/// Says once, before arming, what the board's round trip allows. A servo period it
+/// cannot keep is refused, run anyway, or replaced by the shortest period the link allows
+/// that divides T_s, as `[driver] slow_link` says; the last returns the configuration
+/// derived again at that period.
+fn check_link(cfg: &Config, rtt: Duration) -> Result<Option<Config>, DaemonError> {
+    use evompc_drivers::SlowLink;
     let shortest = evompc_drivers::shortest_period(rtt);
     let period = cfg.timing.servo_period;
     let port = match &cfg.driver.board {
@@ -217,39 +223,91 @@ fn check_link(cfg: &Config, rtt: Duration) -> Result<(), DaemonError> {
             period * 1e3,
             shortest * 1e3
         );
-        return Ok(());
+        return Ok(None);
     }
     let msg = format!(
-        "{measured} does not fit T_servo = {:.1} ms: the shortest servo period this link allows is {:.1} ms; \
-         raise [timing] servo_period (keeping sample_period a multiple) or speed up the link (docs/hardware.md)",
+        "{measured} does not fit T_servo = {:.1} ms: the shortest servo period this link allows is {:.1} ms",
         period * 1e3,
         shortest * 1e3
     );
-    if cfg.driver.refuse_slow_link {
-        return Err(DaemonError::Driver(DriverError::with_detail(
+    let refuse = |why: String| {
+        Err(DaemonError::Driver(DriverError::with_detail(
             evompc_drivers::ErrorKind::Setup,
-            format!("{msg}; refusing to start ([driver] slow_link = \"run\" runs anyway)"),
-        )));
+            why,
+        )))
+    };
+    match cfg.driver.slow_link {
+        SlowLink::Refuse => refuse(format!(
+            "{msg}; refusing to start: raise [timing] servo_period (keeping sample_period a multiple), speed up the link (docs/hardware.md), or set [driver] slow_link = \"slow-down\" or \"run\""
+        )),
+        SlowLink::Run => {
+            tracing::warn!("{msg}; running anyway as [driver] slow_link = \"run\" asks: expect an overrun every cycle");
+            Ok(None)
+        }
+        SlowLink::SlowDown => {
+            let ts = cfg.timing.sample_period();
+            let n = (ts / shortest + 1e-9).floor();
+            if n < 1.0 {
+                return refuse(format!(
+                    "{msg}, longer than T_s = {:.1} ms; refusing to start",
+                    ts * 1e3
+                ));
+            }
+            let slower = ts / n;
+            match cfg.with_servo_period(slower) {
+                Ok(c) => {
+                    tracing::warn!(
+                        "{msg}; running at T_servo = {:.3} ms (T_s / {n}) as [driver] slow_link = \"slow-down\" asks, the configuration derived again at that period (velocity filters from their tau)",
+                        slower * 1e3
+                    );
+                    Ok(Some(c))
+                }
+                Err(e) => refuse(format!(
+                    "{msg}; the configuration does not hold at T_servo = {:.3} ms: {e}; refusing to start",
+                    slower * 1e3
+                )),
+            }
+        }
     }
-    tracing::warn!(
-        "{msg}; running anyway as [driver] slow_link = \"run\" asks: expect an overrun every cycle"
-    );
-    Ok(())
 }
 
 /// Opens the driver and assembles the loop with the threaded planner; returns the loop
 /// and the logger's end of the event ring.
+#[allow(clippy::type_complexity)]
 fn open_and_assemble(
     cfg: &Config,
     dropped: &Arc<AtomicU64>,
-) -> Result<(Assembly<RingSink>, rtrb::Consumer<crate::events::Event>), DaemonError> {
-    let opened = evompc_drivers::open(&cfg.driver)?;
+) -> Result<
+    (
+        Option<Config>,
+        Assembly<RingSink>,
+        rtrb::Consumer<crate::events::Event>,
+    ),
+    DaemonError,
+> {
+    let mut opened = evompc_drivers::open(&cfg.driver)?;
     if let Some(e) = &opened.fell_back {
         tracing::error!("{e}; FALLING BACK TO THE SIMULATED DRIVER as [driver] fallback = \"sim\" asks: no hardware is being controlled");
     }
-    if let Some(rtt) = opened.round_trip {
-        check_link(cfg, rtt)?;
+    let slowed = match opened.round_trip {
+        Some(rtt) => check_link(cfg, rtt)?,
+        None => None,
+    };
+    if let Some(slow) = &slowed {
+        // The board's watchdog and the driver's options follow the new period: reopen.
+        drop(opened);
+        opened = evompc_drivers::open(&slow.driver)?;
     }
+    let (a, rx) = assemble_threaded(slowed.as_ref().unwrap_or(cfg), opened.driver, dropped)?;
+    Ok((slowed, a, rx))
+}
+
+/// The daemon's loop: the threaded planner on the monotonic clock.
+fn assemble_threaded(
+    cfg: &Config,
+    driver: Box<dyn evompc_drivers::Driver>,
+    dropped: &Arc<AtomicU64>,
+) -> Result<(Assembly<RingSink>, rtrb::Consumer<crate::events::Event>), DaemonError> {
     let (tx, rx) = rtrb::RingBuffer::new(1 << 15);
     let d = &cfg.daemon;
     let settings = OptimizerSettings {
@@ -260,7 +318,7 @@ fn open_and_assemble(
     };
     let a = app::assemble(
         cfg,
-        opened.driver,
+        driver,
         Overrides::default(),
         RingSink::new(tx, dropped.clone()),
         Clock::Monotonic,
