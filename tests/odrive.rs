@@ -892,3 +892,12 @@ fn slow_down_runs_at_the_shortest_period_the_link_allows_that_divides_t_s() {
         "{err}"
     );
 }
+
+#[test]
+fn a_port_that_is_not_a_serial_device_says_so() {
+    let text = pd_config_text("/dev/null", "");
+    let cfg = Config::parse(&text, Path::new("null.toml")).unwrap();
+    let err = evompc::drivers::probe(&cfg.driver).unwrap_err().to_string();
+    assert!(err.contains("/dev/null is not a serial port"), "{err}");
+    assert!(!err.contains("typewriter"), "{err}");
+}
