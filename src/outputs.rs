@@ -108,17 +108,14 @@ pub fn preflight(req: &Request) -> Result<Opened, OutputError> {
             message,
         };
         let id = identity(path);
-        if config_id
-            .as_ref()
-            .is_some_and(|c| id.as_ref().is_some_and(|o| o.same(c)))
-        {
+        if id.same(&config_id) {
             return Err(err(format!(
                 "is the configuration file {}; it would be overwritten",
                 req.config.display()
             )));
         }
         for (other_role, other) in &outputs[..i] {
-            if identity(other).is_some_and(|o| id.as_ref().is_some_and(|p| p.same(&o))) {
+            if id.same(&identity(other)) {
                 return Err(err(format!(
                     "is also the {other_role} output; give each output its own file"
                 )));
@@ -194,7 +191,7 @@ impl Identity {
     }
 }
 
-fn identity(path: &Path) -> Option<Identity> {
+fn identity(path: &Path) -> Identity {
     let inode = std::fs::metadata(path).ok().map(|m| (m.dev(), m.ino()));
     let canonical = std::fs::canonicalize(path).ok().or_else(|| {
         let parent = match path.parent() {
@@ -203,7 +200,7 @@ fn identity(path: &Path) -> Option<Identity> {
         };
         Some(std::fs::canonicalize(parent).ok()?.join(path.file_name()?))
     });
-    Some(Identity { inode, canonical })
+    Identity { inode, canonical }
 }
 
 fn open_error(role: Role, path: &Path, e: std::io::Error) -> OutputError {

@@ -679,6 +679,22 @@ fn beam_pd_text(port: &str) -> String {
     )
 }
 
+/// [`beam_pd_on_board`] for the chapter's 15 s, telemetry to `name`; it must end cleanly.
+fn beam_pd_for_15s(emu: &Emulator, name: &str) -> (evompc::daemon::RunOutcome, PathBuf) {
+    let tel = scratch(name);
+    let out = run(
+        &beam_pd_on_board(&emu.path),
+        &RunOptions {
+            duration: Some(15.0),
+            telemetry: Some(tel.clone()),
+            ..RunOptions::default()
+        },
+    )
+    .unwrap();
+    assert_eq!(out.exit_code, ExitCode::Ok, "{:?}", out.reason);
+    (out, tel)
+}
+
 /// Mean |θ| over the first 15 s (the chapter's run) of the free beam, on the simulated
 /// driver's clock.
 fn free_mean_abs_theta_15s() -> f64 {
@@ -728,17 +744,7 @@ fn with_1ms_replies_the_beam_job_damps_at_a_period_the_link_allows() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let emu = Emulator::start(0.1);
     emu.faults.reply_delay_us.store(1000, Ordering::Relaxed);
-    let tel = scratch("rtt-1ms.csv");
-    let out = run(
-        &beam_pd_on_board(&emu.path),
-        &RunOptions {
-            duration: Some(15.0),
-            telemetry: Some(tel.clone()),
-            ..RunOptions::default()
-        },
-    )
-    .unwrap();
-    assert_eq!(out.exit_code, ExitCode::Ok, "{:?}", out.reason);
+    let (out, tel) = beam_pd_for_15s(&emu, "rtt-1ms.csv");
     let damped = mean_abs_theta_15s(&tel);
     let free = free_mean_abs_theta_15s();
     eprintln!(
@@ -791,17 +797,7 @@ fn unsolicited_lines_and_1ms_replies_cost_nothing() {
     let emu = Emulator::start(0.1);
     emu.faults.reply_delay_us.store(1000, Ordering::Relaxed);
     emu.faults.unsolicited_every.store(40, Ordering::Relaxed);
-    let tel = scratch("unsolicited.csv");
-    let out = run(
-        &beam_pd_on_board(&emu.path),
-        &RunOptions {
-            duration: Some(15.0),
-            telemetry: Some(tel.clone()),
-            ..RunOptions::default()
-        },
-    )
-    .unwrap();
-    assert_eq!(out.exit_code, ExitCode::Ok, "{:?}", out.reason);
+    let (out, tel) = beam_pd_for_15s(&emu, "unsolicited.csv");
     let damped = mean_abs_theta_15s(&tel);
     assert!(damped < 0.5 * free_mean_abs_theta_15s(), "{damped}");
     assert_measurements_come_from_their_own_axis(&emu, &rows(&tel));

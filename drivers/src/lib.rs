@@ -203,6 +203,22 @@ pub struct LinkCounters {
     pub held: u64,
 }
 
+impl std::ops::Add for LinkCounters {
+    type Output = LinkCounters;
+    fn add(self, b: LinkCounters) -> LinkCounters {
+        LinkCounters {
+            queries: self.queries + b.queries,
+            timeouts: self.timeouts + b.timeouts,
+            garbage: self.garbage + b.garbage,
+            stray: self.stray + b.stray,
+            error_replies: self.error_replies + b.error_replies,
+            resyncs: self.resyncs + b.resyncs,
+            late: self.late + b.late,
+            held: self.held + b.held,
+        }
+    }
+}
+
 /// What the daemon does with a board whose cycle round trip does not fit the servo
 /// period.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]

@@ -90,18 +90,13 @@ fn within(v: f64, limit: f64) -> bool {
 
 fn magnitudes(src: &Source<'_>, key: &str, values: &[f64]) -> Result<(), ConfigError> {
     for (i, v) in values.iter().enumerate() {
-        if !within(*v, MAX_MAGNITUDE) {
-            return Err(src.key(
-                &format!("{key}[{i}]"),
-                format!("must be finite with |value| <= {MAX_MAGNITUDE:e}, got {v}"),
-            ));
-        }
+        magnitude(src, &format!("{key}[{i}]"), *v)?;
     }
     Ok(())
 }
 
 fn magnitude(src: &Source<'_>, key: &str, v: f64) -> Result<(), ConfigError> {
-    if v.abs() <= MAX_MAGNITUDE {
+    if within(v, MAX_MAGNITUDE) {
         Ok(())
     } else {
         Err(src.key(

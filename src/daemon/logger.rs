@@ -98,19 +98,6 @@ pub struct Stats {
     link_before: LinkCounters,
 }
 
-fn add(a: LinkCounters, b: LinkCounters) -> LinkCounters {
-    LinkCounters {
-        queries: a.queries + b.queries,
-        timeouts: a.timeouts + b.timeouts,
-        garbage: a.garbage + b.garbage,
-        stray: a.stray + b.stray,
-        error_replies: a.error_replies + b.error_replies,
-        resyncs: a.resyncs + b.resyncs,
-        late: a.late + b.late,
-        held: a.held + b.held,
-    }
-}
-
 impl Stats {
     fn new() -> Self {
         Stats {
@@ -144,14 +131,14 @@ impl Stats {
     fn link(&mut self, c: LinkCounters) {
         // A reconnect opens a new link whose counters start again from zero.
         if let Some(prev) = self.link.filter(|p| c.queries < p.queries) {
-            self.link_before = add(self.link_before, prev);
+            self.link_before = self.link_before + prev;
         }
         self.link = Some(c);
     }
 
     /// Link counters over the whole run, if the driver has a link.
     pub fn link_total(&self) -> Option<LinkCounters> {
-        self.link.map(|c| add(self.link_before, c))
+        self.link.map(|c| self.link_before + c)
     }
 
     fn tick(&mut self, t: &TickTimes) {

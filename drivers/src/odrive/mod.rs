@@ -358,6 +358,45 @@ impl<L: Link> OdriveDriver<L> {
         Ok(())
     }
 
+    /// Classifies the line just read, keeping the fence and the counters: the payload's
+    /// place in `self.reply` if it is the value reply to an outstanding query.
+    fn hear(&mut self) -> Result<Option<(usize, usize)>, DriverError> {
+        match parse_reply(&self.reply[..self.reply_len]) {
+            Ok(Reply::Error {
+                error: BoardError::InvalidProperty,
+                checked: true,
+            }) if self.fences > 0 => self.fences -= 1,
+            // Owed to a query from before the fence: late, and for nobody now.
+            Ok(Reply::Value { checked: true, .. } | Reply::Error { checked: true, .. })
+                if self.fences > 0 =>
+            {
+                self.counters.late += 1
+            }
+            Ok(Reply::Value {
+                text,
+                checked: true,
+            }) => {
+                let start = text.as_ptr() as usize - self.reply.as_ptr() as usize;
+                return Ok(Some((start, text.len())));
+            }
+            Ok(Reply::Error {
+                error,
+                checked: true,
+            }) => {
+                self.counters.error_replies += 1;
+                return Err(DriverError::with_detail(
+                    ErrorKind::BadData,
+                    format!("{}: board replied \"{}\"", self.opts.port, error.text()),
+                ));
+            }
+            // Every request is checksummed, so an unchecksummed line is debug output or
+            // the error reply of a garbled command: count it, keep waiting.
+            Ok(_) => self.counters.stray += 1,
+            Err(_) => self.counters.garbage += 1,
+        }
+        Ok(None)
+    }
+
     /// Writes the `count` staged queries at once and collects their value replies in
     /// order into `self.replies`. A timeout writes a fence and reports `Timeout`.
     fn exchange(&mut self, count: usize) -> Result<(), DriverError> {
@@ -376,41 +415,10 @@ impl<L: Link> OdriveDriver<L> {
                     "no reply from the board within the timeout",
                 ));
             }
-            match parse_reply(&self.reply[..self.reply_len]) {
-                Ok(Reply::Error {
-                    error: BoardError::InvalidProperty,
-                    checked: true,
-                }) if self.fences > 0 => self.fences -= 1,
-                // Owed to a query from before the fence: late, and for nobody now.
-                Ok(Reply::Value { checked: true, .. } | Reply::Error { checked: true, .. })
-                    if self.fences > 0 =>
-                {
-                    self.counters.late += 1
-                }
-                Ok(Reply::Value {
-                    text,
-                    checked: true,
-                }) => {
-                    let n = text.len();
-                    let start = text.as_ptr() as usize - self.reply.as_ptr() as usize;
-                    self.replies[got][..n].copy_from_slice(&self.reply[start..start + n]);
-                    self.reply_lens[got] = n;
-                    got += 1;
-                }
-                Ok(Reply::Error {
-                    error,
-                    checked: true,
-                }) => {
-                    self.counters.error_replies += 1;
-                    return Err(DriverError::with_detail(
-                        ErrorKind::BadData,
-                        format!("{}: board replied \"{}\"", self.opts.port, error.text()),
-                    ));
-                }
-                // Every request is checksummed, so an unchecksummed line is debug output
-                // or the error reply of a garbled command: count it, keep waiting.
-                Ok(_) => self.counters.stray += 1,
-                Err(_) => self.counters.garbage += 1,
+            if let Some((start, n)) = self.hear()? {
+                self.replies[got][..n].copy_from_slice(&self.reply[start..start + n]);
+                self.reply_lens[got] = n;
+                got += 1;
             }
         }
         Ok(())
@@ -431,18 +439,9 @@ impl<L: Link> OdriveDriver<L> {
     }
 
     fn drain_lines(&mut self) -> Result<bool, DriverError> {
+        // While a fence is out every reply is late: `hear` counts them, never returns one.
         while self.fences > 0 && self.next_line(Instant::now())? {
-            match parse_reply(&self.reply[..self.reply_len]) {
-                Ok(Reply::Error {
-                    error: BoardError::InvalidProperty,
-                    checked: true,
-                }) => self.fences -= 1,
-                Ok(Reply::Value { checked: true, .. } | Reply::Error { checked: true, .. }) => {
-                    self.counters.late += 1
-                }
-                Ok(_) => self.counters.stray += 1,
-                Err(_) => self.counters.garbage += 1,
-            }
+            self.hear()?;
         }
         Ok(self.fences == 0)
     }
