@@ -348,15 +348,11 @@ fn the_shipped_configs_pass_the_check_unmutated() {
     }
 }
 
-#[test]
-fn mutants_of_the_shipped_configs_are_rejected_with_a_position_or_run() {
-    let cases = std::env::var("EVOMPC_MUTANTS")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(1000);
+/// Runs `check` on `cases` mutants (fixed seed), failing with the edits and the text.
+fn over_mutants(cases: u32, seed: u64, check: impl Fn(&str) -> Result<(), String>) {
     let mut runner = TestRunner::new(PtConfig {
         cases,
-        rng_seed: RngSeed::Fixed(0x5eed_0c0f),
+        rng_seed: RngSeed::Fixed(seed),
         failure_persistence: None,
         // Each case may simulate a second of an MPC; shrinking a failure re-runs many.
         max_shrink_iters: 200,
@@ -374,4 +370,55 @@ fn mutants_of_the_shipped_configs_are_rejected_with_a_position_or_run() {
             })
         })
         .unwrap();
+}
+
+#[test]
+fn mutants_of_the_shipped_configs_are_rejected_with_a_position_or_run() {
+    let cases = std::env::var("EVOMPC_MUTANTS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(1000);
+    over_mutants(cases, 0x5eed_0c0f, check);
+}
+
+/// The daemon's half: an accepted mutant also runs in real time (on the simulated
+/// driver, half a second) and stops cleanly, never with a panic, a fault or a hang.
+fn check_on_the_daemon(text: &str) -> Result<(), String> {
+    use evompc::daemon::{run, ExitCode};
+    let Ok(mut cfg) = Config::parse(text, Path::new("mutant.toml")) else {
+        return Ok(()); // the positions of rejections are the other test's
+    };
+    cfg.driver.board = evompc_drivers::Board::Sim;
+    cfg.driver.reconnect_attempts = 0;
+    cfg.telemetry = None;
+    cfg.daemon.deadline_log = None;
+    // Several run one after another on a shared machine: no real-time optimizer.
+    cfg.daemon.optimizer_priority = None;
+    let (tx, rx) = mpsc::channel();
+    std::thread::spawn(move || {
+        let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(move || {
+            let opts = evompc::daemon::RunOptions {
+                duration: Some(0.5),
+                ..Default::default()
+            };
+            run(&cfg, &opts).map_err(|e| e.to_string())
+        }));
+        let _ = tx.send(r);
+    });
+    match rx.recv_timeout(Duration::from_secs(60)) {
+        Err(_) => Err("accepted, but a 0.5 s daemon run did not end within 60 s".into()),
+        Ok(Err(_)) => Err("accepted, but the daemon panicked".into()),
+        Ok(Ok(Err(e))) => Err(format!("accepted, but the daemon refused to start: {e}")),
+        // A plan-health stop (exit 5) is the policy the mutant asked for, not a defect.
+        Ok(Ok(Ok(out))) if matches!(out.exit_code, ExitCode::Ok | ExitCode::PlanHealth) => Ok(()),
+        Ok(Ok(Ok(out))) => Err(format!(
+            "accepted, but the daemon ended with {:?}: {:?}",
+            out.exit_code, out.reason
+        )),
+    }
+}
+
+#[test]
+fn accepted_mutants_also_run_on_the_daemon() {
+    over_mutants(40, 0xda3_0c0f, check_on_the_daemon);
 }

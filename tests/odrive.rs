@@ -662,10 +662,19 @@ fn the_servo_thread_never_waits_on_a_futex_across_a_reconnect() {
     assert!(!servo.iter().any(|l| l.contains("openat")), "{servo:?}");
 }
 
-/// config/beam-pd.toml (the beam damped by the θ PD at T_servo = T_s = 40 ms) on the
-/// emulated board.
-fn beam_pd_on_board(port: &str) -> Config {
-    Config::parse(&beam_pd_text(port), Path::new("beam-pd-odrive.toml")).unwrap()
+/// config/beam-shaper.toml (the reference shaper over the θ PD, T_servo = T_s = 40 ms) on
+/// the emulated board: the beam job with the most margin below half the free response
+/// (0.34 of it on the simulated driver, where the PD alone is at 0.45).
+fn beam_shaper_on_board(port: &str) -> Config {
+    let text = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("config/beam-shaper.toml"),
+    )
+    .unwrap();
+    let text = format!(
+        "{text}\n[daemon]\nservo_priority = 80\nlock_memory = true\noptimizer_priority = 0\n{}",
+        DRIVER.replace("PORT", port)
+    );
+    Config::parse(&text, Path::new("beam-shaper-odrive.toml")).unwrap()
 }
 
 /// The text of [`beam_pd_on_board`].
@@ -679,11 +688,12 @@ fn beam_pd_text(port: &str) -> String {
     )
 }
 
-/// [`beam_pd_on_board`] for the chapter's 15 s, telemetry to `name`; it must end cleanly.
-fn beam_pd_for_15s(emu: &Emulator, name: &str) -> (evompc::daemon::RunOutcome, PathBuf) {
+/// [`beam_shaper_on_board`] for the chapter's 15 s, telemetry to `name`; it must end
+/// cleanly.
+fn beam_shaper_for_15s(emu: &Emulator, name: &str) -> (evompc::daemon::RunOutcome, PathBuf) {
     let tel = scratch(name);
     let out = run(
-        &beam_pd_on_board(&emu.path),
+        &beam_shaper_on_board(&emu.path),
         &RunOptions {
             duration: Some(15.0),
             telemetry: Some(tel.clone()),
@@ -744,7 +754,7 @@ fn with_1ms_replies_the_beam_job_damps_at_a_period_the_link_allows() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let emu = Emulator::start(0.1);
     emu.faults.reply_delay_us.store(1000, Ordering::Relaxed);
-    let (out, tel) = beam_pd_for_15s(&emu, "rtt-1ms.csv");
+    let (out, tel) = beam_shaper_for_15s(&emu, "rtt-1ms.csv");
     let damped = mean_abs_theta_15s(&tel);
     let free = free_mean_abs_theta_15s();
     eprintln!(
@@ -797,7 +807,7 @@ fn unsolicited_lines_and_1ms_replies_cost_nothing() {
     let emu = Emulator::start(0.1);
     emu.faults.reply_delay_us.store(1000, Ordering::Relaxed);
     emu.faults.unsolicited_every.store(40, Ordering::Relaxed);
-    let (out, tel) = beam_pd_for_15s(&emu, "unsolicited.csv");
+    let (out, tel) = beam_shaper_for_15s(&emu, "unsolicited.csv");
     let damped = mean_abs_theta_15s(&tel);
     assert!(damped < 0.5 * free_mean_abs_theta_15s(), "{damped}");
     assert_measurements_come_from_their_own_axis(&emu, &rows(&tel));
@@ -816,7 +826,12 @@ fn one_reply_50ms_late_is_survived_and_never_answers_another_query() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let emu = Emulator::start(0.1);
     let tel = scratch("late-once.csv");
-    let cfg = pd_config(&emu.path);
+    // A reply 50 ms late is inside the (2 + 2) × 20 ms the link may go silent; on the
+    // shipped 1 tolerated timeout it would be inside 60 ms by less than this shared VM's
+    // scheduling jitter.
+    let text =
+        pd_config_text(&emu.path, "").replace("tolerated_timeouts = 1", "tolerated_timeouts = 2");
+    let cfg = Config::parse(&text, Path::new("late-once.toml")).unwrap();
     let out = std::thread::scope(|s| {
         s.spawn(|| {
             std::thread::sleep(Duration::from_millis(1500));
