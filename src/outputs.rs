@@ -360,7 +360,7 @@ pub struct StatsFile {
 
 impl StatsFile {
     fn create(path: &Path, force: bool) -> Result<Self, OutputError> {
-        let mut f = RecordFile::create(Role::Stats, path, force)?;
+        let f = RecordFile::create(Role::Stats, path, force)?;
         if f.regular {
             use std::os::fd::AsRawFd;
             // SAFETY: posix_fallocate on a descriptor this File owns.
@@ -379,7 +379,6 @@ impl StatsFile {
                     ),
                 });
             }
-            f.flush()?;
         }
         Ok(StatsFile {
             path: f.path,

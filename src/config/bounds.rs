@@ -509,7 +509,7 @@ fn rollout_len(m: &MpcSpec) -> f64 {
 }
 
 /// RK4 steps of the prediction model per simulated second on the virtual clock.
-pub(super) fn sim_work(m: &MpcSpec, ts: f64) -> f64 {
+fn sim_work(m: &MpcSpec, ts: f64) -> f64 {
     f64::from(m.generations) * candidates(m) * rollout_len(m) * (ts / m.model_substep).ceil()
         / (ts * f64::from(m.interval))
 }
