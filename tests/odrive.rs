@@ -30,7 +30,9 @@ fn scratch(name: &str) -> PathBuf {
     path
 }
 
-/// The board watchdog of these tests is 250 ms, not a lab's 50-60 ms. On this VM a
+/// The board watchdog of these tests is 250 ms, not a lab's 50-60 ms, and they tolerate
+/// 4 timeouts (the link may be silent (4 + 2) × 20 ms), not the shipped 1 (60 ms): this
+/// VM has held the emulator off for over 60 ms while the servo waited for a fence. On this VM a
 /// real-time thread is now and then held off for 10-50 ms (`evompc latency` alone shows
 /// wake-ups past 10 ms), which a board would rightly answer with its watchdog. A lab PC
 /// must meet the shipped value (qualify it with `evompc latency`); these tests check
@@ -44,7 +46,7 @@ port = "PORT"
 timeout = 0.02
 watchdog_timeout = 0.25
 error_poll_period = 0.1
-tolerated_timeouts = 1
+tolerated_timeouts = 4
 
 [driver.odrive.motor]
 axis = 0
@@ -826,12 +828,8 @@ fn one_reply_50ms_late_is_survived_and_never_answers_another_query() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let emu = Emulator::start(0.1);
     let tel = scratch("late-once.csv");
-    // A reply 50 ms late is inside the (2 + 2) × 20 ms the link may go silent; on the
-    // shipped 1 tolerated timeout it would be inside 60 ms by less than this shared VM's
-    // scheduling jitter.
-    let text =
-        pd_config_text(&emu.path, "").replace("tolerated_timeouts = 1", "tolerated_timeouts = 2");
-    let cfg = Config::parse(&text, Path::new("late-once.toml")).unwrap();
+    // A reply 50 ms late, inside the 120 ms the link may be silent here (see DRIVER).
+    let cfg = pd_config(&emu.path);
     let out = std::thread::scope(|s| {
         s.spawn(|| {
             std::thread::sleep(Duration::from_millis(1500));
