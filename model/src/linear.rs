@@ -20,21 +20,57 @@ pub fn jacobian(model: &dyn Model, x: &[f64], u: &[f64]) -> Option<DMatrix<f64>>
     if x.len() != n || u.len() != model.input_dim() {
         return None;
     }
-    let step = |v: f64| 1e-6 * v.abs().max(1.0);
     let base: Vec<f64> = x.iter().map(|&v| v + step(v)).collect();
+    let mut xp = base.clone();
+    forward_differences(model, &base, u, n, |c, fp| {
+        let h = step(base[c]);
+        xp[c] = base[c] + h;
+        model.derivative(&xp, u, fp);
+        xp[c] = base[c];
+        h
+    })
+}
+
+/// ∂f/∂u at (x, u), one column per input, or `None` where f is not finite.
+pub fn input_jacobian(model: &dyn Model, x: &[f64], u: &[f64]) -> Option<DMatrix<f64>> {
+    let m = model.input_dim();
+    if x.len() != model.state_dim() || u.len() != m {
+        return None;
+    }
+    let mut up = u.to_vec();
+    forward_differences(model, x, u, m, |c, fp| {
+        let h = step(u[c]);
+        up[c] = u[c] + h;
+        model.derivative(x, &up, fp);
+        up[c] = u[c];
+        h
+    })
+}
+
+/// The difference step for a variable of value `v`.
+fn step(v: f64) -> f64 {
+    1e-6 * v.abs().max(1.0)
+}
+
+/// `cols` columns (f(point with column c nudged) − f(x, u)) / h, where `nudged(c, fp)`
+/// evaluates f there into `fp` and returns h; `None` if anything is not finite.
+fn forward_differences(
+    model: &dyn Model,
+    x: &[f64],
+    u: &[f64],
+    cols: usize,
+    mut nudged: impl FnMut(usize, &mut [f64]) -> f64,
+) -> Option<DMatrix<f64>> {
+    let n = model.state_dim();
     let mut f0 = vec![0.0; n];
-    model.derivative(&base, u, &mut f0);
+    model.derivative(x, u, &mut f0);
     if f0.iter().any(|v| !v.is_finite()) {
         return None;
     }
-    let mut j = DMatrix::zeros(n, n);
-    let mut xp = base.clone();
     let mut fp = vec![0.0; n];
-    for c in 0..n {
-        let h = step(base[c]);
-        xp[c] = base[c] + h;
-        model.derivative(&xp, u, &mut fp);
-        xp[c] = base[c];
+    let mut j = DMatrix::zeros(n, cols);
+    for c in 0..cols {
+        let h = nudged(c, &mut fp);
         for r in 0..n {
             let d = (fp[r] - f0[r]) / h;
             if !d.is_finite() {
@@ -44,33 +80,6 @@ pub fn jacobian(model: &dyn Model, x: &[f64], u: &[f64]) -> Option<DMatrix<f64>>
         }
     }
     Some(j)
-}
-
-/// ∂f/∂u at (x, u), one column per input, or `None` where f is not finite.
-pub fn input_jacobian(model: &dyn Model, x: &[f64], u: &[f64]) -> Option<DMatrix<f64>> {
-    let (n, m) = (model.state_dim(), model.input_dim());
-    if x.len() != n || u.len() != m {
-        return None;
-    }
-    let mut f0 = vec![0.0; n];
-    let mut fp = vec![0.0; n];
-    model.derivative(x, u, &mut f0);
-    let mut up = u.to_vec();
-    let mut b = DMatrix::zeros(n, m);
-    for c in 0..m {
-        let h = 1e-6 * u[c].abs().max(1.0);
-        up[c] = u[c] + h;
-        model.derivative(x, &up, &mut fp);
-        up[c] = u[c];
-        for r in 0..n {
-            let d = (fp[r] - f0[r]) / h;
-            if !d.is_finite() {
-                return None;
-            }
-            b[(r, c)] = d;
-        }
-    }
-    Some(b)
 }
 
 /// The largest |λ| of the Jacobian at (x, u) (1/s), or `None` where f is not finite.

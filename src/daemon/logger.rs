@@ -380,40 +380,51 @@ impl Outputs {
     }
 
     fn row(&mut self, row: &crate::telemetry::Row) {
-        if let Some(Err(e)) = self.csv.as_mut().map(|c| c.write(row)) {
-            self.csv = None;
-            self.fail(e);
-        }
+        let r = use_output(&mut self.csv, |c| c.write(row));
+        self.check(r);
     }
 
     /// Appends a record to the deadline-miss log, if there is one.
     fn record(&mut self, v: &Value) {
         let line = format!("{v}\n");
-        if let Some(Err(e)) = self.log.as_mut().map(|l| l.record(line.as_bytes())) {
-            self.log = None;
-            self.fail(e);
-        }
+        let r = use_output(&mut self.log, |l| l.record(line.as_bytes()));
+        self.check(r);
     }
 
     fn flush(&mut self) {
-        if let Some(Err(e)) = self.csv.as_mut().map(|c| c.flush()) {
-            self.csv = None;
-            self.fail(e);
-        }
-        if let Some(Err(e)) = self.log.as_mut().map(|l| l.flush()) {
-            self.log = None;
-            self.fail(e);
-        }
+        let r = use_output(&mut self.csv, CsvSink::flush);
+        self.check(r);
+        let r = use_output(&mut self.log, RecordFile::flush);
+        self.check(r);
     }
 
     /// SIGHUP: the miss log was moved away (logrotate); start a new one at its path.
     fn reopen(&mut self) {
-        if let Some(Err(e)) = self.log.as_mut().map(|l| l.reopen()) {
-            self.log = None;
-            self.fail(e);
-        } else if let Some(l) = &self.log {
+        let r = use_output(&mut self.log, RecordFile::reopen);
+        self.check(r);
+        if let Some(l) = &self.log {
             tracing::info!("reopened {}", l.path().display());
         }
+    }
+
+    fn check(&mut self, r: Result<(), OutputError>) {
+        if let Err(e) = r {
+            self.fail(e);
+        }
+    }
+}
+
+/// Runs `op` on the output in `slot`, if it is still open; one that fails is closed.
+fn use_output<T>(
+    slot: &mut Option<T>,
+    op: impl FnOnce(&mut T) -> Result<(), OutputError>,
+) -> Result<(), OutputError> {
+    match slot.as_mut().map(op) {
+        Some(Err(e)) => {
+            *slot = None;
+            Err(e)
+        }
+        _ => Ok(()),
     }
 }
 
