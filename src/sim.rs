@@ -17,7 +17,7 @@ use crate::config::Config;
 use crate::control::{Control, ControlLoop};
 use crate::events::{Event, EventSink, StopReason};
 use crate::mpc::threaded::OptimizerSettings;
-use crate::outer::Outer;
+use crate::outer::{Notice, Outer};
 use crate::telemetry::{CsvSink, Row, Schema, Summary, TelemetryError};
 
 /// Why a simulation stopped early.
@@ -57,6 +57,30 @@ pub struct Outcome {
     /// Why the loop ended before the duration, if it did (a non-finite command, a
     /// plan-health stop).
     pub stopped: Option<StopReason>,
+    /// What the optimizer spent (all zero without MPC).
+    pub plans: PlanTally,
+}
+
+/// The optimizer's work over a run: the unit the chapter's Tables 6 and 13 compare.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct PlanTally {
+    /// Plans received (one per computation interval T_c).
+    pub intervals: u64,
+    /// Generations (EA) or gradient steps, summed over the intervals.
+    pub generations: u64,
+    /// Rollouts (cost evaluations), summed over the intervals.
+    pub rollouts: u64,
+}
+
+impl PlanTally {
+    /// Mean rollouts per computation interval.
+    pub fn rollouts_per_interval(&self) -> f64 {
+        self.rollouts as f64 / self.intervals.max(1) as f64
+    }
+    /// Mean generations per computation interval.
+    pub fn generations_per_interval(&self) -> f64 {
+        self.generations as f64 / self.intervals.max(1) as f64
+    }
 }
 
 /// The simulator's event sink: rows to the CSV and, if asked, to memory; timings ignored.
@@ -64,10 +88,21 @@ struct InlineSink {
     csv: Option<CsvSink>,
     rows: Option<Vec<Row>>,
     error: Option<TelemetryError>,
+    plans: PlanTally,
 }
 
 impl EventSink for InlineSink {
     fn push(&mut self, e: Event) {
+        if let Event::Notice(Notice::Plan {
+            generations,
+            rollouts,
+            ..
+        }) = e
+        {
+            self.plans.intervals += 1;
+            self.plans.generations += u64::from(generations);
+            self.plans.rollouts += u64::from(rollouts);
+        }
         if let Event::Row(row) = e {
             if let (Some(s), None) = (self.csv.as_mut(), &self.error) {
                 if let Err(err) = s.write(&row) {
@@ -137,6 +172,7 @@ impl Simulation {
             csv: None,
             rows: opts.keep_rows.then(Vec::new),
             error: None,
+            plans: PlanTally::default(),
         };
         let a = app::assemble(&cfg, driver, overrides, sink, Clock::Virtual, planning)?;
         let mut control = a.control;
@@ -160,6 +196,7 @@ impl Simulation {
             s.flush()?;
         }
         let rows = sink.rows.take().unwrap_or_default();
+        let plans = sink.plans;
         drop(control);
         if let Some(t) = optimizer {
             // The link was dropped with the loop, which cancels the optimizer.
@@ -170,6 +207,7 @@ impl Simulation {
             schema: a.schema,
             rows,
             stopped,
+            plans,
         })
     }
 }

@@ -307,6 +307,12 @@ fn check_mpc(m: &MpcSpec, cfg: &Config, src: &Source<'_>) -> Result<(), ConfigEr
             "K must be at least 1: with none the plan is the previous one, shifted, forever",
         ));
     }
+    if m.rollout_budget == Some(0) {
+        return Err(src.key(
+            "mpc.rollout_budget",
+            "must be at least 1: a search needs one rollout to hold a best sequence",
+        ));
+    }
     if m.deadline_margin > 0.5 * tc {
         return Err(src.key(
             "mpc.deadline_margin",

@@ -89,6 +89,7 @@ pub(super) fn mpc_spec(
         horizon: mpc.horizon,
         interval,
         generations,
+        rollout_budget: mpc.rollout_budget,
         setpoint: mpc.setpoint,
         feedback: mpc.feedback,
         realign,

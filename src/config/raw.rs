@@ -470,6 +470,8 @@ pub struct RawMpc {
     pub interval: Option<Spanned<u32>>,
     /// K: generations (or gradient steps) per T_c on the virtual clock.
     pub generations: Option<Spanned<u32>>,
+    /// At most this many rollouts per T_c (an equal-budget comparison).
+    pub rollout_budget: Option<u32>,
     /// How the servo reads the sequence.
     #[serde(default)]
     pub setpoint: SetpointKind,

@@ -297,7 +297,7 @@ impl Ea {
         let mut rollouts = 0u32;
         let mut cut = false;
         for c in 0..n {
-            if rollouts > 0 && limits.expired() {
+            if rollouts > 0 && limits.spent(rollouts) {
                 cut = true;
                 break;
             }
@@ -314,7 +314,7 @@ impl Ea {
             let kids = n - self.s.elite;
             let mut done = 0;
             for c in 0..kids {
-                if limits.expired() {
+                if limits.spent(rollouts) {
                     cut = true;
                     break;
                 }
@@ -731,6 +731,19 @@ mod tests {
         // An expired deadline still yields one evaluated, usable best.
         assert_eq!(status.rollouts, 1);
         assert!(status.deadline_hit);
+        assert!(status.best_cost.is_finite());
+    }
+
+    #[test]
+    fn a_rollout_budget_stops_mid_generation() {
+        let mut p = problem(vec![block(None)]);
+        let st = start(0.0);
+        let mut ea = Ea::new(&p, EaSettings::chapter(None), 5).unwrap();
+        ea.start_interval(&p, &st, 1, 0);
+        // 20 for the inherited population, one generation of 18 children, 9 of the next.
+        let limits = Limits::generations(100).with_max_rollouts(Some(47));
+        let status = ea.solve(&mut p, &st, &limits);
+        assert_eq!((status.rollouts, status.generations), (47, 1));
         assert!(status.best_cost.is_finite());
     }
 }

@@ -123,7 +123,7 @@ impl Optimizer for Grad {
                 if v % h < self.pinned {
                     continue;
                 }
-                if limits.expired() {
+                if limits.spent(rollouts) {
                     cut = true;
                     break 'cycles;
                 }
@@ -156,7 +156,7 @@ impl Optimizer for Grad {
             }
             let mut t = self.s.initial_step;
             for _ in 0..=self.s.max_backtracks {
-                if limits.expired() {
+                if limits.spent(rollouts) {
                     cut = true;
                     break 'cycles;
                 }

@@ -47,6 +47,8 @@ pub struct MpcSpec {
     pub interval: u32,
     /// K per T_c on the virtual clock.
     pub generations: u32,
+    /// Rollouts per T_c at most, on either clock.
+    pub rollout_budget: Option<u32>,
     /// How the servo reads the sequence.
     pub setpoint: SetpointKind,
     /// Realignment or output correction.

@@ -62,9 +62,11 @@ impl InlineLink {
     /// Plans with `generations` cycles per interval.
     pub fn new(planner: Planner, generations: u32) -> Self {
         let spare = Schedule::with_capacity(planner.plan_len(), planner.spec().blocks.len());
+        let limits =
+            Limits::generations(generations).with_max_rollouts(planner.spec().rollout_budget);
         InlineLink {
             planner,
-            limits: Limits::generations(generations),
+            limits,
             spare: Some(spare),
             ready: None,
         }
@@ -413,6 +415,7 @@ impl Outer for MpcOuter {
             "alpha".to_string(),
             "cost".to_string(),
             "generations".to_string(),
+            "rollouts".to_string(),
         ];
         if self.inputs == 1 {
             c.push("setpoint".into());
@@ -427,6 +430,7 @@ impl Outer for MpcOuter {
         push(s.map(|s| s.alpha).unwrap_or(f64::NAN));
         push(s.map(|s| s.best_cost).unwrap_or(f64::NAN));
         push(s.map(|s| f64::from(s.generations)).unwrap_or(0.0));
+        push(s.map(|s| f64::from(s.rollouts)).unwrap_or(0.0));
         let sp = self.playback.last();
         sp[..self.inputs.min(MAX_AXES)]
             .iter()

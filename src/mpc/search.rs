@@ -19,6 +19,9 @@ use super::problem::{Problem, Start};
 pub struct Limits {
     /// Generations (EA) or gradient steps (baseline) per interval.
     pub max_generations: Option<u32>,
+    /// Rollouts per interval: an equal-budget comparison of optimizers whose cycles cost
+    /// different numbers of rollouts (experiments.md: "compare at equal rollout budgets").
+    pub max_rollouts: Option<u32>,
     /// Wall-clock deadline.
     pub deadline: Option<Instant>,
     /// Raised to abandon the search (the daemon is stopping). Read before every rollout,
@@ -46,6 +49,11 @@ impl Limits {
         self.max_generations = Some(k);
         self
     }
+    /// Adds a cap on rollouts.
+    pub fn with_max_rollouts(mut self, n: Option<u32>) -> Self {
+        self.max_rollouts = n;
+        self
+    }
     /// Adds a cancel flag.
     pub fn with_cancel(mut self, flag: Arc<AtomicBool>) -> Self {
         self.cancel = Some(flag);
@@ -58,6 +66,12 @@ impl Limits {
             .as_ref()
             .is_some_and(|c| c.load(Ordering::Relaxed))
             || self.deadline.is_some_and(|d| Instant::now() >= d)
+    }
+    /// Whether the search must stop before its next rollout, `done` rollouts in: the
+    /// deadline, a cancel or the rollout budget.
+    #[inline]
+    pub fn spent(&self, done: u32) -> bool {
+        self.max_rollouts.is_some_and(|m| done >= m) || self.expired()
     }
     /// Whether another cycle may start after `done`.
     #[inline]
@@ -85,7 +99,7 @@ pub struct Status {
     pub mean_abs_error: f64,
     /// The mutation scale α after the search (1 for the gradient baseline).
     pub alpha: f64,
-    /// Whether the deadline cut the search.
+    /// Whether the deadline (or the rollout budget) cut the search.
     pub deadline_hit: bool,
 }
 

@@ -212,6 +212,7 @@ impl OptimizerSide {
             }
             let mut limits = Limits {
                 max_generations: s.generations,
+                max_rollouts: self.planner.spec().rollout_budget,
                 deadline: snap
                     .deadline_ns
                     .map(|d| origin.0 + Duration::from_nanos((d - origin.1).max(0) as u64)),
