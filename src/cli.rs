@@ -107,6 +107,18 @@ pub enum Command {
         /// Configuration file.
         file: PathBuf,
     },
+    /// Draw a telemetry CSV (from `run` or `sim`) as a PNG: one panel per column against t.
+    Plot {
+        /// Telemetry CSV.
+        telemetry: PathBuf,
+        /// The PNG to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// Columns to draw, comma-separated; `a+b` draws two in one panel (default:
+        /// every column but t).
+        #[arg(long, value_delimiter = ',')]
+        columns: Vec<String>,
+    },
 }
 
 /// A duration given as plain seconds ("0.5") or with a unit ("1ms", "60s", "5min").
@@ -281,6 +293,15 @@ fn run(cli: Cli) -> anyhow::Result<u8> {
         }
         Command::Probe { config } => probe(&config),
         Command::CheckConfig { file } => check_config(&file),
+        Command::Plot {
+            telemetry,
+            out,
+            columns,
+        } => {
+            crate::plot::plot(&telemetry, &out, &columns)?;
+            println!("wrote {}", out.display());
+            Ok(0)
+        }
     }
 }
 
