@@ -107,6 +107,51 @@ pub enum Command {
         /// Configuration file.
         file: PathBuf,
     },
+    /// Run one of the chapter's experiments (shared/spec/experiments.md) on the simulator:
+    /// its table as CSV and Markdown, and its figures as PNG, in DIR.
+    Experiment {
+        /// The experiment (`all`: every one, in order); `--list` names them.
+        #[arg(required_unless_present = "list")]
+        name: Option<String>,
+        /// List the experiments and what each is.
+        #[arg(long)]
+        list: bool,
+        /// Output directory (created if missing).
+        #[arg(long, default_value = "results")]
+        out: PathBuf,
+        /// Runs per cell (default: the spec's, 10 or 20).
+        #[arg(long)]
+        runs: Option<u32>,
+        /// Seed of run 0; run i uses seed + i.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Worker threads (default: one per core).
+        #[arg(long, value_parser = clap::value_parser!(u16).range(1..=1024))]
+        threads: Option<u16>,
+        /// Do only the I-th of N disjoint slices of the runs (e.g. 2/8) and write a partial
+        /// file for `evompc merge`.
+        #[arg(long)]
+        shard: Option<crate::experiment::Shard>,
+        /// Cut every run to this much simulated time (a quick look: not the spec's tables).
+        #[arg(long, value_parser = sim_seconds)]
+        duration: Option<f64>,
+        /// Overwrite existing results.
+        #[arg(long)]
+        force: bool,
+        /// Keep the finished runs of an interrupted run in DIR and do only the rest.
+        #[arg(long)]
+        resume: bool,
+    },
+    /// Combine the partial files of `experiment --shard` runs into the tables and figures
+    /// an unsharded run writes.
+    Merge {
+        /// Directories holding NAME.part-I-of-N.jsonl files.
+        #[arg(required = true)]
+        dirs: Vec<PathBuf>,
+        /// Where to write (default: the first directory).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Draw a telemetry CSV (from `run` or `sim`) as a PNG: one panel per column against t.
     Plot {
         /// Telemetry CSV.
@@ -293,6 +338,44 @@ fn run(cli: Cli) -> anyhow::Result<u8> {
         }
         Command::Probe { config } => probe(&config),
         Command::CheckConfig { file } => check_config(&file),
+        Command::Experiment {
+            name,
+            list,
+            out,
+            runs,
+            seed,
+            threads,
+            shard,
+            duration,
+            force,
+            resume,
+        } => {
+            if list {
+                for (n, about) in crate::experiment::list() {
+                    println!("{n:<18} {about}");
+                }
+                println!("{:<18} every experiment above, in order", "all");
+                return Ok(0);
+            }
+            let opts = crate::experiment::Options {
+                out,
+                runs,
+                seed,
+                threads: threads.map(usize::from),
+                shard: shard.unwrap_or(crate::experiment::Shard::WHOLE),
+                duration,
+                force,
+                resume,
+            };
+            experiment(name.as_deref().unwrap_or("all"), &opts)
+        }
+        Command::Merge { dirs, out } => {
+            let out = out.unwrap_or_else(|| dirs[0].clone());
+            for n in crate::experiment::merge(&dirs, &out)? {
+                println!("{n}: merged into {}", out.display());
+            }
+            Ok(0)
+        }
         Command::Plot {
             telemetry,
             out,
@@ -303,6 +386,33 @@ fn run(cli: Cli) -> anyhow::Result<u8> {
             Ok(0)
         }
     }
+}
+
+/// Exit 130 when a signal cut the experiment short (its finished runs are kept).
+fn experiment(name: &str, opts: &crate::experiment::Options) -> anyhow::Result<u8> {
+    use std::io::IsTerminal;
+    let mut bar = crate::experiment::Bar::new();
+    let mut lines = crate::experiment::Lines::default();
+    let progress: &mut dyn crate::experiment::Progress = if std::io::stderr().is_terminal() {
+        &mut bar
+    } else {
+        &mut lines
+    };
+    let reports = crate::experiment::run(name, opts, progress)?;
+    for r in &reports {
+        if let Some(w) = &r.written {
+            for f in &w.files {
+                println!("{}", f.display());
+            }
+        } else {
+            println!("{}", r.partial.display());
+        }
+    }
+    Ok(if reports.iter().any(|r| r.interrupted) {
+        130
+    } else {
+        0
+    })
 }
 
 fn latency(

@@ -13,6 +13,7 @@ pub mod config;
 pub mod control;
 pub mod daemon;
 pub mod events;
+pub mod experiment;
 pub mod figure;
 pub mod mpc;
 pub mod outer;

@@ -1,0 +1,559 @@
+//! Running a plan's jobs in parallel (rayon), recording each finished run as one line of
+//! a partial file, stopping cleanly on Ctrl-C, and merging partial files.
+//!
+//! Invariant: a run's line is written whole, with one `write` under the lock, only after
+//! the run has finished; so an interrupted or killed experiment leaves a partial file of
+//! complete records (at most a torn last line after a hard kill, which `--resume` and
+//! `merge` skip), and every finished run is kept.
+
+use std::fs::{File, OpenOptions};
+use std::io::{BufRead, BufReader, Write};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Instant;
+
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::report::{self, Written};
+use super::{plan, ExperimentError, Job, Options, Params, Plan, Results, RunRecord, Shard, Trace};
+use crate::config::Config;
+use crate::sim::{RunOptions, Simulation};
+
+/// Raised by SIGINT or SIGTERM: no new run starts; a second SIGINT exits at once (130).
+#[derive(Clone)]
+pub struct StopFlag(Arc<AtomicBool>);
+
+impl StopFlag {
+    /// Installs the handlers (once per process is enough; later calls share the flag).
+    pub fn install() -> StopFlag {
+        static FLAG: std::sync::OnceLock<Arc<AtomicBool>> = std::sync::OnceLock::new();
+        let flag = FLAG
+            .get_or_init(|| {
+                let f = Arc::new(AtomicBool::new(false));
+                for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+                    // A second signal while the first is honoured: exit without waiting
+                    // for the runs in flight (their records are already on disk).
+                    let _ = signal_hook::flag::register_conditional_shutdown(sig, 130, f.clone());
+                    let _ = signal_hook::flag::register(sig, f.clone());
+                }
+                f
+            })
+            .clone();
+        StopFlag(flag)
+    }
+    fn raised(&self) -> bool {
+        self.0.load(Ordering::Relaxed)
+    }
+}
+
+/// Where progress goes: a bar on a terminal, plain lines otherwise.
+pub trait Progress: Send {
+    /// An experiment starts with `todo` of its `total` runs to do.
+    fn start(&mut self, name: &str, todo: usize, total: usize);
+    /// `done` of `todo` finished.
+    fn advance(&mut self, done: usize, todo: usize);
+    /// It ended.
+    fn finish(&mut self, report: &RunReport);
+}
+
+/// What one experiment's run did.
+#[derive(Debug, Clone)]
+pub struct RunReport {
+    /// The experiment.
+    pub name: String,
+    /// Runs done now.
+    pub ran: usize,
+    /// Runs kept from an earlier, interrupted run (`--resume`).
+    pub kept: usize,
+    /// Runs of this shard.
+    pub shard_jobs: usize,
+    /// Runs of the whole experiment.
+    pub total: usize,
+    /// Stopped by a signal before every run was done.
+    pub interrupted: bool,
+    /// The partial file.
+    pub partial: PathBuf,
+    /// The tables and figures, for an unsharded run.
+    pub written: Option<Written>,
+    /// Wall time (s).
+    pub wall_s: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct Header {
+    experiment: String,
+    fingerprint: String,
+    jobs: usize,
+    shard: Shard,
+    params: Params,
+    version: String,
+}
+
+fn partial_path(dir: &Path, name: &str, shard: Shard) -> PathBuf {
+    if shard == Shard::WHOLE {
+        dir.join(format!("{name}.runs.jsonl"))
+    } else {
+        dir.join(format!(
+            "{name}.part-{}-of-{}.jsonl",
+            shard.index, shard.count
+        ))
+    }
+}
+
+/// CPU time of the calling thread (s): a run's cost, unaffected by other runs sharing
+/// the machine.
+fn thread_cpu() -> f64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes one timespec through a valid pointer.
+    unsafe {
+        libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts);
+    }
+    ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
+}
+
+fn run_job(plan: &Plan, index: usize, job: Job) -> Result<RunRecord, ExperimentError> {
+    let (config, duration, seed) = plan.job_input(job);
+    let fail = |message: String| ExperimentError::Run {
+        experiment: plan.name.to_string(),
+        job: index,
+        cell: plan.describe(job),
+        message,
+    };
+    let name = format!("{}[{}].toml", plan.name, plan.describe(job));
+    let mut cfg = Config::parse(config, Path::new(&name)).map_err(|e| fail(e.to_string()))?;
+    cfg.set_seed(seed);
+    let trace = matches!(job, Job::Trace { .. });
+    let cpu0 = thread_cpu();
+    let out = Simulation::new(&cfg)
+        .run(&RunOptions {
+            duration: Some(duration),
+            keep_rows: trace,
+            ..RunOptions::default()
+        })
+        .map_err(|e| fail(e.to_string()))?;
+    let cpu_s = thread_cpu() - cpu0;
+    let s = &out.summary;
+    Ok(RunRecord {
+        job: index,
+        seed,
+        mean_e: s.mean_error,
+        max_e: s.max_error,
+        mean_abs_u: s.mean_abs_u.clone(),
+        max_u: s.max_u.clone(),
+        min_u: s.min_u.clone(),
+        max_du: s.max_du.clone(),
+        max_rate: s.max_abs_rate.clone(),
+        intervals: out.plans.intervals,
+        generations: out.plans.generations,
+        rollouts: out.plans.rollouts,
+        cpu_s,
+        duration: s.duration,
+        stopped: out.stopped.map(|r| format!("{r:?}")),
+        trace: trace.then(|| Trace {
+            columns: out.schema.columns().to_vec(),
+            rows: out.rows.iter().map(|r| r.as_slice().to_vec()).collect(),
+        }),
+    })
+}
+
+/// Reads a partial file: its header and records. A torn last line (a hard kill while
+/// it was written) is skipped; any other bad line is an error.
+fn read_partial(path: &Path) -> Result<(Header, Vec<RunRecord>), ExperimentError> {
+    let f = File::open(path).map_err(|e| ExperimentError::io(path, e))?;
+    let mut lines = Vec::new();
+    for l in BufReader::new(f).split(b'\n') {
+        lines.push(l.map_err(|e| ExperimentError::io(path, e))?);
+    }
+    let bad = |line: usize, message: String| ExperimentError::Partial {
+        path: path.to_path_buf(),
+        line,
+        message,
+    };
+    let first = lines
+        .first()
+        .ok_or_else(|| bad(1, "empty: not a partial file of evompc experiment".into()))?;
+    let header: Header = serde_json::from_slice(first)
+        .map_err(|e| bad(1, format!("not a partial file of evompc experiment: {e}")))?;
+    let mut records = Vec::new();
+    let n = lines.len();
+    for (i, l) in lines.iter().enumerate().skip(1) {
+        if l.is_empty() {
+            continue;
+        }
+        match serde_json::from_slice::<RunRecord>(l) {
+            Ok(r) => records.push(r),
+            Err(_) if i + 1 == n => break,
+            Err(e) => return Err(bad(i + 1, format!("bad record: {e}"))),
+        }
+    }
+    Ok((header, records))
+}
+
+fn refuse_existing(path: &Path) -> ExperimentError {
+    ExperimentError::Invalid(format!(
+        "{} exists: --force overwrites it, --resume keeps its finished runs",
+        path.display()
+    ))
+}
+
+/// Runs the jobs of `plan` that belong to `opts.shard`.
+pub fn execute(
+    plan: &Plan,
+    opts: &Options,
+    stop: &StopFlag,
+    progress: &mut dyn Progress,
+) -> Result<RunReport, ExperimentError> {
+    let started = Instant::now();
+    let jobs = plan.jobs();
+    let fingerprint = plan.fingerprint();
+    let part = partial_path(&opts.out, plan.name, opts.shard);
+    let whole = opts.shard == Shard::WHOLE;
+    if whole && !opts.force && !opts.resume {
+        for t in &plan.tables {
+            let p = opts.out.join(format!("{}.csv", t.stem));
+            if p.exists() {
+                return Err(refuse_existing(&p));
+            }
+        }
+    }
+    let mut kept: Vec<RunRecord> = Vec::new();
+    let resuming = opts.resume && part.exists();
+    if resuming {
+        let (h, records) = read_partial(&part)?;
+        if h.fingerprint != fingerprint {
+            return Err(ExperimentError::Invalid(format!(
+                "{}: made with other options or another version of evompc; --force starts over",
+                part.display()
+            )));
+        }
+        kept = records.into_iter().filter(|r| r.job < jobs.len()).collect();
+    } else if part.exists() && !opts.force {
+        return Err(refuse_existing(&part));
+    }
+    let mut have = vec![false; jobs.len()];
+    kept.iter().for_each(|r| have[r.job] = true);
+    let todo: Vec<usize> = (0..jobs.len())
+        .filter(|&j| opts.shard.owns(j) && !have[j])
+        .collect();
+    let shard_jobs = (0..jobs.len()).filter(|&j| opts.shard.owns(j)).count();
+
+    let mut file = if resuming {
+        OpenOptions::new()
+            .append(true)
+            .open(&part)
+            .map_err(|e| ExperimentError::io(&part, e))?
+    } else {
+        let mut f = File::create(&part).map_err(|e| ExperimentError::io(&part, e))?;
+        let header = Header {
+            experiment: plan.name.to_string(),
+            fingerprint,
+            jobs: jobs.len(),
+            shard: opts.shard,
+            params: plan.params,
+            version: env!("CARGO_PKG_VERSION").to_string(),
+        };
+        let mut line = serde_json::to_vec(&header).expect("a header serialises");
+        line.push(b'\n');
+        f.write_all(&line)
+            .map_err(|e| ExperimentError::io(&part, e))?;
+        f
+    };
+    if resuming {
+        // A torn last line from a hard kill must not glue onto the next record.
+        let len = file.metadata().map(|m| m.len()).unwrap_or(0);
+        if len > 0 {
+            let bytes = std::fs::read(&part).map_err(|e| ExperimentError::io(&part, e))?;
+            if bytes.last() != Some(&b'\n') {
+                file.write_all(b"\n")
+                    .map_err(|e| ExperimentError::io(&part, e))?;
+            }
+        }
+    }
+
+    progress.start(plan.name, todo.len(), jobs.len());
+    struct Shared<'a> {
+        file: File,
+        records: Vec<RunRecord>,
+        error: Option<ExperimentError>,
+        done: usize,
+        progress: &'a mut dyn Progress,
+    }
+    let shared = Mutex::new(Shared {
+        file,
+        records: Vec::new(),
+        error: None,
+        done: 0,
+        progress,
+    });
+    let threads = opts.threads.unwrap_or(0);
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .thread_name(|i| format!("experiment-{i}"))
+        .build()
+        .map_err(|e| ExperimentError::Pool(e.to_string()))?;
+    let failed = AtomicBool::new(false);
+    let todo_n = todo.len();
+    pool.install(|| {
+        // One job per task, so work stealing balances runs of very different cost.
+        todo.par_iter().with_max_len(1).for_each(|&j| {
+            if stop.raised() || failed.load(Ordering::Relaxed) {
+                return;
+            }
+            let rec = run_job(plan, j, jobs[j]);
+            let mut s = shared.lock().unwrap_or_else(|p| p.into_inner());
+            match rec {
+                Ok(r) => {
+                    let mut line = serde_json::to_vec(&r).expect("a record serialises");
+                    line.push(b'\n');
+                    if let Err(e) = s.file.write_all(&line) {
+                        failed.store(true, Ordering::Relaxed);
+                        s.error.get_or_insert(ExperimentError::io(&part, e));
+                    }
+                    s.records.push(r);
+                    s.done += 1;
+                    let done = s.done;
+                    s.progress.advance(done, todo_n);
+                }
+                Err(e) => {
+                    failed.store(true, Ordering::Relaxed);
+                    s.error.get_or_insert(e);
+                }
+            }
+        });
+    });
+    let Shared {
+        file,
+        records,
+        error,
+        progress,
+        ..
+    } = shared.into_inner().unwrap_or_else(|p| p.into_inner());
+    file.sync_all().map_err(|e| ExperimentError::io(&part, e))?;
+    if let Some(e) = error {
+        return Err(e);
+    }
+    let ran = records.len();
+    let interrupted = ran < todo.len();
+    let written = if whole {
+        let mut all = kept.clone();
+        all.extend(records);
+        Some(report::write(plan, &Results::new(plan, all), &opts.out)?)
+    } else {
+        None
+    };
+    let r = RunReport {
+        name: plan.name.to_string(),
+        ran,
+        kept: kept.len(),
+        shard_jobs,
+        total: jobs.len(),
+        interrupted,
+        partial: part,
+        written,
+        wall_s: started.elapsed().as_secs_f64(),
+    };
+    progress.finish(&r);
+    Ok(r)
+}
+
+/// See [`super::merge`].
+pub fn merge(dirs: &[PathBuf], out: &Path) -> Result<Vec<String>, ExperimentError> {
+    // Per experiment: the first header, and each file with its records.
+    type Files = Vec<(PathBuf, Vec<RunRecord>)>;
+    let mut groups: Vec<(Header, Files)> = Vec::new();
+    for dir in dirs {
+        let entries = std::fs::read_dir(dir).map_err(|e| ExperimentError::io(dir, e))?;
+        let mut paths: Vec<PathBuf> = entries
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| {
+                let n = p.file_name().map(|n| n.to_string_lossy().into_owned());
+                n.is_some_and(|n| {
+                    n.ends_with(".jsonl") && (n.contains(".part-") || n.ends_with(".runs.jsonl"))
+                })
+            })
+            .collect();
+        paths.sort();
+        for p in paths {
+            let (h, records) = read_partial(&p)?;
+            match groups
+                .iter_mut()
+                .find(|(g, _)| g.experiment == h.experiment)
+            {
+                Some((g, files)) => {
+                    if g.fingerprint != h.fingerprint {
+                        return Err(ExperimentError::Partial {
+                            path: p.clone(),
+                            line: 1,
+                            message: format!(
+                                "{} was run with other options or another version than {}",
+                                h.experiment,
+                                files[0].0.display()
+                            ),
+                        });
+                    }
+                    files.push((p, records));
+                }
+                None => groups.push((h, vec![(p, records)])),
+            }
+        }
+    }
+    if groups.is_empty() {
+        return Err(ExperimentError::Invalid(format!(
+            "no partial files (NAME.part-I-of-N.jsonl, NAME.runs.jsonl) in {}",
+            dirs.iter()
+                .map(|d| d.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        )));
+    }
+    std::fs::create_dir_all(out).map_err(|e| ExperimentError::io(out, e))?;
+    // In the suite's order, whatever order the directories listed them.
+    let order: Vec<&str> = super::list().iter().map(|(n, _)| *n).collect();
+    groups.sort_by_key(|(h, _)| order.iter().position(|n| *n == h.experiment));
+    let mut names = Vec::new();
+    for (h, files) in groups {
+        let p = plan(&h.experiment, h.params)?;
+        if p.fingerprint() != h.fingerprint {
+            return Err(ExperimentError::Partial {
+                path: files[0].0.clone(),
+                line: 1,
+                message: format!(
+                    "made by another version of evompc (fingerprint {} here, {} in the file)",
+                    p.fingerprint(),
+                    h.fingerprint
+                ),
+            });
+        }
+        let all: Vec<RunRecord> = files.into_iter().flat_map(|(_, r)| r).collect();
+        let results = Results::new(&p, all);
+        let missing = results.missing();
+        if missing > 0 {
+            return Err(ExperimentError::Invalid(format!(
+                "{}: {missing} of {} runs are missing; are all shards (1..{}) there?",
+                h.experiment,
+                results.records.len(),
+                h.shard.count
+            )));
+        }
+        report::write(&p, &results, out)?;
+        names.push(h.experiment);
+    }
+    Ok(names)
+}
+
+/// Plain progress lines (not a terminal, e.g. a batch job's log): at each further tenth
+/// done (at most one a second), after 30 s without one, and at the end.
+#[derive(Default)]
+pub struct Lines {
+    name: String,
+    started: Option<Instant>,
+    last: Option<Instant>,
+    last_tenth: usize,
+}
+
+impl Progress for Lines {
+    fn start(&mut self, name: &str, todo: usize, total: usize) {
+        self.name = name.to_string();
+        self.started = Some(Instant::now());
+        self.last = self.started;
+        self.last_tenth = 0;
+        eprintln!("{name}: {todo} runs to do (of {total})");
+    }
+    fn advance(&mut self, done: usize, todo: usize) {
+        let tenth = done * 10 / todo.max(1);
+        let now = Instant::now();
+        let since = self
+            .last
+            .map_or(f64::INFINITY, |l| now.duration_since(l).as_secs_f64());
+        if (tenth > self.last_tenth && since >= 1.0) || since >= 30.0 || done == todo {
+            self.last_tenth = tenth;
+            self.last = Some(now);
+            let el = self
+                .started
+                .map(|s| now.duration_since(s).as_secs_f64())
+                .unwrap_or(0.0);
+            let eta = el / done.max(1) as f64 * (todo - done) as f64;
+            eprintln!(
+                "{}: {done}/{todo} runs, {el:.0} s elapsed, about {eta:.0} s to go",
+                self.name
+            );
+        }
+    }
+    fn finish(&mut self, r: &RunReport) {
+        finish_line(r);
+    }
+}
+
+/// A progress bar with an ETA (a terminal).
+pub struct Bar(Option<indicatif::ProgressBar>);
+
+impl Bar {
+    /// A bar on stderr.
+    pub fn new() -> Self {
+        Bar(None)
+    }
+}
+
+impl Default for Bar {
+    fn default() -> Self {
+        Bar::new()
+    }
+}
+
+impl Progress for Bar {
+    fn start(&mut self, name: &str, todo: usize, _total: usize) {
+        let b = indicatif::ProgressBar::new(todo as u64);
+        if let Ok(style) = indicatif::ProgressStyle::with_template(
+            "{prefix:>16} [{bar:30}] {pos}/{len} runs  {elapsed_precise}  ETA {eta}",
+        ) {
+            b.set_style(style.progress_chars("=> "));
+        }
+        b.set_prefix(name.to_string());
+        self.0 = Some(b);
+    }
+    fn advance(&mut self, done: usize, _todo: usize) {
+        if let Some(b) = &self.0 {
+            b.set_position(done as u64);
+        }
+    }
+    fn finish(&mut self, r: &RunReport) {
+        if let Some(b) = self.0.take() {
+            b.finish_and_clear();
+        }
+        finish_line(r);
+    }
+}
+
+fn finish_line(r: &RunReport) {
+    let state = if r.interrupted { "interrupted" } else { "done" };
+    eprintln!(
+        "{}: {state}: {} runs in {:.1} s{}; records in {}",
+        r.name,
+        r.ran,
+        r.wall_s,
+        if r.kept > 0 {
+            format!(" ({} kept from before)", r.kept)
+        } else {
+            String::new()
+        },
+        r.partial.display()
+    );
+    if let Some(w) = &r.written {
+        eprintln!(
+            "{}: {} of {} table rows{}",
+            r.name,
+            w.rows,
+            w.expected_rows,
+            if w.figures_skipped > 0 {
+                ", figures incomplete"
+            } else {
+                ""
+            }
+        );
+    }
+}
