@@ -65,7 +65,9 @@ pub fn mean(v: &[f64]) -> f64 {
 
 /// Sample standard deviation (n − 1; 0 for fewer than two values).
 pub fn std(v: &[f64]) -> f64 {
-    if v.len() < 2 {
+    // Identical values (the deterministic gradient baseline) give exactly 0, not the
+    // rounding noise of their mean.
+    if v.len() < 2 || v.iter().all(|x| *x == v[0]) {
         return 0.0;
     }
     let m = mean(v);

@@ -368,11 +368,11 @@ fn mbpc_figures(plan: &Plan, res: &Results) -> Vec<(String, Figure)> {
                     Panel::new(
                         "Control increments (Fig. 5)",
                         "t (s)",
-                        "Δφ̈_d (rad/s² per sample)",
+                        "Δ(d²φ_d/dt²) (rad/s² per sample)",
                     )
                     .with(Series::line("α = 1 (no adaptation)", increments(f, "u")))
                     .with(Series::line("adaptive α(k)", increments(a, "u"))),
-                    Panel::new("Control signal (Fig. 6)", "t (s)", "φ̈_d (rad/s²)")
+                    Panel::new("Control signal (Fig. 6)", "t (s)", "d²φ_d/dt² (rad/s²)")
                         .with(Series::line("α = 1 (no adaptation)", f.series("u")))
                         .with(Series::line("adaptive α(k)", a.series("u"))),
                     Panel::new("Mutation scale (Fig. 7)", "t (s)", "α")

@@ -309,7 +309,9 @@ impl Ea {
         self.sort_population();
         self.update_alpha();
         let mut generations = 0u32;
-        while !cut && limits.more_generations(generations) {
+        // A spent budget ends the search before breeding, so that a budget of exactly
+        // N + K·(N − S) rollouts draws the same random numbers as K generations.
+        while !cut && limits.more_generations(generations) && !limits.spent(rollouts) {
             self.breed(problem, start);
             let kids = n - self.s.elite;
             let mut done = 0;
@@ -745,5 +747,14 @@ mod tests {
         let status = ea.solve(&mut p, &st, &limits);
         assert_eq!((status.rollouts, status.generations), (47, 1));
         assert!(status.best_cost.is_finite());
+        // A budget of exactly N + K·(N − S) is K generations, random draws and all.
+        let mut run = |limits: Limits| {
+            let mut ea = Ea::new(&p, EaSettings::chapter(None), 5).unwrap();
+            ea.start_interval(&p, &st, 1, 0);
+            let status = ea.solve(&mut p, &st, &limits);
+            (status.rollouts, status.best_cost, ea.population().to_vec())
+        };
+        let by_budget = run(Limits::generations(100).with_max_rollouts(Some(20 + 3 * 18)));
+        assert_eq!(by_budget, run(Limits::generations(3)));
     }
 }
