@@ -122,12 +122,18 @@ impl Figure {
         };
         let cols = self.columns.max(1);
         let rows = self.panels.len().div_ceil(cols).max(1);
-        let (w, h) = (560 * cols as u32 + 40, 300 * rows as u32 + 50);
+        // One column gets a wide page, so that long titles and 15 s of oscillation fit.
+        let w = if cols == 1 {
+            900
+        } else {
+            560 * cols as u32 + 40
+        };
+        let h = 300 * rows as u32 + 50;
         {
             let root = BitMapBackend::new(path, (w, h)).into_drawing_area();
             root.fill(&WHITE).map_err(|e| err(&e))?;
             let root = root
-                .titled(&self.title, (FONT, 22).into_font())
+                .titled(&self.title, (FONT, 20).into_font())
                 .map_err(|e| err(&e))?;
             let areas = root.split_evenly((rows, cols));
             for (area, panel) in areas.iter().zip(&self.panels) {

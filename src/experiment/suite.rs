@@ -410,7 +410,9 @@ fn mbpc_figures(plan: &Plan, res: &Results) -> Vec<(String, Figure)> {
                     "θ (rad)",
                 )
                 .with(Series::line("plant", b.series("theta")))
-                .with(Series::line("model prediction", predicted).stroked(Stroke::Dashed))],
+                .with(Series::line("model prediction", predicted.clone()).stroked(Stroke::Dashed)),
+                Panel::new("Prediction error: zero at each realignment, growing until the next", "t (s)", "θ_model − θ (rad)")
+                .with(Series::line("", predicted.iter().zip(b.column("theta")).map(|((t, p), th)| (*t, p - th)).collect()))],
             ),
         ));
     }
@@ -593,7 +595,7 @@ fn lab_figures(plan: &Plan, res: &Results) -> Vec<(String, Figure)> {
         Figure::stacked(
             "Prediction error between realignments, T_c = 16·T_s (chapter Fig. 13)",
             vec![Panel::new(
-                "Reduced model realigned to θ, θ̇ and the commanded φ_d, φ̇_d every 0.64 s",
+                "Reduced model realigned to θ, dθ/dt and the commanded φ_d, dφ_d/dt every 0.64 s",
                 "t (s)",
                 "θ_model − θ (rad)",
             )
@@ -853,8 +855,8 @@ fn robot_figures(plan: &Plan, res: &Results) -> Vec<(String, Figure)> {
             },
         ));
         let mut rates = Panel::new("Joint rates", "t (s)", "rate (rad/s)")
-            .with(Series::line("θ̇ (joint 1)", tr.series("theta_dot")))
-            .with(Series::line("φ̇ (joint 2)", tr.series("phi_dot")));
+            .with(Series::line("dθ/dt (joint 1)", tr.series("theta_dot")))
+            .with(Series::line("dφ/dt (joint 2)", tr.series("phi_dot")));
         if n == 3 {
             let t = tr.column("t");
             let (t0, t1) = (
