@@ -308,6 +308,14 @@ fn ctrl_c_keeps_complete_rows_and_resume_finishes_the_same_table() {
     for l in runs.lines() {
         serde_json::from_str::<serde_json::Value>(l).expect("whole records");
     }
+    // A hard kill mid-write leaves a torn last line; resuming skips it.
+    use std::io::Write as _;
+    std::fs::OpenOptions::new()
+        .append(true)
+        .open(d.join("mbpc-grid.runs.jsonl"))
+        .unwrap()
+        .write_all(b"{\"job\":3,\"se")
+        .unwrap();
     // Resuming runs only the rest and gives the table an uninterrupted run gives.
     let resumed = experiment(
         "mbpc-grid",

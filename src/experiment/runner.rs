@@ -7,7 +7,7 @@
 //! `merge` skip), and every finished run is kept.
 
 use std::fs::{File, OpenOptions};
-use std::io::{BufRead, BufReader, Write};
+use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -161,14 +161,13 @@ fn run_job(plan: &Plan, index: usize, job: Job) -> Result<RunRecord, ExperimentE
     })
 }
 
-/// Reads a partial file: its header and records. A torn last line (a hard kill while
-/// it was written) is skipped; any other bad line is an error.
-fn read_partial(path: &Path) -> Result<(Header, Vec<RunRecord>), ExperimentError> {
-    let f = File::open(path).map_err(|e| ExperimentError::io(path, e))?;
-    let mut lines = Vec::new();
-    for l in BufReader::new(f).split(b'\n') {
-        lines.push(l.map_err(|e| ExperimentError::io(path, e))?);
-    }
+/// Reads a partial file: its header, its records, and whether it ends without a newline.
+/// A torn last line (a hard kill while it was written) is skipped; any other bad line is
+/// an error.
+fn read_partial(path: &Path) -> Result<(Header, Vec<RunRecord>, bool), ExperimentError> {
+    let bytes = std::fs::read(path).map_err(|e| ExperimentError::io(path, e))?;
+    let torn = bytes.last().is_some_and(|b| *b != b'\n');
+    let lines: Vec<&[u8]> = bytes.split(|b| *b == b'\n').collect();
     let bad = |line: usize, message: String| ExperimentError::Partial {
         path: path.to_path_buf(),
         line,
@@ -191,7 +190,7 @@ fn read_partial(path: &Path) -> Result<(Header, Vec<RunRecord>), ExperimentError
             Err(e) => return Err(bad(i + 1, format!("bad record: {e}"))),
         }
     }
-    Ok((header, records))
+    Ok((header, records, torn))
 }
 
 fn refuse_existing(path: &Path) -> ExperimentError {
@@ -223,8 +222,10 @@ pub fn execute(
     }
     let mut kept: Vec<RunRecord> = Vec::new();
     let resuming = opts.resume && part.exists();
+    let mut torn = false;
     if resuming {
-        let (h, records) = read_partial(&part)?;
+        let (h, records, ends_torn) = read_partial(&part)?;
+        torn = ends_torn;
         if h.fingerprint != fingerprint {
             return Err(ExperimentError::Invalid(format!(
                 "{}: made with other options or another version of evompc; --force starts over",
@@ -263,16 +264,10 @@ pub fn execute(
             .map_err(|e| ExperimentError::io(&part, e))?;
         f
     };
-    if resuming {
+    if torn {
         // A torn last line from a hard kill must not glue onto the next record.
-        let len = file.metadata().map(|m| m.len()).unwrap_or(0);
-        if len > 0 {
-            let bytes = std::fs::read(&part).map_err(|e| ExperimentError::io(&part, e))?;
-            if bytes.last() != Some(&b'\n') {
-                file.write_all(b"\n")
-                    .map_err(|e| ExperimentError::io(&part, e))?;
-            }
-        }
+        file.write_all(b"\n")
+            .map_err(|e| ExperimentError::io(&part, e))?;
     }
 
     progress.start(plan.name, todo.len(), jobs.len());
@@ -379,7 +374,7 @@ pub fn merge(dirs: &[PathBuf], out: &Path) -> Result<Vec<String>, ExperimentErro
             .collect();
         paths.sort();
         for p in paths {
-            let (h, records) = read_partial(&p)?;
+            let (h, records, _) = read_partial(&p)?;
             match groups
                 .iter_mut()
                 .find(|(g, _)| g.experiment == h.experiment)
