@@ -217,6 +217,15 @@ fn draw_panel(area: &DrawingArea<BitMapBackend<'_>, Shift>, p: &Panel) -> Result
                 .label_style(label.clone())
                 .axis_desc_style(label.clone())
                 .light_line_style(RGBColor(235, 235, 235))
+                // A log axis labels every minor tick by default, and they overlap.
+                .x_labels(if p.log_x { 6 } else { 10 })
+                .x_label_formatter(&|v: &f64| {
+                    if p.log_x {
+                        format!("{v:.0}")
+                    } else {
+                        format!("{v:.1}")
+                    }
+                })
                 .draw()
                 .map_err(text)?;
             for (i, (s, pts)) in p.series.iter().zip(pts).enumerate() {

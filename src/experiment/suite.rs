@@ -455,6 +455,13 @@ fn realigned_prediction(
 // ---------------------------------------------------------------- lab
 
 const LAB_HS: [u32; 4] = [2, 4, 8, 16];
+/// The lab's traces without the pendulum bounds (the chapter's own setting).
+const FREE_IDS: [&str; 4] = [
+    "H2-unbounded",
+    "H4-unbounded",
+    "H8-unbounded",
+    "H16-unbounded",
+];
 
 fn lab_cfg(h: u32, bounds: bool) -> Edit {
     let e = Edit::of(BEAM_LAB)
@@ -500,6 +507,11 @@ fn lab(p: Params) -> Plan {
                 config: lab_cfg(*h, true).text(),
                 duration: d,
             })
+            .chain(LAB_HS.iter().zip(FREE_IDS).map(|(h, id)| TraceJob {
+                id,
+                config: lab_cfg(*h, false).text(),
+                duration: d,
+            }))
             .collect(),
         tables: vec![TableSpec {
             stem: "lab".into(),
@@ -525,30 +537,38 @@ fn lab_figures(plan: &Plan, res: &Results) -> Vec<(String, Figure)> {
     let mut out = Vec::new();
     let ids = ["H2", "H4", "H8", "H16"];
     let traces: Vec<&Trace> = ids.iter().filter_map(|id| res.trace(plan, id)).collect();
-    if traces.len() < ids.len() {
+    let unbounded: Vec<&Trace> = FREE_IDS
+        .iter()
+        .filter_map(|id| res.trace(plan, id))
+        .collect();
+    if traces.len() < ids.len() || unbounded.len() < ids.len() {
         return out;
     }
-    let panels = ids
-        .iter()
-        .zip(&traces)
-        .zip(LAB_HS)
-        .map(|((id, tr), h)| {
-            let e = mean(
+    let e = |tr: &Trace| {
+        super::report::significant(
+            mean(
                 &tr.column("theta")
                     .iter()
                     .map(|v| v.abs())
                     .collect::<Vec<_>>(),
-            );
-            Panel::new(
-                format!(
-                    "({}) T_c = {h}·T_s, ē = {}",
-                    &id[1..],
-                    super::report::significant(e, 3)
-                ),
-                "t (s)",
-                "θ (rad)",
-            )
-            .with(Series::line("", tr.series("theta")))
+            ),
+            3,
+        )
+    };
+    let panels = ids
+        .iter()
+        .zip(traces.iter().zip(&unbounded))
+        .zip(LAB_HS)
+        .map(|((id, (tr, un)), h)| {
+            Panel::new(format!("({}) T_c = {h}·T_s", &id[1..]), "t (s)", "θ (rad)")
+                .with(Series::line(
+                    format!("unbounded, ē = {}", e(un)),
+                    un.series("theta"),
+                ))
+                .with(Series::line(
+                    format!("pendulum bounds, ē = {}", e(tr)),
+                    tr.series("theta"),
+                ))
         })
         .collect();
     out.push((
