@@ -41,6 +41,8 @@ pub struct Series {
     pub points: Vec<(f64, f64)>,
     /// Stroke.
     pub stroke: Stroke,
+    /// Palette entry, if not the series' place in the panel (a bound drawn as two lines).
+    pub colour: Option<usize>,
 }
 
 impl Series {
@@ -50,7 +52,13 @@ impl Series {
             label: label.into(),
             points,
             stroke: Stroke::Solid,
+            colour: None,
         }
+    }
+    /// The same series in palette entry `i`.
+    pub fn coloured(mut self, i: usize) -> Self {
+        self.colour = Some(i);
+        self
     }
     /// The same series with another stroke.
     pub fn stroked(mut self, stroke: Stroke) -> Self {
@@ -229,7 +237,7 @@ fn draw_panel(area: &DrawingArea<BitMapBackend<'_>, Shift>, p: &Panel) -> Result
                 .draw()
                 .map_err(text)?;
             for (i, (s, pts)) in p.series.iter().zip(pts).enumerate() {
-                let c = PALETTE[i % PALETTE.len()];
+                let c = PALETTE[s.colour.unwrap_or(i) % PALETTE.len()];
                 let style = c.stroke_width(2);
                 let drawn = match s.stroke {
                     Stroke::Solid => chart.draw_series(LineSeries::new(pts, style)),

@@ -583,7 +583,9 @@ fn lab_figures(plan: &Plan, res: &Results) -> Vec<(String, Figure)> {
     ));
     let h16 = traces[3];
     let cfg = &plan.traces[3].config;
-    let ts = 0.04;
+    let ts = crate::config::Config::parse(cfg, std::path::Path::new("lab.toml"))
+        .map(|c| c.timing.sample_period())
+        .unwrap_or(f64::NAN);
     let sp = h16.column("setpoint");
     // φ̇_d as the servo integrates it: row k's φ̈_d holds over one sample.
     let mut phid_dot = vec![0.0; sp.len()];
@@ -888,7 +890,11 @@ fn robot_figures(plan: &Plan, res: &Results) -> Vec<(String, Figure)> {
                     Series::line("penalty bound ±0.9", vec![(t0, 0.9), (t1, 0.9)])
                         .stroked(Stroke::Dashed),
                 )
-                .with(Series::line("", vec![(t0, -0.9), (t1, -0.9)]).stroked(Stroke::Dashed));
+                .with(
+                    Series::line("", vec![(t0, -0.9), (t1, -0.9)])
+                        .stroked(Stroke::Dashed)
+                        .coloured(2),
+                );
         }
         out.push((
             format!("robot-exp{n}-inputs.png"),
