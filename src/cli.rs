@@ -82,18 +82,12 @@ pub enum Command {
         #[arg(long)]
         json: Option<PathBuf>,
     },
-    /// Benchmark the daemon in real time beside cyclictest (servo wake latency, tick
-    /// time, optimizer generations per T_c).
+    /// Benchmarks: the daemon beside cyclictest, or the optimizer's rollouts against a
+    /// plain loop.
     Bench {
-        /// Configuration file.
-        #[arg(long, default_value = "config/beam.toml")]
-        config: PathBuf,
-        /// How long (e.g. "30s").
-        #[arg(long, default_value = "20s", value_parser = measure_seconds)]
-        duration: f64,
-        /// Also write the report as JSON here.
-        #[arg(long)]
-        json: Option<PathBuf>,
+        /// Which.
+        #[command(subcommand)]
+        which: BenchCommand,
     },
     /// Check the link to the configured board: firmware errors, bus voltage, one feedback
     /// line, the round-trip time.
@@ -163,6 +157,47 @@ pub enum Command {
         /// every column but t).
         #[arg(long, value_delimiter = ',')]
         columns: Vec<String>,
+    },
+}
+
+/// `evompc bench ...`.
+#[derive(Debug, Subcommand)]
+pub enum BenchCommand {
+    /// The daemon in real time beside cyclictest (servo wake latency, tick time,
+    /// optimizer generations per T_c).
+    Daemon {
+        /// Configuration file.
+        #[arg(long, default_value = "config/beam.toml")]
+        config: PathBuf,
+        /// How long (e.g. "30s").
+        #[arg(long, default_value = "20s", value_parser = measure_seconds)]
+        duration: f64,
+        /// Also write the report as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// The optimizer's rollouts per second inside full generations, beside a plain
+    /// rollout loop of the same model (and the C reference, if given).
+    Optimizer {
+        /// Configuration file (an MPC one).
+        #[arg(long, default_value = "config/beam-mbpc.toml")]
+        config: PathBuf,
+        /// EA instances running at once, one per thread.
+        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..=256))]
+        threads: u16,
+        /// Generations per interval (default: the configuration's K).
+        #[arg(long)]
+        generations: Option<u32>,
+        /// Seconds per measured figure.
+        #[arg(long, default_value = "2s", value_parser = measure_seconds)]
+        seconds: f64,
+        /// The C reference binary (shared/bench/rollout_limit.c built with
+        /// `gcc -O3 -march=native`), run before and after.
+        #[arg(long)]
+        reference: Option<PathBuf>,
+        /// Write the report as JSON here; `-`: one line, last on stdout.
+        #[arg(long)]
+        json: Option<PathBuf>,
     },
 }
 
@@ -329,11 +364,41 @@ fn run(cli: Cli) -> anyhow::Result<u8> {
             force,
         } => sim(&config, duration, seed, telemetry, force),
         Command::Bench {
-            config,
-            duration,
-            json,
+            which:
+                BenchCommand::Daemon {
+                    config,
+                    duration,
+                    json,
+                },
         } => {
             crate::daemon::bench::bench(&Config::load(&config)?, duration, json)?;
+            Ok(0)
+        }
+        Command::Bench {
+            which:
+                BenchCommand::Optimizer {
+                    config,
+                    threads,
+                    generations,
+                    seconds,
+                    reference,
+                    json,
+                },
+        } => {
+            let opts = crate::perf::Options {
+                seconds,
+                threads: usize::from(threads),
+                generations,
+                reference,
+            };
+            let report = crate::perf::optimizer(&Config::load(&config)?, &opts)?;
+            print!("{}", crate::perf::text(&report));
+            match json {
+                Some(p) if p.as_os_str() == "-" => println!("{report}"),
+                Some(p) => std::fs::write(&p, serde_json::to_string_pretty(&report)?)
+                    .with_context(|| format!("writing {}", p.display()))?,
+                None => {}
+            }
             Ok(0)
         }
         Command::Probe { config } => probe(&config),

@@ -18,6 +18,7 @@ pub mod figure;
 pub mod mpc;
 pub mod outer;
 pub mod outputs;
+pub mod perf;
 pub mod plot;
 pub mod servo;
 pub mod sim;

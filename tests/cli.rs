@@ -131,3 +131,48 @@ fn check_config_rejects_a_broken_file_with_line_and_key() {
     assert!(err.contains("bad.toml:5:"), "{err}");
     assert!(err.contains("timing.servo_period"), "{err}");
 }
+
+#[test]
+fn bench_optimizer_prints_one_json_object_last_on_stdout() {
+    let out = evompc()
+        .args([
+            "bench",
+            "optimizer",
+            "--config",
+            "config/robot-mpc.toml",
+            "--seconds",
+            "0.2",
+            "--threads",
+            "2",
+            "--json",
+            "-",
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8(out.stdout).unwrap();
+    let last = text.lines().last().unwrap();
+    let v: serde_json::Value = serde_json::from_str(last).unwrap();
+    for key in [
+        "plain_rollouts_per_s",
+        "ea_rollouts_per_s",
+        "ratio",
+        "generations_per_s",
+    ] {
+        let x = v[key].as_f64().unwrap_or_else(|| panic!("{key} in {last}"));
+        assert!(x.is_finite() && x > 0.0, "{key} = {x}");
+    }
+    assert_eq!(v["horizon"], 12);
+    assert_eq!(v["threads"], 2);
+    // Without an MPC there is nothing to measure, and the error says so.
+    let free = evompc()
+        .args(["bench", "optimizer", "--config", "config/beam-free.toml"])
+        .output()
+        .unwrap();
+    assert_eq!(free.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&free.stderr).contains("needs a configuration with"));
+}

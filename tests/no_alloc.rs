@@ -344,3 +344,60 @@ fn the_odrive_cycle_does_not_allocate_pipelined_or_across_a_late_reply() {
     assert_eq!((c.timeouts, c.late), (1, 1), "{c:?}");
     assert!(c.held >= 1, "{c:?}");
 }
+
+/// The optimizer thread may allocate, but its search does not: after `Planner::new`,
+/// intervals of 100 generations (or gradient steps) each allocate nothing, for every
+/// shipped MPC configuration and both optimizers.
+#[test]
+fn the_optimizers_do_not_allocate_over_a_hundred_generations() {
+    use evompc::config::ControllerSpec;
+    use evompc::mpc::planner::{Planner, Schedule, Snapshot};
+    use evompc::mpc::Limits;
+    for name in [
+        "beam-mbpc.toml",
+        "beam-shaper.toml",
+        "robot-mpc.toml",
+        "beam.toml",
+    ] {
+        for optimizer in ["ea", "grad"] {
+            let text = std::fs::read_to_string(
+                Path::new(env!("CARGO_MANIFEST_DIR"))
+                    .join("config")
+                    .join(name),
+            )
+            .unwrap()
+            .replace(
+                "optimizer = \"ea\"",
+                &format!("optimizer = \"{optimizer}\""),
+            );
+            let cfg = Config::parse(&text, Path::new(name)).unwrap();
+            let ControllerSpec::Mpc(spec) = &cfg.controller else {
+                panic!("{name} has no MPC");
+            };
+            let ts = cfg.timing.sample_period();
+            let mut planner = Planner::new(spec, ts, 7).unwrap();
+            let mut snap = Snapshot::empty();
+            snap.x[..cfg.plant.initial.len()].copy_from_slice(&cfg.plant.initial);
+            let mut out = Schedule::with_capacity(planner.plan_len(), spec.blocks.len());
+            let limits = Limits::generations(100);
+            COUNT.with(|n| n.set(0));
+            COUNTING.with(|c| c.set(true));
+            let mut generations = 0;
+            for i in 0..5u64 {
+                snap.k = i * u64::from(spec.interval);
+                snap.t = snap.k as f64 * ts;
+                generations += planner.plan(&snap, &limits, &mut out).generations;
+            }
+            COUNTING.with(|c| c.set(false));
+            assert_eq!(
+                generations, 500,
+                "{name} {optimizer}: 100 cycles per interval"
+            );
+            assert_eq!(
+                COUNT.with(|n| n.get()),
+                0,
+                "{name} {optimizer}: allocations during the search"
+            );
+        }
+    }
+}

@@ -37,8 +37,10 @@ impl Rk4 {
         self.k1.len()
     }
 
-    /// One RK4 step of length `h` with the input held constant.
-    pub fn step(&mut self, model: &dyn Model, x: &mut [f64], u: &[f64], h: f64) {
+    /// One RK4 step of length `h` with the input held constant. Generic, so a caller
+    /// that knows the model's type gets the derivative inlined (`evompc bench optimizer`'s
+    /// plain loop); `&dyn Model` works as before.
+    pub fn step<M: Model + ?Sized>(&mut self, model: &M, x: &mut [f64], u: &[f64], h: f64) {
         let n = self.k1.len();
         debug_assert_eq!(x.len(), n);
         model.derivative(x, u, &mut self.k1);
@@ -62,9 +64,9 @@ impl Rk4 {
 
     /// Advances `x` by `dt` with the input held (zero-order hold), in equal sub-steps of
     /// at most `max_substep`. Returns the number of sub-steps taken.
-    pub fn advance(
+    pub fn advance<M: Model + ?Sized>(
         &mut self,
-        model: &dyn Model,
+        model: &M,
         x: &mut [f64],
         u: &[f64],
         dt: f64,
@@ -94,4 +96,35 @@ pub fn substeps(dt: f64, max_substep: f64) -> usize {
         return 1;
     }
     ((dt / max_substep) - 1e-9).ceil().max(1.0) as usize
+}
+
+/// One RK4 step of a state of known size `N`, scratch on the stack: with the model's
+/// type known too, the compiler unrolls the stage loops and drops every bounds check.
+/// The optimizer's hot path; the same arithmetic, in the same order, as [`Rk4::step`].
+#[inline]
+pub fn rk4_step_fixed<M: Model + ?Sized, const N: usize>(
+    model: &M,
+    x: &mut [f64; N],
+    u: &[f64],
+    h: f64,
+) {
+    let (mut k1, mut k2, mut k3, mut k4, mut tmp) =
+        ([0.0; N], [0.0; N], [0.0; N], [0.0; N], [0.0; N]);
+    model.derivative(x, u, &mut k1);
+    for i in 0..N {
+        tmp[i] = x[i] + 0.5 * h * k1[i];
+    }
+    model.derivative(&tmp, u, &mut k2);
+    for i in 0..N {
+        tmp[i] = x[i] + 0.5 * h * k2[i];
+    }
+    model.derivative(&tmp, u, &mut k3);
+    for i in 0..N {
+        tmp[i] = x[i] + h * k3[i];
+    }
+    model.derivative(&tmp, u, &mut k4);
+    let h6 = h / 6.0;
+    for i in 0..N {
+        x[i] += h6 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
+    }
 }

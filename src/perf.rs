@@ -1,0 +1,411 @@
+//! `evompc bench optimizer`: how close the optimizer's rollouts come to the machine's
+//! limit. In one run it times a plain rollout loop of the configuration's prediction
+//! model (a concrete type, no EA, no dynamic dispatch: the shape of
+//! `shared/bench/rollout_limit.c`), one rollout of the MPC's `Problem` alone, and the
+//! EA's rollouts inside full intervals of K generations; optionally the C reference
+//! binary before and after.
+//!
+//! Invariant: a figure is a rate measured over at least the requested time on the
+//! calling thread(s); nothing here is asserted by a test, since these machines are
+//! shared (speed targets live in benchmarks, never in timed tests).
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use evompc_model::integrate::rk4_step_fixed;
+use evompc_model::{BeamPendulum, BeamReduced, Model, Rk4, TwoLinkArm};
+use serde_json::{json, Value};
+
+use crate::config::{Config, ControllerSpec, PlantKind, PlantSpec};
+use crate::mpc::planner::{Planner, Schedule, Snapshot};
+use crate::mpc::Limits;
+
+/// Why the benchmark could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum PerfError {
+    /// The configuration has no MPC.
+    #[error(
+        "{0}: `evompc bench optimizer` needs a configuration with [controller] kind = \"mpc\""
+    )]
+    NotMpc(PathBuf),
+    /// The MPC could not be set up.
+    #[error(transparent)]
+    Problem(#[from] crate::mpc::problem::ProblemError),
+    /// An EA thread panicked (a bug).
+    #[error("an EA thread panicked")]
+    Panicked,
+    /// The C reference could not be run or read.
+    #[error("reference {path}: {message}")]
+    Reference {
+        /// The binary.
+        path: PathBuf,
+        /// What went wrong.
+        message: String,
+    },
+}
+
+/// What to measure.
+#[derive(Debug, Clone)]
+pub struct Options {
+    /// Seconds per measured figure.
+    pub seconds: f64,
+    /// Threads running the EA at once, each its own planner.
+    pub threads: usize,
+    /// Generations per interval (default: the configuration's K).
+    pub generations: Option<u32>,
+    /// `rollout_limit` built from `shared/bench/rollout_limit.c`, run before and after.
+    pub reference: Option<PathBuf>,
+}
+
+/// A deterministic table of increments inside each block's ΔU± (64 sequences, like the C
+/// loop's), so both loops roll out comparable, varied inputs.
+fn increments(spec: &crate::mpc::MpcSpec) -> Vec<f64> {
+    let horizon = spec.blocks[0].horizon;
+    let m = spec.blocks.len();
+    let mut state: u64 = 0x9e37_79b9_7f4a_7c15;
+    let mut v = Vec::with_capacity(64 * horizon * m);
+    for _ in 0..64 * horizon {
+        for b in &spec.blocks {
+            state = state
+                .wrapping_mul(6_364_136_223_846_793_005)
+                .wrapping_add(1);
+            let r = ((state >> 33) % 4001) as f64 / 4000.0;
+            v.push(b.du_min + r * (b.du_max - b.du_min));
+        }
+    }
+    v
+}
+
+/// Rolls out `horizon` samples of `model` from `x0` per sequence of `table`, cost Σ|x₀|,
+/// for at least `seconds`: rollouts per second and a checksum that keeps the work alive.
+#[allow(clippy::too_many_arguments)]
+fn plain_loop<M: Model + ?Sized>(
+    model: &M,
+    x0: &[f64],
+    ts: f64,
+    substep: f64,
+    horizon: usize,
+    inputs: usize,
+    table: &[f64],
+    seconds: f64,
+) -> (f64, f64) {
+    let n = model.state_dim();
+    let mut rk = Rk4::new(n);
+    let steps = evompc_model::integrate::substeps(ts, substep).max(1);
+    let h = ts / steps as f64;
+    let mut x = vec![0.0; n];
+    let mut u = vec![0.0; inputs];
+    let mut checksum = 0.0;
+    let mut done = 0u64;
+    let start = Instant::now();
+    let seq = horizon * inputs;
+    loop {
+        for r in 0..1000u64 {
+            x.copy_from_slice(x0);
+            u.iter_mut().for_each(|v| *v = 0.0);
+            let d = &table[(r as usize % 64) * seq..][..seq];
+            let mut j_cost = 0.0;
+            for j in 0..horizon {
+                for i in 0..inputs {
+                    u[i] += d[j * inputs + i];
+                }
+                for _ in 0..steps {
+                    rk.step(model, &mut x, &u, h);
+                }
+                j_cost += x[0].abs();
+            }
+            checksum += j_cost;
+        }
+        done += 1000;
+        let el = start.elapsed().as_secs_f64();
+        if el >= seconds {
+            return (done as f64 / el, checksum);
+        }
+    }
+}
+
+/// [`plain_loop`] with the state in a fixed-size array ([`rk4_step_fixed`]): what a
+/// loop written for this model alone gets, like the C reference.
+#[allow(clippy::too_many_arguments)]
+fn plain_loop_fixed<M: Model, const N: usize>(
+    model: &M,
+    x0: &[f64],
+    ts: f64,
+    substep: f64,
+    horizon: usize,
+    inputs: usize,
+    table: &[f64],
+    seconds: f64,
+) -> (f64, f64) {
+    let steps = evompc_model::integrate::substeps(ts, substep).max(1);
+    let h = ts / steps as f64;
+    let mut x0a = [0.0; N];
+    x0a.copy_from_slice(&x0[..N]);
+    let mut u = [0.0; 4];
+    let mut checksum = 0.0;
+    let mut done = 0u64;
+    let start = Instant::now();
+    let seq = horizon * inputs;
+    loop {
+        for r in 0..1000u64 {
+            let mut x = x0a;
+            u = [0.0; 4];
+            let d = &table[(r as usize % 64) * seq..][..seq];
+            let mut j_cost = 0.0;
+            for j in 0..horizon {
+                for i in 0..inputs {
+                    u[i] += d[j * inputs + i];
+                }
+                for _ in 0..steps {
+                    rk4_step_fixed(model, &mut x, &u[..inputs], h);
+                }
+                j_cost += x[0].abs();
+            }
+            checksum += j_cost;
+        }
+        done += 1000;
+        let el = start.elapsed().as_secs_f64();
+        if el >= seconds {
+            std::hint::black_box(u);
+            return (done as f64 / el, checksum);
+        }
+    }
+}
+
+/// The plain loop on the concrete type the spec names.
+fn plain(spec: &PlantSpec, mpc: &crate::mpc::MpcSpec, x0: &[f64], ts: f64, s: f64) -> f64 {
+    let table = increments(mpc);
+    let (h, m) = (mpc.blocks[0].horizon, mpc.blocks.len());
+    let sub = mpc.model_substep;
+    let (rate, checksum) = match spec.kind {
+        PlantKind::BeamReduced => {
+            plain_loop_fixed::<_, 4>(&BeamReduced::new(spec.beam), x0, ts, sub, h, m, &table, s)
+        }
+        PlantKind::Beam => {
+            plain_loop_fixed::<_, 4>(&BeamPendulum::new(spec.beam), x0, ts, sub, h, m, &table, s)
+        }
+        PlantKind::Arm => {
+            plain_loop_fixed::<_, 4>(&TwoLinkArm::new(spec.arm), x0, ts, sub, h, m, &table, s)
+        }
+        // A custom model has no concrete type here; its plain loop goes through the box.
+        PlantKind::Custom => plain_loop(&*mpc.model, x0, ts, sub, h, m, &table, s),
+    };
+    std::hint::black_box(checksum);
+    rate
+}
+
+struct EaFigures {
+    rollouts_per_s: f64,
+    generations_per_s: f64,
+    intervals: u64,
+}
+
+/// Plans interval after interval with K generations on one planner for `seconds`.
+fn ea_loop(
+    cfg: &Config,
+    mpc: &crate::mpc::MpcSpec,
+    k: u32,
+    seed: u64,
+    seconds: f64,
+) -> Result<EaFigures, PerfError> {
+    let mut planner = Planner::new(mpc, cfg.timing.sample_period(), seed)?;
+    let mut snap = Snapshot::empty();
+    snap.x[..cfg.plant.initial.len()].copy_from_slice(&cfg.plant.initial);
+    let mut out = Schedule::with_capacity(planner.plan_len(), mpc.blocks.len());
+    let limits = Limits::generations(k);
+    let (mut rollouts, mut generations, mut intervals) = (0u64, 0u64, 0u64);
+    // One interval first: the population's first evaluation is not steady state.
+    planner.plan(&snap, &limits, &mut out);
+    let start = Instant::now();
+    while start.elapsed().as_secs_f64() < seconds {
+        snap.k += u64::from(mpc.interval);
+        snap.t = snap.k as f64 * cfg.timing.sample_period();
+        let st = planner.plan(&snap, &limits, &mut out);
+        rollouts += u64::from(st.rollouts);
+        generations += u64::from(st.generations);
+        intervals += 1;
+    }
+    let el = start.elapsed().as_secs_f64();
+    Ok(EaFigures {
+        rollouts_per_s: rollouts as f64 / el,
+        generations_per_s: generations as f64 / el,
+        intervals,
+    })
+}
+
+/// One `Problem::rollout` of a fixed chromosome, repeated: the MPC's rollout outside
+/// the EA (its cost function, thresholds and dispatch included).
+fn problem_loop(cfg: &Config, mpc: &crate::mpc::MpcSpec, seconds: f64) -> Result<f64, PerfError> {
+    let mut planner = Planner::new(mpc, cfg.timing.sample_period(), 1)?;
+    let mut snap = Snapshot::empty();
+    snap.x[..cfg.plant.initial.len()].copy_from_slice(&cfg.plant.initial);
+    let mut out = Schedule::with_capacity(planner.plan_len(), mpc.blocks.len());
+    planner.plan(&snap, &Limits::generations(1), &mut out);
+    let start_state = planner.last_start().clone();
+    // 64 chromosomes uniform over 0..=L, cycled: the plain loop's kind of input.
+    let g = planner.problem_mut().genes();
+    let mut state: u64 = 0x9e37_79b9_7f4a_7c15;
+    let genes: Vec<i32> = (0..64 * g)
+        .map(|i| {
+            let b = planner.problem_mut().blocks()
+                [i % g / mpc.blocks[0].horizon.max(1) % mpc.blocks.len()];
+            state = state
+                .wrapping_mul(6_364_136_223_846_793_005)
+                .wrapping_add(1);
+            ((state >> 33) % (u64::from(b.levels) + 1)) as i32
+        })
+        .collect();
+    let p = planner.problem_mut();
+    let mut done = 0u64;
+    let mut acc = 0.0;
+    let start = Instant::now();
+    loop {
+        for r in 0..1000 {
+            let c = &genes[(r % 64) * g..][..g];
+            acc += p.rollout(c, &start_state, None).cost;
+        }
+        done += 1000;
+        let el = start.elapsed().as_secs_f64();
+        if el >= seconds {
+            std::hint::black_box(acc);
+            return Ok(done as f64 / el);
+        }
+    }
+}
+
+/// Runs the C reference with enough rollouts for about `seconds`; its rollouts per second.
+fn reference(path: &Path, seconds: f64) -> Result<f64, PerfError> {
+    let run = |n: u64| -> Result<f64, PerfError> {
+        let out = std::process::Command::new(path)
+            .arg(n.to_string())
+            .output()
+            .map_err(|e| PerfError::Reference {
+                path: path.to_path_buf(),
+                message: e.to_string(),
+            })?;
+        let text = String::from_utf8_lossy(&out.stdout);
+        text.split_whitespace()
+            .find_map(|w| w.strip_prefix("rollouts_per_s="))
+            .and_then(|v| v.parse().ok())
+            .ok_or_else(|| PerfError::Reference {
+                path: path.to_path_buf(),
+                message: format!("no rollouts_per_s= in its output: {}", text.trim()),
+            })
+    };
+    let probe = run(20_000)?;
+    run(((probe * seconds) as u64).max(20_000))
+}
+
+/// Runs the benchmark on `cfg`; the report as JSON (also printed as text by the caller).
+pub fn optimizer(cfg: &Config, opts: &Options) -> Result<Value, PerfError> {
+    let ControllerSpec::Mpc(mpc) = &cfg.controller else {
+        return Err(PerfError::NotMpc(cfg.path.clone()));
+    };
+    let model_spec = cfg.model.clone().unwrap_or_else(|| cfg.plant.clone());
+    let k = opts.generations.unwrap_or(mpc.generations);
+    let s = opts.seconds;
+    // The C loop is the reduced beam's; beside another model its figure means nothing.
+    let reference_path = opts
+        .reference
+        .as_deref()
+        .filter(|_| model_spec.kind == PlantKind::BeamReduced);
+    let c_before = reference_path.map(|p| reference(p, s)).transpose()?;
+    let x0: Vec<f64> = cfg.plant.initial.clone();
+    let plain_rps = plain(&model_spec, mpc, &x0, cfg.timing.sample_period(), s);
+    let problem_rps = problem_loop(cfg, mpc, s)?;
+    let threads = opts.threads.max(1);
+    let figures: Vec<Result<EaFigures, PerfError>> = std::thread::scope(|sc| {
+        let handles: Vec<_> = (0..threads)
+            .map(|i| sc.spawn(move || ea_loop(cfg, mpc, k, 1 + i as u64, s)))
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().unwrap_or(Err(PerfError::Panicked)))
+            .collect()
+    });
+    let mut ea_rps = 0.0;
+    let mut gps = 0.0;
+    let mut intervals = 0;
+    for f in figures {
+        let f = f?;
+        ea_rps += f.rollouts_per_s;
+        gps += f.generations_per_s;
+        intervals += f.intervals;
+    }
+    let c_after = reference_path.map(|p| reference(p, s)).transpose()?;
+    let c = match (c_before, c_after) {
+        (Some(a), Some(b)) => Some(0.5 * (a + b)),
+        _ => None,
+    };
+    let per_core = ea_rps / threads as f64;
+    // The share of an interval not spent in rollouts: selection, crossover, mutation,
+    // repair, sorting (per rollout: 1/ea − 1/problem, over 1/ea).
+    let bookkeeping = (1.0 - per_core / problem_rps).max(0.0);
+    let steps = mpc.blocks[0].horizon
+        * evompc_model::integrate::substeps(cfg.timing.sample_period(), mpc.model_substep);
+    Ok(json!({
+        "config": cfg.path.display().to_string(),
+        "model": model_spec.build().name(),
+        "horizon": mpc.blocks[0].horizon,
+        "inputs": mpc.blocks.len(),
+        "rk4_steps_per_rollout": steps,
+        "generations_per_interval": k,
+        "threads": threads,
+        "seconds_per_figure": s,
+        "plain_rollouts_per_s": plain_rps,
+        "problem_rollouts_per_s": problem_rps,
+        "ea_rollouts_per_s": ea_rps,
+        "ea_rollouts_per_s_per_thread": per_core,
+        "ratio": per_core / plain_rps,
+        "generations_per_s": gps,
+        "intervals": intervals,
+        "bookkeeping_fraction": bookkeeping,
+        "c_rollouts_per_s": c,
+        "ea_over_c": c.map(|c| per_core / c),
+        "plain_over_c": c.map(|c| plain_rps / c),
+    }))
+}
+
+/// The report as lines for a person.
+pub fn text(v: &Value) -> String {
+    let f = |k: &str| v[k].as_f64().unwrap_or(f64::NAN);
+    let mut s = format!(
+        "{} ({}, N_u = {}, {} RK4 steps per rollout), K = {}, {} thread(s):\n",
+        v["config"].as_str().unwrap_or(""),
+        v["model"].as_str().unwrap_or(""),
+        v["horizon"],
+        v["rk4_steps_per_rollout"],
+        v["generations_per_interval"],
+        v["threads"]
+    );
+    s += &format!(
+        "  plain loop (concrete model)   {:>12.0} rollouts/s  {:.2} µs each\n",
+        f("plain_rollouts_per_s"),
+        1e6 / f("plain_rollouts_per_s")
+    );
+    s += &format!(
+        "  Problem::rollout alone        {:>12.0} rollouts/s  {:.2} µs each\n",
+        f("problem_rollouts_per_s"),
+        1e6 / f("problem_rollouts_per_s")
+    );
+    s += &format!(
+        "  EA inside generations         {:>12.0} rollouts/s per thread  {:.2} µs each  ({:.0} generations/s in all)\n",
+        f("ea_rollouts_per_s_per_thread"),
+        1e6 / f("ea_rollouts_per_s_per_thread"),
+        f("generations_per_s")
+    );
+    s += &format!(
+        "  EA / plain loop               {:.2}×;  bookkeeping {:.0} % of an interval\n",
+        f("ratio"),
+        100.0 * f("bookkeeping_fraction")
+    );
+    if let Some(c) = v["c_rollouts_per_s"].as_f64() {
+        s += &format!(
+            "  C reference (mean of before and after) {:.0} rollouts/s: EA {:.2}×, plain {:.2}×\n",
+            c,
+            f("ea_over_c"),
+            f("plain_over_c")
+        );
+    }
+    s
+}
