@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use evompc_model::integrate::rk4_step_fixed;
-use evompc_model::{BeamPendulum, BeamReduced, Model, Rk4, TwoLinkArm};
+use evompc_model::{BeamPendulum, BeamReduced, Model, TwoLinkArm};
 use serde_json::{json, Value};
 
 use crate::config::{Config, ControllerSpec, PlantKind, PlantSpec};
@@ -78,56 +78,10 @@ fn increments(spec: &crate::mpc::MpcSpec) -> Vec<f64> {
 
 /// Rolls out `horizon` samples of `model` from `x0` per sequence of `table`, cost Σ|x₀|,
 /// for at least `seconds`: rollouts per second and a checksum that keeps the work alive.
+/// The state is a fixed-size array ([`rk4_step_fixed`]): what a loop written for this
+/// model alone gets, like the C reference.
 #[allow(clippy::too_many_arguments)]
-fn plain_loop<M: Model + ?Sized>(
-    model: &M,
-    x0: &[f64],
-    ts: f64,
-    substep: f64,
-    horizon: usize,
-    inputs: usize,
-    table: &[f64],
-    seconds: f64,
-) -> (f64, f64) {
-    let n = model.state_dim();
-    let mut rk = Rk4::new(n);
-    let steps = evompc_model::integrate::substeps(ts, substep).max(1);
-    let h = ts / steps as f64;
-    let mut x = vec![0.0; n];
-    let mut u = vec![0.0; inputs];
-    let mut checksum = 0.0;
-    let mut done = 0u64;
-    let start = Instant::now();
-    let seq = horizon * inputs;
-    loop {
-        for r in 0..1000u64 {
-            x.copy_from_slice(x0);
-            u.iter_mut().for_each(|v| *v = 0.0);
-            let d = &table[(r as usize % 64) * seq..][..seq];
-            let mut j_cost = 0.0;
-            for j in 0..horizon {
-                for i in 0..inputs {
-                    u[i] += d[j * inputs + i];
-                }
-                for _ in 0..steps {
-                    rk.step(model, &mut x, &u, h);
-                }
-                j_cost += x[0].abs();
-            }
-            checksum += j_cost;
-        }
-        done += 1000;
-        let el = start.elapsed().as_secs_f64();
-        if el >= seconds {
-            return (done as f64 / el, checksum);
-        }
-    }
-}
-
-/// [`plain_loop`] with the state in a fixed-size array ([`rk4_step_fixed`]): what a
-/// loop written for this model alone gets, like the C reference.
-#[allow(clippy::too_many_arguments)]
-fn plain_loop_fixed<M: Model, const N: usize>(
+fn plain_loop<M: Model + ?Sized, const N: usize>(
     model: &M,
     x0: &[f64],
     ts: f64,
@@ -140,7 +94,9 @@ fn plain_loop_fixed<M: Model, const N: usize>(
     let steps = evompc_model::integrate::substeps(ts, substep).max(1);
     let h = ts / steps as f64;
     let mut x0a = [0.0; N];
-    x0a.copy_from_slice(&x0[..N]);
+    // A model with internal states beyond the plant's starts them at zero.
+    let k = N.min(x0.len());
+    x0a[..k].copy_from_slice(&x0[..k]);
     let mut u = [0.0; 4];
     let mut checksum = 0.0;
     let mut done = 0u64;
@@ -179,16 +135,29 @@ fn plain(spec: &PlantSpec, mpc: &crate::mpc::MpcSpec, x0: &[f64], ts: f64, s: f6
     let sub = mpc.model_substep;
     let (rate, checksum) = match spec.kind {
         PlantKind::BeamReduced => {
-            plain_loop_fixed::<_, 4>(&BeamReduced::new(spec.beam), x0, ts, sub, h, m, &table, s)
+            plain_loop::<_, 4>(&BeamReduced::new(spec.beam), x0, ts, sub, h, m, &table, s)
         }
         PlantKind::Beam => {
-            plain_loop_fixed::<_, 4>(&BeamPendulum::new(spec.beam), x0, ts, sub, h, m, &table, s)
+            plain_loop::<_, 4>(&BeamPendulum::new(spec.beam), x0, ts, sub, h, m, &table, s)
         }
         PlantKind::Arm => {
-            plain_loop_fixed::<_, 4>(&TwoLinkArm::new(spec.arm), x0, ts, sub, h, m, &table, s)
+            plain_loop::<_, 4>(&TwoLinkArm::new(spec.arm), x0, ts, sub, h, m, &table, s)
         }
-        // A custom model has no concrete type here; its plain loop goes through the box.
-        PlantKind::Custom => plain_loop(&*mpc.model, x0, ts, sub, h, m, &table, s),
+        // A custom model has no concrete type here: its loop goes through the box.
+        PlantKind::Custom => {
+            let model: &dyn Model = &*mpc.model;
+            // The configuration check caps the state at 2·MAX_AXES = 8.
+            match model.state_dim() {
+                1 => plain_loop::<_, 1>(model, x0, ts, sub, h, m, &table, s),
+                2 => plain_loop::<_, 2>(model, x0, ts, sub, h, m, &table, s),
+                3 => plain_loop::<_, 3>(model, x0, ts, sub, h, m, &table, s),
+                4 => plain_loop::<_, 4>(model, x0, ts, sub, h, m, &table, s),
+                5 => plain_loop::<_, 5>(model, x0, ts, sub, h, m, &table, s),
+                6 => plain_loop::<_, 6>(model, x0, ts, sub, h, m, &table, s),
+                7 => plain_loop::<_, 7>(model, x0, ts, sub, h, m, &table, s),
+                _ => plain_loop::<_, 8>(model, x0, ts, sub, h, m, &table, s),
+            }
+        }
     };
     std::hint::black_box(checksum);
     rate
