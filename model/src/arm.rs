@@ -137,4 +137,7 @@ impl Model for TwoLinkArm {
     fn boxed_clone(&self) -> Box<dyn Model> {
         Box::new(*self)
     }
+    fn builtin(&self) -> Option<crate::Builtin> {
+        Some(crate::Builtin::Arm(*self))
+    }
 }

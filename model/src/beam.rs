@@ -123,6 +123,9 @@ impl Model for BeamPendulum {
     fn boxed_clone(&self) -> Box<dyn Model> {
         Box::new(*self)
     }
+    fn builtin(&self) -> Option<crate::Builtin> {
+        Some(crate::Builtin::Beam(*self))
+    }
 }
 
 /// The reduced plant 1 of eq. 6, the MBPC prediction model: the pendulum is assumed to
@@ -167,5 +170,8 @@ impl Model for BeamReduced {
     }
     fn boxed_clone(&self) -> Box<dyn Model> {
         Box::new(*self)
+    }
+    fn builtin(&self) -> Option<crate::Builtin> {
+        Some(crate::Builtin::BeamReduced(*self))
     }
 }

@@ -54,6 +54,12 @@ pub trait Model: Send + Sync + Debug {
     }
     /// A boxed copy, so that a configured model can be handed to several owners.
     fn boxed_clone(&self) -> Box<dyn Model>;
+    /// The built-in model this is, as a concrete value, so that a hot loop (the
+    /// optimizer's rollouts) can call it without dynamic dispatch. `None` for a user's
+    /// model, which then goes through the trait object.
+    fn builtin(&self) -> Option<Builtin> {
+        None
+    }
 
     /// State dimension.
     fn state_dim(&self) -> usize {
@@ -63,6 +69,17 @@ pub trait Model: Send + Sync + Debug {
     fn input_dim(&self) -> usize {
         self.input_names().len()
     }
+}
+
+/// The built-in models by value (they are small and `Copy`): see [`Model::builtin`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Builtin {
+    /// Plant 1, full.
+    Beam(BeamPendulum),
+    /// Plant 1, reduced.
+    BeamReduced(BeamReduced),
+    /// Plant 2.
+    Arm(TwoLinkArm),
 }
 
 impl Clone for Box<dyn Model> {

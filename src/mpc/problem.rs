@@ -5,7 +5,8 @@
 //! Invariant: a [`Problem`] owns every buffer a rollout needs, allocated in
 //! [`Problem::new`]; [`Problem::rollout`] never allocates.
 
-use evompc_model::{Model, Rk4};
+use evompc_model::integrate::{rk4_step_fixed, substeps};
+use evompc_model::{Builtin, Model, Rk4};
 
 use crate::servo::{saturate, PdSpec};
 use crate::task::rectangle;
@@ -183,11 +184,27 @@ pub struct Start {
 #[derive(Debug)]
 struct Predictor {
     model: Box<dyn Model>,
+    /// The same model by value when it is a built-in one: the rollouts' RK4 stages then
+    /// call it directly, on a fixed-size state, instead of through the box.
+    builtin: Option<Builtin>,
     rk: Rk4,
     substep: f64,
     ts: f64,
+    /// RK4 sub-steps per T_s and their length, as `Rk4::advance` would derive them.
+    steps: usize,
+    h: f64,
     inner: Option<InnerPrediction>,
     model_in: Vec<f64>,
+}
+
+/// `steps` RK4 steps of `h` on a 4-state model of known type: the arithmetic of
+/// `Rk4::advance`, so a rollout gives the same bits either way.
+#[inline]
+fn advance_fixed<M: Model>(m: &M, x: &mut [f64], u: &[f64], steps: usize, h: f64) {
+    let x: &mut [f64; 4] = x.try_into().expect("built-in models have 4 states");
+    for _ in 0..steps {
+        rk4_step_fixed(m, x, u, h);
+    }
 }
 
 impl Predictor {
@@ -212,13 +229,16 @@ impl Predictor {
                 }
             }
         }
-        self.rk.advance(
-            self.model.as_ref(),
-            x,
-            &self.model_in,
-            self.ts,
-            self.substep,
-        );
+        let (u, steps, h) = (&self.model_in[..], self.steps, self.h);
+        match &self.builtin {
+            Some(Builtin::BeamReduced(m)) => advance_fixed(m, x, u, steps, h),
+            Some(Builtin::Beam(m)) => advance_fixed(m, x, u, steps, h),
+            Some(Builtin::Arm(m)) => advance_fixed(m, x, u, steps, h),
+            None => {
+                self.rk
+                    .advance(self.model.as_ref(), x, u, self.ts, self.substep);
+            }
+        }
     }
 }
 
@@ -306,9 +326,12 @@ impl Problem {
             pred: Predictor {
                 rk: Rk4::for_model(model.as_ref()),
                 model_in: vec![0.0; n_in],
+                builtin: model.builtin().filter(|_| model.state_dim() == 4),
                 model,
                 substep,
                 ts,
+                steps: substeps(ts, substep),
+                h: ts / substeps(ts, substep).max(1) as f64,
                 inner,
             },
             x: vec![0.0; n],
