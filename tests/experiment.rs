@@ -166,7 +166,7 @@ fn every_experiment_smoke_writes_the_spec_columns_markdown_and_figures() {
     for name in ["ea-vs-grad-beam", "ea-vs-grad-robot"] {
         let (h, rows) = table(&out.join(format!("{name}-budget.csv")));
         assert_eq!(&h[..3], ["method", "budget", "mean_e"]);
-        assert_eq!(rows.len(), 12);
+        assert_eq!(rows.len(), 18, "ea, grad and memetic at six budgets");
     }
     // Nothing is left under a temporary name.
     for e in std::fs::read_dir(&out).unwrap() {

@@ -220,3 +220,50 @@ fn output_error_correction_instead_of_realignment() {
     );
     assert!(out.summary.mean_error < FREE_10S);
 }
+
+/// One interval planned by the EA alone and by the memetic optimizer from the same seed:
+/// the memetic one's EA phase is the same search, and it keeps the refinement only if it
+/// is better, so its best cost is never higher.
+#[test]
+fn memetic_is_never_worse_than_its_ea_and_damps_the_beam() {
+    use evompc::config::ControllerSpec;
+    use evompc::mpc::planner::{Planner, Schedule, Snapshot};
+    use evompc::mpc::Limits;
+    let base = config_text("beam-mbpc.toml");
+    let plan = |optimizer: &str, k: u64| {
+        let text = base.replace(
+            "optimizer = \"ea\"",
+            &format!("optimizer = \"{optimizer}\""),
+        );
+        let cfg = Config::parse(&text, Path::new("m.toml")).unwrap();
+        let ControllerSpec::Mpc(spec) = &cfg.controller else {
+            panic!()
+        };
+        let mut planner = Planner::new(spec, 0.04, k).unwrap();
+        let mut snap = Snapshot::empty();
+        snap.x[0] = 0.1;
+        let mut out = Schedule::with_capacity(planner.plan_len(), 1);
+        planner.plan(&snap, &Limits::generations(8), &mut out)
+    };
+    let mut improved = 0;
+    for seed in 1..=10 {
+        let (ea, memetic) = (plan("ea", seed), plan("memetic", seed));
+        assert!(
+            memetic.best_cost <= ea.best_cost,
+            "seed {seed}: {memetic:?} against {ea:?}"
+        );
+        assert!(memetic.rollouts > ea.rollouts && memetic.generations == ea.generations + 2);
+        improved += usize::from(memetic.best_cost < ea.best_cost);
+    }
+    assert!(
+        improved >= 5,
+        "the refinement improves on the EA in {improved} of 10 intervals"
+    );
+    let text = base.replace("optimizer = \"ea\"", "optimizer = \"memetic\"");
+    let out = run_text(&text, 10.0, 1);
+    assert!(
+        out.summary.mean_error <= 0.4 * FREE_10S,
+        "mean |θ| {}",
+        out.summary.mean_error
+    );
+}

@@ -347,7 +347,7 @@ fn the_odrive_cycle_does_not_allocate_pipelined_or_across_a_late_reply() {
 
 /// The optimizer thread may allocate, but its search does not: after `Planner::new`,
 /// intervals of 100 generations (or gradient steps) each allocate nothing, for every
-/// shipped MPC configuration and both optimizers.
+/// shipped MPC configuration and every optimizer.
 #[test]
 fn the_optimizers_do_not_allocate_over_a_hundred_generations() {
     use evompc::config::ControllerSpec;
@@ -359,7 +359,7 @@ fn the_optimizers_do_not_allocate_over_a_hundred_generations() {
         "robot-mpc.toml",
         "beam.toml",
     ] {
-        for optimizer in ["ea", "grad"] {
+        for optimizer in ["ea", "grad", "memetic"] {
             let text = std::fs::read_to_string(
                 Path::new(env!("CARGO_MANIFEST_DIR"))
                     .join("config")
@@ -389,8 +389,10 @@ fn the_optimizers_do_not_allocate_over_a_hundred_generations() {
                 generations += planner.plan(&snap, &limits, &mut out).generations;
             }
             COUNTING.with(|c| c.set(false));
+            // The memetic optimizer adds its 2 refinement steps to the 100 generations.
+            let expected = if optimizer == "memetic" { 510 } else { 500 };
             assert_eq!(
-                generations, 500,
+                generations, expected,
                 "{name} {optimizer}: 100 cycles per interval"
             );
             assert_eq!(

@@ -363,46 +363,50 @@ fn check_mpc(m: &MpcSpec, cfg: &Config, src: &Source<'_>) -> Result<(), ConfigEr
         magnitude(src, &format!("mpc.penalty[{i}].weight"), p.weight)?;
     }
     let inputs = m.blocks.len() as f64;
-    match &m.optimizer {
-        OptimizerSpec::Ea(e) => {
-            if e.population > MAX_POPULATION {
-                return Err(src.key(
-                    "mpc.ea.population",
-                    format!("N must be at most {MAX_POPULATION}, got {}", e.population),
-                ));
-            }
-            if let Some(b) = m.blocks.iter().find(|b| e.mutation_range > b.levels) {
-                return Err(src.key(
-                    "mpc.ea.mutation_range",
-                    format!(
-                        "Δx = {} exceeds the L = {} levels of an input",
-                        e.mutation_range, b.levels
-                    ),
-                ));
-            }
+    // The memetic optimizer is both halves: each is checked like the optimizer alone.
+    let (ea, grad) = match &m.optimizer {
+        OptimizerSpec::Ea(e) => (Some(e), None),
+        OptimizerSpec::Grad(g) => (None, Some(g)),
+        OptimizerSpec::Memetic(s) => (Some(&s.ea), Some(&s.grad)),
+    };
+    if let Some(e) = ea {
+        if e.population > MAX_POPULATION {
+            return Err(src.key(
+                "mpc.ea.population",
+                format!("N must be at most {MAX_POPULATION}, got {}", e.population),
+            ));
         }
-        OptimizerSpec::Grad(g) => {
-            if g.max_backtracks > 100 {
-                return Err(src.key(
-                    "mpc.grad.max_backtracks",
-                    format!("must be at most 100, got {}", g.max_backtracks),
-                ));
-            }
+        if let Some(b) = m.blocks.iter().find(|b| e.mutation_range > b.levels) {
+            return Err(src.key(
+                "mpc.ea.mutation_range",
+                format!(
+                    "Δx = {} exceeds the L = {} levels of an input",
+                    e.mutation_range, b.levels
+                ),
+            ));
+        }
+    }
+    if let Some(g) = grad {
+        if g.max_backtracks > 100 {
+            return Err(src.key(
+                "mpc.grad.max_backtracks",
+                format!("must be at most 100, got {}", g.max_backtracks),
+            ));
         }
     }
     let (candidates, rollout) = (candidates(m), rollout_len(m));
     // The EA keeps three gene arrays (population, offspring, scratch) of i32 plus costs;
     // the gradient a handful of f64 vectors of all genes.
     let genes = nu as f64 * inputs;
-    let bytes = match &m.optimizer {
-        OptimizerSpec::Ea(e) => e.population as f64 * (3.0 * 4.0 * genes + 6.0 * 8.0),
-        OptimizerSpec::Grad(_) => 8.0 * 8.0 * genes,
-    };
+    let bytes = ea.map_or(0.0, |e| {
+        e.population as f64 * (3.0 * 4.0 * genes + 6.0 * 8.0)
+    }) + grad.map_or(0.0, |_| 8.0 * 8.0 * genes);
     if bytes > MEMORY_BUDGET {
         return Err(src.key(
-            match m.optimizer {
-                OptimizerSpec::Ea(_) => "mpc.ea.population",
-                OptimizerSpec::Grad(_) => "mpc.input[0].horizon",
+            if ea.is_some() {
+                "mpc.ea.population"
+            } else {
+                "mpc.input[0].horizon"
             },
             format!(
                 "the search would need about {:.0} MiB (population × N_u × inputs genes), over the budget of {:.0} MiB",
@@ -500,11 +504,16 @@ fn check_sim_driver(cfg: &Config, src: &Source<'_>) -> Result<(), ConfigError> {
 
 /// Rollouts per generation (EA) or per gradient step.
 fn candidates(m: &MpcSpec) -> f64 {
+    // Forward differences: one rollout per decision variable, plus the line search.
+    let step = |g: &crate::mpc::grad::GradSettings| {
+        m.blocks[0].horizon as f64 * m.blocks.len() as f64 + 2.0 + f64::from(g.max_backtracks)
+    };
     match &m.optimizer {
         OptimizerSpec::Ea(e) => e.population as f64,
-        // Forward differences: one rollout per decision variable, plus the line search.
-        OptimizerSpec::Grad(g) => {
-            m.blocks[0].horizon as f64 * m.blocks.len() as f64 + 2.0 + f64::from(g.max_backtracks)
+        OptimizerSpec::Grad(g) => step(g),
+        // An upper bound: as if every generation were followed by the refinement's steps.
+        OptimizerSpec::Memetic(s) => {
+            s.ea.population as f64 + f64::from(s.refine_steps) * step(&s.grad)
         }
     }
 }
@@ -516,6 +525,8 @@ fn rollout_len(m: &MpcSpec) -> f64 {
 
 /// RK4 steps of the prediction model per simulated second on the virtual clock.
 fn sim_work(m: &MpcSpec, ts: f64) -> f64 {
-    f64::from(m.generations) * candidates(m) * rollout_len(m) * (ts / m.model_substep).ceil()
-        / (ts * f64::from(m.interval))
+    // A rollout budget caps an interval's rollouts whatever K allows.
+    let rollouts = (f64::from(m.generations) * candidates(m))
+        .min(m.rollout_budget.map_or(f64::INFINITY, f64::from));
+    rollouts * rollout_len(m) * (ts / m.model_substep).ceil() / (ts * f64::from(m.interval))
 }

@@ -12,6 +12,7 @@ use super::raw::{
 use super::source::{ConfigError, Source};
 use crate::mpc::ea::{EaSettings, RandomRegion};
 use crate::mpc::grad::GradSettings;
+use crate::mpc::memetic::MemeticSettings;
 use crate::mpc::problem::{
     Cost, IncrementTerm, InnerPrediction, InputBlock, Norm, Output, PenaltyTerm, Reference,
     TrackTerm,
@@ -381,56 +382,86 @@ fn realign(c: &Ctx<'_>, servo: &ServoSpec) -> Result<Vec<RealignSource>, ConfigE
 
 /// The optimizer and its settings.
 fn optimizer(c: &Ctx<'_>) -> Result<OptimizerSpec, ConfigError> {
+    Ok(match c.mpc.optimizer {
+        OptimizerKind::Ea => OptimizerSpec::Ea(ea_settings(c)?),
+        OptimizerKind::Grad => OptimizerSpec::Grad(grad_settings(c)),
+        OptimizerKind::Memetic => {
+            let mut m = MemeticSettings::new(ea_settings(c)?, grad_settings(c));
+            if let Some(r) = &c.mpc.memetic {
+                if let Some(v) = r.refine_steps {
+                    m.refine_steps = v;
+                }
+                if let Some(v) = r.refine_share {
+                    m.refine_share = v.0;
+                }
+            }
+            if m.refine_steps == 0 {
+                return Err(c.src.key(
+                    "mpc.memetic.refine_steps",
+                    "must be at least 1: with none the memetic optimizer is the EA",
+                ));
+            }
+            if !(m.refine_share > 0.0 && m.refine_share < 1.0) {
+                return Err(c.src.key(
+                    "mpc.memetic.refine_share",
+                    "must be more than 0 and less than 1: the EA and the refinement both need a share",
+                ));
+            }
+            OptimizerSpec::Memetic(m)
+        }
+    })
+}
+
+/// `[mpc.ea]` over the chapter's defaults.
+fn ea_settings(c: &Ctx<'_>) -> Result<EaSettings, ConfigError> {
     let (src, mpc, mpc_s) = (c.src, c.mpc, c.span);
-    let optimizer = match mpc.optimizer {
-        OptimizerKind::Ea => {
-            let mut s = EaSettings::chapter(None);
-            if let Some(e) = &mpc.ea {
-                let set = |dst: &mut usize, v: Option<u32>| {
-                    if let Some(v) = v {
-                        *dst = v as usize;
-                    }
-                };
-                set(&mut s.population, e.population);
-                set(&mut s.mating_pool, e.mating_pool);
-                set(&mut s.elite, e.elite);
-                set(&mut s.heirs, e.heirs);
-                if let Some(p) = e.p_mutation {
-                    s.p_mutation = p.0;
-                }
-                if let Some(p) = e.p_crossover {
-                    s.p_crossover = p.0;
-                }
-                if let Some(d) = e.mutation_range {
-                    s.mutation_range = d;
-                }
-                s.sigma = e.sigma.map(|v| v.0);
-                s.random_region = match e.random_region {
-                    RandomRegionKind::Adaptive => RandomRegion::Adaptive,
-                    RandomRegionKind::Full => RandomRegion::Full,
-                };
+    let mut s = EaSettings::chapter(None);
+    if let Some(e) = &mpc.ea {
+        let set = |dst: &mut usize, v: Option<u32>| {
+            if let Some(v) = v {
+                *dst = v as usize;
             }
-            s.check().map_err(|msg| src.at(mpc_s, "mpc.ea", msg))?;
-            OptimizerSpec::Ea(s)
+        };
+        set(&mut s.population, e.population);
+        set(&mut s.mating_pool, e.mating_pool);
+        set(&mut s.elite, e.elite);
+        set(&mut s.heirs, e.heirs);
+        if let Some(p) = e.p_mutation {
+            s.p_mutation = p.0;
         }
-        OptimizerKind::Grad => {
-            let mut g = GradSettings::default();
-            if let Some(r) = &mpc.grad {
-                if let Some(v) = r.fd_step {
-                    g.fd_step = v.0;
-                }
-                if let Some(v) = r.initial_step {
-                    g.initial_step = v.0;
-                }
-                if let Some(v) = r.shrink {
-                    g.shrink = v.0;
-                }
-                if let Some(v) = r.max_backtracks {
-                    g.max_backtracks = v;
-                }
-            }
-            OptimizerSpec::Grad(g)
+        if let Some(p) = e.p_crossover {
+            s.p_crossover = p.0;
         }
-    };
-    Ok(optimizer)
+        if let Some(d) = e.mutation_range {
+            s.mutation_range = d;
+        }
+        s.sigma = e.sigma.map(|v| v.0);
+        s.random_region = match e.random_region {
+            RandomRegionKind::Adaptive => RandomRegion::Adaptive,
+            RandomRegionKind::Full => RandomRegion::Full,
+        };
+    }
+    s.check().map_err(|msg| src.at(mpc_s, "mpc.ea", msg))?;
+    Ok(s)
+}
+
+/// `[mpc.grad]` over the defaults.
+fn grad_settings(c: &Ctx<'_>) -> GradSettings {
+    let mpc = c.mpc;
+    let mut g = GradSettings::default();
+    if let Some(r) = &mpc.grad {
+        if let Some(v) = r.fd_step {
+            g.fd_step = v.0;
+        }
+        if let Some(v) = r.initial_step {
+            g.initial_step = v.0;
+        }
+        if let Some(v) = r.shrink {
+            g.shrink = v.0;
+        }
+        if let Some(v) = r.max_backtracks {
+            g.max_backtracks = v;
+        }
+    }
+    g
 }

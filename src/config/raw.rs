@@ -432,6 +432,8 @@ pub enum OptimizerKind {
     Ea,
     /// The projected-gradient baseline.
     Grad,
+    /// The EA with gradient refinement of its best candidate.
+    Memetic,
 }
 
 /// How random chromosomes are drawn.
@@ -491,6 +493,8 @@ pub struct RawMpc {
     pub ea: Option<RawEa>,
     /// Gradient settings.
     pub grad: Option<RawGrad>,
+    /// Memetic settings.
+    pub memetic: Option<RawMemetic>,
     /// One block per model input.
     #[serde(default)]
     pub input: Vec<Spanned<RawInput>>,
@@ -542,6 +546,16 @@ pub struct RawGrad {
     pub shrink: Option<Probability>,
     /// Backtracks per step.
     pub max_backtracks: Option<u32>,
+}
+
+/// `[mpc.memetic]`.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawMemetic {
+    /// Gradient steps after the K generations, on the virtual clock.
+    pub refine_steps: Option<u32>,
+    /// Share of a deadline or rollout budget given to the refinement.
+    pub refine_share: Option<Probability>,
 }
 
 /// `[[mpc.input]]`.

@@ -51,12 +51,12 @@ pub const SUITE: &[Def] = &[
     },
     Def {
         name: "ea-vs-grad-beam",
-        about: "Table 6: EA against projected gradient descent on mbpc case A, H = 1, at equal cycles and at equal rollout budgets",
+        about: "Table 6: EA against projected gradient descent on mbpc case A, H = 1, at equal cycles and at equal rollout budgets (with the memetic optimizer)",
         build: ea_vs_grad_beam,
     },
     Def {
         name: "ea-vs-grad-robot",
-        about: "Table 13: EA against projected gradient descent on robot Exp 2, at equal cycles per T_s and at equal rollout budgets",
+        about: "Table 13: EA against projected gradient descent on robot Exp 2, at equal cycles per T_s and at equal rollout budgets (with the memetic optimizer)",
         build: ea_vs_grad_robot,
     },
 ];
@@ -937,8 +937,9 @@ fn versus(p: Params, name: &'static str, base: fn() -> Edit, per_tc: u32, durati
             ));
         }
     }
-    // Equal budgets: the EA's rollouts per T_c at each cycle count, given to both.
-    for method in ["ea", "grad"] {
+    // Equal budgets: the EA's rollouts per T_c at each cycle count, given to each
+    // optimizer, the memetic one (EA, then gradient steps from its best) included.
+    for method in ["ea", "grad", "memetic"] {
         for c in CYCLES {
             let budget = EA_ROLLOUTS.0 + EA_ROLLOUTS.1 * c * per_tc;
             let e = base()
@@ -978,7 +979,7 @@ fn versus(p: Params, name: &'static str, base: fn() -> Edit, per_tc: u32, durati
             },
             TableSpec {
                 stem: format!("{name}-budget"),
-                title: "At equal rollout budgets per T_c (the EA's budget at 1..32 cycles per T_s, given to both)".into(),
+                title: "At equal rollout budgets per T_c (the EA's budget at 1..32 cycles per T_s, given to each optimizer)".into(),
                 columns: vec!["method", "budget", "mean_e", "std_e", "sims_per_tc", "cycles_per_tc", "ts_over_tr"],
                 row: |c, r| {
                     vec![
@@ -1021,8 +1022,11 @@ fn versus_figure(plan: &Plan, res: &Results, what: &str, unit: &str) -> Vec<(Str
     let mut b = Panel::new("At equal rollouts (both tables)", "rollouts per T_c", unit);
     a.log_x = true;
     b.log_x = true;
-    for (m, label) in [("ea", "EA"), ("grad", "gradient")] {
-        a = a.with(Series::line(label, curve(0, m, cycles)).stroked(Stroke::Marked));
+    for (m, label) in [("ea", "EA"), ("grad", "gradient"), ("memetic", "memetic")] {
+        let at_cycles = curve(0, m, cycles);
+        if !at_cycles.is_empty() {
+            a = a.with(Series::line(label, at_cycles).stroked(Stroke::Marked));
+        }
         let mut pts = curve(0, m, sims);
         pts.extend(curve(1, m, sims));
         pts.sort_by(|p, q| p.0.total_cmp(&q.0));

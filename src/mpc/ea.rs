@@ -342,6 +342,29 @@ impl Ea {
         }
     }
 
+    /// Makes the increments `du` (a refined solution found elsewhere, with its cost
+    /// and Ē*) the best chromosome, quantised to the genes' grid and repaired, so that
+    /// heredity carries it into the next interval. The pinned genes stay as they are.
+    pub(crate) fn adopt(
+        &mut self,
+        problem: &Problem,
+        start: &Start,
+        du: &[f64],
+        cost: f64,
+        err: f64,
+    ) {
+        let h = self.horizon;
+        for (b, blk) in problem.blocks().iter().enumerate() {
+            for j in self.pinned.min(h)..h {
+                let x = ((du[b * h + j] - blk.du_min) / blk.resolution()).round();
+                self.pop[b * h + j] = x.clamp(0.0, f64::from(blk.levels)) as i32;
+            }
+        }
+        problem.repair(&mut self.pop[..self.genes], &start.u_prev, self.pinned);
+        self.cost[0] = cost;
+        self.err[0] = err;
+    }
+
     /// α(k) = 1 − exp(−Ē*²/σ) of the current best (eq. 17).
     fn update_alpha(&mut self) {
         self.alpha = match self.s.sigma {

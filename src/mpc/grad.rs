@@ -79,6 +79,19 @@ impl Grad {
     pub fn solution(&self) -> &[f64] {
         &self.z
     }
+
+    /// Starts the next `solve` from `du` (projected onto the bounds) instead of the
+    /// warm start: the memetic optimizer hands over the EA's best this way.
+    pub(crate) fn set_solution(&mut self, problem: &Problem, start: &Start, du: &[f64]) {
+        self.z.copy_from_slice(du);
+        problem.project(&mut self.z, &start.u_prev, self.pinned);
+        self.cost = f64::INFINITY;
+    }
+
+    /// J and Ē* of the current solution, after a `solve`.
+    pub(crate) fn evaluation(&self) -> (f64, f64) {
+        (self.cost, self.err)
+    }
 }
 
 impl Optimizer for Grad {

@@ -7,6 +7,7 @@
 
 pub mod ea;
 pub mod grad;
+pub mod memetic;
 pub mod planner;
 pub mod problem;
 pub mod receding;
@@ -30,6 +31,8 @@ pub enum OptimizerSpec {
     Ea(EaSettings),
     /// The gradient baseline.
     Grad(GradSettings),
+    /// The EA, then gradient steps from its best candidate.
+    Memetic(memetic::MemeticSettings),
 }
 
 /// A validated `[mpc]`.

@@ -10,6 +10,7 @@ use evompc_drivers::{Measurement, MAX_AXES};
 
 use super::ea::Ea;
 use super::grad::Grad;
+use super::memetic::Memetic;
 use super::problem::{Output, Problem, ProblemError, Start};
 use super::search::{Limits, Optimizer, Status};
 use super::{FeedbackKind, HorizonKind, MpcSpec, OptimizerSpec, RealignSource};
@@ -165,6 +166,9 @@ impl Planner {
         let opt: Box<dyn Optimizer> = match &spec.optimizer {
             OptimizerSpec::Ea(s) => Box::new(Ea::new(&problem, *s, seed).map_err(ProblemError)?),
             OptimizerSpec::Grad(s) => Box::new(Grad::new(&problem, *s)),
+            OptimizerSpec::Memetic(s) => {
+                Box::new(Memetic::new(&problem, *s, seed).map_err(ProblemError)?)
+            }
         };
         let tracks = spec.cost.track.len();
         Ok(Planner {
