@@ -116,7 +116,9 @@ impl Optimizer for Memetic {
             best_cost: if refined { cost } else { ea.best_cost },
             mean_abs_error: if refined { err } else { ea.mean_abs_error },
             alpha: ea.alpha,
-            deadline_hit: ea.deadline_hit || g.deadline_hit,
+            // The EA's share ends at its own cut-off by design; only the refinement
+            // runs into the interval's real deadline.
+            deadline_hit: g.deadline_hit,
         }
     }
 
