@@ -80,6 +80,8 @@ pub struct Panel {
     pub series: Vec<Series>,
     /// A logarithmic x axis (cycles, rollouts).
     pub log_x: bool,
+    /// A logarithmic y axis (errors spanning decades).
+    pub log_y: bool,
 }
 
 impl Panel {
@@ -91,6 +93,7 @@ impl Panel {
             y_label: y_label.into(),
             series: Vec::new(),
             log_x: false,
+            log_y: false,
         }
     }
     /// Adds a curve.
@@ -202,12 +205,14 @@ fn draw_panel(area: &DrawingArea<BitMapBackend<'_>, Shift>, p: &Panel) -> Result
         s.points
             .iter()
             .copied()
-            .filter(|(x, y)| x.is_finite() && y.is_finite() && (!p.log_x || *x > 0.0))
+            .filter(|(x, y)| {
+                x.is_finite() && y.is_finite() && (!p.log_x || *x > 0.0) && (!p.log_y || *y > 0.0)
+            })
             .collect::<Vec<_>>()
     };
     let pts: Vec<Vec<(f64, f64)>> = p.series.iter().map(finite).collect();
     let (x0, x1) = range(pts.iter().flatten().map(|q| q.0), p.log_x);
-    let (y0, y1) = range(pts.iter().flatten().map(|q| q.1), false);
+    let (y0, y1) = range(pts.iter().flatten().map(|q| q.1), p.log_y);
     let mut b = ChartBuilder::on(area);
     b.caption(&p.title, (FONT, 16).into_font())
         .margin(10)
@@ -218,24 +223,23 @@ fn draw_panel(area: &DrawingArea<BitMapBackend<'_>, Shift>, p: &Panel) -> Result
     macro_rules! body {
         ($chart:expr) => {{
             let mut chart = $chart;
-            chart
-                .configure_mesh()
-                .x_desc(&p.x_label)
+            // A log axis labels every minor tick by default, and they overlap: a log axis
+            // gets fewer, plainly formatted labels; a linear one keeps plotters' own.
+            let decades = |v: &f64| format!("{v:.0}");
+            let two = |v: &f64| two_digits(*v);
+            let mut mesh = chart.configure_mesh();
+            mesh.x_desc(&p.x_label)
                 .y_desc(&p.y_label)
                 .label_style(label.clone())
                 .axis_desc_style(label.clone())
-                .light_line_style(RGBColor(235, 235, 235))
-                // A log axis labels every minor tick by default, and they overlap.
-                .x_labels(if p.log_x { 6 } else { 10 })
-                .x_label_formatter(&|v: &f64| {
-                    if p.log_x {
-                        format!("{v:.0}")
-                    } else {
-                        format!("{v:.1}")
-                    }
-                })
-                .draw()
-                .map_err(text)?;
+                .light_line_style(RGBColor(235, 235, 235));
+            if p.log_x {
+                mesh.x_labels(6).x_label_formatter(&decades);
+            }
+            if p.log_y {
+                mesh.y_labels(6).y_label_formatter(&two);
+            }
+            mesh.draw().map_err(text)?;
             for (i, (s, pts)) in p.series.iter().zip(pts).enumerate() {
                 let c = PALETTE[s.colour.unwrap_or(i) % PALETTE.len()];
                 let style = c.stroke_width(2);
@@ -269,13 +273,28 @@ fn draw_panel(area: &DrawingArea<BitMapBackend<'_>, Shift>, p: &Panel) -> Result
             Ok(())
         }};
     }
-    if p.log_x {
-        body!(b
+    match (p.log_x, p.log_y) {
+        (true, true) => body!(b
+            .build_cartesian_2d((x0..x1).log_scale(), (y0..y1).log_scale())
+            .map_err(text)?),
+        (true, false) => body!(b
             .build_cartesian_2d((x0..x1).log_scale(), y0..y1)
-            .map_err(text)?)
-    } else {
-        body!(b.build_cartesian_2d(x0..x1, y0..y1).map_err(text)?)
+            .map_err(text)?),
+        (false, true) => body!(b
+            .build_cartesian_2d(x0..x1, (y0..y1).log_scale())
+            .map_err(text)?),
+        (false, false) => body!(b.build_cartesian_2d(x0..x1, y0..y1).map_err(text)?),
     }
+}
+
+/// `v` to two significant digits, as a plain decimal (a log axis's tick labels).
+fn two_digits(v: f64) -> String {
+    if !(v.is_finite() && v > 0.0) {
+        return format!("{v}");
+    }
+    let k = 1 - v.log10().floor() as i32;
+    let scale = 10f64.powi(k);
+    format!("{}", (v * scale).round() / scale)
 }
 
 /// plotters' errors carry the backend's lifetime; they are reported as text.

@@ -1020,8 +1020,11 @@ fn versus_figure(plan: &Plan, res: &Results, what: &str, unit: &str) -> Vec<(Str
     let sims = |_: &Cell, r: &[&RunRecord]| over(r, RunRecord::rollouts_per_tc);
     let mut a = Panel::new("At equal cycles", "cycles per T_s", unit);
     let mut b = Panel::new("At equal rollouts (both tables)", "rollouts per T_c", unit);
-    a.log_x = true;
-    b.log_x = true;
+    // Both axes logarithmic: cycles and rollouts span decades, and so does the arm's ē.
+    for p in [&mut a, &mut b] {
+        p.log_x = true;
+        p.log_y = true;
+    }
     for (m, label) in [("ea", "EA"), ("grad", "gradient"), ("memetic", "memetic")] {
         let at_cycles = curve(0, m, cycles);
         if !at_cycles.is_empty() {
