@@ -57,23 +57,52 @@ pub struct Options {
     pub reference: Option<PathBuf>,
 }
 
+/// The benchmark's inputs: a fixed linear congruential sequence, so every run (and both
+/// loops) rolls out the same varied inputs.
+struct Lcg(u64);
+
+impl Lcg {
+    fn new() -> Self {
+        Lcg(0x9e37_79b9_7f4a_7c15)
+    }
+    /// The next value in `0..n`.
+    fn below(&mut self, n: u64) -> u64 {
+        self.0 = self
+            .0
+            .wrapping_mul(6_364_136_223_846_793_005)
+            .wrapping_add(1);
+        (self.0 >> 33) % n
+    }
+}
+
 /// A deterministic table of increments inside each block's ΔU± (64 sequences, like the C
 /// loop's), so both loops roll out comparable, varied inputs.
 fn increments(spec: &crate::mpc::MpcSpec) -> Vec<f64> {
     let horizon = spec.blocks[0].horizon;
     let m = spec.blocks.len();
-    let mut state: u64 = 0x9e37_79b9_7f4a_7c15;
+    let mut rng = Lcg::new();
     let mut v = Vec::with_capacity(64 * horizon * m);
     for _ in 0..64 * horizon {
         for b in &spec.blocks {
-            state = state
-                .wrapping_mul(6_364_136_223_846_793_005)
-                .wrapping_add(1);
-            let r = ((state >> 33) % 4001) as f64 / 4000.0;
+            let r = rng.below(4001) as f64 / 4000.0;
             v.push(b.du_min + r * (b.du_max - b.du_min));
         }
     }
     v
+}
+
+/// A planner of `mpc` with a snapshot of the plant's initial state and a schedule for
+/// its plans.
+fn planner_at_start(
+    cfg: &Config,
+    mpc: &crate::mpc::MpcSpec,
+    seed: u64,
+) -> Result<(Planner, Snapshot, Schedule), PerfError> {
+    let planner = Planner::new(mpc, cfg.timing.sample_period(), seed)?;
+    let mut snap = Snapshot::empty();
+    snap.x[..cfg.plant.initial.len()].copy_from_slice(&cfg.plant.initial);
+    let out = Schedule::with_capacity(planner.plan_len(), mpc.blocks.len());
+    Ok((planner, snap, out))
 }
 
 /// Rolls out `horizon` samples of `model` from `x0` per sequence of `table`, cost Σ|x₀|,
@@ -177,10 +206,7 @@ fn ea_loop(
     seed: u64,
     seconds: f64,
 ) -> Result<EaFigures, PerfError> {
-    let mut planner = Planner::new(mpc, cfg.timing.sample_period(), seed)?;
-    let mut snap = Snapshot::empty();
-    snap.x[..cfg.plant.initial.len()].copy_from_slice(&cfg.plant.initial);
-    let mut out = Schedule::with_capacity(planner.plan_len(), mpc.blocks.len());
+    let (mut planner, mut snap, mut out) = planner_at_start(cfg, mpc, seed)?;
     let limits = Limits::generations(k);
     let (mut rollouts, mut generations, mut intervals) = (0u64, 0u64, 0u64);
     // One interval first: the population's first evaluation is not steady state.
@@ -205,23 +231,16 @@ fn ea_loop(
 /// One `Problem::rollout` of a fixed chromosome, repeated: the MPC's rollout outside
 /// the EA (its cost function, thresholds and dispatch included).
 fn problem_loop(cfg: &Config, mpc: &crate::mpc::MpcSpec, seconds: f64) -> Result<f64, PerfError> {
-    let mut planner = Planner::new(mpc, cfg.timing.sample_period(), 1)?;
-    let mut snap = Snapshot::empty();
-    snap.x[..cfg.plant.initial.len()].copy_from_slice(&cfg.plant.initial);
-    let mut out = Schedule::with_capacity(planner.plan_len(), mpc.blocks.len());
+    let (mut planner, snap, mut out) = planner_at_start(cfg, mpc, 1)?;
     planner.plan(&snap, &Limits::generations(1), &mut out);
     let start_state = planner.last_start().clone();
     // 64 chromosomes uniform over 0..=L, cycled: the plain loop's kind of input.
     let g = planner.problem_mut().genes();
-    let mut state: u64 = 0x9e37_79b9_7f4a_7c15;
+    let mut rng = Lcg::new();
     let genes: Vec<i32> = (0..64 * g)
         .map(|i| {
-            let b = planner.problem_mut().blocks()
-                [i % g / mpc.blocks[0].horizon.max(1) % mpc.blocks.len()];
-            state = state
-                .wrapping_mul(6_364_136_223_846_793_005)
-                .wrapping_add(1);
-            ((state >> 33) % (u64::from(b.levels) + 1)) as i32
+            let b = mpc.blocks[(i % g) / mpc.blocks[0].horizon.max(1)];
+            rng.below(u64::from(b.levels) + 1) as i32
         })
         .collect();
     let p = planner.problem_mut();

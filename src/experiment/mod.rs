@@ -441,6 +441,15 @@ impl Results {
     pub fn missing(&self) -> usize {
         self.records.iter().filter(|r| r.is_none()).count()
     }
+
+    /// Trace jobs not yet run.
+    pub fn missing_traces(&self) -> usize {
+        self.jobs
+            .iter()
+            .zip(&self.records)
+            .filter(|(j, r)| r.is_none() && matches!(j, Job::Trace { .. }))
+            .count()
+    }
 }
 
 /// Builds the plan of experiment `name`.

@@ -115,8 +115,8 @@ pub struct Written {
     pub rows: usize,
     /// Rows the tables would have when complete.
     pub expected_rows: usize,
-    /// Figures left out because their trace did not run.
-    pub figures_skipped: usize,
+    /// Some figure was left out because its trace did not run (an interrupted run).
+    pub figures_incomplete: bool,
 }
 
 /// Writes every table as CSV, all of them in one Markdown file, and the figures.
@@ -183,7 +183,6 @@ pub fn write(plan: &Plan, results: &Results, dir: &Path) -> Result<Written, Expe
         }
     }
     let figures = (plan.figures)(plan, results);
-    let expected = plan.traces.len();
     if !figures.is_empty() {
         md.push_str("\n## Figures\n\n");
     }
@@ -195,14 +194,7 @@ pub fn write(plan: &Plan, results: &Results, dir: &Path) -> Result<Written, Expe
         let _ = writeln!(md, "![{}]({file})\n", fig.title);
         w.files.push(path);
     }
-    if results
-        .records
-        .iter()
-        .zip(plan.jobs())
-        .any(|(r, j)| r.is_none() && matches!(j, super::Job::Trace { .. }))
-    {
-        w.figures_skipped = expected;
-    }
+    w.figures_incomplete = results.missing_traces() > 0;
     let path = dir.join(format!("{}.md", plan.name));
     write_atomic(&path, md.as_bytes())?;
     w.files.push(path);

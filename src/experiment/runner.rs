@@ -544,7 +544,7 @@ fn finish_line(r: &RunReport) {
             r.name,
             w.rows,
             w.expected_rows,
-            if w.figures_skipped > 0 {
+            if w.figures_incomplete {
                 ", figures incomplete"
             } else {
                 ""

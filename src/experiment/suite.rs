@@ -10,6 +10,7 @@ use toml::{Table, Value};
 
 use super::report::{mean, over, std, Field};
 use super::{Cell, Params, Plan, Results, RunRecord, TableSpec, Trace, TraceJob};
+use crate::config::Config;
 use crate::figure::{Figure, Panel, Series, Stroke};
 
 /// One experiment's entry: name, one line for `--list`, and its plan builder.
@@ -381,16 +382,10 @@ fn mbpc_figures(plan: &Plan, res: &Results) -> Vec<(String, Figure)> {
             },
         ));
     }
-    if let Some(b) = res.trace(plan, "caseB") {
-        let cfg = plan
-            .traces
-            .iter()
-            .find(|t| t.id == "caseB")
-            .map(|t| t.config.as_str())
-            .unwrap_or_default();
+    if let (Some(b), Some(cfg)) = (res.trace(plan, "caseB"), trace_config(plan, "caseB")) {
         let predicted = realigned_prediction(
             b,
-            cfg,
+            &cfg,
             16,
             |tr, k| {
                 ["theta", "phi", "theta_dot", "phi_dot"]
@@ -419,20 +414,28 @@ fn mbpc_figures(plan: &Plan, res: &Results) -> Vec<(String, Figure)> {
     out
 }
 
+/// The configuration of trace `id`, parsed (every trace's configuration passed the same
+/// parse when it ran).
+fn trace_config(plan: &Plan, id: &str) -> Option<Config> {
+    let t = plan.traces.iter().find(|t| t.id == id)?;
+    Config::parse(
+        &t.config,
+        std::path::Path::new(&format!("{}[{id}].toml", plan.name)),
+    )
+    .ok()
+}
+
 /// The prediction model's θ between realignments: at every H-th sample the model state
 /// is set from `state(trace, k)`, then integrated with the applied input column
 /// `input` (row k's value holds over [t_k, t_k+1)), as the MPC's predictor does with
 /// the committed samples.
 fn realigned_prediction(
     tr: &Trace,
-    config: &str,
+    cfg: &Config,
     h: usize,
     state: impl Fn(&Trace, usize) -> Vec<f64>,
     input: &str,
 ) -> Vec<(f64, f64)> {
-    let Ok(cfg) = crate::config::Config::parse(config, std::path::Path::new("trace.toml")) else {
-        return Vec::new();
-    };
     let Some(spec) = cfg.model.as_ref() else {
         return Vec::new();
     };
@@ -455,6 +458,8 @@ fn realigned_prediction(
 // ---------------------------------------------------------------- lab
 
 const LAB_HS: [u32; 4] = [2, 4, 8, 16];
+/// The lab's traces with the pendulum bounds (the daemon's default job), one per H.
+const BOUNDED_IDS: [&str; 4] = ["H2", "H4", "H8", "H16"];
 /// The lab's traces without the pendulum bounds (the chapter's own setting).
 const FREE_IDS: [&str; 4] = [
     "H2-unbounded",
@@ -494,14 +499,13 @@ fn lab(p: Params) -> Plan {
         }
     }
     let d = secs(&p, 10.0);
-    let ids = ["H2", "H4", "H8", "H16"];
     Plan {
         name: "lab",
         params: p,
         cells,
         traces: LAB_HS
             .iter()
-            .zip(ids)
+            .zip(BOUNDED_IDS)
             .map(|(h, id)| TraceJob {
                 id,
                 config: lab_cfg(*h, true).text(),
@@ -535,7 +539,7 @@ fn lab(p: Params) -> Plan {
 
 fn lab_figures(plan: &Plan, res: &Results) -> Vec<(String, Figure)> {
     let mut out = Vec::new();
-    let ids = ["H2", "H4", "H8", "H16"];
+    let ids = BOUNDED_IDS;
     let traces: Vec<&Trace> = ids.iter().filter_map(|id| res.trace(plan, id)).collect();
     let unbounded: Vec<&Trace> = FREE_IDS
         .iter()
@@ -582,10 +586,10 @@ fn lab_figures(plan: &Plan, res: &Results) -> Vec<(String, Figure)> {
         },
     ));
     let h16 = traces[3];
-    let cfg = &plan.traces[3].config;
-    let ts = crate::config::Config::parse(cfg, std::path::Path::new("lab.toml"))
-        .map(|c| c.timing.sample_period())
-        .unwrap_or(f64::NAN);
+    let Some(cfg) = trace_config(plan, BOUNDED_IDS[3]) else {
+        return out;
+    };
+    let ts = cfg.timing.sample_period();
     let sp = h16.column("setpoint");
     // φ̇_d as the servo integrates it: row k's φ̈_d holds over one sample.
     let mut phid_dot = vec![0.0; sp.len()];
@@ -594,7 +598,7 @@ fn lab_figures(plan: &Plan, res: &Results) -> Vec<(String, Figure)> {
     }
     let predicted = realigned_prediction(
         h16,
-        cfg,
+        &cfg,
         16,
         |tr, k| {
             vec![
@@ -921,7 +925,14 @@ const EA_ROLLOUTS: (u32, u32) = (20, 18);
 
 /// The comparison on `base`, whose interval is `per_tc` samples: cycles are counted per
 /// T_s as the chapter's Tables 6 and 13 do.
-fn versus(p: Params, name: &'static str, base: fn() -> Edit, per_tc: u32, duration: f64) -> Plan {
+fn versus(
+    p: Params,
+    name: &'static str,
+    base: fn() -> Edit,
+    per_tc: u32,
+    duration: f64,
+    figures: fn(&Plan, &Results) -> Vec<(String, Figure)>,
+) -> Plan {
     let mut cells = Vec::new();
     for method in ["ea", "grad"] {
         for c in CYCLES {
@@ -955,7 +966,6 @@ fn versus(p: Params, name: &'static str, base: fn() -> Edit, per_tc: u32, durati
             ));
         }
     }
-    let per = f64::from(per_tc);
     Plan {
         name,
         params: p,
@@ -994,7 +1004,7 @@ fn versus(p: Params, name: &'static str, base: fn() -> Edit, per_tc: u32, durati
                 },
             },
         ],
-        figures: if per == 1.0 { versus_figure_beam } else { versus_figure_robot },
+        figures,
     }
 }
 
@@ -1049,11 +1059,25 @@ fn versus_figure(plan: &Plan, res: &Results, what: &str, unit: &str) -> Vec<(Str
 }
 
 fn ea_vs_grad_beam(p: Params) -> Plan {
-    versus(p, "ea-vs-grad-beam", || mbpc("A", 1, 1), 1, 10.0)
+    versus(
+        p,
+        "ea-vs-grad-beam",
+        || mbpc("A", 1, 1),
+        1,
+        10.0,
+        versus_figure_beam,
+    )
 }
 
 fn ea_vs_grad_robot(p: Params) -> Plan {
-    versus(p, "ea-vs-grad-robot", || robot_cfg(2), 2, 16.0)
+    versus(
+        p,
+        "ea-vs-grad-robot",
+        || robot_cfg(2),
+        2,
+        16.0,
+        versus_figure_robot,
+    )
 }
 
 #[cfg(test)]
@@ -1098,7 +1122,7 @@ mod tests {
         };
         let pred = realigned_prediction(
             &tr,
-            &cfg,
+            &c,
             16,
             |tr, k| {
                 ["theta", "phi", "theta_dot", "phi_dot"]
