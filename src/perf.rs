@@ -31,9 +31,6 @@ pub enum PerfError {
     /// The MPC could not be set up.
     #[error(transparent)]
     Problem(#[from] crate::mpc::problem::ProblemError),
-    /// An EA thread panicked (a bug).
-    #[error("an EA thread panicked")]
-    Panicked,
     /// The C reference could not be run or read.
     #[error("reference {path}: {message}")]
     Reference {
@@ -49,7 +46,7 @@ pub enum PerfError {
 pub struct Options {
     /// Seconds per measured figure.
     pub seconds: f64,
-    /// Threads running the EA at once, each its own planner.
+    /// Islands searching at once (`[mpc] threads`).
     pub threads: usize,
     /// Generations per interval (default: the configuration's K).
     pub generations: Option<u32>,
@@ -193,12 +190,13 @@ fn plain(spec: &PlantSpec, mpc: &crate::mpc::MpcSpec, x0: &[f64], ts: f64, s: f6
 }
 
 struct EaFigures {
+    /// All islands'.
     rollouts_per_s: f64,
     generations_per_s: f64,
     intervals: u64,
 }
 
-/// Plans interval after interval with K generations on one planner for `seconds`.
+/// Plans interval after interval with K generations (on every island) for `seconds`.
 fn ea_loop(
     cfg: &Config,
     mpc: &crate::mpc::MpcSpec,
@@ -302,24 +300,11 @@ pub fn optimizer(cfg: &Config, opts: &Options) -> Result<Value, PerfError> {
     let plain_rps = plain(&model_spec, mpc, &x0, cfg.timing.sample_period(), s);
     let problem_rps = problem_loop(cfg, mpc, s)?;
     let threads = opts.threads.max(1);
-    let figures: Vec<Result<EaFigures, PerfError>> = std::thread::scope(|sc| {
-        let handles: Vec<_> = (0..threads)
-            .map(|i| sc.spawn(move || ea_loop(cfg, mpc, k, 1 + i as u64, s)))
-            .collect();
-        handles
-            .into_iter()
-            .map(|h| h.join().unwrap_or(Err(PerfError::Panicked)))
-            .collect()
-    });
-    let mut ea_rps = 0.0;
-    let mut gps = 0.0;
-    let mut intervals = 0;
-    for f in figures {
-        let f = f?;
-        ea_rps += f.rollouts_per_s;
-        gps += f.generations_per_s;
-        intervals += f.intervals;
-    }
+    // More threads are the island model, as `[mpc] threads` runs it.
+    let mut islands = mpc.clone();
+    islands.threads = threads;
+    let f = ea_loop(cfg, &islands, k, 1, s)?;
+    let (ea_rps, gps, intervals) = (f.rollouts_per_s, f.generations_per_s, f.intervals);
     let c_after = reference_path.map(|p| reference(p, s)).transpose()?;
     let c = match (c_before, c_after) {
         (Some(a), Some(b)) => Some(0.5 * (a + b)),
@@ -347,6 +332,7 @@ pub fn optimizer(cfg: &Config, opts: &Options) -> Result<Value, PerfError> {
         "ratio": per_core / plain_rps,
         "generations_per_s": gps,
         "intervals": intervals,
+        "ms_per_interval": 1e3 * s / intervals.max(1) as f64,
         "bookkeeping_fraction": bookkeeping,
         "c_rollouts_per_s": c,
         "ea_over_c": c.map(|c| per_core / c),

@@ -267,3 +267,40 @@ fn memetic_is_never_worse_than_its_ea_and_damps_the_beam() {
         out.summary.mean_error
     );
 }
+
+#[test]
+fn islands_repeat_by_seed_and_thread_count_and_one_island_is_the_ea() {
+    let base = config_text("beam-mbpc.toml");
+    let with = |t: u32| base.replace("[mpc]\n", &format!("[mpc]\nthreads = {t}\n"));
+    assert_ne!(with(2), base, "the key went in");
+    let plain = run_text(&base, 4.0, 3);
+    let one = run_text(&with(1), 4.0, 3);
+    assert_eq!(plain.rows, one.rows, "one island is the plain EA");
+    let a = run_text(&with(2), 4.0, 3);
+    let b = run_text(&with(2), 4.0, 3);
+    assert_eq!(a.rows, b.rows, "two islands repeat by seed");
+    assert_ne!(a.rows, plain.rows, "the second island changes the search");
+    // Each island runs K generations: the work per interval doubles.
+    let (g1, g2) = (
+        plain.plans.generations_per_interval(),
+        a.plans.generations_per_interval(),
+    );
+    assert!((g2 - 2.0 * g1).abs() < 1e-9, "{g1} {g2}");
+    let err = |o: &Outcome| {
+        let e = column(o, "theta");
+        e.iter().map(|v| v.abs()).sum::<f64>() / e.len() as f64
+    };
+    // The best of two islands damps at least as well, with slack for one seed's luck.
+    assert!(err(&a) < 1.1 * err(&plain), "{} {}", err(&a), err(&plain));
+}
+
+#[test]
+fn islands_refuse_the_gradient_baseline() {
+    let text = config_text("beam-mbpc.toml")
+        .replace("optimizer = \"ea\"", "optimizer = \"grad\"")
+        .replace("[mpc]\n", "[mpc]\nthreads = 2\n");
+    let e = Config::parse(&text, Path::new("grad.toml"))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("mpc.threads") && e.contains("grad.toml:"), "{e}");
+}

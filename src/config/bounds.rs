@@ -401,6 +401,8 @@ fn check_mpc(m: &MpcSpec, cfg: &Config, src: &Source<'_>) -> Result<(), ConfigEr
     let bytes = ea.map_or(0.0, |e| {
         e.population as f64 * (3.0 * 4.0 * genes + 6.0 * 8.0)
     }) + grad.map_or(0.0, |_| 8.0 * 8.0 * genes);
+    // Every island has all of it.
+    let bytes = bytes * m.threads as f64;
     if bytes > MEMORY_BUDGET {
         return Err(src.key(
             if ea.is_some() {
@@ -526,7 +528,8 @@ fn rollout_len(m: &MpcSpec) -> f64 {
 /// RK4 steps of the prediction model per simulated second on the virtual clock.
 fn sim_work(m: &MpcSpec, ts: f64) -> f64 {
     // A rollout budget caps an interval's rollouts whatever K allows.
-    let rollouts = (f64::from(m.generations) * candidates(m))
+    // Every island runs K generations; a budget is shared among them.
+    let rollouts = (f64::from(m.generations) * candidates(m) * m.threads as f64)
         .min(m.rollout_budget.map_or(f64::INFINITY, f64::from));
     rollouts * rollout_len(m) * (ts / m.model_substep).ceil() / (ts * f64::from(m.interval))
 }

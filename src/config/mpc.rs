@@ -12,6 +12,7 @@ use super::raw::{
 use super::source::{ConfigError, Source};
 use crate::mpc::ea::{EaSettings, RandomRegion};
 use crate::mpc::grad::GradSettings;
+use crate::mpc::islands::MAX_THREADS;
 use crate::mpc::memetic::MemeticSettings;
 use crate::mpc::problem::{
     Cost, IncrementTerm, InnerPrediction, InputBlock, Norm, Output, PenaltyTerm, Reference,
@@ -82,6 +83,24 @@ pub(super) fn mpc_spec(
     let inner = inner(&c, servo, ts)?;
     let realign = realign(&c, servo)?;
     let optimizer = optimizer(&c)?;
+    let threads = match &mpc.threads {
+        None => 1,
+        Some(t) => {
+            let n = *t.get_ref() as usize;
+            if !(1..=MAX_THREADS).contains(&n) {
+                return Err(src.at(t, "mpc.threads", format!("must be in 1..={MAX_THREADS}")));
+            }
+            if n > 1 && matches!(optimizer, OptimizerSpec::Grad(_)) {
+                return Err(src.at(
+                    t,
+                    "mpc.threads",
+                    "islands need optimizer = \"ea\" or \"memetic\": the gradient baseline \
+                     is deterministic, so every island would find the same point",
+                ));
+            }
+            n
+        }
+    };
 
     Ok(MpcSpec {
         model: m.clone(),
@@ -91,6 +110,7 @@ pub(super) fn mpc_spec(
         interval,
         generations,
         rollout_budget: mpc.rollout_budget,
+        threads,
         setpoint: mpc.setpoint,
         feedback: mpc.feedback,
         realign,

@@ -474,6 +474,8 @@ pub struct RawMpc {
     pub generations: Option<Spanned<u32>>,
     /// At most this many rollouts per T_c (an equal-budget comparison).
     pub rollout_budget: Option<u32>,
+    /// Islands searching at once (the island model; 1: the optimizer alone).
+    pub threads: Option<Spanned<u32>>,
     /// How the servo reads the sequence.
     #[serde(default)]
     pub setpoint: SetpointKind,

@@ -123,3 +123,71 @@ pub fn kernel_is_preempt_rt() -> bool {
             .contains("PREEMPT_RT")
     }
 }
+
+/// The calling thread's scheduling: policy, priority and the CPUs it may run on, so that
+/// helper threads (the optimizer's islands) can be given the same.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Placement {
+    policy: libc::c_int,
+    priority: libc::c_int,
+    /// The CPUs the thread may run on.
+    pub cpus: Vec<usize>,
+}
+
+/// Reads the calling thread's [`Placement`].
+pub fn current_placement() -> Placement {
+    // SAFETY: sched_getscheduler/sched_getparam/sched_getaffinity on the calling thread
+    // (pid 0) write only into the zeroed plain-data structs they are given.
+    unsafe {
+        let policy = libc::sched_getscheduler(0).max(libc::SCHED_OTHER);
+        let mut param: libc::sched_param = std::mem::zeroed();
+        let priority = if libc::sched_getparam(0, &mut param) == 0 {
+            param.sched_priority
+        } else {
+            0
+        };
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        let mut cpus = Vec::new();
+        if libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut set) == 0 {
+            for c in 0..libc::CPU_SETSIZE as usize {
+                if libc::CPU_ISSET(c, &set) {
+                    cpus.push(c);
+                }
+            }
+        }
+        Placement {
+            policy,
+            priority,
+            cpus,
+        }
+    }
+}
+
+/// Gives the calling thread `like`'s policy and priority and pins it to `cpu`. Returns
+/// what it did, or why a step was refused (the thread then keeps what it had).
+pub fn place_current_thread(like: &Placement, cpu: Option<usize>) -> Result<String, String> {
+    let mut done = Vec::new();
+    if like.policy != libc::SCHED_OTHER {
+        let param = libc::sched_param {
+            sched_priority: like.priority,
+        };
+        // SAFETY: sched_setscheduler on the calling thread reads the param it is given.
+        if unsafe { libc::sched_setscheduler(0, like.policy, &param) } != 0 {
+            return Err(format!(
+                "real-time priority {} refused ({})",
+                like.priority,
+                std::io::Error::last_os_error()
+            ));
+        }
+        done.push(format!("priority {}", like.priority));
+    }
+    if let Some(c) = cpu {
+        pin(&[c])?;
+        done.push(format!("CPU {c}"));
+    }
+    Ok(if done.is_empty() {
+        "normal scheduling, unpinned".into()
+    } else {
+        done.join(", ")
+    })
+}

@@ -113,6 +113,9 @@ pub struct Ea {
     scratch_cost: Vec<f64>,
     scratch_err: Vec<f64>,
     order: Vec<usize>,
+    /// Another island's best chromosome, kept as one more heir at the next interval.
+    immigrant: Vec<i32>,
+    has_immigrant: bool,
     /// Genes at the front of each block that are committed (pinned horizon).
     pinned: usize,
     alpha: f64,
@@ -144,6 +147,8 @@ impl Ea {
             scratch_cost: vec![0.0; n],
             scratch_err: vec![0.0; n],
             order: (0..n).collect(),
+            immigrant: vec![0; g],
+            has_immigrant: false,
             pinned: 0,
             alpha: 1.0,
             initialised: false,
@@ -212,11 +217,18 @@ impl Ea {
     ) {
         let (g, n, h) = (self.genes, self.s.population, self.horizon);
         self.pinned = pinned.min(h);
-        let heirs = if self.initialised {
+        let mut heirs = if self.initialised {
             self.s.heirs.min(n)
         } else {
             0
         };
+        if std::mem::take(&mut self.has_immigrant) && self.initialised {
+            // After this island's own heirs, so that its best stays first and an
+            // island model of one is the plain EA, bit for bit.
+            let slot = heirs.min(n - 1);
+            self.pop[slot * g..(slot + 1) * g].copy_from_slice(&self.immigrant);
+            heirs = slot + 1;
+        }
         for c in 0..heirs {
             let row = &mut self.pop[c * g..(c + 1) * g];
             for b in 0..self.blocks {
@@ -263,6 +275,14 @@ impl Ea {
             self.cost[c] = f64::INFINITY;
         }
         self.initialised = true;
+    }
+
+    /// Receives another island's best chromosome (the island model's migration): at the
+    /// next [`Ea::start_interval`] it is shifted like this island's heirs and kept as
+    /// one more of them, replacing the worst heir when every place is one.
+    pub fn immigrate(&mut self, genes: &[i32]) {
+        self.immigrant.copy_from_slice(genes);
+        self.has_immigrant = true;
     }
 
     /// Encodes the committed increments into the pinned genes of every chromosome, then

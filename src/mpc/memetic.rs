@@ -61,6 +61,17 @@ impl Memetic {
     }
 }
 
+impl Memetic {
+    /// The EA half (its best chromosome holds the refinement when that was better).
+    pub fn ea(&self) -> &Ea {
+        &self.ea
+    }
+    /// The EA half, for migration.
+    pub fn ea_mut(&mut self) -> &mut Ea {
+        &mut self.ea
+    }
+}
+
 impl Optimizer for Memetic {
     fn start_interval(&mut self, problem: &Problem, start: &Start, shift: usize, pinned: usize) {
         self.ea.start_interval(problem, start, shift, pinned);

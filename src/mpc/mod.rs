@@ -7,6 +7,7 @@
 
 pub mod ea;
 pub mod grad;
+pub mod islands;
 pub mod memetic;
 pub mod planner;
 pub mod problem;
@@ -52,6 +53,8 @@ pub struct MpcSpec {
     pub generations: u32,
     /// Rollouts per T_c at most, on either clock.
     pub rollout_budget: Option<u32>,
+    /// Islands searching at once (1: the optimizer alone).
+    pub threads: usize,
     /// How the servo reads the sequence.
     pub setpoint: SetpointKind,
     /// Realignment or output correction.

@@ -10,6 +10,7 @@ use evompc_drivers::{Measurement, MAX_AXES};
 
 use super::ea::Ea;
 use super::grad::Grad;
+use super::islands::{Islands, Member};
 use super::memetic::Memetic;
 use super::problem::{Output, Problem, ProblemError, Start};
 use super::search::{Limits, Optimizer, Status};
@@ -118,6 +119,40 @@ pub fn realign(spec: &MpcSpec, meas: &Measurement, servo: &Servo, x: &mut [f64])
     }
 }
 
+fn build_problem(spec: &MpcSpec, ts: f64) -> Result<Problem, ProblemError> {
+    Problem::new(
+        spec.model.clone(),
+        spec.model_substep,
+        ts,
+        spec.blocks.clone(),
+        spec.cost.clone(),
+        spec.inner.clone(),
+    )
+}
+
+fn island(o: &OptimizerSpec, problem: &Problem, seed: u64) -> Result<Member, ProblemError> {
+    Ok(match o {
+        OptimizerSpec::Ea(e) => {
+            Member::Ea(Box::new(Ea::new(problem, *e, seed).map_err(ProblemError)?))
+        }
+        OptimizerSpec::Memetic(m) => Member::Memetic(Box::new(
+            Memetic::new(problem, *m, seed).map_err(ProblemError)?,
+        )),
+        OptimizerSpec::Grad(_) => {
+            return Err(ProblemError(
+                "islands need an evolutionary optimizer: the gradient baseline is \
+                 deterministic, every island would find the same point"
+                    .into(),
+            ))
+        }
+    })
+}
+
+/// Island `i`'s seed: island 0 keeps the run's, so one island is the plain optimizer.
+fn island_seed(seed: u64, i: usize) -> u64 {
+    seed.wrapping_add((i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15))
+}
+
 /// One interval's planning: problem, optimizer, and the state carried between intervals.
 pub struct Planner {
     spec: MpcSpec,
@@ -155,30 +190,35 @@ impl Planner {
         let n = model.state_dim();
         let outputs = model.output_names().len();
         let m = model.input_dim();
-        let problem = Problem::new(
-            model,
-            spec.model_substep,
-            ts,
-            spec.blocks.clone(),
-            spec.cost.clone(),
-            spec.inner.clone(),
-        )?;
-        let opt: Box<dyn Optimizer> = match &spec.optimizer {
-            OptimizerSpec::Ea(s) => Box::new(Ea::new(&problem, *s, seed).map_err(ProblemError)?),
-            OptimizerSpec::Grad(s) => Box::new(Grad::new(&problem, *s)),
-            OptimizerSpec::Memetic(s) => {
+        let problem = build_problem(spec, ts)?;
+        let tracks = spec.cost.track.len();
+        let start = Start {
+            x: vec![0.0; n],
+            u_prev: vec![0.0; m],
+            t: 0.0,
+            tau_prev: vec![0.0; m],
+            output_offset: vec![0.0; tracks],
+        };
+        let opt: Box<dyn Optimizer> = match (&spec.optimizer, spec.threads) {
+            (OptimizerSpec::Ea(s), 1) => {
+                Box::new(Ea::new(&problem, *s, seed).map_err(ProblemError)?)
+            }
+            (OptimizerSpec::Grad(s), 1) => Box::new(Grad::new(&problem, *s)),
+            (OptimizerSpec::Memetic(s), 1) => {
                 Box::new(Memetic::new(&problem, *s, seed).map_err(ProblemError)?)
             }
+            (o, threads) => {
+                let members = (0..threads)
+                    .map(|i| island(o, &problem, island_seed(seed, i)))
+                    .collect::<Result<Vec<_>, _>>()?;
+                let problems = (1..threads)
+                    .map(|_| build_problem(spec, ts))
+                    .collect::<Result<Vec<_>, _>>()?;
+                Box::new(Islands::new(members, problems, &start).map_err(ProblemError)?)
+            }
         };
-        let tracks = spec.cost.track.len();
         Ok(Planner {
-            start: Start {
-                x: vec![0.0; n],
-                u_prev: vec![0.0; m],
-                t: 0.0,
-                tau_prev: vec![0.0; m],
-                output_offset: vec![0.0; tracks],
-            },
+            start,
             committed: vec![0.0; spec.interval as usize * m],
             du: vec![0.0; problem.genes()],
             parallel: Start {
@@ -197,6 +237,12 @@ impl Planner {
             problem,
             spec: spec.clone(),
         })
+    }
+
+    /// Gives the optimizer's helper threads (islands) the calling thread's priority and
+    /// CPUs; call once from the thread that will plan.
+    pub fn place_helpers(&mut self) -> Vec<Result<String, String>> {
+        self.opt.place_helpers()
     }
 
     /// The spec.

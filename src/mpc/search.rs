@@ -116,4 +116,10 @@ pub trait Optimizer: Send {
     fn solve(&mut self, problem: &mut Problem, start: &Start, limits: &Limits) -> Status;
     /// The best sequence's increments Δu, block after block (`problem.genes()` values).
     fn best_increments(&self, problem: &Problem, out: &mut [f64]);
+    /// Gives the optimizer's helper threads, if it has any, the calling thread's
+    /// priority and CPUs (called once, on the thread that will run the searches);
+    /// one line per helper says what it got or why not.
+    fn place_helpers(&mut self) -> Vec<Result<String, String>> {
+        Vec::new()
+    }
 }

@@ -195,6 +195,13 @@ impl OptimizerSide {
     /// when cancelled or when the servo side is gone; a panic is the only other way out.
     pub fn run(mut self) -> OptimizerExit {
         let _ = self.me.set(std::thread::current());
+        // Here, not at construction: this thread has its priority and CPUs by now.
+        for (i, placed) in self.planner.place_helpers().into_iter().enumerate() {
+            match placed {
+                Ok(how) => tracing::info!("optimizer island {}: {how}", i + 1),
+                Err(why) => tracing::warn!("optimizer island {}: {why}; it runs as it was", i + 1),
+            }
+        }
         // Instant and CLOCK_MONOTONIC are the same clock on Linux; pair them once.
         let origin = (Instant::now(), now_ns());
         loop {

@@ -1,0 +1,88 @@
+//! The island model allocates nothing after construction, on any of its threads: a
+//! counting global allocator counts every thread's allocations while the planner runs
+//! 100 generations per interval. This binary holds this one test, so that nothing else
+//! runs while the process-wide count is on.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+
+use evompc::config::{Config, ControllerSpec};
+use evompc::mpc::planner::{Planner, Schedule, Snapshot};
+use evompc::mpc::Limits;
+
+struct Counting;
+
+static COUNTING: AtomicBool = AtomicBool::new(false);
+static COUNT: AtomicU64 = AtomicU64::new(0);
+
+fn bump() {
+    if COUNTING.load(Ordering::Relaxed) {
+        COUNT.fetch_add(1, Ordering::Relaxed);
+    }
+}
+
+// SAFETY: forwards to the system allocator; only counts.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        bump();
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        bump();
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        bump();
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+#[test]
+fn islands_do_not_allocate_over_a_hundred_generations() {
+    for name in ["beam-mbpc.toml", "beam-shaper.toml", "robot-mpc.toml"] {
+        for optimizer in ["ea", "memetic"] {
+            let text = std::fs::read_to_string(
+                Path::new(env!("CARGO_MANIFEST_DIR"))
+                    .join("config")
+                    .join(name),
+            )
+            .unwrap()
+            .replace(
+                "optimizer = \"ea\"",
+                &format!("optimizer = \"{optimizer}\"\nthreads = 2"),
+            );
+            let cfg = Config::parse(&text, Path::new(name)).unwrap();
+            let ControllerSpec::Mpc(spec) = &cfg.controller else {
+                panic!("{name} has no MPC");
+            };
+            assert_eq!(spec.threads, 2, "{name}: the key reached the spec");
+            let ts = cfg.timing.sample_period();
+            let mut planner = Planner::new(spec, ts, 7).unwrap();
+            let mut snap = Snapshot::empty();
+            snap.x[..cfg.plant.initial.len()].copy_from_slice(&cfg.plant.initial);
+            let mut out = Schedule::with_capacity(planner.plan_len(), spec.blocks.len());
+            let limits = Limits::generations(100);
+            COUNT.store(0, Ordering::Relaxed);
+            COUNTING.store(true, Ordering::Relaxed);
+            let mut generations = 0;
+            for i in 0..5u64 {
+                snap.k = i * u64::from(spec.interval);
+                snap.t = snap.k as f64 * ts;
+                generations += planner.plan(&snap, &limits, &mut out).generations;
+            }
+            COUNTING.store(false, Ordering::Relaxed);
+            // Two islands, each 100 generations (+ 2 refinement steps for memetic).
+            let expected = if optimizer == "memetic" { 1020 } else { 1000 };
+            assert_eq!(generations, expected, "{name} {optimizer}");
+            assert_eq!(
+                COUNT.load(Ordering::Relaxed),
+                0,
+                "{name} {optimizer}: allocations during the search, on any thread"
+            );
+        }
+    }
+}
