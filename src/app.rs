@@ -91,6 +91,8 @@ pub struct Overrides {
     pub plant: Option<(Box<dyn Model>, Vec<f64>)>,
     /// The outer controller, instead of `[controller]`.
     pub outer: Option<Box<dyn Outer>>,
+    /// The MPC's optimizer, instead of `[mpc] optimizer` (a peer method).
+    pub optimizer: Option<crate::mpc::planner::OptimizerFactory>,
 }
 
 /// The simulated driver of `cfg`, with the plant override if any.
@@ -135,7 +137,10 @@ pub fn assemble<E: EventSink>(
         (None, ControllerSpec::Pd { reference }) => Box::new(ConstantReference::new(reference)),
         (None, ControllerSpec::Mpc(spec)) => {
             interval = u64::from(spec.interval);
-            let planner = Planner::new(spec, ts, cfg.seed)?;
+            let planner = match overrides.optimizer {
+                Some(make) => Planner::with_optimizer(spec, ts, make)?,
+                None => Planner::new(spec, ts, cfg.seed)?,
+            };
             let plan_len = planner.plan_len();
             let link: Box<dyn PlanLink> = match planning {
                 Planning::Inline => Box::new(InlineLink::new(planner, spec.generations)),

@@ -144,6 +144,13 @@ impl Simulation {
         self
     }
 
+    /// Replaces the MPC's optimizer with one `make` builds for the problem: a peer
+    /// method on the same loop and clock (`tests/benches/peer.rs`).
+    pub fn with_optimizer(mut self, make: crate::mpc::planner::OptimizerFactory) -> Self {
+        self.overrides.optimizer = Some(make);
+        self
+    }
+
     /// Runs for `opts.duration` simulated seconds.
     pub fn run(self, opts: &RunOptions) -> Result<Outcome, SimError> {
         let Simulation { cfg, overrides } = self;

@@ -119,6 +119,35 @@ pub fn realign(spec: &MpcSpec, meas: &Measurement, servo: &Servo, x: &mut [f64])
     }
 }
 
+/// The optimizer `[mpc]` asks for, as islands when `threads` > 1.
+fn configured(
+    spec: &MpcSpec,
+    problem: &Problem,
+    start: &Start,
+    seed: u64,
+    ts: f64,
+) -> Result<Box<dyn Optimizer>, ProblemError> {
+    Ok(match (&spec.optimizer, spec.threads) {
+        (OptimizerSpec::Ea(s), 1) => Box::new(Ea::new(problem, *s, seed).map_err(ProblemError)?),
+        (OptimizerSpec::Grad(s), 1) => Box::new(Grad::new(problem, *s)),
+        (OptimizerSpec::Memetic(s), 1) => {
+            Box::new(Memetic::new(problem, *s, seed).map_err(ProblemError)?)
+        }
+        (o, threads) => {
+            let members = (0..threads)
+                .map(|i| island(o, problem, island_seed(seed, i)))
+                .collect::<Result<Vec<_>, _>>()?;
+            let problems = (1..threads)
+                .map(|_| build_problem(spec, ts))
+                .collect::<Result<Vec<_>, _>>()?;
+            Box::new(Islands::new(members, problems, start).map_err(ProblemError)?)
+        }
+    })
+}
+
+/// Builds an optimizer for a problem (see [`Planner::with_optimizer`]).
+pub type OptimizerFactory = Box<dyn FnOnce(&Problem) -> Box<dyn Optimizer> + Send>;
+
 fn build_problem(spec: &MpcSpec, ts: f64) -> Result<Problem, ProblemError> {
     Problem::new(
         spec.model.clone(),
@@ -180,6 +209,26 @@ impl std::fmt::Debug for Planner {
 impl Planner {
     /// A planner for `spec` at sample period `ts`, optimizer seeded with `seed`.
     pub fn new(spec: &MpcSpec, ts: f64, seed: u64) -> Result<Self, ProblemError> {
+        Self::build(spec, ts, seed, None)
+    }
+
+    /// A planner whose optimizer `make` builds for the problem instead of `[mpc]
+    /// optimizer`: a peer method (tests/benches/peer.rs runs PANOC this way) in the same
+    /// loop, on the same clock.
+    pub fn with_optimizer(
+        spec: &MpcSpec,
+        ts: f64,
+        make: OptimizerFactory,
+    ) -> Result<Self, ProblemError> {
+        Self::build(spec, ts, 0, Some(make))
+    }
+
+    fn build(
+        spec: &MpcSpec,
+        ts: f64,
+        seed: u64,
+        make: Option<OptimizerFactory>,
+    ) -> Result<Self, ProblemError> {
         let model = spec.model.clone();
         if model.state_dim() > 2 * MAX_AXES || spec.interval as usize > MAX_COMMIT {
             return Err(ProblemError(format!(
@@ -199,23 +248,9 @@ impl Planner {
             tau_prev: vec![0.0; m],
             output_offset: vec![0.0; tracks],
         };
-        let opt: Box<dyn Optimizer> = match (&spec.optimizer, spec.threads) {
-            (OptimizerSpec::Ea(s), 1) => {
-                Box::new(Ea::new(&problem, *s, seed).map_err(ProblemError)?)
-            }
-            (OptimizerSpec::Grad(s), 1) => Box::new(Grad::new(&problem, *s)),
-            (OptimizerSpec::Memetic(s), 1) => {
-                Box::new(Memetic::new(&problem, *s, seed).map_err(ProblemError)?)
-            }
-            (o, threads) => {
-                let members = (0..threads)
-                    .map(|i| island(o, &problem, island_seed(seed, i)))
-                    .collect::<Result<Vec<_>, _>>()?;
-                let problems = (1..threads)
-                    .map(|_| build_problem(spec, ts))
-                    .collect::<Result<Vec<_>, _>>()?;
-                Box::new(Islands::new(members, problems, &start).map_err(ProblemError)?)
-            }
+        let opt = match make {
+            Some(f) => f(&problem),
+            None => configured(spec, &problem, &start, seed, ts)?,
         };
         Ok(Planner {
             start,

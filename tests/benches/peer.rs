@@ -1,0 +1,328 @@
+//! The peer benchmark of issue 12: evompc's optimizers against PANOC (OpEn's
+//! `optimization_engine`) on the same problem, in the same run.
+//!
+//! 1. criterion: the time of one interval of mbpc case A (config/beam-mbpc.toml, H = 1,
+//!    from the plant's initial state) for the EA at K = 32, the gradient baseline at 32
+//!    steps, the memetic optimizer at K = 32, the EA and the memetic optimizer on 2
+//!    islands at K = 32, PANOC from
+//!    the warm start (32 iterations) and PANOC with 4 starts × 32 iterations.
+//! 2. quality against time: the closed loop on the virtual clock for 10 s at a ladder of
+//!    budgets per method, 3 seeds each; ē (mean |θ|) against the measured wall time per
+//!    interval of the optimizer's `solve`. Written to `target/peer/quality-vs-time.csv`
+//!    and `.png`, with ē at 2 ms per interval interpolated on each curve.
+//!
+//! Run: `cargo bench --bench peer` (about four minutes on two cores).
+//! `cargo bench --bench peer -- --quick` shortens criterion's part only.
+
+// criterion_group! generates an undocumented public function.
+#![allow(missing_docs)]
+
+#[path = "../peer/panoc.rs"]
+mod panoc;
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::Instant;
+
+use criterion::Criterion;
+use evompc::config::{Config, ControllerSpec};
+use evompc::figure::{Figure, Panel, Series, Stroke};
+use evompc::mpc::ea::Ea;
+use evompc::mpc::grad::Grad;
+use evompc::mpc::islands::{Islands, Member};
+use evompc::mpc::memetic::Memetic;
+use evompc::mpc::planner::{OptimizerFactory, Planner, Schedule, Snapshot};
+use evompc::mpc::problem::{Problem, Start};
+use evompc::mpc::{Limits, MpcSpec, Optimizer, OptimizerSpec, Status};
+use evompc::sim::{RunOptions, Simulation};
+
+fn config() -> Config {
+    Config::load(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/beam-mbpc.toml"))
+        .expect("shipped config")
+}
+
+fn spec(cfg: &Config) -> MpcSpec {
+    match &cfg.controller {
+        ControllerSpec::Mpc(s) => (**s).clone(),
+        _ => panic!("beam-mbpc.toml is an MPC config"),
+    }
+}
+
+/// The methods compared.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Method {
+    Ea,
+    Grad,
+    Memetic,
+    Islands,
+    MemeticIslands,
+    Panoc(usize),
+}
+
+impl Method {
+    fn label(self) -> String {
+        match self {
+            Method::Ea => "EA".into(),
+            Method::Grad => "gradient".into(),
+            Method::Memetic => "memetic".into(),
+            Method::Islands => "EA, 2 islands".into(),
+            Method::MemeticIslands => "memetic, 2 islands".into(),
+            Method::Panoc(1) => "PANOC, warm start".into(),
+            Method::Panoc(s) => format!("PANOC, {s} starts"),
+        }
+    }
+}
+
+fn problem_of(spec: &MpcSpec, ts: f64) -> Problem {
+    Problem::new(
+        spec.model.clone(),
+        spec.model_substep,
+        ts,
+        spec.blocks.clone(),
+        spec.cost.clone(),
+        spec.inner.clone(),
+    )
+    .expect("problem")
+}
+
+/// The optimizer of `method` for `problem`, the EA's settings from the shipped file.
+fn build(
+    method: Method,
+    spec: &MpcSpec,
+    ts: f64,
+    problem: &Problem,
+    seed: u64,
+) -> Box<dyn Optimizer> {
+    let OptimizerSpec::Ea(ea) = spec.optimizer else {
+        panic!("beam-mbpc.toml runs the EA")
+    };
+    let memetic = evompc::mpc::memetic::MemeticSettings::new(ea, Default::default());
+    match method {
+        Method::Ea => Box::new(Ea::new(problem, ea, seed).expect("ea")),
+        Method::Grad => Box::new(Grad::new(problem, Default::default())),
+        Method::Memetic => Box::new(Memetic::new(problem, memetic, seed).expect("memetic")),
+        Method::Islands | Method::MemeticIslands => {
+            let members = (0..2)
+                .map(|i| match method {
+                    Method::Islands => {
+                        Member::Ea(Box::new(Ea::new(problem, ea, seed + i).expect("ea")))
+                    }
+                    _ => Member::Memetic(Box::new(
+                        Memetic::new(problem, memetic, seed + i).expect("memetic"),
+                    )),
+                })
+                .collect();
+            let n = spec.model.state_dim();
+            let m = spec.blocks.len();
+            let start = Start {
+                x: vec![0.0; n],
+                u_prev: vec![0.0; m],
+                t: 0.0,
+                tau_prev: vec![0.0; m],
+                output_offset: vec![0.0; spec.cost.track.len()],
+            };
+            Box::new(Islands::new(members, vec![problem_of(spec, ts)], &start).expect("islands"))
+        }
+        Method::Panoc(s) => Box::new(panoc::Panoc::new(problem, s, seed)),
+    }
+}
+
+/// An optimizer whose `solve` time is added up.
+struct Timed {
+    inner: Box<dyn Optimizer>,
+    ns: Arc<AtomicU64>,
+}
+
+impl Optimizer for Timed {
+    fn start_interval(&mut self, p: &Problem, s: &Start, shift: usize, pinned: usize) {
+        self.inner.start_interval(p, s, shift, pinned)
+    }
+    fn pin(&mut self, p: &Problem, s: &Start, du: &[f64]) {
+        self.inner.pin(p, s, du)
+    }
+    fn solve(&mut self, p: &mut Problem, s: &Start, l: &Limits) -> Status {
+        let t = Instant::now();
+        let st = self.inner.solve(p, s, l);
+        self.ns
+            .fetch_add(t.elapsed().as_nanos() as u64, Ordering::Relaxed);
+        st
+    }
+    fn best_increments(&self, p: &Problem, out: &mut [f64]) {
+        self.inner.best_increments(p, out)
+    }
+}
+
+fn one_interval(c: &mut Criterion) {
+    let cfg = config();
+    let spec = spec(&cfg);
+    let ts = cfg.timing.sample_period();
+    let mut group = c.benchmark_group("one interval of mbpc case A");
+    for method in [
+        Method::Ea,
+        Method::Grad,
+        Method::Memetic,
+        Method::Islands,
+        Method::MemeticIslands,
+        Method::Panoc(1),
+        Method::Panoc(4),
+    ] {
+        let (sp, m) = (spec.clone(), method);
+        let make: OptimizerFactory = Box::new(move |p: &Problem| build(m, &sp, ts, p, 1));
+        let mut planner = Planner::with_optimizer(&spec, ts, make).expect("planner");
+        let mut snap = Snapshot::empty();
+        snap.x[..cfg.plant.initial.len()].copy_from_slice(&cfg.plant.initial);
+        let mut out = Schedule::with_capacity(planner.plan_len(), spec.blocks.len());
+        let limits = Limits::generations(32);
+        group.bench_function(method.label(), |b| {
+            b.iter(|| {
+                snap.k += 1;
+                planner.plan(&snap, &limits, &mut out)
+            })
+        });
+    }
+    group.finish();
+}
+
+struct Point {
+    method: Method,
+    budget: u32,
+    ms_per_interval: f64,
+    mean_e: f64,
+    std_e: f64,
+}
+
+fn closed_loop(cfg: &Config, method: Method, budget: u32, seed: u64) -> (f64, f64) {
+    let spec = spec(cfg);
+    let ts = cfg.timing.sample_period();
+    let ns = Arc::new(AtomicU64::new(0));
+    let (sp, theirs) = (spec.clone(), ns.clone());
+    let make: OptimizerFactory = Box::new(move |p: &Problem| {
+        Box::new(Timed {
+            inner: build(method, &sp, ts, p, seed),
+            ns: theirs,
+        }) as Box<dyn Optimizer>
+    });
+    let text = std::fs::read_to_string(&cfg.path)
+        .expect("config")
+        .replace("generations = 8", &format!("generations = {budget}"));
+    let mut c = Config::parse(&text, &cfg.path).expect("config with K");
+    c.set_seed(seed);
+    let out = Simulation::new(&c)
+        .with_optimizer(make)
+        .run(&RunOptions {
+            duration: Some(10.0),
+            ..RunOptions::default()
+        })
+        .expect("closed loop");
+    let ms = ns.load(Ordering::Relaxed) as f64 / 1e6 / out.plans.intervals.max(1) as f64;
+    (ms, out.summary.mean_error)
+}
+
+fn ladder(method: Method) -> &'static [u32] {
+    match method {
+        Method::Ea | Method::Islands | Method::Memetic | Method::MemeticIslands => {
+            &[1, 2, 4, 8, 16, 32, 64, 128]
+        }
+        Method::Grad => &[1, 2, 4, 8, 16, 32, 64],
+        Method::Panoc(1) => &[1, 2, 4, 8, 16, 32, 64, 128],
+        Method::Panoc(_) => &[1, 2, 4, 8, 16, 32],
+    }
+}
+
+/// ē at `ms` on a curve of (ms, ē) points, interpolated in log ms; `None` outside it.
+fn at_ms(points: &[(f64, f64)], ms: f64) -> Option<f64> {
+    points.windows(2).find_map(|w| {
+        let ((x0, y0), (x1, y1)) = (w[0], w[1]);
+        (x0 <= ms && ms <= x1 && x1 > x0).then(|| {
+            let f = (ms.ln() - x0.ln()) / (x1.ln() - x0.ln());
+            y0 + f * (y1 - y0)
+        })
+    })
+}
+
+fn quality_vs_time() {
+    let cfg = config();
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("target/peer");
+    std::fs::create_dir_all(&dir).expect("target/peer");
+    let methods = [
+        Method::Ea,
+        Method::Grad,
+        Method::Memetic,
+        Method::Islands,
+        Method::MemeticIslands,
+        Method::Panoc(1),
+        Method::Panoc(4),
+    ];
+    let seeds = [1u64, 2, 3];
+    let mut points = Vec::new();
+    for &m in &methods {
+        for &k in ladder(m) {
+            let runs: Vec<(f64, f64)> = seeds.iter().map(|&s| closed_loop(&cfg, m, k, s)).collect();
+            let n = runs.len() as f64;
+            let ms = runs.iter().map(|r| r.0).sum::<f64>() / n;
+            let mean = runs.iter().map(|r| r.1).sum::<f64>() / n;
+            let var = runs.iter().map(|r| (r.1 - mean).powi(2)).sum::<f64>() / (n - 1.0);
+            println!(
+                "{:<18} budget {k:>4}: {ms:>8.3} ms per interval, ē = {mean:.5} (sd {:.5})",
+                m.label(),
+                var.sqrt()
+            );
+            points.push(Point {
+                method: m,
+                budget: k,
+                ms_per_interval: ms,
+                mean_e: mean,
+                std_e: var.sqrt(),
+            });
+        }
+    }
+    let mut csv = String::from("method,budget,ms_per_interval,mean_e,std_e\n");
+    for p in &points {
+        csv += &format!(
+            "{},{},{:.6},{:.6},{:.6}\n",
+            p.method.label(),
+            p.budget,
+            p.ms_per_interval,
+            p.mean_e,
+            p.std_e
+        );
+    }
+    std::fs::write(dir.join("quality-vs-time.csv"), csv).expect("csv");
+    let mut panel = Panel::new(
+        "mbpc case A, H = 1: ē over 10 s against the optimizer's time per interval (3 seeds)",
+        "wall time of the search per interval T_c (ms, log)",
+        "ē = mean |θ| (rad)",
+    );
+    panel.log_x = true;
+    println!("\nē at 2 ms per interval (interpolated):");
+    for (i, &m) in methods.iter().enumerate() {
+        let curve: Vec<(f64, f64)> = points
+            .iter()
+            .filter(|p| p.method == m)
+            .map(|p| (p.ms_per_interval, p.mean_e))
+            .collect();
+        match at_ms(&curve, 2.0) {
+            Some(e) => println!("  {:<18} {e:.5}", m.label()),
+            None => println!("  {:<18} (2 ms is outside its ladder)", m.label()),
+        }
+        let stroke = if matches!(m, Method::Panoc(_)) {
+            Stroke::Dashed
+        } else {
+            Stroke::Solid
+        };
+        panel = panel.with(Series::line(m.label(), curve).stroked(stroke).coloured(i));
+    }
+    let png = dir.join("quality-vs-time.png");
+    Figure::stacked("Quality against time", vec![panel])
+        .save(&png)
+        .expect("figure");
+    println!("wrote {} and quality-vs-time.csv", png.display());
+}
+
+fn main() {
+    let mut c = Criterion::default().configure_from_args();
+    one_interval(&mut c);
+    c.final_summary();
+    quality_vs_time();
+}

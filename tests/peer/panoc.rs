@@ -1,0 +1,205 @@
+//! PANOC (crate `optimization_engine`, OpEn) as an evompc [`Optimizer`], for the peer
+//! benchmark and the quality-versus-time sweep: the same `Problem`, decision variables
+//! the increments Δu in the box ΔU±, amplitude bounds by the same projection the
+//! gradient baseline uses, the cost J of that projection. OpEn needs a gradient; the
+//! beam's model has no adjoint here, so it is forward differences on the `Problem`
+//! (one rollout per decision variable), the gradient baseline's own kind. Starts: the
+//! previous solution shifted (warm start), then `starts - 1` uniform random points.
+//!
+//! Invariant: the limits are honoured like evompc's optimizers do: `max_generations`
+//! is PANOC iterations per start, `max_rollouts` counts every cost evaluation, a deadline
+//! or a cancel ends the search; the best point seen is kept.
+
+use std::cell::{Cell, RefCell};
+use std::time::Instant;
+
+use evompc::mpc::problem::{Problem, Start};
+use evompc::mpc::{Limits, Optimizer, Status};
+use optimization_engine::constraints::Rectangle;
+use optimization_engine::panoc::{PANOCCache, PANOCOptimizer};
+use optimization_engine::{Problem as OpenProblem, SolverError};
+
+/// PANOC with `starts` starting points per interval.
+pub struct Panoc {
+    starts: usize,
+    z: Vec<f64>,
+    u: Vec<f64>,
+    best: Vec<f64>,
+    lo: Vec<f64>,
+    hi: Vec<f64>,
+    range: Vec<f64>,
+    trial: RefCell<Vec<f64>>,
+    cache: PANOCCache,
+    horizon: usize,
+    pinned: usize,
+    rng: u64,
+    best_cost: f64,
+    best_err: f64,
+}
+
+impl Panoc {
+    /// PANOC for `problem`, `starts` starts per interval, random starts from `seed`.
+    pub fn new(problem: &Problem, starts: usize, seed: u64) -> Self {
+        let g = problem.genes();
+        let h = problem.horizon();
+        let (mut lo, mut hi) = (vec![0.0; g], vec![0.0; g]);
+        for (b, blk) in problem.blocks().iter().enumerate() {
+            for j in 0..h {
+                lo[b * h + j] = blk.du_min;
+                hi[b * h + j] = blk.du_max;
+            }
+        }
+        let range = lo.iter().zip(&hi).map(|(l, h)| h - l).collect();
+        Panoc {
+            starts: starts.max(1),
+            z: vec![0.0; g],
+            u: vec![0.0; g],
+            best: vec![0.0; g],
+            lo,
+            hi,
+            range,
+            trial: RefCell::new(vec![0.0; g]),
+            // L-BFGS memory 5 and tolerance 1e-6: OpEn's defaults in its examples.
+            cache: PANOCCache::new(g, 1e-6, 5),
+            horizon: h,
+            pinned: 0,
+            rng: seed ^ 0x2545_f491_4f6c_dd1d,
+            best_cost: f64::INFINITY,
+            best_err: 0.0,
+        }
+    }
+
+    fn uniform(&mut self) -> f64 {
+        self.rng = self
+            .rng
+            .wrapping_mul(6_364_136_223_846_793_005)
+            .wrapping_add(1_442_695_040_888_963_407);
+        (self.rng >> 11) as f64 / (1u64 << 53) as f64
+    }
+}
+
+impl Optimizer for Panoc {
+    fn start_interval(&mut self, problem: &Problem, start: &Start, shift: usize, pinned: usize) {
+        let h = self.horizon;
+        let k = shift.min(h);
+        for b in 0..problem.inputs() {
+            let blk = &mut self.best[b * h..(b + 1) * h];
+            blk.copy_within(k.., 0);
+            blk[h - k..].fill(0.0);
+        }
+        self.pinned = pinned.min(h);
+        problem.project(&mut self.best, &start.u_prev, self.pinned);
+        self.best_cost = f64::INFINITY;
+    }
+
+    fn pin(&mut self, problem: &Problem, start: &Start, committed_du: &[f64]) {
+        let (h, p) = (self.horizon, self.pinned);
+        for b in 0..problem.inputs() {
+            for j in 0..p {
+                self.best[b * h + j] = committed_du[b * p + j];
+            }
+        }
+        problem.project(&mut self.best, &start.u_prev, p);
+    }
+
+    fn solve(&mut self, problem: &mut Problem, start: &Start, limits: &Limits) -> Status {
+        let iters = limits.max_generations.unwrap_or(u32::MAX) as usize;
+        let pinned = self.pinned;
+        let rollouts = Cell::new(0u32);
+        let mut iterations = 0u32;
+        let mut cut = false;
+        for s in 0..self.starts {
+            if s > 0 && limits.spent(rollouts.get()) {
+                cut = true;
+                break;
+            }
+            if s == 0 {
+                self.z.copy_from_slice(&self.best);
+            } else {
+                for v in 0..self.z.len() {
+                    self.z[v] = self.lo[v] + self.uniform() * self.range[v];
+                }
+                problem.project(&mut self.z, &start.u_prev, pinned);
+            }
+            // The pinned samples are fixed: a box of zero width around them.
+            let (mut lo, mut hi) = (self.lo.clone(), self.hi.clone());
+            for b in 0..problem.inputs() {
+                for j in 0..pinned {
+                    let v = b * self.horizon + j;
+                    (lo[v], hi[v]) = (self.z[v], self.z[v]);
+                }
+            }
+            let problem_cell = RefCell::new(&mut *problem);
+            let seen = RefCell::new((f64::INFINITY, 0.0, vec![0.0; self.z.len()]));
+            let eval = |z: &[f64]| -> Result<f64, SolverError> {
+                if rollouts.get() > 0 && limits.spent(rollouts.get()) {
+                    return Err(SolverError::Cost("the interval's limits are spent"));
+                }
+                let mut t = self.trial.borrow_mut();
+                t.copy_from_slice(z);
+                let mut p = problem_cell.borrow_mut();
+                p.project(&mut t, &start.u_prev, pinned);
+                let ev = p.rollout_increments(&t, start, None);
+                rollouts.set(rollouts.get() + 1);
+                let mut best = seen.borrow_mut();
+                if ev.cost < best.0 {
+                    best.0 = ev.cost;
+                    best.1 = ev.mean_abs_error;
+                    best.2.copy_from_slice(&t);
+                }
+                Ok(ev.cost)
+            };
+            let range = &self.range;
+            let cost = |z: &[f64], c: &mut f64| -> Result<(), SolverError> {
+                *c = eval(z)?;
+                Ok(())
+            };
+            let gradient = |z: &[f64], g: &mut [f64]| -> Result<(), SolverError> {
+                let base = eval(z)?;
+                let mut zz = z.to_vec();
+                for v in 0..z.len() {
+                    g[v] = 0.0;
+                    if v % self.horizon < pinned {
+                        continue;
+                    }
+                    let step = 1e-4 * range[v];
+                    zz[v] = z[v] + step;
+                    g[v] = (eval(&zz)? - base) / step;
+                    zz[v] = z[v];
+                }
+                Ok(())
+            };
+            let bounds = Rectangle::new(Some(&lo), Some(&hi));
+            let open = OpenProblem::new(&bounds, gradient, cost);
+            let mut solver = PANOCOptimizer::new(open, &mut self.cache).with_max_iter(iters);
+            if let Some(d) = limits.deadline {
+                solver = solver.with_max_duration(d.saturating_duration_since(Instant::now()));
+            }
+            let mut u = std::mem::take(&mut self.u);
+            u.copy_from_slice(&self.z);
+            match solver.solve(&mut u) {
+                Ok(st) => iterations += st.iterations() as u32,
+                Err(_) => cut = true,
+            }
+            self.u = u;
+            let (c, e, z) = seen.into_inner();
+            if c < self.best_cost {
+                self.best_cost = c;
+                self.best_err = e;
+                self.best.copy_from_slice(&z);
+            }
+        }
+        Status {
+            generations: iterations,
+            rollouts: rollouts.get(),
+            best_cost: self.best_cost,
+            mean_abs_error: self.best_err,
+            alpha: 1.0,
+            deadline_hit: cut || limits.expired(),
+        }
+    }
+
+    fn best_increments(&self, _problem: &Problem, out: &mut [f64]) {
+        out.copy_from_slice(&self.best);
+    }
+}
