@@ -18,7 +18,9 @@ use serde_json::{json, Value};
 
 use crate::config::{Config, ControllerSpec, PlantKind, PlantSpec};
 use crate::mpc::planner::{Planner, Schedule, Snapshot};
+use crate::mpc::problem::Evaluation;
 use crate::mpc::Limits;
+use evompc_model::lanes::LANES;
 
 /// Why the benchmark could not run.
 #[derive(Debug, thiserror::Error)]
@@ -226,9 +228,15 @@ fn ea_loop(
     })
 }
 
-/// One `Problem::rollout` of a fixed chromosome, repeated: the MPC's rollout outside
-/// the EA (its cost function, thresholds and dispatch included).
-fn problem_loop(cfg: &Config, mpc: &crate::mpc::MpcSpec, seconds: f64) -> Result<f64, PerfError> {
+/// `Problem::rollout` (or, `batched`, `Problem::rollout_batch` of [`LANES`] at a
+/// time) over fixed chromosomes, repeated: the MPC's rollout outside the EA (its cost
+/// function, thresholds and dispatch included). Rollouts per second.
+fn problem_loop(
+    cfg: &Config,
+    mpc: &crate::mpc::MpcSpec,
+    seconds: f64,
+    batched: bool,
+) -> Result<f64, PerfError> {
     let (mut planner, snap, mut out) = planner_at_start(cfg, mpc, 1)?;
     planner.plan(&snap, &Limits::generations(1), &mut out);
     let start_state = planner.last_start().clone();
@@ -242,15 +250,25 @@ fn problem_loop(cfg: &Config, mpc: &crate::mpc::MpcSpec, seconds: f64) -> Result
         })
         .collect();
     let p = planner.problem_mut();
+    let per_call = if batched { LANES } else { 1 };
+    let mut evs = [Evaluation {
+        cost: 0.0,
+        mean_abs_error: 0.0,
+    }; LANES];
     let mut done = 0u64;
     let mut acc = 0.0;
     let start = Instant::now();
     loop {
-        for r in 0..1000 {
-            let c = &genes[(r % 64) * g..][..g];
-            acc += p.rollout(c, &start_state, None).cost;
+        for r in 0..1000 / per_call {
+            let c = &genes[((r * per_call) % 64) * g..][..per_call * g];
+            if batched {
+                p.rollout_batch(c, LANES, &start_state, &mut evs);
+                acc += evs[0].cost;
+            } else {
+                acc += p.rollout(c, &start_state, None).cost;
+            }
         }
-        done += 1000;
+        done += (1000 / per_call * per_call) as u64;
         let el = start.elapsed().as_secs_f64();
         if el >= seconds {
             std::hint::black_box(acc);
@@ -297,14 +315,29 @@ pub fn optimizer(cfg: &Config, opts: &Options) -> Result<Value, PerfError> {
         .filter(|_| model_spec.kind == PlantKind::BeamReduced);
     let c_before = reference_path.map(|p| reference(p, s)).transpose()?;
     let x0: Vec<f64> = cfg.plant.initial.clone();
+    // The scalar path whatever the file says; the batched one is measured beside it.
+    let mut scalar = (**mpc).clone();
+    scalar.batch = false;
+    let mpc = &scalar.clone();
     let plain_rps = plain(&model_spec, mpc, &x0, cfg.timing.sample_period(), s);
-    let problem_rps = problem_loop(cfg, mpc, s)?;
+    let problem_rps = problem_loop(cfg, &scalar, s, false)?;
     let threads = opts.threads.max(1);
     // More threads are the island model, as `[mpc] threads` runs it.
-    let mut islands = mpc.clone();
-    islands.threads = threads;
-    let f = ea_loop(cfg, &islands, k, 1, s)?;
+    scalar.threads = threads;
+    let f = ea_loop(cfg, &scalar, k, 1, s)?;
     let (ea_rps, gps, intervals) = (f.rollouts_per_s, f.generations_per_s, f.intervals);
+    // The batched figures, wherever the model has lanes, whatever `[mpc] batch` says.
+    let mut batched = scalar.clone();
+    batched.batch = true;
+    let batchable = Planner::new(&batched, cfg.timing.sample_period(), 1)?
+        .problem_mut()
+        .batchable();
+    let (batch_rps, ea_batched) = if batchable {
+        let b = problem_loop(cfg, &batched, s, true)?;
+        (Some(b), Some(ea_loop(cfg, &batched, k, 1, s)?))
+    } else {
+        (None, None)
+    };
     let c_after = reference_path.map(|p| reference(p, s)).transpose()?;
     let c = match (c_before, c_after) {
         (Some(a), Some(b)) => Some(0.5 * (a + b)),
@@ -314,6 +347,10 @@ pub fn optimizer(cfg: &Config, opts: &Options) -> Result<Value, PerfError> {
     // The share of an interval not spent in rollouts: selection, crossover, mutation,
     // repair, sorting (per rollout: 1/ea − 1/problem, over 1/ea).
     let bookkeeping = (1.0 - per_core / problem_rps).max(0.0);
+    let ea_b = ea_batched
+        .as_ref()
+        .map(|f| f.rollouts_per_s / threads as f64);
+    let bookkeeping_b = ea_b.zip(batch_rps).map(|(e, b)| (1.0 - e / b).max(0.0));
     let steps = mpc.blocks[0].horizon
         * evompc_model::integrate::substeps(cfg.timing.sample_period(), mpc.model_substep);
     Ok(json!({
@@ -336,6 +373,12 @@ pub fn optimizer(cfg: &Config, opts: &Options) -> Result<Value, PerfError> {
         "bookkeeping_fraction": bookkeeping,
         "c_rollouts_per_s": c,
         "ea_over_c": c.map(|c| per_core / c),
+        "batch_rollouts_per_s": batch_rps,
+        "ea_batched_rollouts_per_s_per_thread": ea_b,
+        "ea_batched_generations_per_s": ea_batched.as_ref().map(|f| f.generations_per_s),
+        "ea_batched_over_plain": ea_b.map(|e| e / plain_rps),
+        "ea_batched_over_c": ea_b.zip(c).map(|(e, c)| e / c),
+        "batched_bookkeeping_fraction": bookkeeping_b,
         "plain_over_c": c.map(|c| plain_rps / c),
     }))
 }
@@ -373,6 +416,17 @@ pub fn text(v: &Value) -> String {
         f("ratio"),
         100.0 * f("bookkeeping_fraction")
     );
+    if let Some(b) = v["batch_rollouts_per_s"].as_f64() {
+        s += &format!(
+            "  batched, {} lanes: rollout_batch {:>9.0} rollouts/s; EA {:.0} rollouts/s per thread ({:.2} µs), {:.2}× the plain loop; bookkeeping {:.0} %\n",
+            LANES,
+            b,
+            f("ea_batched_rollouts_per_s_per_thread"),
+            1e6 / f("ea_batched_rollouts_per_s_per_thread"),
+            f("ea_batched_over_plain"),
+            100.0 * f("batched_bookkeeping_fraction")
+        );
+    }
     if let Some(c) = v["c_rollouts_per_s"].as_f64() {
         s += &format!(
             "  C reference (mean of before and after) {:.0} rollouts/s: EA {:.2}×, plain {:.2}×\n",
@@ -380,6 +434,9 @@ pub fn text(v: &Value) -> String {
             f("ea_over_c"),
             f("plain_over_c")
         );
+        if let Some(e) = v["ea_batched_over_c"].as_f64() {
+            s += &format!("  batched EA / C reference {e:.2}×\n");
+        }
     }
     s
 }

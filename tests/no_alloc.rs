@@ -359,7 +359,17 @@ fn the_optimizers_do_not_allocate_over_a_hundred_generations() {
         "robot-mpc.toml",
         "beam.toml",
     ] {
-        for optimizer in ["ea", "grad", "memetic"] {
+        for (optimizer, batch) in [
+            ("ea", false),
+            ("grad", false),
+            ("memetic", false),
+            ("ea", true),
+            ("memetic", true),
+        ] {
+            // The arm has no lanes (`[mpc] batch` is refused for it).
+            if batch && name == "robot-mpc.toml" {
+                continue;
+            }
             let text = std::fs::read_to_string(
                 Path::new(env!("CARGO_MANIFEST_DIR"))
                     .join("config")
@@ -368,7 +378,7 @@ fn the_optimizers_do_not_allocate_over_a_hundred_generations() {
             .unwrap()
             .replace(
                 "optimizer = \"ea\"",
-                &format!("optimizer = \"{optimizer}\""),
+                &format!("optimizer = \"{optimizer}\"\nbatch = {batch}"),
             );
             let cfg = Config::parse(&text, Path::new(name)).unwrap();
             let ControllerSpec::Mpc(spec) = &cfg.controller else {
@@ -398,7 +408,7 @@ fn the_optimizers_do_not_allocate_over_a_hundred_generations() {
             assert_eq!(
                 COUNT.with(|n| n.get()),
                 0,
-                "{name} {optimizer}: allocations during the search"
+                "{name} {optimizer} (batch {batch}): allocations during the search"
             );
         }
     }

@@ -53,7 +53,11 @@ fn islands_do_not_allocate_over_a_hundred_generations() {
             .unwrap()
             .replace(
                 "optimizer = \"ea\"",
-                &format!("optimizer = \"{optimizer}\"\nthreads = 2"),
+                // Batched where the model has lanes: both evaluation paths on islands.
+                &format!(
+                    "optimizer = \"{optimizer}\"\nthreads = 2\nbatch = {}",
+                    name != "robot-mpc.toml"
+                ),
             );
             let cfg = Config::parse(&text, Path::new(name)).unwrap();
             let ControllerSpec::Mpc(spec) = &cfg.controller else {

@@ -49,7 +49,7 @@ impl BeamParams {
     }
 
     #[inline]
-    fn mass_entries(&self, cos_phi: f64) -> (f64, f64, f64) {
+    pub(crate) fn mass_entries(&self, cos_phi: f64) -> (f64, f64, f64) {
         let p = self;
         let mll = p.m * p.l * p.big_l;
         let ml2 = p.m * p.l * p.l;
@@ -60,7 +60,7 @@ impl BeamParams {
 
     /// First row of C(q, q̇): Coriolis, stiffness and beam damping.
     #[inline]
-    fn c1(&self, theta: f64, sin_phi: f64, theta_dot: f64, phi_dot: f64) -> f64 {
+    pub(crate) fn c1(&self, theta: f64, sin_phi: f64, theta_dot: f64, phi_dot: f64) -> f64 {
         let mll = self.m * self.l * self.big_l;
         2.0 * mll * phi_dot * theta_dot * sin_phi
             + mll * phi_dot * phi_dot * sin_phi
@@ -77,6 +77,30 @@ pub struct BeamPendulum {
 }
 
 impl BeamPendulum {
+    /// θ̈, φ̈ from the state with sin φ, cos φ given (shared by the scalar derivative and
+    /// the lanes of `lanes.rs`, so both do the same arithmetic).
+    #[inline]
+    pub(crate) fn accelerations(
+        &self,
+        theta: f64,
+        s: f64,
+        c: f64,
+        thd: f64,
+        phd: f64,
+        u: f64,
+    ) -> (f64, f64) {
+        let p = &self.params;
+        let (b11, b12, b22) = p.mass_entries(c);
+        let mll = p.m * p.l * p.big_l;
+        let c1 = p.c1(theta, s, thd, phd);
+        let c2 = -mll * thd * thd * s + p.c2d * phd + p.c_cou * sgn(phd);
+        let (r1, r2) = (-c1, u - c2);
+        // B is symmetric positive definite for every φ (a test checks it), so the closed
+        // form 2x2 solve never divides by zero; it is also the cheapest in a rollout.
+        let det = b11 * b22 - b12 * b12;
+        ((b22 * r1 - b12 * r2) / det, (b11 * r2 - b12 * r1) / det)
+    }
+
     /// A plant with the given parameters.
     pub fn new(params: BeamParams) -> Self {
         BeamPendulum { params }
@@ -99,21 +123,12 @@ impl Model for BeamPendulum {
         2
     }
     fn derivative(&self, x: &[f64], u: &[f64], dx: &mut [f64]) {
-        let p = &self.params;
-        let (theta, phi, thd, phd) = (x[0], x[1], x[2], x[3]);
-        let (s, c) = phi.sin_cos();
-        let (b11, b12, b22) = p.mass_entries(c);
-        let mll = p.m * p.l * p.big_l;
-        let c1 = p.c1(theta, s, thd, phd);
-        let c2 = -mll * thd * thd * s + p.c2d * phd + p.c_cou * sgn(phd);
-        let (r1, r2) = (-c1, u[0] - c2);
-        // B is symmetric positive definite for every φ (a test checks it), so the closed
-        // form 2x2 solve never divides by zero; it is also the cheapest in a rollout.
-        let det = b11 * b22 - b12 * b12;
-        dx[0] = thd;
-        dx[1] = phd;
-        dx[2] = (b22 * r1 - b12 * r2) / det;
-        dx[3] = (b11 * r2 - b12 * r1) / det;
+        let (s, c) = x[1].sin_cos();
+        let (a, b) = self.accelerations(x[0], s, c, x[2], x[3], u[0]);
+        dx[0] = x[2];
+        dx[1] = x[3];
+        dx[2] = a;
+        dx[3] = b;
     }
     fn energy(&self, x: &[f64]) -> Option<f64> {
         let b = self.params.mass_matrix(x[1]);
@@ -138,6 +153,24 @@ pub struct BeamReduced {
 }
 
 impl BeamReduced {
+    /// θ̈ from the state and the input φ̈_d, with sin φ, cos φ given (shared with the
+    /// lanes of `lanes.rs`).
+    #[inline]
+    pub(crate) fn theta_accel(
+        &self,
+        theta: f64,
+        s: f64,
+        c: f64,
+        thd: f64,
+        phd: f64,
+        u: f64,
+    ) -> f64 {
+        let p = &self.params;
+        let (b11, b12, _) = p.mass_entries(c);
+        let c1 = p.c1(theta, s, thd, phd);
+        -(b12 * u + c1) / b11
+    }
+
     /// A reduced model with the given parameters.
     pub fn new(params: BeamParams) -> Self {
         BeamReduced { params }
@@ -158,14 +191,10 @@ impl Model for BeamReduced {
         2
     }
     fn derivative(&self, x: &[f64], u: &[f64], dx: &mut [f64]) {
-        let p = &self.params;
-        let (theta, phi, thd, phd) = (x[0], x[1], x[2], x[3]);
-        let (s, c) = phi.sin_cos();
-        let (b11, b12, _) = p.mass_entries(c);
-        let c1 = p.c1(theta, s, thd, phd);
-        dx[0] = thd;
-        dx[1] = phd;
-        dx[2] = -(b12 * u[0] + c1) / b11;
+        let (s, c) = x[1].sin_cos();
+        dx[0] = x[2];
+        dx[1] = x[3];
+        dx[2] = self.theta_accel(x[0], s, c, x[2], x[3], u[0]);
         dx[3] = u[0];
     }
     fn boxed_clone(&self) -> Box<dyn Model> {

@@ -15,6 +15,7 @@
 pub mod arm;
 pub mod beam;
 pub mod integrate;
+pub mod lanes;
 pub mod linear;
 
 pub use arm::{ArmParams, TwoLinkArm};

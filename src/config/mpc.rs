@@ -102,6 +102,29 @@ pub(super) fn mpc_spec(
         }
     };
 
+    let batch = match &mpc.batch {
+        Some(b) if *b.get_ref() => {
+            let lanes = matches!(
+                m.builtin(),
+                Some(evompc_model::Builtin::Beam(_)) | Some(evompc_model::Builtin::BeamReduced(_))
+            ) && blocks.len() == 1
+                && cost
+                    .track
+                    .iter()
+                    .all(|t| matches!(t.output, Output::State(_)));
+            if !lanes {
+                return Err(src.at(
+                    b,
+                    "mpc.batch",
+                    "batched rollouts exist for the built-in beam models (one input, tracked \
+                     states); this prediction model has none: leave batch out",
+                ));
+            }
+            true
+        }
+        _ => false,
+    };
+
     Ok(MpcSpec {
         model: m.clone(),
         model_substep,
@@ -111,6 +134,7 @@ pub(super) fn mpc_spec(
         generations,
         rollout_budget: mpc.rollout_budget,
         threads,
+        batch,
         setpoint: mpc.setpoint,
         feedback: mpc.feedback,
         realign,

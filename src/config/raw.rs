@@ -476,6 +476,8 @@ pub struct RawMpc {
     pub rollout_budget: Option<u32>,
     /// Islands searching at once (the island model; 1: the optimizer alone).
     pub threads: Option<Spanned<u32>>,
+    /// Evaluate the EA's candidates in batches with the vectorised sin/cos.
+    pub batch: Option<Spanned<bool>>,
     /// How the servo reads the sequence.
     #[serde(default)]
     pub setpoint: SetpointKind,

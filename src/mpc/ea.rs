@@ -11,7 +11,9 @@
 use rand::{RngExt, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 
-use super::problem::{Problem, Start};
+use evompc_model::lanes::LANES;
+
+use super::problem::{Evaluation, Problem, Start};
 use super::search::{Limits, Optimizer, Status};
 
 /// Where the random chromosomes of each interval are drawn.
@@ -316,15 +318,25 @@ impl Ea {
         let (g, n) = (self.genes, self.s.population);
         let mut rollouts = 0u32;
         let mut cut = false;
-        for c in 0..n {
+        let batched = problem.batched();
+        let mut c = 0;
+        while c < n {
             if rollouts > 0 && limits.spent(rollouts) {
                 cut = true;
                 break;
             }
-            let ev = problem.rollout(&self.pop[c * g..(c + 1) * g], start, None);
-            self.cost[c] = ev.cost;
-            self.err[c] = ev.mean_abs_error;
-            rollouts += 1;
+            let k = batch_size(batched, n - c, limits, rollouts);
+            let rows = &self.pop[c * g..(c + k) * g];
+            evaluate(
+                problem,
+                rows,
+                k,
+                start,
+                &mut self.cost[c..],
+                &mut self.err[c..],
+            );
+            rollouts += k as u32;
+            c += k;
         }
         self.sort_population();
         self.update_alpha();
@@ -335,16 +347,17 @@ impl Ea {
             self.breed(problem, start);
             let kids = n - self.s.elite;
             let mut done = 0;
-            for c in 0..kids {
+            while done < kids {
                 if limits.spent(rollouts) {
                     cut = true;
                     break;
                 }
-                let ev = problem.rollout(&self.children[c * g..(c + 1) * g], start, None);
-                self.child_cost[c] = ev.cost;
-                self.child_err[c] = ev.mean_abs_error;
-                rollouts += 1;
-                done += 1;
+                let k = batch_size(batched, kids - done, limits, rollouts);
+                let rows = &self.children[done * g..(done + k) * g];
+                let (cost, err) = (&mut self.child_cost[done..], &mut self.child_err[done..]);
+                evaluate(problem, rows, k, start, cost, err);
+                rollouts += k as u32;
+                done += k;
             }
             self.merge(done);
             self.update_alpha();
@@ -490,6 +503,45 @@ impl Ea {
         std::mem::swap(&mut self.pop, &mut self.scratch);
         std::mem::swap(&mut self.cost, &mut self.scratch_cost);
         std::mem::swap(&mut self.err, &mut self.scratch_err);
+    }
+}
+
+/// Chromosomes to evaluate at once: up to [`LANES`] when batched, never past the
+/// rollout budget.
+#[inline]
+fn batch_size(batched: bool, left: usize, limits: &Limits, done: u32) -> usize {
+    if !batched {
+        return 1;
+    }
+    let budget = limits
+        .max_rollouts
+        .map_or(LANES, |m| m.saturating_sub(done) as usize);
+    left.min(LANES).min(budget).max(1)
+}
+
+/// Evaluates `k` chromosomes (`rows`, one after the other) into `cost[..k]`, `err[..k]`:
+/// one rollout, or one batch of lanes.
+#[inline]
+fn evaluate(
+    problem: &mut Problem,
+    rows: &[i32],
+    k: usize,
+    start: &Start,
+    cost: &mut [f64],
+    err: &mut [f64],
+) {
+    if k == 1 && !problem.batched() {
+        let ev = problem.rollout(rows, start, None);
+        (cost[0], err[0]) = (ev.cost, ev.mean_abs_error);
+        return;
+    }
+    let mut evs = [Evaluation {
+        cost: 0.0,
+        mean_abs_error: 0.0,
+    }; LANES];
+    problem.rollout_batch(rows, k, start, &mut evs);
+    for (i, ev) in evs.iter().take(k).enumerate() {
+        (cost[i], err[i]) = (ev.cost, ev.mean_abs_error);
     }
 }
 

@@ -55,6 +55,8 @@ pub struct MpcSpec {
     pub rollout_budget: Option<u32>,
     /// Islands searching at once (1: the optimizer alone).
     pub threads: usize,
+    /// The EA evaluates its candidates in batches (`evompc_model::lanes`).
+    pub batch: bool,
     /// How the servo reads the sequence.
     pub setpoint: SetpointKind,
     /// Realignment or output correction.

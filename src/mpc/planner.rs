@@ -149,14 +149,16 @@ fn configured(
 pub type OptimizerFactory = Box<dyn FnOnce(&Problem) -> Box<dyn Optimizer> + Send>;
 
 fn build_problem(spec: &MpcSpec, ts: f64) -> Result<Problem, ProblemError> {
-    Problem::new(
+    let mut p = Problem::new(
         spec.model.clone(),
         spec.model_substep,
         ts,
         spec.blocks.clone(),
         spec.cost.clone(),
         spec.inner.clone(),
-    )
+    )?;
+    p.set_batch(spec.batch);
+    Ok(p)
 }
 
 fn island(o: &OptimizerSpec, problem: &Problem, seed: u64) -> Result<Member, ProblemError> {

@@ -6,6 +6,7 @@
 //! [`Problem::new`]; [`Problem::rollout`] never allocates.
 
 use evompc_model::integrate::{rk4_step_fixed, substeps};
+use evompc_model::lanes::{rk4_step_lanes, LaneModel, Lanes, LANES};
 use evompc_model::{Builtin, Model, Rk4};
 
 use crate::servo::{saturate, PdSpec};
@@ -207,7 +208,49 @@ fn advance_fixed<M: Model>(m: &M, x: &mut [f64], u: &[f64], steps: usize, h: f64
     }
 }
 
+/// `steps` RK4 steps of `h` on every lane: [`advance_fixed`] batched.
+#[inline]
+fn advance_lanes<M: LaneModel>(m: &M, x: &mut [Lanes; 4], u: &Lanes, steps: usize, h: f64) {
+    for _ in 0..steps {
+        rk4_step_lanes(m, x, u, h);
+    }
+}
+
 impl Predictor {
+    /// Whether [`Predictor::advance_batch`] can run: a built-in beam (one input, four
+    /// states) with or without the inner loop.
+    fn batchable(&self) -> bool {
+        matches!(
+            self.builtin,
+            Some(Builtin::BeamReduced(_)) | Some(Builtin::Beam(_))
+        )
+    }
+
+    /// [`Predictor::advance`] on [`LANES`] states at once (one input per lane).
+    fn advance_batch(&self, x: &mut [Lanes; 4], sp: &Lanes, tau: &mut Lanes) {
+        let mut u = *sp;
+        if let Some(inner) = &self.inner {
+            let (pd, dof) = (&inner.pd[0], self.model.dof());
+            for l in 0..LANES {
+                let raw = pd.kp * (sp[l] - x[pd.channel][l]) - pd.kd * x[dof + pd.channel][l];
+                let stepped = saturate(
+                    raw,
+                    tau[l] - inner.step_limit[0],
+                    tau[l] + inner.step_limit[0],
+                );
+                let t = saturate(stepped, -inner.torque_limit[0], inner.torque_limit[0]);
+                tau[l] = t;
+                u[l] = t;
+            }
+        }
+        match &self.builtin {
+            Some(Builtin::BeamReduced(m)) => advance_lanes(m, x, &u, self.steps, self.h),
+            Some(Builtin::Beam(m)) => advance_lanes(m, x, &u, self.steps, self.h),
+            // Refused by `batchable`.
+            _ => {}
+        }
+    }
+
     /// Advances `x` one T_s under setpoint `sp` (the model input, or the inner loop's
     /// reference); `tau` carries the inner loop's last torques for its rate limit.
     fn advance(&mut self, x: &mut [f64], sp: &[f64], tau: &mut [f64]) {
@@ -255,6 +298,10 @@ pub struct Problem {
     tau: Vec<f64>,
     y: Vec<f64>,
     du: Vec<f64>,
+    /// [`LANES`] decoded chromosomes, lane after lane, for [`Problem::rollout_batch`].
+    du_lanes: Vec<f64>,
+    /// Whether the EA evaluates in batches (`[mpc] batch`, where the model allows).
+    batch: bool,
 }
 
 /// A problem that cannot be set up.
@@ -339,10 +386,35 @@ impl Problem {
             tau: vec![0.0; n_in],
             y: vec![0.0; outputs],
             du: vec![0.0; acc],
+            du_lanes: vec![0.0; LANES * acc],
+            batch: false,
             blocks,
             offsets,
             cost,
         })
+    }
+
+    /// Whether rollouts can be batched ([`Problem::rollout_batch`]): a built-in beam
+    /// model (one input) and tracked outputs that are model states.
+    pub fn batchable(&self) -> bool {
+        self.pred.batchable()
+            && self.blocks.len() == 1
+            && self
+                .cost
+                .track
+                .iter()
+                .all(|t| matches!(t.output, Output::State(_)))
+    }
+
+    /// Asks the EA to evaluate in batches of [`LANES`] (`[mpc] batch`); it does where
+    /// [`Problem::batchable`] holds.
+    pub fn set_batch(&mut self, on: bool) {
+        self.batch = on;
+    }
+
+    /// Whether the EA evaluates in batches.
+    pub fn batched(&self) -> bool {
+        self.batch && self.batchable()
     }
 
     /// The decision blocks.
@@ -545,6 +617,87 @@ impl Problem {
             } else {
                 0.0
             },
+        }
+    }
+
+    /// Evaluates `count` (1..=[`LANES`]) consecutive chromosomes of `genes` at once, one
+    /// per lane, into `out[..count]`. The lanes do [`Problem::rollout`]'s arithmetic in its
+    /// order, with the vectorised sin/cos of `evompc_model::lanes`: costs equal the scalar
+    /// ones to about 1e-12 relative (tested). Needs [`Problem::batchable`]. Never allocates.
+    pub fn rollout_batch(
+        &mut self,
+        genes: &[i32],
+        count: usize,
+        start: &Start,
+        out: &mut [Evaluation],
+    ) {
+        debug_assert!(self.batchable() && (1..=LANES).contains(&count));
+        let g = self.genes();
+        let b = self.blocks[0];
+        for l in 0..LANES {
+            // Unused lanes repeat the first chromosome; their results are dropped.
+            let src = if l < count { l } else { 0 };
+            for j in 0..g {
+                self.du_lanes[l * g + j] = b.decode(genes[src * g + j]);
+            }
+        }
+        let mut x = [[0.0; LANES]; 4];
+        for (s, xs) in x.iter_mut().enumerate() {
+            *xs = [start.x[s]; LANES];
+        }
+        let mut u = [start.u_prev[0]; LANES];
+        let mut tau = [start.tau_prev[0]; LANES];
+        let z = [0.0; LANES];
+        let (mut track, mut err_sum, mut penalty, mut increments) = (z, z, z, z);
+        let mut err_count = 0usize;
+        for j in 0..=g {
+            if j > 0 {
+                for l in 0..LANES {
+                    let du = self.du_lanes[l * g + j - 1];
+                    u[l] += du;
+                    for t in &self.cost.increments {
+                        increments[l] += t.weight * t.norm.apply(du);
+                    }
+                }
+                self.pred.advance_batch(&mut x, &u, &mut tau);
+            }
+            if j < self.cost.from {
+                continue;
+            }
+            let t = start.t + j as f64 * self.pred.ts;
+            for (k, term) in self.cost.track.iter().enumerate() {
+                let Output::State(i) = term.output else {
+                    continue;
+                };
+                let off = start.output_offset.get(k).copied().unwrap_or(0.0);
+                let r = term.reference.at(t);
+                for l in 0..LANES {
+                    let e = (x[i][l] + off) - r;
+                    track[l] += term.weight * term.norm.apply(e);
+                    err_sum[l] += e.abs();
+                }
+                err_count += 1;
+            }
+            for p in &self.cost.penalties {
+                for l in 0..LANES {
+                    penalty[l] += p.weight * (x[p.state][l].abs() - p.bound).max(0.0);
+                }
+            }
+        }
+        for (l, ev) in out.iter_mut().enumerate().take(count) {
+            let cost = track[l] + increments[l] + penalty[l];
+            *ev = Evaluation {
+                cost: if cost.is_finite() {
+                    cost
+                } else {
+                    f64::INFINITY
+                },
+                mean_abs_error: if err_count > 0 {
+                    err_sum[l] / err_count as f64
+                } else {
+                    0.0
+                },
+            };
         }
     }
 }
