@@ -1,7 +1,7 @@
 //! Batched rollouts (`[mpc] batch = true`, `evompc_model::lanes`): four candidates per
 //! call, vectorised sin/cos. They equal the scalar rollouts within 1e-9 relative on every
 //! shipped beam configuration, keep the EA's budget accounting, repeat by seed, damp the
-//! beam as well as the scalar path, and are refused with the file's position where the
+//! beam as well as the scalar path (EA, gradient and memetic), and are refused with the file's position where the
 //! model has no lanes.
 
 use std::path::Path;

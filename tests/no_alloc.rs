@@ -364,6 +364,7 @@ fn the_optimizers_do_not_allocate_over_a_hundred_generations() {
             ("grad", false),
             ("memetic", false),
             ("ea", true),
+            ("grad", true),
             ("memetic", true),
         ] {
             // The arm has no lanes (`[mpc] batch` is refused for it).

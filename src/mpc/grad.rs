@@ -6,7 +6,9 @@
 //! Invariant: like the EA, all buffers are allocated in [`Grad::new`]; a "cycle" is one
 //! gradient step, the unit the chapter's Tables 6 and 13 compare against EA generations.
 
-use super::problem::{Problem, Start};
+use evompc_model::lanes::LANES;
+
+use super::problem::{Evaluation, Problem, Start};
 use super::search::{Limits, Optimizer, Status};
 
 /// Step-size and difference settings.
@@ -43,6 +45,8 @@ pub struct Grad {
     s: GradSettings,
     z: Vec<f64>,
     trial: Vec<f64>,
+    /// [`LANES`] difference points, for batched rollouts.
+    lanes: Vec<f64>,
     grad: Vec<f64>,
     range: Vec<f64>,
     horizon: usize,
@@ -66,6 +70,7 @@ impl Grad {
             s: settings,
             z: vec![0.0; g],
             trial: vec![0.0; g],
+            lanes: vec![0.0; LANES * g],
             grad: vec![0.0; g],
             range,
             horizon: h,
@@ -92,6 +97,35 @@ impl Grad {
     pub(crate) fn evaluation(&self) -> (f64, f64) {
         (self.cost, self.err)
     }
+}
+
+/// The forward-difference point of variable `v` into `row`: z with z_v stepped and the
+/// whole sequence projected; backwards where the bound cut the step. Returns the step
+/// actually taken.
+#[allow(clippy::too_many_arguments)]
+#[inline]
+fn fd_point(
+    s: &GradSettings,
+    z: &[f64],
+    range: &[f64],
+    problem: &Problem,
+    start: &Start,
+    pinned: usize,
+    v: usize,
+    row: &mut [f64],
+) -> f64 {
+    let step = s.fd_step * range[v];
+    row.copy_from_slice(z);
+    row[v] += step;
+    problem.project(row, &start.u_prev, pinned);
+    let actual = row[v] - z[v];
+    if actual.abs() > 0.5 * step {
+        return actual;
+    }
+    // At the upper bound: difference backwards instead.
+    row[v] = z[v] - step;
+    problem.project(row, &start.u_prev, pinned);
+    row[v] - z[v]
 }
 
 impl Optimizer for Grad {
@@ -123,43 +157,66 @@ impl Optimizer for Grad {
     fn solve(&mut self, problem: &mut Problem, start: &Start, limits: &Limits) -> Status {
         let h = self.horizon;
         let g = self.z.len();
-        let ev = problem.rollout_increments(&self.z, start, None);
+        let ev = problem.rollout_increments_one(&self.z, start);
         let mut rollouts = 1u32;
         self.cost = ev.cost;
         self.err = ev.mean_abs_error;
         let mut cycles = 0u32;
         let mut cut = false;
+        let mut evs = [Evaluation {
+            cost: 0.0,
+            mean_abs_error: 0.0,
+        }; LANES];
+        let batched = problem.batched();
         'cycles: while limits.more_generations(cycles) {
-            // Forward differences, reusing the base rollout.
-            for v in 0..g {
-                self.grad[v] = 0.0;
-                if v % h < self.pinned {
-                    continue;
-                }
+            // Forward differences, reusing the base rollout; up to LANES at a time.
+            let mut v = 0;
+            while v < g {
                 if limits.spent(rollouts) {
                     cut = true;
                     break 'cycles;
                 }
-                let step = self.s.fd_step * self.range[v];
-                self.trial.copy_from_slice(&self.z);
-                self.trial[v] += step;
-                problem.project(&mut self.trial, &start.u_prev, self.pinned);
-                let actual = self.trial[v] - self.z[v];
-                let (delta, jv) = if actual.abs() > 0.5 * step {
-                    (
-                        actual,
-                        problem.rollout_increments(&self.trial, start, None).cost,
-                    )
+                let room = if batched {
+                    limits
+                        .max_rollouts
+                        .map_or(LANES, |m| m.saturating_sub(rollouts) as usize)
+                        .clamp(1, LANES)
                 } else {
-                    // At the upper bound: difference backwards instead.
-                    self.trial[v] = self.z[v] - step;
-                    problem.project(&mut self.trial, &start.u_prev, self.pinned);
-                    let d = self.trial[v] - self.z[v];
-                    (d, problem.rollout_increments(&self.trial, start, None).cost)
+                    1
                 };
-                rollouts += 1;
-                if delta != 0.0 && jv.is_finite() {
-                    self.grad[v] = (jv - self.cost) / delta;
+                let (mut vars, mut deltas, mut k) = ([0usize; LANES], [0.0; LANES], 0);
+                while v < g && k < room {
+                    self.grad[v] = 0.0;
+                    if v % h >= self.pinned {
+                        let row = &mut self.lanes[k * g..(k + 1) * g];
+                        deltas[k] = fd_point(
+                            &self.s,
+                            &self.z,
+                            &self.range,
+                            problem,
+                            start,
+                            self.pinned,
+                            v,
+                            row,
+                        );
+                        vars[k] = v;
+                        k += 1;
+                    }
+                    v += 1;
+                }
+                if k == 0 {
+                    continue;
+                }
+                if batched {
+                    problem.rollout_increments_batch(&self.lanes[..k * g], k, start, &mut evs);
+                } else {
+                    evs[0] = problem.rollout_increments(&self.lanes[..g], start, None);
+                }
+                rollouts += k as u32;
+                for i in 0..k {
+                    if deltas[i] != 0.0 && evs[i].cost.is_finite() {
+                        self.grad[vars[i]] = (evs[i].cost - self.cost) / deltas[i];
+                    }
                 }
             }
             let gmax = self.grad.iter().fold(0.0f64, |m, v| m.max(v.abs()));
@@ -180,7 +237,7 @@ impl Optimizer for Grad {
                 let decrease: f64 = (0..g)
                     .map(|v| self.grad[v] * (self.trial[v] - self.z[v]))
                     .sum();
-                let ev = problem.rollout_increments(&self.trial, start, None);
+                let ev = problem.rollout_increments_one(&self.trial, start);
                 rollouts += 1;
                 if ev.cost <= self.cost + self.s.armijo * decrease {
                     self.z.copy_from_slice(&self.trial);

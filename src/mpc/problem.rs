@@ -641,6 +641,45 @@ impl Problem {
                 self.du_lanes[l * g + j] = b.decode(genes[src * g + j]);
             }
         }
+        self.batch_lanes(count, start, out);
+    }
+
+    /// [`Problem::rollout_increments`] of `count` (1..=[`LANES`]) consecutive sequences of
+    /// `du` at once: the gradient's finite differences batched. Needs
+    /// [`Problem::batchable`]. Never allocates.
+    pub fn rollout_increments_batch(
+        &mut self,
+        du: &[f64],
+        count: usize,
+        start: &Start,
+        out: &mut [Evaluation],
+    ) {
+        debug_assert!(self.batchable() && (1..=LANES).contains(&count));
+        let g = self.genes();
+        for l in 0..LANES {
+            let src = if l < count { l } else { 0 };
+            self.du_lanes[l * g..(l + 1) * g].copy_from_slice(&du[src * g..(src + 1) * g]);
+        }
+        self.batch_lanes(count, start, out);
+    }
+
+    /// One increments sequence: through the lanes when batched, so that every rollout of
+    /// a batched search takes the same arithmetic.
+    pub fn rollout_increments_one(&mut self, du: &[f64], start: &Start) -> Evaluation {
+        if !self.batched() {
+            return self.rollout_increments(du, start, None);
+        }
+        let mut ev = [Evaluation {
+            cost: 0.0,
+            mean_abs_error: 0.0,
+        }; 1];
+        self.rollout_increments_batch(du, 1, start, &mut ev);
+        ev[0]
+    }
+
+    /// The rollouts of the sequences in `du_lanes`, results of the first `count` lanes.
+    fn batch_lanes(&mut self, count: usize, start: &Start, out: &mut [Evaluation]) {
+        let g = self.genes();
         let mut x = [[0.0; LANES]; 4];
         for (s, xs) in x.iter_mut().enumerate() {
             *xs = [start.x[s]; LANES];

@@ -74,8 +74,70 @@ impl Method {
     }
 }
 
+/// A method on the scalar or the batched evaluation path (`[mpc] batch`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Run {
+    method: Method,
+    batched: bool,
+}
+
+impl Run {
+    fn label(self) -> String {
+        let l = self.method.label();
+        if self.batched {
+            format!("{l}, batched")
+        } else {
+            l
+        }
+    }
+}
+
+/// The methods compared, in the order of the table and the legend.
+const RUNS: [Run; 10] = [
+    Run {
+        method: Method::Ea,
+        batched: false,
+    },
+    Run {
+        method: Method::Grad,
+        batched: false,
+    },
+    Run {
+        method: Method::Memetic,
+        batched: false,
+    },
+    Run {
+        method: Method::Islands,
+        batched: false,
+    },
+    Run {
+        method: Method::Ea,
+        batched: true,
+    },
+    Run {
+        method: Method::Grad,
+        batched: true,
+    },
+    Run {
+        method: Method::Memetic,
+        batched: true,
+    },
+    Run {
+        method: Method::MemeticIslands,
+        batched: true,
+    },
+    Run {
+        method: Method::Panoc(1),
+        batched: false,
+    },
+    Run {
+        method: Method::Panoc(4),
+        batched: false,
+    },
+];
+
 fn problem_of(spec: &MpcSpec, ts: f64) -> Problem {
-    Problem::new(
+    let mut p = Problem::new(
         spec.model.clone(),
         spec.model_substep,
         ts,
@@ -83,7 +145,9 @@ fn problem_of(spec: &MpcSpec, ts: f64) -> Problem {
         spec.cost.clone(),
         spec.inner.clone(),
     )
-    .expect("problem")
+    .expect("problem");
+    p.set_batch(spec.batch);
+    p
 }
 
 /// The optimizer of `method` for `problem`, the EA's settings from the shipped file.
@@ -158,23 +222,17 @@ fn one_interval(c: &mut Criterion) {
     let spec = spec(&cfg);
     let ts = cfg.timing.sample_period();
     let mut group = c.benchmark_group("one interval of mbpc case A");
-    for method in [
-        Method::Ea,
-        Method::Grad,
-        Method::Memetic,
-        Method::Islands,
-        Method::MemeticIslands,
-        Method::Panoc(1),
-        Method::Panoc(4),
-    ] {
-        let (sp, m) = (spec.clone(), method);
+    for run in RUNS {
+        let mut spec = spec.clone();
+        spec.batch = run.batched;
+        let (sp, m) = (spec.clone(), run.method);
         let make: OptimizerFactory = Box::new(move |p: &Problem| build(m, &sp, ts, p, 1));
         let mut planner = Planner::with_optimizer(&spec, ts, make).expect("planner");
         let mut snap = Snapshot::empty();
         snap.x[..cfg.plant.initial.len()].copy_from_slice(&cfg.plant.initial);
         let mut out = Schedule::with_capacity(planner.plan_len(), spec.blocks.len());
         let limits = Limits::generations(32);
-        group.bench_function(method.label(), |b| {
+        group.bench_function(run.label(), |b| {
             b.iter(|| {
                 snap.k += 1;
                 planner.plan(&snap, &limits, &mut out)
@@ -185,15 +243,17 @@ fn one_interval(c: &mut Criterion) {
 }
 
 struct Point {
-    method: Method,
+    run: Run,
     budget: u32,
     ms_per_interval: f64,
     mean_e: f64,
     std_e: f64,
 }
 
-fn closed_loop(cfg: &Config, method: Method, budget: u32, seed: u64) -> (f64, f64) {
-    let spec = spec(cfg);
+fn closed_loop(cfg: &Config, run: Run, budget: u32, seed: u64) -> (f64, f64) {
+    let method = run.method;
+    let mut spec = spec(cfg);
+    spec.batch = run.batched;
     let ts = cfg.timing.sample_period();
     let ns = Arc::new(AtomicU64::new(0));
     let (sp, theirs) = (spec.clone(), ns.clone());
@@ -205,7 +265,8 @@ fn closed_loop(cfg: &Config, method: Method, budget: u32, seed: u64) -> (f64, f6
     });
     let text = std::fs::read_to_string(&cfg.path)
         .expect("config")
-        .replace("generations = 8", &format!("generations = {budget}"));
+        .replace("generations = 8", &format!("generations = {budget}"))
+        .replace("[mpc]\n", &format!("[mpc]\nbatch = {}\n", run.batched));
     let mut c = Config::parse(&text, &cfg.path).expect("config with K");
     c.set_seed(seed);
     let out = Simulation::new(&c)
@@ -245,31 +306,22 @@ fn quality_vs_time() {
     let cfg = config();
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("target/peer");
     std::fs::create_dir_all(&dir).expect("target/peer");
-    let methods = [
-        Method::Ea,
-        Method::Grad,
-        Method::Memetic,
-        Method::Islands,
-        Method::MemeticIslands,
-        Method::Panoc(1),
-        Method::Panoc(4),
-    ];
     let seeds = [1u64, 2, 3];
     let mut points = Vec::new();
-    for &m in &methods {
-        for &k in ladder(m) {
-            let runs: Vec<(f64, f64)> = seeds.iter().map(|&s| closed_loop(&cfg, m, k, s)).collect();
+    for r in RUNS {
+        for &k in ladder(r.method) {
+            let runs: Vec<(f64, f64)> = seeds.iter().map(|&s| closed_loop(&cfg, r, k, s)).collect();
             let n = runs.len() as f64;
             let ms = runs.iter().map(|r| r.0).sum::<f64>() / n;
             let mean = runs.iter().map(|r| r.1).sum::<f64>() / n;
             let var = runs.iter().map(|r| (r.1 - mean).powi(2)).sum::<f64>() / (n - 1.0);
             println!(
-                "{:<18} budget {k:>4}: {ms:>8.3} ms per interval, ē = {mean:.5} (sd {:.5})",
-                m.label(),
+                "{:<30} budget {k:>4}: {ms:>8.3} ms per interval, ē = {mean:.5} (sd {:.5})",
+                r.label(),
                 var.sqrt()
             );
             points.push(Point {
-                method: m,
+                run: r,
                 budget: k,
                 ms_per_interval: ms,
                 mean_e: mean,
@@ -281,7 +333,7 @@ fn quality_vs_time() {
     for p in &points {
         csv += &format!(
             "{},{},{:.6},{:.6},{:.6}\n",
-            p.method.label(),
+            p.run.label(),
             p.budget,
             p.ms_per_interval,
             p.mean_e,
@@ -296,22 +348,35 @@ fn quality_vs_time() {
     );
     panel.log_x = true;
     println!("\nē at 2 ms per interval (interpolated):");
-    for (i, &m) in methods.iter().enumerate() {
+    for r in RUNS {
         let curve: Vec<(f64, f64)> = points
             .iter()
-            .filter(|p| p.method == m)
+            .filter(|p| p.run == r)
             .map(|p| (p.ms_per_interval, p.mean_e))
             .collect();
         match at_ms(&curve, 2.0) {
-            Some(e) => println!("  {:<18} {e:.5}", m.label()),
-            None => println!("  {:<18} (2 ms is outside its ladder)", m.label()),
+            Some(e) => println!("  {:<30} {e:.5}", r.label()),
+            None => println!("  {:<30} (2 ms is outside its ladder)", r.label()),
         }
-        let stroke = if matches!(m, Method::Panoc(_)) {
-            Stroke::Dashed
-        } else {
-            Stroke::Solid
+        // One colour per method; batched dashed, PANOC marked.
+        let (colour, stroke) = match (r.method, r.batched) {
+            (Method::Panoc(s), _) => (if s == 1 { 5 } else { 6 }, Stroke::Marked),
+            (m, b) => (
+                match m {
+                    Method::Ea => 0,
+                    Method::Grad => 1,
+                    Method::Memetic => 2,
+                    Method::Islands => 3,
+                    _ => 4,
+                },
+                if b { Stroke::Dashed } else { Stroke::Solid },
+            ),
         };
-        panel = panel.with(Series::line(m.label(), curve).stroked(stroke).coloured(i));
+        panel = panel.with(
+            Series::line(r.label(), curve)
+                .stroked(stroke)
+                .coloured(colour),
+        );
     }
     let png = dir.join("quality-vs-time.png");
     Figure::stacked("Quality against time", vec![panel])
