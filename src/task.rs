@@ -17,6 +17,10 @@ pub enum TaskSpec {
 
 /// Plant 2's rectangle (plants.md): centred on the base, 0.84 m × 0.42 m, clockwise from
 /// (0.42, −0.21), 4 s a side; it repeats every 16 s.
+// Never inlined: inlined into a rollout, its `frem` was hoisted out of the match on the
+// reference and ran, as a call to fmod, for every sample of a constant reference too
+// (3-4 % of a rollout in the profile).
+#[inline(never)]
 pub fn rectangle(t: f64) -> (f64, f64) {
     let t = t.rem_euclid(16.0);
     if t < 4.0 {

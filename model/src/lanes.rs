@@ -49,23 +49,29 @@ const C: [f64; 6] = [
     -1.135_964_755_778_819_482_65e-11,
 ];
 
-/// sin and cos of every lane, branch-free.
-#[inline]
+/// sin and cos of every lane, branch-free: the quadrant comes from the rounding trick's
+/// own bits and picks and signs the polynomials by bit masks, so that the loop has no
+/// call, no branch and no float-to-integer conversion and vectorises.
+#[inline(always)]
 pub fn sin_cos(x: &Lanes) -> (Lanes, Lanes) {
     let (mut s, mut c) = ([0.0; LANES], [0.0; LANES]);
     for i in 0..LANES {
-        let k = (x[i] * TWO_OVER_PI + ROUND) - ROUND;
+        let shifted = x[i] * TWO_OVER_PI + ROUND;
+        // The low mantissa bits of 1.5·2^52 + k are k's two's complement: k mod 4.
+        let q = shifted.to_bits() & 3;
+        let k = shifted - ROUND;
         let r = ((x[i] - k * P1) - k * P2) - k * P3;
         let z = r * r;
         let ps = r + r * z * (S[0] + z * (S[1] + z * (S[2] + z * (S[3] + z * (S[4] + z * S[5])))));
         let pc = 1.0 - 0.5 * z
             + z * z * (C[0] + z * (C[1] + z * (C[2] + z * (C[3] + z * (C[4] + z * C[5])))));
-        // The quadrant k mod 4 picks and signs the two polynomials.
-        let q = (k as i64) & 3;
-        let swap = q & 1 == 1;
-        let (a, b) = if swap { (pc, ps) } else { (ps, pc) };
-        s[i] = if q >= 2 { -a } else { a };
-        c[i] = if q == 1 || q == 2 { -b } else { b };
+        // Odd quadrants swap the two; sin is negative in quadrants 2, 3, cos in 1, 2.
+        let swap = 0u64.wrapping_sub(q & 1);
+        let (ps, pc) = (ps.to_bits(), pc.to_bits());
+        let a = (ps & !swap) | (pc & swap);
+        let b = (pc & !swap) | (ps & swap);
+        s[i] = f64::from_bits(a ^ ((q >> 1) << 63));
+        c[i] = f64::from_bits(b ^ (((q ^ (q >> 1)) & 1) << 63));
     }
     (s, c)
 }
