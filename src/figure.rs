@@ -225,7 +225,14 @@ fn draw_panel(area: &DrawingArea<BitMapBackend<'_>, Shift>, p: &Panel) -> Result
             let mut chart = $chart;
             // A log axis labels every minor tick by default, and they overlap: a log axis
             // gets fewer, plainly formatted labels; a linear one keeps plotters' own.
-            let decades = |v: &f64| format!("{v:.0}");
+            // Whole numbers (cycles, rollouts) as such; below 1 (milliseconds) two digits.
+            let decades = |v: &f64| {
+                if *v >= 1.0 {
+                    format!("{v:.0}")
+                } else {
+                    two_digits(*v)
+                }
+            };
             let two = |v: &f64| two_digits(*v);
             let mut mesh = chart.configure_mesh();
             mesh.x_desc(&p.x_label)

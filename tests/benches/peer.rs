@@ -341,12 +341,20 @@ fn quality_vs_time() {
         );
     }
     std::fs::write(dir.join("quality-vs-time.csv"), csv).expect("csv");
-    let mut panel = Panel::new(
-        "mbpc case A, H = 1: ē over 10 s against the optimizer's time per interval (3 seeds)",
-        "wall time of the search per interval T_c (ms, log)",
-        "ē = mean |θ| (rad)",
-    );
-    panel.log_x = true;
+    // Two panels, each with PANOC for reference: the scalar path and the batched one.
+    let mut panels = [false, true].map(|batched| {
+        let mut p = Panel::new(
+            if batched {
+                "batched evaluation ([mpc] batch = true)"
+            } else {
+                "scalar evaluation"
+            },
+            "wall time of the search per interval T_c (ms, log)",
+            "ē = mean |θ| over 10 s (rad)",
+        );
+        p.log_x = true;
+        p
+    });
     println!("\nē at 2 ms per interval (interpolated):");
     for r in RUNS {
         let curve: Vec<(f64, f64)> = points
@@ -358,28 +366,33 @@ fn quality_vs_time() {
             Some(e) => println!("  {:<30} {e:.5}", r.label()),
             None => println!("  {:<30} (2 ms is outside its ladder)", r.label()),
         }
-        // One colour per method; batched dashed, PANOC marked.
-        let (colour, stroke) = match (r.method, r.batched) {
-            (Method::Panoc(s), _) => (if s == 1 { 5 } else { 6 }, Stroke::Marked),
-            (m, b) => (
-                match m {
-                    Method::Ea => 0,
-                    Method::Grad => 1,
-                    Method::Memetic => 2,
-                    Method::Islands => 3,
-                    _ => 4,
-                },
-                if b { Stroke::Dashed } else { Stroke::Solid },
-            ),
+        let colour = match r.method {
+            Method::Ea => 0,
+            Method::Grad => 1,
+            Method::Memetic => 2,
+            Method::Islands | Method::MemeticIslands => 3,
+            Method::Panoc(1) => 4,
+            Method::Panoc(_) => 6,
         };
-        panel = panel.with(
-            Series::line(r.label(), curve)
+        let series = |stroke| {
+            Series::line(r.label(), curve.clone())
                 .stroked(stroke)
-                .coloured(colour),
-        );
+                .coloured(colour)
+        };
+        match r.method {
+            Method::Panoc(_) => {
+                for p in panels.iter_mut() {
+                    p.series.push(series(Stroke::Marked));
+                }
+            }
+            _ => panels[usize::from(r.batched)]
+                .series
+                .push(series(Stroke::Solid)),
+        }
     }
     let png = dir.join("quality-vs-time.png");
-    Figure::stacked("Quality against time", vec![panel])
+    let title = "mbpc case A, H = 1: quality against the optimizer's time per interval (3 seeds)";
+    Figure::stacked(title, panels.to_vec())
         .save(&png)
         .expect("figure");
     println!("wrote {} and quality-vs-time.csv", png.display());
