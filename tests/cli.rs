@@ -168,6 +168,32 @@ fn bench_optimizer_prints_one_json_object_last_on_stdout() {
     }
     assert_eq!(v["horizon"], 12);
     assert_eq!(v["threads"], 2);
+    // The arm has no lanes: no batched figures, said as null rather than left out.
+    assert!(v["batch_rollouts_per_s"].is_null(), "{last}");
+    // A beam has them, beside the scalar ones.
+    let out = evompc()
+        .args(["bench", "optimizer", "--config", "config/beam-mbpc.toml"])
+        .args(["--seconds", "0.2", "--json", "-"])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8(out.stdout).unwrap();
+    let last = text.lines().last().unwrap();
+    let b: serde_json::Value = serde_json::from_str(last).unwrap();
+    for key in [
+        "batch_rollouts_per_s",
+        "ea_batched_rollouts_per_s_per_thread",
+        "ea_batched_over_plain",
+        "ms_per_interval",
+    ] {
+        let x = b[key].as_f64().unwrap_or_else(|| panic!("{key} in {last}"));
+        assert!(x.is_finite() && x > 0.0, "{key} = {x}");
+    }
+    assert!(text.contains("batched, 4 lanes"), "{text}");
     // Without an MPC there is nothing to measure, and the error says so.
     let free = evompc()
         .args(["bench", "optimizer", "--config", "config/beam-free.toml"])
