@@ -134,29 +134,25 @@ fn check_config_rejects_a_broken_file_with_line_and_key() {
 
 #[test]
 fn bench_optimizer_prints_one_json_object_last_on_stdout() {
-    let out = evompc()
-        .args([
-            "bench",
-            "optimizer",
-            "--config",
-            "config/robot-mpc.toml",
-            "--seconds",
-            "0.2",
-            "--threads",
-            "2",
-            "--json",
-            "-",
-        ])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let text = String::from_utf8(out.stdout).unwrap();
-    let last = text.lines().last().unwrap();
-    let v: serde_json::Value = serde_json::from_str(last).unwrap();
+    // The report's text, and the object on its last line.
+    let bench = |config: &str, extra: &[&str]| {
+        let out = evompc()
+            .args(["bench", "optimizer", "--config", config, "--seconds", "0.2"])
+            .args(extra)
+            .args(["--json", "-"])
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let text = String::from_utf8(out.stdout).unwrap();
+        let last = text.lines().last().unwrap().to_string();
+        let v: serde_json::Value = serde_json::from_str(&last).unwrap();
+        (text, last, v)
+    };
+    let (_, last, v) = bench("config/robot-mpc.toml", &["--threads", "2"]);
     for key in [
         "plain_rollouts_per_s",
         "ea_rollouts_per_s",
@@ -171,19 +167,7 @@ fn bench_optimizer_prints_one_json_object_last_on_stdout() {
     // The arm has no lanes: no batched figures, said as null rather than left out.
     assert!(v["batch_rollouts_per_s"].is_null(), "{last}");
     // A beam has them, beside the scalar ones.
-    let out = evompc()
-        .args(["bench", "optimizer", "--config", "config/beam-mbpc.toml"])
-        .args(["--seconds", "0.2", "--json", "-"])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let text = String::from_utf8(out.stdout).unwrap();
-    let last = text.lines().last().unwrap();
-    let b: serde_json::Value = serde_json::from_str(last).unwrap();
+    let (text, last, b) = bench("config/beam-mbpc.toml", &[]);
     for key in [
         "batch_rollouts_per_s",
         "ea_batched_rollouts_per_s_per_thread",

@@ -77,6 +77,23 @@ pub struct MpcSpec {
     pub health: PlanHealthSpec,
 }
 
+impl MpcSpec {
+    /// The problem this spec describes at sample period `ts`, batched as `batch` says:
+    /// what a planner (and each of its islands) searches.
+    pub fn problem(&self, ts: f64) -> Result<problem::Problem, problem::ProblemError> {
+        let mut p = problem::Problem::new(
+            self.model.clone(),
+            self.model_substep,
+            ts,
+            self.blocks.clone(),
+            self.cost.clone(),
+            self.inner.clone(),
+        )?;
+        p.set_batch(self.batch);
+        Ok(p)
+    }
+}
+
 /// How the horizon relates to the committed samples (experiments.md).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
 #[serde(rename_all = "kebab-case")]

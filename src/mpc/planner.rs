@@ -138,7 +138,7 @@ fn configured(
                 .map(|i| island(o, problem, island_seed(seed, i)))
                 .collect::<Result<Vec<_>, _>>()?;
             let problems = (1..threads)
-                .map(|_| build_problem(spec, ts))
+                .map(|_| spec.problem(ts))
                 .collect::<Result<Vec<_>, _>>()?;
             Box::new(Islands::new(members, problems, start).map_err(ProblemError)?)
         }
@@ -147,19 +147,6 @@ fn configured(
 
 /// Builds an optimizer for a problem (see [`Planner::with_optimizer`]).
 pub type OptimizerFactory = Box<dyn FnOnce(&Problem) -> Box<dyn Optimizer> + Send>;
-
-fn build_problem(spec: &MpcSpec, ts: f64) -> Result<Problem, ProblemError> {
-    let mut p = Problem::new(
-        spec.model.clone(),
-        spec.model_substep,
-        ts,
-        spec.blocks.clone(),
-        spec.cost.clone(),
-        spec.inner.clone(),
-    )?;
-    p.set_batch(spec.batch);
-    Ok(p)
-}
 
 fn island(o: &OptimizerSpec, problem: &Problem, seed: u64) -> Result<Member, ProblemError> {
     Ok(match o {
@@ -241,7 +228,7 @@ impl Planner {
         let n = model.state_dim();
         let outputs = model.output_names().len();
         let m = model.input_dim();
-        let problem = build_problem(spec, ts)?;
+        let problem = spec.problem(ts)?;
         let tracks = spec.cost.track.len();
         let start = Start {
             x: vec![0.0; n],

@@ -136,20 +136,6 @@ const RUNS: [Run; 10] = [
     },
 ];
 
-fn problem_of(spec: &MpcSpec, ts: f64) -> Problem {
-    let mut p = Problem::new(
-        spec.model.clone(),
-        spec.model_substep,
-        ts,
-        spec.blocks.clone(),
-        spec.cost.clone(),
-        spec.inner.clone(),
-    )
-    .expect("problem");
-    p.set_batch(spec.batch);
-    p
-}
-
 /// The optimizer of `method` for `problem`, the EA's settings from the shipped file.
 fn build(
     method: Method,
@@ -186,7 +172,10 @@ fn build(
                 tau_prev: vec![0.0; m],
                 output_offset: vec![0.0; spec.cost.track.len()],
             };
-            Box::new(Islands::new(members, vec![problem_of(spec, ts)], &start).expect("islands"))
+            Box::new(
+                Islands::new(members, vec![spec.problem(ts).expect("problem")], &start)
+                    .expect("islands"),
+            )
         }
         Method::Panoc(s) => Box::new(panoc::Panoc::new(problem, s, seed)),
     }
