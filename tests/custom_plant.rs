@@ -109,3 +109,61 @@ fn a_users_plant_runs_in_the_closed_loop() {
     // ... while the PD brings it to rest.
     assert!(tail_max(&pd) < 1e-3, "{}", tail_max(&pd));
 }
+
+/// Two carts on springs, coupled: x = [p1, p2, v1, v2], one force on the first.
+#[derive(Debug, Clone)]
+struct TwoCarts;
+
+impl Model for TwoCarts {
+    fn name(&self) -> &str {
+        "two-carts"
+    }
+    fn state_names(&self) -> &[&'static str] {
+        &["p1", "p2", "v1", "v2"]
+    }
+    fn input_names(&self) -> &[&'static str] {
+        &["force"]
+    }
+    fn dof(&self) -> usize {
+        2
+    }
+    fn derivative(&self, x: &[f64], u: &[f64], dx: &mut [f64]) {
+        dx[0] = x[2];
+        dx[1] = x[3];
+        dx[2] = u[0] - 2.0 * x[0] + x[1];
+        dx[3] = x[0] - x[1];
+    }
+    fn boxed_clone(&self) -> Box<dyn Model> {
+        Box::new(self.clone())
+    }
+}
+
+#[test]
+fn a_custom_plant_with_two_coordinates_must_name_the_regulated_one() {
+    let base = CONFIG
+        .replace("initial = { p = 0.5 }", "initial = { p1 = 0.5 }")
+        .replace("channel = \"p\"", "channel = \"p1\"");
+    let parse =
+        |t: &str| Config::parse_with_plant(t, Path::new("carts.toml"), Some(Box::new(TwoCarts)));
+    // No [task], and a [task] without a channel: both refused, naming the candidates.
+    for text in [
+        base.clone(),
+        format!("{base}\n[task]\nkind = \"regulate\"\n"),
+    ] {
+        let e = parse(&text).unwrap_err().to_string();
+        assert!(
+            e.starts_with("carts.toml") && e.contains("task") && e.contains("p1, p2"),
+            "{e}"
+        );
+    }
+    let named = format!("{base}\n[task]\nkind = \"regulate\"\nchannel = \"p2\"\n");
+    let cfg = parse(&named).unwrap();
+    assert!(
+        matches!(
+            cfg.task,
+            evompc::task::TaskSpec::Regulate { channel: 1, .. }
+        ),
+        "{:?}",
+        cfg.task
+    );
+}

@@ -998,7 +998,26 @@ fn task_spec(
     model: &dyn Model,
 ) -> Result<TaskSpec, ConfigError> {
     let names = model.state_names();
+    // A built-in plant's task is the chapter's (θ for the beams, the rectangle for the
+    // arm). A custom plant declares none: with more than one coordinate, which one is
+    // regulated changes what every figure means, so it must be named.
+    let candidates = &names[..model.dof().min(names.len())];
+    let unnamed = |key: &str| {
+        src.key(
+            key,
+            format!(
+                "name the coordinate to regulate: `channel = \"…\"` in [task], one of {} \
+                 (a custom plant with {} coordinates has no default)",
+                candidates.join(", "),
+                candidates.len()
+            ),
+        )
+    };
+    let custom = *raw.plant.kind.get_ref() == PlantKind::Custom;
     let Some(task) = &raw.task else {
+        if custom && candidates.len() > 1 {
+            return Err(unnamed("task"));
+        }
         return Ok(match raw.plant.kind.get_ref() {
             PlantKind::Arm => TaskSpec::Rectangle,
             PlantKind::Beam | PlantKind::BeamReduced | PlantKind::Custom => TaskSpec::Regulate {
@@ -1010,6 +1029,7 @@ fn task_spec(
     match task.kind {
         TaskKind::Regulate => {
             let channel = match &task.channel {
+                None if custom && candidates.len() > 1 => return Err(unnamed("task.channel")),
                 None => 0,
                 Some(c) => names.iter().position(|n| n == c.get_ref()).ok_or_else(|| {
                     src.at(
