@@ -4,12 +4,14 @@
 /// What the control error is measured against.
 #[derive(Debug, Clone, PartialEq)]
 pub enum TaskSpec {
-    /// |x[channel] − target|.
+    /// |x[channel] − target|, wrapped to (−π, π] for a periodic state.
     Regulate {
         /// State index.
         channel: usize,
         /// Target value.
         target: f64,
+        /// Whether the state is an angle that wraps (`Model::is_periodic`).
+        wrap: bool,
     },
     /// Plant 2's rectangular tip reference; the error is the Euclidean tip error.
     Rectangle,
@@ -39,7 +41,18 @@ impl TaskSpec {
     /// (`|x_i − target|`, or the Euclidean tip error of the rectangle).
     pub fn error(&self, t: f64, x: &[f64], y: &[f64]) -> f64 {
         match *self {
-            TaskSpec::Regulate { channel, target } => (x[channel] - target).abs(),
+            TaskSpec::Regulate {
+                channel,
+                target,
+                wrap,
+            } => {
+                let e = x[channel] - target;
+                if wrap {
+                    evompc_model::wrap_angle(e).abs()
+                } else {
+                    e.abs()
+                }
+            }
             TaskSpec::Rectangle => {
                 let (xr, yr) = rectangle(t);
                 ((y[0] - xr).powi(2) + (y[1] - yr).powi(2)).sqrt()

@@ -167,3 +167,115 @@ fn a_custom_plant_with_two_coordinates_must_name_the_regulated_one() {
         cfg.task
     );
 }
+
+/// A pendulum that may turn over: x = [θ, ω], θ periodic.
+#[derive(Debug, Clone)]
+struct Pendulum;
+
+impl Model for Pendulum {
+    fn name(&self) -> &str {
+        "pendulum"
+    }
+    fn state_names(&self) -> &[&'static str] {
+        &["angle", "rate"]
+    }
+    fn input_names(&self) -> &[&'static str] {
+        &["torque"]
+    }
+    fn dof(&self) -> usize {
+        1
+    }
+    fn derivative(&self, x: &[f64], u: &[f64], dx: &mut [f64]) {
+        dx[0] = x[1];
+        dx[1] = -9.81 * x[0].sin() - 0.2 * x[1] + u[0];
+    }
+    fn is_periodic(&self, state: usize) -> bool {
+        state == 0
+    }
+    fn boxed_clone(&self) -> Box<dyn Model> {
+        Box::new(self.clone())
+    }
+}
+
+#[test]
+fn a_periodic_angle_is_measured_to_the_nearest_turn_in_the_summary_and_the_cost() {
+    use evompc::mpc::problem::{
+        Cost, InputBlock, Norm, Output, Problem, Reference, Start, TrackTerm,
+    };
+    use std::f64::consts::TAU;
+    // One turn and a bit: the pendulum hangs 0.1 rad from its target, not 6.18.
+    let text = format!(
+        "[plant]\nkind = \"custom\"\nsubstep = 0.001\ninitial = {{ angle = {} }}\n\n\
+         [timing]\nservo_period = 0.01\nsample_period = 0.01\n\n[controller]\nkind = \"free\"\n",
+        TAU + 0.1
+    );
+    let cfg =
+        Config::parse_with_plant(&text, Path::new("p.toml"), Some(Box::new(Pendulum))).unwrap();
+    assert!(
+        matches!(
+            cfg.task,
+            evompc::task::TaskSpec::Regulate {
+                channel: 0,
+                wrap: true,
+                ..
+            }
+        ),
+        "{:?}",
+        cfg.task
+    );
+    let out = Simulation::new(&cfg)
+        .run(&RunOptions {
+            duration: Some(2.0),
+            ..RunOptions::default()
+        })
+        .unwrap();
+    assert!(
+        out.summary.mean_error < 0.1 && out.summary.max_error <= 0.1 + 1e-9,
+        "{:?}",
+        out.summary
+    );
+    // The MPC's cost: a start one turn away costs what the start itself costs.
+    let term = |wrap| TrackTerm {
+        output: Output::State(0),
+        reference: Reference::Constant(0.0),
+        weight: 1.0,
+        norm: Norm::Abs,
+        wrap,
+    };
+    let block = InputBlock {
+        horizon: 10,
+        du_min: -1.0,
+        du_max: 1.0,
+        u_bounds: None,
+        levels: 100,
+    };
+    let du = [0.3, -0.2, 0.1, 0.0, 0.0, 0.5, -0.5, 0.0, 0.2, 0.0];
+    let costs = |wrap| {
+        let cost = Cost {
+            track: vec![term(wrap)],
+            ..Cost::default()
+        };
+        let mut p = Problem::new(Box::new(Pendulum), 0.01, 0.05, vec![block], cost, None).unwrap();
+        let at = |a: f64| Start {
+            x: vec![a, 0.0],
+            u_prev: vec![0.0],
+            t: 0.0,
+            tau_prev: vec![0.0],
+            output_offset: vec![0.0],
+        };
+        let near = p.rollout_increments(&du, &at(0.1), None);
+        let turned = p.rollout_increments(&du, &at(TAU + 0.1), None);
+        (near, turned)
+    };
+    let (near, turned) = costs(true);
+    assert!(
+        (near.cost - turned.cost).abs() < 1e-9,
+        "{near:?} {turned:?}"
+    );
+    assert!((near.mean_abs_error - turned.mean_abs_error).abs() < 1e-9);
+    let (near, turned) = costs(false);
+    assert!(
+        turned.cost > 10.0 * near.cost,
+        "without the wrap a turn counts: {near:?} {turned:?}"
+    );
+}

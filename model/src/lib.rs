@@ -49,6 +49,13 @@ pub trait Model: Send + Sync + Debug {
     }
     /// Writes the derived outputs named by [`Model::output_names`] into `out`.
     fn outputs(&self, _x: &[f64], _out: &mut [f64]) {}
+    /// Whether state `i` is an angle that wraps (a pendulum that may turn over): an error
+    /// on it is then measured to the nearest turn, wrapped to (−π, π], in the MPC's cost
+    /// and in the task's error. `false` for every state by default; the built-in plants
+    /// keep it so (their angles stay within a turn).
+    fn is_periodic(&self, _state: usize) -> bool {
+        false
+    }
     /// Total mechanical energy, where the model defines one (used to check integrators).
     fn energy(&self, _x: &[f64]) -> Option<f64> {
         None
@@ -89,6 +96,18 @@ impl Clone for Box<dyn Model> {
     }
 }
 
+/// `e` wrapped to (−π, π]: the error on a periodic state ([`Model::is_periodic`]).
+#[inline]
+pub fn wrap_angle(e: f64) -> f64 {
+    use std::f64::consts::{PI, TAU};
+    let r = (e + PI).rem_euclid(TAU) - PI;
+    if r <= -PI {
+        PI
+    } else {
+        r
+    }
+}
+
 /// The sign function with `sgn(0) = 0`, as Coulomb friction needs (no torque at rest).
 #[inline]
 pub fn sgn(v: f64) -> f64 {
@@ -98,5 +117,25 @@ pub fn sgn(v: f64) -> f64 {
         -1.0
     } else {
         0.0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::wrap_angle;
+    use std::f64::consts::{FRAC_PI_2, PI, TAU};
+
+    #[test]
+    fn wrap_angle_lands_in_minus_pi_exclusive_to_pi_inclusive() {
+        assert_eq!(wrap_angle(0.0), 0.0);
+        assert_eq!(wrap_angle(PI), PI);
+        assert_eq!(wrap_angle(-PI), PI);
+        assert!((wrap_angle(3.0 * FRAC_PI_2) + FRAC_PI_2).abs() < 1e-12);
+        assert!((wrap_angle(TAU + 0.1) - 0.1).abs() < 1e-12);
+        assert!((wrap_angle(-5.0 * TAU - 0.2) + 0.2).abs() < 1e-9);
+        for k in -1000..1000 {
+            let w = wrap_angle(f64::from(k) * 0.37);
+            assert!(w > -PI && w <= PI, "{k}: {w}");
+        }
     }
 }

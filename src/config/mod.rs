@@ -1023,6 +1023,7 @@ fn task_spec(
             PlantKind::Beam | PlantKind::BeamReduced | PlantKind::Custom => TaskSpec::Regulate {
                 channel: 0,
                 target: 0.0,
+                wrap: model.is_periodic(0),
             },
         });
     };
@@ -1040,6 +1041,7 @@ fn task_spec(
                 })?,
             };
             Ok(TaskSpec::Regulate {
+                wrap: model.is_periodic(channel),
                 channel,
                 target: task.target.map(|t| t.0).unwrap_or(0.0),
             })

@@ -256,6 +256,7 @@ fn track(c: &Ctx<'_>) -> Result<Vec<TrackTerm>, ConfigError> {
             reference,
             weight: r.weight.map(|w| w.0).unwrap_or(1.0),
             norm: norm(r.norm),
+            wrap: matches!(output, Output::State(s) if m.is_periodic(s)),
         });
     }
     if track.is_empty() {

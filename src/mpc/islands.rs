@@ -371,6 +371,7 @@ mod tests {
                 reference: Reference::Constant(0.0),
                 weight: 1.0,
                 norm: Norm::Abs,
+                wrap: false,
             }],
             ..Cost::default()
         };

@@ -107,6 +107,8 @@ pub struct TrackTerm {
     pub weight: f64,
     /// Norm.
     pub norm: Norm,
+    /// Whether the error is wrapped to (−π, π] (a periodic state of the model).
+    pub wrap: bool,
 }
 
 /// β_i Σ_j ‖Δu_i‖.
@@ -596,7 +598,10 @@ impl Problem {
                     Output::State(i) => self.x[i],
                     Output::Derived(i) => self.y[i],
                 } + start.output_offset.get(k).copied().unwrap_or(0.0);
-                let e = yv - term.reference.at(t);
+                let mut e = yv - term.reference.at(t);
+                if term.wrap {
+                    e = evompc_model::wrap_angle(e);
+                }
                 track += term.weight * term.norm.apply(e);
                 err_sum += e.abs();
                 err_count += 1;
@@ -711,7 +716,10 @@ impl Problem {
                 let off = start.output_offset.get(k).copied().unwrap_or(0.0);
                 let r = term.reference.at(t);
                 for l in 0..LANES {
-                    let e = (x[i][l] + off) - r;
+                    let mut e = (x[i][l] + off) - r;
+                    if term.wrap {
+                        e = evompc_model::wrap_angle(e);
+                    }
                     track[l] += term.weight * term.norm.apply(e);
                     err_sum[l] += e.abs();
                 }
