@@ -587,8 +587,12 @@ fn run_daemon(
 }
 
 fn print_summary(cfg: &Config, s: &Summary) {
+    // Names and units are the plant's own (rad/s² for the reduced beam's φ̈_d, N·m for a
+    // torque), so a summary never calls an acceleration a torque.
+    let plant = cfg.plant.build();
+    let (state_units, input_units) = (plant.state_units(), plant.input_units());
     let unit = match cfg.task {
-        TaskSpec::Regulate { .. } => "rad",
+        TaskSpec::Regulate { channel, .. } => state_units.get(channel).copied().unwrap_or(""),
         TaskSpec::Rectangle => "m",
     };
     println!(
@@ -603,14 +607,17 @@ fn print_summary(cfg: &Config, s: &Summary) {
         s.mean_error, s.max_error
     );
     for i in 0..s.mean_abs_u.len() {
+        let name = plant.input_names().get(i).copied().unwrap_or("u");
+        let u = input_units.get(i).copied().unwrap_or("");
+        // The chapter prints torques in N·cm.
+        let cm = if u == "N·m" {
+            format!(" ({:.3} N·cm)", 100.0 * s.mean_abs_u[i])
+        } else {
+            String::new()
+        };
         println!(
-            "u{}: mean |u| = {:.5} N·m ({:.3} N·cm)   max = {:.5}   min = {:.5}   max |Δu| per T_s = {:.5}",
-            i + 1,
-            s.mean_abs_u[i],
-            100.0 * s.mean_abs_u[i],
-            s.max_u[i],
-            s.min_u[i],
-            s.max_du[i]
+            "{name}: mean |u| = {:.5} {u}{cm}   max = {:.5}   min = {:.5}   max |Δu| per T_s = {:.5}",
+            s.mean_abs_u[i], s.max_u[i], s.min_u[i], s.max_du[i]
         );
     }
 }

@@ -186,3 +186,41 @@ fn bench_optimizer_prints_one_json_object_last_on_stdout() {
     assert_eq!(free.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&free.stderr).contains("needs a configuration with"));
 }
+
+#[test]
+fn sim_summaries_name_each_input_in_the_plants_own_units() {
+    let summary = |config: &str| {
+        let out = evompc()
+            .args(["sim", "--config", config, "--duration", "1"])
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8(out.stdout).unwrap()
+    };
+    // The reduced beam's input is an acceleration, never a torque.
+    let mbpc = summary("config/beam-mbpc.toml");
+    assert!(
+        mbpc.contains("phi_dd: mean |u| = ") && mbpc.contains(" rad/s²"),
+        "{mbpc}"
+    );
+    assert!(!mbpc.contains("N·m"), "{mbpc}");
+    assert!(
+        mbpc.contains("mean |error| = ") && mbpc.contains(" rad "),
+        "{mbpc}"
+    );
+    // A torque keeps the chapter's N·cm beside N·m; the arm's error is in metres.
+    let pd = summary("config/beam-pd.toml");
+    assert!(
+        pd.contains("u: mean |u| = ") && pd.contains(" N·m (") && pd.contains(" N·cm)"),
+        "{pd}"
+    );
+    let arm = summary("config/robot-mpc.toml");
+    assert!(
+        arm.contains("u1: ") && arm.contains("u2: ") && arm.contains(" m   max |error|"),
+        "{arm}"
+    );
+}

@@ -102,6 +102,12 @@ impl Model for TwoLinkArm {
     fn input_names(&self) -> &[&'static str] {
         &["u1", "u2"]
     }
+    fn state_units(&self) -> &[&'static str] {
+        &["rad", "rad", "rad/s", "rad/s"]
+    }
+    fn input_units(&self) -> &[&'static str] {
+        &["N·m", "N·m"]
+    }
     fn dof(&self) -> usize {
         2
     }

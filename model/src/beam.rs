@@ -108,6 +108,7 @@ impl BeamPendulum {
 }
 
 pub(crate) const BEAM_STATES: [&str; 4] = ["theta", "phi", "theta_dot", "phi_dot"];
+const BEAM_UNITS: [&str; 4] = ["rad", "rad", "rad/s", "rad/s"];
 
 impl Model for BeamPendulum {
     fn name(&self) -> &str {
@@ -118,6 +119,12 @@ impl Model for BeamPendulum {
     }
     fn input_names(&self) -> &[&'static str] {
         &["u"]
+    }
+    fn state_units(&self) -> &[&'static str] {
+        &BEAM_UNITS
+    }
+    fn input_units(&self) -> &[&'static str] {
+        &["N·m"]
     }
     fn dof(&self) -> usize {
         2
@@ -186,6 +193,12 @@ impl Model for BeamReduced {
     }
     fn input_names(&self) -> &[&'static str] {
         &["phi_dd"]
+    }
+    fn state_units(&self) -> &[&'static str] {
+        &BEAM_UNITS
+    }
+    fn input_units(&self) -> &[&'static str] {
+        &["rad/s²"]
     }
     fn dof(&self) -> usize {
         2

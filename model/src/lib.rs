@@ -49,6 +49,15 @@ pub trait Model: Send + Sync + Debug {
     }
     /// Writes the derived outputs named by [`Model::output_names`] into `out`.
     fn outputs(&self, _x: &[f64], _out: &mut [f64]) {}
+    /// Units of the state entries, in order (`"rad"`, `"m"`, `"rad/s"`…), for summaries
+    /// and errors; empty (no unit printed) by default.
+    fn state_units(&self) -> &[&'static str] {
+        &[]
+    }
+    /// Units of the inputs, in order (`"N·m"`, `"N"`…); empty by default.
+    fn input_units(&self) -> &[&'static str] {
+        &[]
+    }
     /// Whether state `i` is an angle that wraps (a pendulum that may turn over): an error
     /// on it is then measured to the nearest turn, wrapped to (−π, π], in the MPC's cost
     /// and in the task's error. `false` for every state by default; the built-in plants
