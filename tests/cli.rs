@@ -152,31 +152,37 @@ fn bench_optimizer_prints_one_json_object_last_on_stdout() {
         let v: serde_json::Value = serde_json::from_str(&last).unwrap();
         (text, last, v)
     };
+    // Every key a finite positive number.
+    let positive = |v: &serde_json::Value, last: &str, keys: &[&str]| {
+        for key in keys {
+            let x = v[key].as_f64().unwrap_or_else(|| panic!("{key} in {last}"));
+            assert!(x.is_finite() && x > 0.0, "{key} = {x}");
+        }
+    };
     let (_, last, v) = bench("config/robot-mpc.toml", &["--threads", "2"]);
-    for key in [
+    let scalar = [
         "plain_rollouts_per_s",
         "ea_rollouts_per_s",
         "ratio",
         "generations_per_s",
-    ] {
-        let x = v[key].as_f64().unwrap_or_else(|| panic!("{key} in {last}"));
-        assert!(x.is_finite() && x > 0.0, "{key} = {x}");
-    }
+    ];
+    positive(&v, &last, &scalar);
     assert_eq!(v["horizon"], 12);
     assert_eq!(v["threads"], 2);
     // The arm has no lanes: no batched figures, said as null rather than left out.
     assert!(v["batch_rollouts_per_s"].is_null(), "{last}");
     // A beam has them, beside the scalar ones.
     let (text, last, b) = bench("config/beam-mbpc.toml", &[]);
-    for key in [
-        "batch_rollouts_per_s",
-        "ea_batched_rollouts_per_s_per_thread",
-        "ea_batched_over_plain",
-        "ms_per_interval",
-    ] {
-        let x = b[key].as_f64().unwrap_or_else(|| panic!("{key} in {last}"));
-        assert!(x.is_finite() && x > 0.0, "{key} = {x}");
-    }
+    positive(
+        &b,
+        &last,
+        &[
+            "batch_rollouts_per_s",
+            "ea_batched_rollouts_per_s_per_thread",
+            "ea_batched_over_plain",
+            "ms_per_interval",
+        ],
+    );
     assert!(text.contains("batched, 4 lanes"), "{text}");
     // Without an MPC there is nothing to measure, and the error says so.
     let free = evompc()

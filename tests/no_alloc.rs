@@ -3,7 +3,11 @@
 //! daemon's own servo loop (`daemon::servo::run`); the optimizer and the event consumer
 //! are free to allocate. The run covers plan hand-overs, a driver fault and a reconnect.
 
-use std::alloc::{GlobalAlloc, Layout, System};
+#[path = "counting/mod.rs"]
+mod counting;
+
+use counting::Counting;
+
 use std::cell::Cell;
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -21,8 +25,6 @@ use evompc::mpc::threaded::OptimizerSettings;
 use evompc::outer::Notice;
 use evompc_drivers::Driver;
 
-struct Counting;
-
 thread_local! {
     // Per thread, so tests running in parallel do not see each other's counts.
     static COUNTING: Cell<bool> = const { Cell::new(false) };
@@ -35,24 +37,8 @@ fn bump() {
     }
 }
 
-// SAFETY: forwards to the system allocator; only counts.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        bump();
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        bump();
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        bump();
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: Counting = Counting(bump);
 
 fn config(name: &str) -> Config {
     Config::load(
