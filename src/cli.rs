@@ -1,5 +1,9 @@
-//! The command line: clap definitions and one function per subcommand. `main.rs` only
-//! calls [`main`] and turns its result into an exit code.
+//! The command line: clap definitions, one function per subcommand, and [`App`], which
+//! gives a program the whole command line over its set of plants. `main.rs` is
+//! `App::new().run()`; a user's binary registers its plants first.
+//!
+//! Invariant: every subcommand reads configurations through the app's registry, so a
+//! registered plant gets the same logging, errors and exit codes as the built-in ones.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -7,7 +11,9 @@ use std::process::ExitCode;
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 
-use crate::config::Config;
+use crate::config::{Config, ConfigError, Params};
+use crate::model::Model;
+use crate::plants::Registry;
 use crate::sim::{RunOptions, Simulation};
 use crate::task::TaskSpec;
 use crate::telemetry::Summary;
@@ -96,11 +102,15 @@ pub enum Command {
         #[arg(long)]
         config: PathBuf,
     },
-    /// Validate a configuration file without running anything.
+    /// Validate a configuration file without running anything; print the plant's
+    /// parameters in effect.
     CheckConfig {
         /// Configuration file.
         file: PathBuf,
     },
+    /// List the plants this program knows (`[plant] kind`), with their states, inputs,
+    /// units and default parameters.
+    Plants,
     /// Run one of the chapter's experiments (shared/spec/experiments.md) on the simulator:
     /// its table as CSV and Markdown, and its figures as PNG, in DIR.
     Experiment {
@@ -260,8 +270,10 @@ fn measure_seconds(s: &str) -> Result<f64, String> {
 }
 
 /// Logs to journald when systemd runs us with a journal (JOURNAL_STREAM is set), else
-/// to stderr; journald's absence is not an error.
-fn init_logging() {
+/// to stderr; journald's absence is not an error. [`App::run`] calls it; a program that
+/// drives `daemon::run_with` itself calls it first, or the daemon's log goes nowhere.
+/// A second call does nothing.
+pub fn init_logging() {
     use tracing_subscriber::prelude::*;
     use tracing_subscriber::EnvFilter;
     let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
@@ -305,25 +317,105 @@ fn reserve_standard_fds() {
     }
 }
 
-/// Runs the command line; errors are printed here and mapped to exit codes
-/// (docs/daemon.md lists them).
-pub fn main() -> ExitCode {
-    reserve_standard_fds();
-    // A file-size limit (RLIMIT_FSIZE) must fail the write (EFBIG), which the outputs
-    // handle, not kill the process with the actuator driving.
-    // SAFETY: setting a signal's disposition to SIG_IGN before any thread exists.
-    unsafe {
-        libc::signal(libc::SIGXFSZ, libc::SIG_IGN);
+/// A program with evompc's whole command line (run, sim, check-config, probe, latency,
+/// bench, experiment, …) over a set of plants: the chapter's, and any a lab registers.
+///
+/// ```no_run
+/// use evompc::config::{ConfigError, Params};
+/// use evompc::model::Model;
+///
+/// #[derive(Debug, Clone)]
+/// struct Rig { gain: f64 }
+///
+/// impl Model for Rig {
+///     fn name(&self) -> &str { "rig" }
+///     fn state_names(&self) -> &[&'static str] { &["x", "x_dot"] }
+///     fn input_names(&self) -> &[&'static str] { &["force"] }
+///     fn dof(&self) -> usize { 1 }
+///     fn derivative(&self, x: &[f64], u: &[f64], dx: &mut [f64]) {
+///         dx[0] = x[1];
+///         dx[1] = self.gain * u[0];
+///     }
+///     fn boxed_clone(&self) -> Box<dyn Model> { Box::new(self.clone()) }
+/// }
+///
+/// fn main() -> std::process::ExitCode {
+///     evompc::App::new()
+///         .plant("my-rig", |p: &Params| -> Result<Rig, ConfigError> {
+///             Ok(Rig { gain: p.positive("gain", 1.0)? })
+///         })
+///         .run()
+/// }
+/// ```
+#[derive(Debug, Clone)]
+pub struct App {
+    registry: Registry,
+}
+
+impl Default for App {
+    fn default() -> Self {
+        App::new()
     }
-    let cli = Cli::parse();
-    init_logging();
-    match run(cli) {
-        Ok(code) => ExitCode::from(code),
-        Err(e) => {
-            eprintln!("evompc: error: {}", report(&e));
-            ExitCode::from(2)
+}
+
+impl App {
+    /// The built-in plants ([`Registry::builtin`]).
+    pub fn new() -> Self {
+        App {
+            registry: Registry::builtin(),
         }
     }
+
+    /// Registers a plant: `[plant] kind = "name"` (or `[model] kind`) is then built by
+    /// `ctor` from the file's `[plant.params]` (`[model.params]`) table.
+    pub fn plant<M, F>(mut self, name: &str, ctor: F) -> Self
+    where
+        M: Model + 'static,
+        F: Fn(&Params<'_>) -> Result<M, ConfigError> + Send + Sync + 'static,
+    {
+        self.registry = self.registry.with(name, ctor);
+        self
+    }
+
+    /// The plants registered so far.
+    pub fn registry(&self) -> &Registry {
+        &self.registry
+    }
+
+    /// Parses the process's command line and runs it; errors are printed here and
+    /// mapped to exit codes (docs/daemon.md lists them).
+    pub fn run(self) -> ExitCode {
+        self.run_from(std::env::args_os())
+    }
+
+    /// [`App::run`] with the given arguments (the first is the program's name).
+    pub fn run_from<I, T>(self, args: I) -> ExitCode
+    where
+        I: IntoIterator<Item = T>,
+        T: Into<std::ffi::OsString> + Clone,
+    {
+        reserve_standard_fds();
+        // A file-size limit (RLIMIT_FSIZE) must fail the write (EFBIG), which the outputs
+        // handle, not kill the process with the actuator driving.
+        // SAFETY: setting a signal's disposition to SIG_IGN before any thread exists.
+        unsafe {
+            libc::signal(libc::SIGXFSZ, libc::SIG_IGN);
+        }
+        let cli = Cli::parse_from(args);
+        init_logging();
+        match run(cli, &self.registry) {
+            Ok(code) => ExitCode::from(code),
+            Err(e) => {
+                eprintln!("evompc: error: {}", report(&e));
+                ExitCode::from(2)
+            }
+        }
+    }
+}
+
+/// The `evompc` binary: the built-in plants only.
+pub fn main() -> ExitCode {
+    App::new().run()
 }
 
 /// An error and its causes on one line, each cause once: most errors here already say
@@ -340,7 +432,7 @@ fn report(e: &anyhow::Error) -> String {
     crate::config::ConfigError::clean_message(&out)
 }
 
-fn run(cli: Cli) -> anyhow::Result<u8> {
+fn run(cli: Cli, plants: &Registry) -> anyhow::Result<u8> {
     match cli.command {
         Command::Run {
             config,
@@ -348,7 +440,7 @@ fn run(cli: Cli) -> anyhow::Result<u8> {
             telemetry,
             stats_json,
             force,
-        } => run_daemon(&config, duration, (telemetry, stats_json), force),
+        } => run_daemon(&config, plants, duration, (telemetry, stats_json), force),
         Command::Latency {
             period,
             duration,
@@ -362,7 +454,13 @@ fn run(cli: Cli) -> anyhow::Result<u8> {
             seed,
             telemetry,
             force,
-        } => sim(&config, duration, seed, telemetry, force),
+        } => sim(
+            &Config::load_with(&config, plants)?,
+            duration,
+            seed,
+            telemetry,
+            force,
+        ),
         Command::Bench {
             which:
                 BenchCommand::Daemon {
@@ -371,7 +469,7 @@ fn run(cli: Cli) -> anyhow::Result<u8> {
                     json,
                 },
         } => {
-            crate::daemon::bench::bench(&Config::load(&config)?, duration, json)?;
+            crate::daemon::bench::bench(&Config::load_with(&config, plants)?, duration, json)?;
             Ok(0)
         }
         Command::Bench {
@@ -391,7 +489,7 @@ fn run(cli: Cli) -> anyhow::Result<u8> {
                 generations,
                 reference,
             };
-            let report = crate::perf::optimizer(&Config::load(&config)?, &opts)?;
+            let report = crate::perf::optimizer(&Config::load_with(&config, plants)?, &opts)?;
             print!("{}", crate::perf::text(&report));
             match json {
                 Some(p) if p.as_os_str() == "-" => println!("{report}"),
@@ -401,8 +499,12 @@ fn run(cli: Cli) -> anyhow::Result<u8> {
             }
             Ok(0)
         }
-        Command::Probe { config } => probe(&config),
-        Command::CheckConfig { file } => check_config(&file),
+        Command::Probe { config } => probe(&config, &Config::load_with(&config, plants)?),
+        Command::CheckConfig { file } => check_config(&file, &Config::load_with(&file, plants)?),
+        Command::Plants => {
+            print!("{}", describe_plants(plants));
+            Ok(0)
+        }
         Command::Experiment {
             name,
             list,
@@ -497,13 +599,14 @@ fn latency(
 }
 
 fn sim(
-    config: &std::path::Path,
+    cfg: &Config,
     duration: Option<f64>,
     seed: Option<u64>,
     telemetry: Option<PathBuf>,
     force: bool,
 ) -> anyhow::Result<u8> {
-    let mut cfg = Config::load(config)?;
+    let mut cfg = cfg.clone();
+    let config = &cfg.path.clone();
     if let Some(s) = seed {
         cfg.set_seed(s);
     }
@@ -523,8 +626,7 @@ fn sim(
     Ok(0)
 }
 
-fn probe(config: &std::path::Path) -> anyhow::Result<u8> {
-    let cfg = Config::load(config)?;
+fn probe(config: &std::path::Path, cfg: &Config) -> anyhow::Result<u8> {
     match crate::drivers::probe(&cfg.driver)? {
         Some(report) => println!("{report}"),
         None => println!("{}: driver \"sim\": no hardware to probe", config.display()),
@@ -532,8 +634,7 @@ fn probe(config: &std::path::Path) -> anyhow::Result<u8> {
     Ok(0)
 }
 
-fn check_config(file: &std::path::Path) -> anyhow::Result<u8> {
-    let cfg = Config::load(file)?;
+fn check_config(file: &std::path::Path, cfg: &Config) -> anyhow::Result<u8> {
     println!(
         "{}: ok (plant {}, T_servo {} s, T_s {} s)",
         file.display(),
@@ -541,20 +642,86 @@ fn check_config(file: &std::path::Path) -> anyhow::Result<u8> {
         cfg.timing.servo_period,
         cfg.timing.sample_period()
     );
+    for (table, spec) in [("plant", Some(&cfg.plant)), ("model", cfg.model.as_ref())] {
+        let Some(spec) = spec else { continue };
+        let params: Vec<String> = spec
+            .parameters
+            .iter()
+            .map(|(n, v)| format!("{n} = {v}"))
+            .collect();
+        if !params.is_empty() {
+            println!("[{table}] {}: {}", spec.kind, params.join(", "));
+        }
+    }
     Ok(0)
+}
+
+/// `evompc plants`: each registered kind built from an empty table, so with its defaults.
+fn describe_plants(plants: &Registry) -> String {
+    use std::fmt::Write;
+    let mut out = String::new();
+    for name in plants.names() {
+        let _ = writeln!(out, "{name}");
+        match plants.defaults(name) {
+            None => {}
+            Some(Ok(crate::plants::Defaults {
+                model: m,
+                parameters: params,
+            })) => {
+                let with_units = |names: &[&str], units: &[&str]| -> String {
+                    names
+                        .iter()
+                        .enumerate()
+                        .map(|(i, n)| match units.get(i) {
+                            Some(u) if !u.is_empty() => format!("{n} ({u})"),
+                            _ => n.to_string(),
+                        })
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                };
+                let _ = writeln!(out, "  model:  {}", m.name());
+                let _ = writeln!(
+                    out,
+                    "  states: {}",
+                    with_units(m.state_names(), m.state_units())
+                );
+                let _ = writeln!(
+                    out,
+                    "  inputs: {}",
+                    with_units(m.input_names(), m.input_units())
+                );
+                let p: Vec<String> = params.iter().map(|(n, v)| format!("{n} = {v}")).collect();
+                let _ = writeln!(
+                    out,
+                    "  params: {}",
+                    if p.is_empty() {
+                        "none".into()
+                    } else {
+                        p.join(", ")
+                    }
+                );
+            }
+            // A plant with a required parameter has no defaults to show.
+            Some(Err(e)) => {
+                let _ = writeln!(out, "  params: {}", e);
+            }
+        }
+    }
+    out
 }
 
 /// `evompc run`: the signal handlers go in first, so that a signal at any moment of
 /// start-up is a safe stop (exit 0), never the default action.
 fn run_daemon(
     config: &std::path::Path,
+    plants: &Registry,
     duration: Option<f64>,
     (telemetry, stats_json): (Option<PathBuf>, Option<PathBuf>),
     force: bool,
 ) -> anyhow::Result<u8> {
     use crate::daemon::{signals::SignalThread, ExitCode};
     let signals = SignalThread::install().context("installing signal handlers")?;
-    let code = match Config::load(config) {
+    let code = match Config::load_with(config, plants) {
         Err(e) => {
             eprintln!(
                 "evompc: error: {}",

@@ -3,6 +3,7 @@
 //! The library holds everything the `evompc` binary runs; `main.rs` only parses the
 //! command line and reports errors. See `docs/ARCHITECTURE.md` for the map.
 
+pub use cli::App;
 pub use evompc_drivers as drivers;
 pub use evompc_model as model;
 
@@ -19,6 +20,7 @@ pub mod mpc;
 pub mod outer;
 pub mod outputs;
 pub mod perf;
+pub mod plants;
 pub mod plot;
 pub mod servo;
 pub mod sim;

@@ -13,10 +13,10 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use evompc_model::integrate::rk4_step_fixed;
-use evompc_model::{BeamPendulum, BeamReduced, Model, TwoLinkArm};
+use evompc_model::{Builtin, Model};
 use serde_json::{json, Value};
 
-use crate::config::{Config, ControllerSpec, PlantKind, PlantSpec};
+use crate::config::{Config, ControllerSpec, PlantSpec};
 use crate::mpc::planner::{Planner, Schedule, Snapshot};
 use crate::mpc::problem::Evaluation;
 use crate::mpc::Limits;
@@ -161,18 +161,12 @@ fn plain(spec: &PlantSpec, mpc: &crate::mpc::MpcSpec, x0: &[f64], ts: f64, s: f6
     let table = increments(mpc);
     let (h, m) = (mpc.blocks[0].horizon, mpc.blocks.len());
     let sub = mpc.model_substep;
-    let (rate, checksum) = match spec.kind {
-        PlantKind::BeamReduced => {
-            plain_loop::<_, 4>(&BeamReduced::new(spec.beam), x0, ts, sub, h, m, &table, s)
-        }
-        PlantKind::Beam => {
-            plain_loop::<_, 4>(&BeamPendulum::new(spec.beam), x0, ts, sub, h, m, &table, s)
-        }
-        PlantKind::Arm => {
-            plain_loop::<_, 4>(&TwoLinkArm::new(spec.arm), x0, ts, sub, h, m, &table, s)
-        }
+    let (rate, checksum) = match spec.builtin() {
+        Some(Builtin::BeamReduced(b)) => plain_loop::<_, 4>(&b, x0, ts, sub, h, m, &table, s),
+        Some(Builtin::Beam(b)) => plain_loop::<_, 4>(&b, x0, ts, sub, h, m, &table, s),
+        Some(Builtin::Arm(a)) => plain_loop::<_, 4>(&a, x0, ts, sub, h, m, &table, s),
         // A custom model has no concrete type here: its loop goes through the box.
-        PlantKind::Custom => {
+        None => {
             let model: &dyn Model = &*mpc.model;
             // The configuration check caps the state at 2·MAX_AXES = 8.
             match model.state_dim() {
@@ -312,7 +306,7 @@ pub fn optimizer(cfg: &Config, opts: &Options) -> Result<Value, PerfError> {
     let reference_path = opts
         .reference
         .as_deref()
-        .filter(|_| model_spec.kind == PlantKind::BeamReduced);
+        .filter(|_| matches!(model_spec.builtin(), Some(Builtin::BeamReduced(_))));
     let c_before = reference_path.map(|p| reference(p, s)).transpose()?;
     let x0: Vec<f64> = cfg.plant.initial.clone();
     // The scalar path whatever the file says; the batched one is measured beside it.

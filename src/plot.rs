@@ -102,6 +102,7 @@ pub fn unit_of(column: &str) -> &'static str {
         "theta" | "phi" | "ref_theta" | "ref_phi" => "rad",
         "theta_dot" | "phi_dot" => "rad/s",
         "u" | "u1" | "u2" => "N·m",
+        "phi_dd" => "rad/s²",
         "x" | "y" | "x_ref" | "y_ref" => "m",
         _ => "",
     }

@@ -157,11 +157,8 @@ impl Recorder {
         let inputs = plant.input_dim();
         let mut columns: Vec<String> = vec!["t".into()];
         columns.extend(plant.state_names().iter().map(|s| s.to_string()));
-        if inputs == 1 {
-            columns.push("u".into());
-        } else {
-            columns.extend(plant.input_names().iter().map(|s| s.to_string()));
-        }
+        // Inputs by the plant's own names: `u` for the beam's torque, `force` on a cart.
+        columns.extend(plant.input_names().iter().map(|s| s.to_string()));
         columns.extend(plant.output_names().iter().map(|s| s.to_string()));
         if task.reference_outputs(0.0).is_some() {
             columns.extend(["x_ref".to_string(), "y_ref".to_string()]);

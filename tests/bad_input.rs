@@ -232,7 +232,14 @@ fn command_line_values_are_bounded() {
 fn messages_are_short_escaped_plain_and_say_each_cause_once() {
     let bad = scratch("rtl.toml");
     let value = format!("ab\u{202e}cd{}", "x".repeat(10 << 20));
-    std::fs::write(&bad, format!("[plant]\nkind = \"{}\"\n", &value[..1000])).unwrap();
+    std::fs::write(
+        &bad,
+        format!(
+            "[plant]\nkind = \"{}\"\n\n[timing]\nservo_period = 0.001\n\n[controller]\nkind = \"free\"\n",
+            &value[..1000]
+        ),
+    )
+    .unwrap();
     let mut c = evompc();
     c.arg("check-config").arg(&bad);
     let err = stderr(&output(c));

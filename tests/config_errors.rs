@@ -94,8 +94,19 @@ fn pd_channel_must_be_a_coordinate() {
 
 #[test]
 fn unknown_enum_value() {
+    let text = GOOD.replace("kind = \"pd\"", "kind = \"pid\"");
+    expect_error(&text, 19, "controller.kind", "unknown variant");
+}
+
+#[test]
+fn unknown_plant_kind_lists_the_registered_ones() {
     let text = GOOD.replace("kind = \"beam\"", "kind = \"bean\"");
-    expect_error(&text, 3, "plant.kind", "unknown variant");
+    expect_error(
+        &text,
+        3,
+        "plant.kind",
+        "unknown plant kind \"bean\"; this program has beam, beam-reduced, arm",
+    );
 }
 
 #[test]

@@ -1,6 +1,8 @@
-//! A plant defined outside evompc, exactly as a user's own crate would: implement
-//! `evompc::model::Model`, hand it to the simulator, get telemetry with its names.
-//! docs/custom-plant.md walks through the same code.
+//! A plant defined outside evompc, as a user's own crate would: implement
+//! `evompc::model::Model`, register it (or hand it over with `Config::parse_with_plant`),
+//! and get the configuration checks, the closed loop and telemetry in its own names.
+//! The whole walk-through with its own binary is docs/custom-plant.md, run by
+//! tests/example-plant.
 
 use std::path::Path;
 
@@ -96,7 +98,7 @@ fn a_users_plant_runs_in_the_closed_loop() {
             ..RunOptions::default()
         })
         .unwrap();
-    assert_eq!(pd.schema.columns(), ["t", "p", "v", "u", "ref_p"]);
+    assert_eq!(pd.schema.columns(), ["t", "p", "v", "force", "ref_p"]);
     assert_eq!(pd.rows.len(), 501);
     // Undamped and free, the cart keeps oscillating with amplitude 0.5 ...
     let tail_max = |o: &evompc::sim::Outcome| {
@@ -277,5 +279,165 @@ fn a_periodic_angle_is_measured_to_the_nearest_turn_in_the_summary_and_the_cost(
     assert!(
         turned.cost > 10.0 * near.cost,
         "without the wrap a turn counts: {near:?} {turned:?}"
+    );
+}
+
+/// The cart of [`SpringCart`], built from `[plant.params]` through a registry.
+fn cart_from_params(p: &evompc::config::Params) -> Result<SpringCart, evompc::config::ConfigError> {
+    Ok(SpringCart {
+        mass: p.positive("mass", 1.0)?,
+        stiffness: p.non_negative("stiffness", 10.0)?,
+        damping: p.non_negative("damping", 0.0)?,
+    })
+}
+
+fn registry() -> evompc::plants::Registry {
+    evompc::plants::Registry::builtin().with("cart", cart_from_params)
+}
+
+const REGISTERED: &str = r#"[plant]
+kind = "cart"
+initial = { p = 0.5 }
+
+[plant.params]
+mass = 2
+damping = 0.4
+
+[timing]
+servo_period = 0.01
+
+[controller]
+kind = "free"
+"#;
+
+#[test]
+fn a_registered_plant_reads_its_parameters_from_the_file_defaults_filled_in() {
+    let cfg = Config::parse_with(REGISTERED, Path::new("cart.toml"), &registry()).unwrap();
+    assert_eq!(cfg.plant.kind, "cart");
+    assert_eq!(
+        cfg.plant.parameters,
+        [
+            ("mass".to_string(), 2.0),
+            ("stiffness".to_string(), 10.0),
+            ("damping".to_string(), 0.4)
+        ]
+    );
+    // Plant and prediction model are separate instances of the same kind.
+    let text = format!(
+        "{REGISTERED}\n[model]\nkind = \"cart\"\nsubstep = 0.01\n\n[model.params]\nstiffness = 12.0\n"
+    );
+    let cfg = Config::parse_with(&text, Path::new("cart.toml"), &registry()).unwrap();
+    let model = cfg.model.as_ref().unwrap();
+    assert_eq!(model.parameters[0], ("mass".to_string(), 1.0));
+    assert_eq!(model.parameters[1], ("stiffness".to_string(), 12.0));
+    assert_ne!(model, &cfg.plant);
+}
+
+#[test]
+fn a_bad_parameter_is_an_error_at_its_file_line_column_and_key() {
+    let parse = |from: &str, to: &str| {
+        let text = REGISTERED.replacen(from, to, 1);
+        Config::parse_with(&text, Path::new("cart.toml"), &registry())
+            .unwrap_err()
+            .to_string()
+    };
+    assert_eq!(
+        parse("mass = 2", "mass = -2"),
+        "cart.toml:6:8: key `plant.params.mass`: must be a finite number > 0, got -2"
+    );
+    assert_eq!(
+        parse("mass = 2", "mass = [2]"),
+        "cart.toml:6:8: key `plant.params.mass`: must be a finite number > 0, got array"
+    );
+    assert_eq!(
+        parse("damping = 0.4", "dampning = 0.4"),
+        "cart.toml:7:12: key `plant.params.dampning`: unknown parameter; cart takes mass, stiffness, damping"
+    );
+    // A built-in plant's parameters are read the same way, under either table name.
+    let beam = |table: &str| {
+        format!("[plant]\nkind = \"beam\"\n\n[plant.{table}]\nm = -0.07\n\n[timing]\nservo_period = 0.001\n\n[controller]\nkind = \"free\"\n")
+    };
+    for table in ["params", "beam"] {
+        let e = Config::parse(&beam(table), Path::new("b.toml"))
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            e,
+            format!("b.toml:5:5: key `plant.{table}.m`: must be a finite number > 0, got -0.07")
+        );
+    }
+}
+
+#[test]
+fn the_built_in_plants_older_tables_equal_params_and_are_not_given_twice() {
+    let text = |tables: &str| {
+        format!("[plant]\nkind = \"beam\"\n{tables}\n[timing]\nservo_period = 0.001\n\n[controller]\nkind = \"free\"\n")
+    };
+    let a = Config::parse(&text("\n[plant.beam]\nm = 0.08\n"), Path::new("a.toml")).unwrap();
+    let b = Config::parse(&text("\n[plant.params]\nm = 0.08\n"), Path::new("b.toml")).unwrap();
+    let c = Config::parse(&text(""), Path::new("c.toml")).unwrap();
+    assert_eq!(a.plant, b.plant);
+    assert_ne!(a.plant, c.plant, "m = 0.08 is not the default 0.07");
+    let both = text("\n[plant.beam]\nm = 0.08\n\n[plant.params]\nM = 0.7\n");
+    let e = Config::parse(&both, Path::new("d.toml")).unwrap_err();
+    assert_eq!(e.key(), Some("plant.beam"), "{e}");
+    let wrong = text("\n[plant.arm]\nl1 = 0.5\n");
+    let e = Config::parse(&wrong, Path::new("e.toml"))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("given, but plant.kind is \"beam\""), "{e}");
+}
+
+/// A model whose declarations disagree: 2 coordinates but 3 states.
+#[derive(Debug, Clone)]
+struct Inconsistent;
+
+impl Model for Inconsistent {
+    fn name(&self) -> &str {
+        "inconsistent"
+    }
+    fn state_names(&self) -> &[&'static str] {
+        &["a", "b", "c"]
+    }
+    fn input_names(&self) -> &[&'static str] {
+        &["f"]
+    }
+    fn dof(&self) -> usize {
+        2
+    }
+    fn derivative(&self, _x: &[f64], _u: &[f64], dx: &mut [f64]) {
+        dx.fill(0.0);
+    }
+    fn boxed_clone(&self) -> Box<dyn Model> {
+        Box::new(self.clone())
+    }
+}
+
+#[test]
+fn a_model_that_contradicts_itself_is_refused_at_the_kind_that_names_it() {
+    let plants = evompc::plants::Registry::builtin().with_model("odd", Box::new(Inconsistent));
+    let text = "[plant]\nkind = \"odd\"\n\n[timing]\nservo_period = 0.01\n\n[controller]\nkind = \"free\"\n";
+    let e = Config::parse_with(text, Path::new("o.toml"), &plants)
+        .unwrap_err()
+        .to_string();
+    assert_eq!(
+        e,
+        "o.toml:2:8: key `plant.kind`: the model inconsistent has dof = 2 but only 3 states; the state is [q, q̇, …]"
+    );
+}
+
+#[test]
+fn every_registered_plant_is_listed_with_its_defaults() {
+    let plants = registry();
+    assert_eq!(plants.names(), ["beam", "beam-reduced", "arm", "cart"]);
+    let cart = plants.defaults("cart").unwrap().unwrap();
+    assert_eq!(cart.model.name(), "spring-cart");
+    assert_eq!(cart.parameters.len(), 3);
+    // Registering a name again replaces it (a lab's own beam).
+    let shadowed = plants.with("beam", cart_from_params);
+    assert_eq!(shadowed.names(), ["beam", "beam-reduced", "arm", "cart"]);
+    assert_eq!(
+        shadowed.defaults("beam").unwrap().unwrap().model.name(),
+        "spring-cart"
     );
 }

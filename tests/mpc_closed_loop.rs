@@ -188,7 +188,14 @@ fn mismatch_case_b_still_damps() {
         "beam = { m = 0.091 }\nsubstep = 0.04            # one RK4",
     );
     let cfg = Config::parse(&text, Path::new("b.toml")).unwrap();
-    assert!((cfg.model.as_ref().unwrap().beam.m - 0.091).abs() < 1e-12);
+    let m = cfg
+        .model
+        .as_ref()
+        .unwrap()
+        .parameters
+        .iter()
+        .find(|(n, _)| n == "m");
+    assert_eq!(m.map(|p| p.1), Some(0.091));
     let out = run_text(&text, 10.0, 1);
     eprintln!("MBPC case B: mean |θ| {:.5}", out.summary.mean_error);
     assert!(out.summary.mean_error < 0.5 * FREE_10S);

@@ -10,7 +10,7 @@
 use evompc_model::linear::{fastest_pole, input_jacobian, RK4_STABLE_STEP};
 
 use super::source::{ConfigError, Source};
-use super::{Config, ControllerSpec, PlantKind, PlantSpec};
+use super::{Config, ControllerSpec, PlantSpec};
 use crate::mpc::planner::MAX_COMMIT;
 use crate::mpc::{HorizonKind, MpcSpec, OptimizerSpec};
 use crate::servo::LawSpec;
@@ -62,15 +62,18 @@ pub(super) fn check(cfg: &Config, src: &Source<'_>) -> Result<(), ConfigError> {
     match &cfg.controller {
         ControllerSpec::Free => {}
         ControllerSpec::Pd { reference } => {
-            let limit = match cfg.plant.kind {
-                PlantKind::Custom => MAX_MAGNITUDE,
-                _ => MAX_ANGLE,
+            let plant = cfg.plant.build();
+            let loops = match &cfg.servo.law {
+                crate::servo::LawSpec::Pd(l) => l.clone(),
+                crate::servo::LawSpec::Direct => Vec::new(),
             };
             for (i, r) in reference.iter().enumerate() {
+                let channel = loops.get(i).map(|l| l.channel).unwrap_or(0);
+                let (limit, unit) = state_limit(plant.as_ref(), channel);
                 if !within(*r, limit) {
                     return Err(src.key(
                         &format!("controller.reference[{i}]"),
-                        format!("must be within ±{limit} rad, got {r}"),
+                        format!("must be within ±{limit}{unit}, got {r}"),
                     ));
                 }
             }
@@ -81,6 +84,18 @@ pub(super) fn check(cfg: &Config, src: &Source<'_>) -> Result<(), ConfigError> {
     check_durations(cfg, src)?;
     check_daemon(cfg, src)?;
     check_sim_driver(cfg, src)
+}
+
+/// The largest magnitude state `i` of `model` may start at or be regulated to, by its
+/// unit: an angle within a turn either way, an angular rate within 100 rad/s, anything
+/// else within [`MAX_MAGNITUDE`]; with the unit as a message prints it (" rad").
+fn state_limit(model: &dyn evompc_model::Model, i: usize) -> (f64, String) {
+    match model.state_units().get(i).copied() {
+        Some("rad") => (MAX_ANGLE, " rad".into()),
+        Some("rad/s") => (MAX_RATE, " rad/s".into()),
+        Some(u) if !u.is_empty() => (MAX_MAGNITUDE, format!(" {u}")),
+        _ => (MAX_MAGNITUDE, String::new()),
+    }
 }
 
 /// |v| ≤ limit, false for NaN.
@@ -121,23 +136,15 @@ fn check_plant(
 ) -> Result<(), ConfigError> {
     let model = p.build();
     let names = model.state_names();
-    let dof = model.dof();
     for (i, v) in p.initial.iter().enumerate() {
         let key = format!("{table}.initial.{}", names[i]);
-        let limit = match (p.kind, i < dof) {
-            (PlantKind::Custom, _) => MAX_MAGNITUDE,
-            (_, true) => MAX_ANGLE,
-            (_, false) => MAX_RATE,
-        };
+        let (limit, unit) = state_limit(model.as_ref(), i);
         if !within(*v, limit) {
             return Err(src.key(
                 &key,
-                format!("must be within ±{limit} (a state the rig can be in), got {v}"),
+                format!("must be within ±{limit}{unit} (a state the rig can be in), got {v}"),
             ));
         }
-    }
-    for (name, v) in p.parameters() {
-        magnitude(src, &format!("{table}.{name}"), v)?;
     }
     let key = format!("{table}.substep");
     if period / p.substep > MAX_SUBSTEPS {
@@ -245,14 +252,22 @@ fn check_pd_stability(
             det.sqrt()
         };
         if radius.is_nan() || radius > 1.0 + 1e-9 {
+            // In the plant's own units: rad/(N·m·s²) for the beam, m/(N·s²) for a cart.
+            let unit = |units: &[&'static str], k: usize| units.get(k).copied().unwrap_or("1");
+            let authority = format!(
+                "{}/({}·s²)",
+                unit(model.state_units(), l.channel),
+                unit(model.input_units(), i)
+            );
             return Err(src.key(
                 &format!("servo.pd[{i}].kp"),
                 format!(
-                    "kp = {}, kd = {} at T_servo = {t} s diverge on {} (authority {gain:.3} 1/(N·m·s²) on its {}): \
-                     lower the gains, shorten servo_period, or set servo.limits.torque",
+                    "kp = {}, kd = {} at T_servo = {t} s diverge on {} (authority {gain:.3} {authority} \
+                     of {} on its {}): lower the gains, shorten servo_period, or set servo.limits.torque",
                     l.kp,
                     l.kd,
                     model.name(),
+                    model.input_names()[i],
                     model.state_names()[l.channel]
                 ),
             ));

@@ -8,98 +8,66 @@
 
 mod bounds;
 mod mpc;
+mod params;
 mod raw;
 mod source;
 
-pub use bounds::{MAX_RUN_DURATION, MAX_SIM_DURATION};
+pub use bounds::{MAX_MAGNITUDE, MAX_RUN_DURATION, MAX_SIM_DURATION};
+pub use params::Params;
 pub use source::ConfigError;
-use source::Source;
+pub(crate) use source::Source;
 
 use std::path::{Path, PathBuf};
 
-use evompc_model::{ArmParams, BeamParams, BeamPendulum, BeamReduced, Model, TwoLinkArm};
+use evompc_model::Model;
 use toml::Spanned;
 
+pub use raw::RtPolicy;
 use raw::{ControllerKind, DriverKind, LawKind, RawConfig, RawPlant, TaskKind};
-pub use raw::{PlantKind, RtPolicy};
+
+use crate::plants::Registry;
 
 use crate::mpc::{MpcSpec, SafeLaw};
 use crate::servo::{FilterSpec, LawSpec, PdSpec, ServoSpec, VelocitySource};
 use crate::task::TaskSpec;
 use evompc_drivers::{Board, DriverSpec, SimSpec};
 
-/// A caller-supplied model inside a [`PlantSpec`]; compared by name, since models carry
-/// no equality of their own.
+/// The model a [`PlantSpec`] built through the registry. Models carry no equality of their
+/// own: two are equal when they are the same built-in model by value, or have the same
+/// name (the parameters are compared beside it, in [`PlantSpec::parameters`]).
 #[derive(Debug, Clone)]
-pub struct CustomModel(pub Box<dyn Model>);
+pub struct BuiltModel(pub Box<dyn Model>);
 
-impl PartialEq for CustomModel {
+impl PartialEq for BuiltModel {
     fn eq(&self, other: &Self) -> bool {
-        self.0.name() == other.0.name()
+        self.0.builtin() == other.0.builtin() && self.0.name() == other.0.name()
     }
 }
 
 /// The prediction or simulated plant, fully specified.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PlantSpec {
-    /// Which model.
-    pub kind: PlantKind,
-    /// Plant 1 parameters (used by the beam kinds).
-    pub beam: BeamParams,
-    /// Plant 2 parameters (used by the arm).
-    pub arm: ArmParams,
+    /// The registered kind (`[plant] kind`).
+    pub kind: String,
+    /// The model its constructor built from the parameters.
+    pub model: BuiltModel,
+    /// Every parameter the constructor read, with the value in effect (defaults included).
+    pub parameters: Vec<(String, f64)>,
     /// Longest RK4 sub-step (s).
     pub substep: f64,
     /// Initial state, in the model's state order.
     pub initial: Vec<f64>,
-    /// The caller's model, for `kind = "custom"`.
-    pub custom: Option<CustomModel>,
 }
 
 impl PlantSpec {
     /// The model this spec describes.
     pub fn build(&self) -> Box<dyn Model> {
-        match (self.kind, &self.custom) {
-            (PlantKind::Beam, _) => Box::new(BeamPendulum::new(self.beam)),
-            (PlantKind::BeamReduced, _) => Box::new(BeamReduced::new(self.beam)),
-            (PlantKind::Arm, _) => Box::new(TwoLinkArm::new(self.arm)),
-            (PlantKind::Custom, Some(m)) => m.0.boxed_clone(),
-            // `plant_spec` refuses a custom kind without a model, so this is unreachable
-            // from a validated Config; a stand-in keeps `build` total.
-            (PlantKind::Custom, None) => Box::new(BeamPendulum::new(self.beam)),
-        }
+        self.model.0.boxed_clone()
     }
-}
 
-impl PlantSpec {
-    /// The parameters of the built-in model it names, as `beam.M = 1.2` (the keys of
-    /// `[plant.beam]` / `[plant.arm]`); none for a custom model.
-    pub fn parameters(&self) -> Vec<(&'static str, f64)> {
-        let b = &self.beam;
-        let a = &self.arm;
-        match self.kind {
-            PlantKind::Beam | PlantKind::BeamReduced => vec![
-                ("beam.M", b.big_m),
-                ("beam.m", b.m),
-                ("beam.L", b.big_l),
-                ("beam.l", b.l),
-                ("beam.K1", b.k1),
-                ("beam.C1d", b.c1d),
-                ("beam.C2d", b.c2d),
-                ("beam.Ccou", b.c_cou),
-            ],
-            PlantKind::Arm => vec![
-                ("arm.l1", a.l1),
-                ("arm.l2", a.l2),
-                ("arm.b2", a.b2),
-                ("arm.I1", a.i1),
-                ("arm.I2", a.i2),
-                ("arm.I3", a.i3),
-                ("arm.m2", a.m2),
-                ("arm.m3", a.m3),
-            ],
-            PlantKind::Custom => Vec::new(),
-        }
+    /// The built-in model it is, by value.
+    pub fn builtin(&self) -> Option<evompc_model::Builtin> {
+        self.model.0.builtin()
     }
 }
 
@@ -193,6 +161,8 @@ pub struct Config {
     pub daemon: DaemonSpec,
     /// `[daemon] duration`: stop the daemon after this long (s).
     pub daemon_duration: Option<f64>,
+    /// The plants it was validated against, to validate it again (at another period).
+    pub registry: Registry,
 }
 
 impl Config {
@@ -229,53 +199,65 @@ impl Config {
             return Err(src.key("timing.servo_period", "not found"));
         };
         let text = format!("{}{t}{}", &self.text[..span.start], &self.text[span.end..]);
-        Self::parse_with_plant(
-            &text,
-            &self.path,
-            self.plant.custom.as_ref().map(|c| c.0.boxed_clone()),
-        )
+        Self::parse_with(&text, &self.path, &self.registry)
     }
 
-    /// Reads and validates a configuration file: a regular file of at most
-    /// [`MAX_CONFIG_BYTES`], so that `/dev/zero` or a FIFO with no writer is an error, not
-    /// a memory exhaustion or a wait forever.
+    /// Reads and validates a configuration file of the built-in plants: a regular file of
+    /// at most [`MAX_CONFIG_BYTES`], so that `/dev/zero` or a FIFO with no writer is an
+    /// error, not a memory exhaustion or a wait forever.
     pub fn load(path: impl AsRef<Path>) -> Result<Config, ConfigError> {
+        Self::load_with(path, &Registry::builtin())
+    }
+
+    /// [`Config::load`] with the plants of `registry` (a user's own among them).
+    pub fn load_with(path: impl AsRef<Path>, registry: &Registry) -> Result<Config, ConfigError> {
         let path = path.as_ref();
         let text = read_bounded(path)?;
-        Self::parse(&text, path)
+        Self::parse_with(&text, path, registry)
     }
 
-    /// Validates configuration text; `path` names it in errors.
+    /// Validates configuration text of the built-in plants; `path` names it in errors.
     pub fn parse(text: &str, path: &Path) -> Result<Config, ConfigError> {
-        Self::parse_with_plant(text, path, None)
+        Self::parse_with(text, path, &Registry::builtin())
+    }
+
+    /// Validates configuration text whose `[plant] kind` and `[model] kind` are names
+    /// of `registry`; state names, PD channels and the task are checked against the
+    /// models the registered constructors build.
+    pub fn parse_with(text: &str, path: &Path, registry: &Registry) -> Result<Config, ConfigError> {
+        let name = path.display().to_string();
+        let src = Source::new(&name, text);
+        let raw = parse_raw(&src)?;
+        Self::from_raw(raw, &src, path, registry)
     }
 
     /// Validates configuration text in which `kind = "custom"` (in `[plant]` and/or
-    /// `[model]`) stands for `custom`: state names, PD channels and the task are then
-    /// checked against the caller's model. This is how a user's crate runs a plant of its
-    /// own without editing evompc (docs/custom-plant.md).
+    /// `[model]`) stands for `custom`, a model built by the caller (it takes no
+    /// parameters from the file). [`Config::parse_with`] and a [`Registry`] entry are the
+    /// general way (docs/custom-plant.md).
     pub fn parse_with_plant(
         text: &str,
         path: &Path,
         custom: Option<Box<dyn Model>>,
     ) -> Result<Config, ConfigError> {
-        let name = path.display().to_string();
-        let src = Source::new(&name, text);
-        let raw = parse_raw(&src)?;
-        Self::from_raw(raw, &src, path, custom.map(CustomModel))
+        let mut registry = Registry::builtin();
+        if let Some(m) = custom {
+            registry = registry.with_model("custom", m);
+        }
+        Self::parse_with(text, path, &registry)
     }
 
     fn from_raw(
         raw: RawConfig,
         src: &Source<'_>,
         path: &Path,
-        custom: Option<CustomModel>,
+        registry: &Registry,
     ) -> Result<Config, ConfigError> {
-        let mut plant = plant_spec(&raw.plant, src, "plant", custom.as_ref())?;
+        let mut plant = plant_spec(&raw.plant, src, "plant", registry)?;
         let model = raw
             .model
             .as_ref()
-            .map(|m| plant_spec(m, src, "model", custom.as_ref()))
+            .map(|m| plant_spec(m, src, "model", registry))
             .transpose()?;
         let plant_model = plant.build();
         let timing = timing_spec(&raw, src)?;
@@ -285,13 +267,12 @@ impl Config {
         let controller =
             controller_spec(&raw, src, model.as_ref(), &plant, &servo, &timing, health)?;
         let task = task_spec(&raw, src, plant_model.as_ref())?;
-        if plant.kind == PlantKind::Arm
-            && raw.plant.initial.is_none()
-            && task == TaskSpec::Rectangle
+        if let (Some(evompc_model::Builtin::Arm(arm)), None, TaskSpec::Rectangle) =
+            (plant.builtin(), &raw.plant.initial, &task)
         {
             // Start at rest on the first corner, elbow φ > 0 (plants.md).
             let (x0, y0) = crate::task::rectangle(0.0);
-            if let Some((th, ph)) = plant.arm.inverse_kinematics(x0, y0) {
+            if let Some((th, ph)) = arm.params.inverse_kinematics(x0, y0) {
                 plant.initial = vec![th, ph, 0.0, 0.0];
             }
         }
@@ -312,6 +293,7 @@ impl Config {
             duration: raw.run.duration.map(|d| d.0),
             seed,
             daemon_duration: raw.daemon.duration.map(|d| d.0),
+            registry: registry.clone(),
         };
         bounds::check(&cfg, src)?;
         check_rt_optimizer(src, &cfg.daemon, &cfg.controller, &cfg.timing)?;
@@ -757,77 +739,72 @@ fn parse_raw(src: &Source<'_>) -> Result<RawConfig, ConfigError> {
     })
 }
 
-/// Overrides a default parameter where the file gives one.
-fn set(dst: &mut f64, v: Option<f64>) {
-    if let Some(v) = v {
-        *dst = v;
-    }
-}
-
 fn plant_spec(
     raw: &RawPlant,
     src: &Source<'_>,
     table: &str,
-    custom: Option<&CustomModel>,
+    registry: &Registry,
 ) -> Result<PlantSpec, ConfigError> {
-    let kind = *raw.kind.get_ref();
-    let custom = match (kind, custom) {
-        (PlantKind::Custom, None) => {
-            return Err(src.at(
-                &raw.kind,
-                &format!("{table}.kind"),
-                "\"custom\" needs a model from the library API (Config::parse_with_plant)",
-            ))
-        }
-        (PlantKind::Custom, Some(m)) => Some(m.clone()),
-        _ => None,
+    let kind = raw.kind.get_ref().as_str();
+    let Some(ctor) = registry.get(kind) else {
+        let hint = if kind == "custom" {
+            "; a plant of your own is registered by name with evompc::App (docs/custom-plant.md)"
+        } else {
+            ""
+        };
+        return Err(src.at(
+            &raw.kind,
+            &format!("{table}.kind"),
+            format!(
+                "unknown plant kind \"{}\"; this program has {}{hint}",
+                ConfigError::quote(kind),
+                registry.names().join(", ")
+            ),
+        ));
     };
-    let mut beam = BeamParams::default();
-    let mut arm = ArmParams::default();
-    let is_beam = matches!(kind, PlantKind::Beam | PlantKind::BeamReduced);
-    if let Some(b) = &raw.beam {
-        if !is_beam {
-            return Err(src.at(
-                b,
-                &format!("{table}.beam"),
-                format!("given, but {table}.kind is not a beam"),
+    // `[plant.beam]` / `[plant.arm]` are the built-in plants' older names for the table.
+    let mut given = vec![("params", raw.params.as_ref())];
+    for (legacy, owners) in [
+        ("beam", &["beam", "beam-reduced"][..]),
+        ("arm", &["arm"][..]),
+    ] {
+        let t = if legacy == "beam" {
+            &raw.beam
+        } else {
+            &raw.arm
+        };
+        if t.is_some() && !owners.contains(&kind) {
+            return Err(src.key(
+                &format!("{table}.{legacy}"),
+                format!(
+                    "given, but {table}.kind is \"{}\"; parameters go in [{table}.params]",
+                    ConfigError::quote(kind)
+                ),
             ));
         }
-        let p = b.get_ref();
-        set(&mut beam.big_m, p.M.map(|v| v.0));
-        set(&mut beam.m, p.m.map(|v| v.0));
-        set(&mut beam.big_l, p.L.map(|v| v.0));
-        set(&mut beam.l, p.l.map(|v| v.0));
-        set(&mut beam.k1, p.K1.map(|v| v.0));
-        set(&mut beam.c1d, p.C1d.map(|v| v.0));
-        set(&mut beam.c2d, p.C2d.map(|v| v.0));
-        set(&mut beam.c_cou, p.Ccou.map(|v| v.0));
+        given.push((legacy, t.as_ref()));
     }
-    if let Some(a) = &raw.arm {
-        if kind != PlantKind::Arm {
-            return Err(src.at(
-                a,
-                &format!("{table}.arm"),
-                format!("given, but {table}.kind is not \"arm\""),
-            ));
-        }
-        let p = a.get_ref();
-        set(&mut arm.l1, p.l1.map(|v| v.0));
-        set(&mut arm.l2, p.l2.map(|v| v.0));
-        set(&mut arm.b2, p.b2.map(|v| v.0));
-        set(&mut arm.i1, p.i1.map(|v| v.0));
-        set(&mut arm.i2, p.i2.map(|v| v.0));
-        set(&mut arm.i3, p.i3.map(|v| v.0));
-        set(&mut arm.m2, p.m2.map(|v| v.0));
-        set(&mut arm.m3, p.m3.map(|v| v.0));
+    let present: Vec<_> = given.iter().filter(|(_, t)| t.is_some()).collect();
+    if present.len() > 1 {
+        return Err(src.key(
+            &format!("{table}.{}", present[1].0),
+            format!("give the parameters once, in [{table}.params]"),
+        ));
     }
+    let (name, params) = present
+        .first()
+        .map(|(n, t)| (*n, *t))
+        .unwrap_or(("params", None));
+    let params = Params::new(src, format!("{table}.{name}"), kind, params);
+    let built = ctor(&params)?;
+    let parameters = params.finish()?;
+    check_model(built.as_ref(), src, &format!("{table}.kind"))?;
     let mut spec = PlantSpec {
-        kind,
-        beam,
-        arm,
+        kind: kind.to_string(),
+        model: BuiltModel(built),
+        parameters,
         substep: raw.substep.map(|s| s.0).unwrap_or(1e-3),
         initial: Vec::new(),
-        custom,
     };
     let model = spec.build();
     let names = model.state_names();
@@ -850,6 +827,43 @@ fn plant_spec(
     Ok(spec)
 }
 
+/// What the rest of the program relies on a model to declare consistently: a user's
+/// constructor can get it wrong, and then the file that names it is what is refused.
+fn check_model(m: &dyn Model, src: &Source<'_>, key: &str) -> Result<(), ConfigError> {
+    let (n, inputs, dof) = (m.state_dim(), m.input_dim(), m.dof());
+    let problem = if n == 0 || inputs == 0 {
+        Some(format!(
+            "has {n} states and {inputs} inputs; it needs at least one of each"
+        ))
+    } else if 2 * dof > n {
+        Some(format!(
+            "has dof = {dof} but only {n} states; the state is [q, q̇, …]"
+        ))
+    } else if !m.state_units().is_empty() && m.state_units().len() != n {
+        Some(format!(
+            "names {n} states but gives {} state units",
+            m.state_units().len()
+        ))
+    } else if !m.input_units().is_empty() && m.input_units().len() != inputs {
+        Some(format!(
+            "names {inputs} inputs but gives {} input units",
+            m.input_units().len()
+        ))
+    } else if n > 2 * evompc_drivers::MAX_AXES || inputs > evompc_drivers::MAX_AXES {
+        Some(format!(
+            "has {n} states and {inputs} inputs; at most {} and {} are supported",
+            2 * evompc_drivers::MAX_AXES,
+            evompc_drivers::MAX_AXES
+        ))
+    } else {
+        None
+    };
+    match problem {
+        Some(p) => Err(src.key(key, format!("the model {} {p}", m.name()))),
+        None => Ok(()),
+    }
+}
+
 fn servo_spec(
     raw: &RawConfig,
     src: &Source<'_>,
@@ -858,7 +872,7 @@ fn servo_spec(
 ) -> Result<ServoSpec, ConfigError> {
     let (velocity, filter) = velocity_spec(raw, src, servo_period)?;
     let law = law_spec(raw, src, model, velocity)?;
-    let (torque_limit, rate_limit) = limits_spec(raw, src, model.input_dim())?;
+    let (torque_limit, rate_limit) = limits_spec(raw, src, model)?;
     Ok(ServoSpec {
         law,
         filter,
@@ -958,38 +972,85 @@ fn law_spec(
     Ok(law)
 }
 
-/// `[servo.limits]`: amplitude and rate bounds, one per actuator.
+/// `[servo.limits]`: amplitude and rate bounds, one per actuator, as arrays in actuator
+/// order or as one table per input named like the plant names it.
 #[allow(clippy::type_complexity)]
 fn limits_spec(
     raw: &RawConfig,
     src: &Source<'_>,
-    inputs: usize,
+    model: &dyn Model,
 ) -> Result<(Vec<Option<f64>>, Vec<Option<f64>>), ConfigError> {
+    let names = model.input_names();
+    let n = names.len();
+    let described: Vec<String> = (0..n)
+        .map(|i| match model.input_units().get(i) {
+            Some(u) if !u.is_empty() => format!("{} in {u}", names[i]),
+            _ => names[i].to_string(),
+        })
+        .collect();
     let per_input = |v: &Option<Spanned<Vec<raw::Positive>>>,
                      key: &str|
      -> Result<Vec<Option<f64>>, ConfigError> {
         match v {
-            None => Ok(vec![None; inputs]),
-            Some(s) if s.get_ref().len() == inputs => {
+            None => Ok(vec![None; n]),
+            Some(s) if s.get_ref().len() == n => {
                 Ok(s.get_ref().iter().map(|p| Some(p.0)).collect())
             }
             Some(s) => Err(src.at(
                 s,
                 key,
                 format!(
-                    "needs {inputs} entries (one per actuator), got {}",
+                    "needs {n} entries (one per actuator: {}), got {}",
+                    described.join(", "),
                     s.get_ref().len()
                 ),
             )),
         }
     };
-    Ok(match &raw.servo.limits {
-        None => (vec![None; inputs], vec![None; inputs]),
-        Some(l) => (
-            per_input(&l.torque, "servo.limits.torque")?,
-            per_input(&l.rate, "servo.limits.rate")?,
-        ),
-    })
+    let Some(l) = &raw.servo.limits else {
+        return Ok((vec![None; n], vec![None; n]));
+    };
+    let mut amplitude = per_input(&l.torque, "servo.limits.torque")?;
+    let mut rate = per_input(&l.rate, "servo.limits.rate")?;
+    for (name, value) in &l.by_input {
+        let key = format!("servo.limits.{name}");
+        let Some(i) = names.iter().position(|n| n == name) else {
+            return Err(src.key(
+                &key,
+                format!(
+                    "unknown key: [servo.limits] takes torque, rate, or a table per input of {} ({})",
+                    model.name(),
+                    names.join(", ")
+                ),
+            ));
+        };
+        if l.torque.is_some() || l.rate.is_some() {
+            return Err(src.key(
+                &key,
+                "give the limits either as arrays (torque, rate) or per input, not both",
+            ));
+        }
+        let Some(table) = value.as_table() else {
+            return Err(src.key(
+                &key,
+                format!("must be a table like {name} = {{ amplitude = …, rate = … }}"),
+            ));
+        };
+        let p = Params::new(src, key.clone(), name, Some(table));
+        for (slot, field) in [(&mut amplitude[i], "amplitude"), (&mut rate[i], "rate")] {
+            *slot = p.optional(field)?;
+            if let Some(v) = *slot {
+                if !(v > 0.0 && v <= MAX_MAGNITUDE) {
+                    return Err(p.error(
+                        field,
+                        format!("must be > 0 and at most {MAX_MAGNITUDE:e}, got {v}"),
+                    ));
+                }
+            }
+        }
+        p.finish()?;
+    }
+    Ok((amplitude, rate))
 }
 
 fn task_spec(
@@ -1013,14 +1074,15 @@ fn task_spec(
             ),
         )
     };
-    let custom = *raw.plant.kind.get_ref() == PlantKind::Custom;
+    let builtin = model.builtin();
+    let custom = builtin.is_none();
     let Some(task) = &raw.task else {
         if custom && candidates.len() > 1 {
             return Err(unnamed("task"));
         }
-        return Ok(match raw.plant.kind.get_ref() {
-            PlantKind::Arm => TaskSpec::Rectangle,
-            PlantKind::Beam | PlantKind::BeamReduced | PlantKind::Custom => TaskSpec::Regulate {
+        return Ok(match builtin {
+            Some(evompc_model::Builtin::Arm(_)) => TaskSpec::Rectangle,
+            _ => TaskSpec::Regulate {
                 channel: 0,
                 target: 0.0,
                 wrap: model.is_periodic(0),

@@ -156,9 +156,10 @@ fn blocks(c: &Ctx<'_>, interval: u32) -> Result<Vec<InputBlock>, ConfigError> {
             mpc_s,
             "mpc.input",
             format!(
-                "needs one [[mpc.input]] per model input ({} for {}), got {}",
+                "needs one [[mpc.input]] per model input ({} for {}: {}), got {}",
                 m.input_dim(),
                 m.name(),
+                m.input_names().join(", "),
                 mpc.input.len()
             ),
         ));
@@ -167,6 +168,19 @@ fn blocks(c: &Ctx<'_>, interval: u32) -> Result<Vec<InputBlock>, ConfigError> {
     for (i, inp) in mpc.input.iter().enumerate() {
         let r = inp.get_ref();
         let key = format!("mpc.input[{i}]");
+        if let Some(name) = r.name.as_deref().filter(|n| *n != m.input_names()[i]) {
+            return Err(src.at(
+                inp,
+                &format!("{key}.name"),
+                format!(
+                    "block {i} is {}'s input \"{}\", not \"{}\" (blocks follow the model's inputs: {})",
+                    m.name(),
+                    m.input_names()[i],
+                    super::ConfigError::quote(name),
+                    m.input_names().join(", ")
+                ),
+            ));
+        }
         let (du_min, du_max) = (r.du[0].0, r.du[1].0);
         if du_min >= du_max {
             return Err(src.at(inp, &format!("{key}.du"), "needs ΔU⁻ < ΔU⁺"));
@@ -273,15 +287,29 @@ fn cost(c: &Ctx<'_>, inputs: usize, horizon_len: usize) -> Result<Cost, ConfigEr
     let mut increments = Vec::new();
     for (i, t) in mpc.increment.iter().enumerate() {
         let r = t.get_ref();
-        if r.input as usize >= inputs {
-            return Err(src.at(
-                t,
-                &format!("mpc.increment[{i}].input"),
-                format!("no input {}", r.input),
-            ));
-        }
+        let key = format!("mpc.increment[{i}].input");
+        let input = match &r.input {
+            super::raw::RawInputRef::Index(k) if (*k as usize) < inputs => *k as usize,
+            super::raw::RawInputRef::Index(k) => {
+                return Err(src.at(t, &key, format!("no input {k}; {} has {inputs}", m.name())))
+            }
+            super::raw::RawInputRef::Name(n) => {
+                m.input_names().iter().position(|x| x == n).ok_or_else(|| {
+                    src.at(
+                        t,
+                        &key,
+                        format!(
+                            "\"{}\" is not an input of {}; use one of {}",
+                            super::ConfigError::quote(n),
+                            m.name(),
+                            m.input_names().join(", ")
+                        ),
+                    )
+                })?
+            }
+        };
         increments.push(IncrementTerm {
-            input: r.input as usize,
+            input,
             weight: r.weight.0,
             norm: norm(r.norm),
         });

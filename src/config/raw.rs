@@ -86,82 +86,22 @@ pub struct RawConfig {
     pub daemon: RawDaemon,
 }
 
-/// Which built-in model.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum PlantKind {
-    /// Plant 1, full (eq. 4-5).
-    Beam,
-    /// Plant 1, reduced (eq. 6): input φ̈_d.
-    BeamReduced,
-    /// Plant 2, the two-link arm.
-    Arm,
-    /// A model supplied by the caller through [`super::Config::parse_with_plant`].
-    Custom,
-}
-
 /// `[plant]` or `[model]`.
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RawPlant {
-    /// Which model.
-    pub kind: Spanned<PlantKind>,
+    /// Which registered plant ([`crate::plants::Registry`]).
+    pub kind: Spanned<String>,
     /// Longest RK4 sub-step (s).
     pub substep: Option<Positive>,
     /// Initial state by state name; unnamed entries start at 0.
     pub initial: Option<Spanned<BTreeMap<String, Finite>>>,
-    /// Plant 1 parameter overrides.
-    pub beam: Option<Spanned<RawBeamParams>>,
-    /// Plant 2 parameter overrides.
-    pub arm: Option<Spanned<RawArmParams>>,
-}
-
-/// Plant 1 parameters, named as in Table 1; omitted ones keep the chapter's values.
-#[derive(Debug, Default, Deserialize)]
-#[serde(deny_unknown_fields)]
-#[allow(non_snake_case)]
-pub struct RawBeamParams {
-    /// Beam mass (kg).
-    pub M: Option<Positive>,
-    /// Pendulum mass (kg).
-    pub m: Option<Positive>,
-    /// Beam length (m).
-    pub L: Option<Positive>,
-    /// Pendulum length (m).
-    pub l: Option<Positive>,
-    /// Stiffness (N·m/rad).
-    pub K1: Option<NonNegative>,
-    /// Beam damping (N·m·s/rad).
-    pub C1d: Option<NonNegative>,
-    /// Pendulum damping (N·m·s/rad).
-    pub C2d: Option<NonNegative>,
-    /// Coulomb friction (N·m).
-    pub Ccou: Option<NonNegative>,
-}
-
-/// Plant 2 parameters, named as in Table 10.
-#[derive(Debug, Default, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct RawArmParams {
-    /// Link 1 length (m).
-    pub l1: Option<Positive>,
-    /// Link 2 length (m).
-    pub l2: Option<Positive>,
-    /// Link 2 centre of mass from joint 2 (m).
-    pub b2: Option<NonNegative>,
-    /// Link 1 inertia (kg·m²).
-    #[serde(rename = "I1")]
-    pub i1: Option<NonNegative>,
-    /// Link 2 inertia (kg·m²).
-    #[serde(rename = "I2")]
-    pub i2: Option<NonNegative>,
-    /// Hand inertia (kg·m²).
-    #[serde(rename = "I3")]
-    pub i3: Option<NonNegative>,
-    /// Link 2 mass (kg).
-    pub m2: Option<NonNegative>,
-    /// Load mass (kg).
-    pub m3: Option<NonNegative>,
+    /// The parameters handed to the plant's constructor.
+    pub params: Option<toml::Table>,
+    /// The beams' parameters under their older table name (`[plant.beam]`).
+    pub beam: Option<toml::Table>,
+    /// The arm's parameters under their older table name (`[plant.arm]`).
+    pub arm: Option<toml::Table>,
 }
 
 /// `[timing]`.
@@ -229,14 +169,18 @@ pub struct RawVelocity {
     pub b: Option<Spanned<Finite>>,
 }
 
-/// `[servo.limits]`, per actuator.
+/// `[servo.limits]`, per actuator: arrays in actuator order, or one table per input by
+/// the plant's input name (`force = { amplitude = 15.0, rate = 500.0 }`).
 #[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
 pub struct RawLimits {
-    /// |u_i| ≤ torque_i (N·m).
+    /// |u_i| ≤ torque_i (the input's unit; N·m for the built-in plants).
     pub torque: Option<Spanned<Vec<Positive>>>,
-    /// |du_i/dt| ≤ rate_i (N·m/s).
+    /// |du_i/dt| ≤ rate_i (the input's unit per second).
     pub rate: Option<Spanned<Vec<Positive>>>,
+    /// Every other key: an input's name (checked against the plant, so a misspelt key is
+    /// still an error).
+    #[serde(flatten)]
+    pub by_input: BTreeMap<String, toml::Value>,
 }
 
 /// Which outer controller.
@@ -574,6 +518,18 @@ pub struct RawInput {
     pub u: Option<[Finite; 2]>,
     /// L (default 4000).
     pub levels: Option<u32>,
+    /// The model input this block is, by name: checked against the model's order.
+    pub name: Option<String>,
+}
+
+/// A model input, by index or by the model's name for it.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(untagged)]
+pub enum RawInputRef {
+    /// Position in the model's inputs.
+    Index(u32),
+    /// The model's name for it (`"force"`).
+    Name(String),
 }
 
 /// A reference: a number or a named signal.
@@ -605,8 +561,8 @@ pub struct RawTrack {
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RawIncrement {
-    /// Decision block index.
-    pub input: u32,
+    /// The decision block: the model input's index or name.
+    pub input: RawInputRef,
     /// β_i.
     pub weight: NonNegative,
     /// Norm.

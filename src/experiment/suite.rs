@@ -371,11 +371,14 @@ fn mbpc_figures(plan: &Plan, res: &Results) -> Vec<(String, Figure)> {
                         "t (s)",
                         "Δ(d²φ_d/dt²) (rad/s² per sample)",
                     )
-                    .with(Series::line("α = 1 (no adaptation)", increments(f, "u")))
-                    .with(Series::line("adaptive α(k)", increments(a, "u"))),
+                    .with(Series::line(
+                        "α = 1 (no adaptation)",
+                        increments(f, "phi_dd"),
+                    ))
+                    .with(Series::line("adaptive α(k)", increments(a, "phi_dd"))),
                     Panel::new("Control signal (Fig. 6)", "t (s)", "d²φ_d/dt² (rad/s²)")
-                        .with(Series::line("α = 1 (no adaptation)", f.series("u")))
-                        .with(Series::line("adaptive α(k)", a.series("u"))),
+                        .with(Series::line("α = 1 (no adaptation)", f.series("phi_dd")))
+                        .with(Series::line("adaptive α(k)", a.series("phi_dd"))),
                     Panel::new("Mutation scale (Fig. 7)", "t (s)", "α")
                         .with(Series::line("adaptive α(k)", a.series("alpha"))),
                 ],
@@ -393,7 +396,7 @@ fn mbpc_figures(plan: &Plan, res: &Results) -> Vec<(String, Figure)> {
                     .map(|c| tr.column(c)[k])
                     .collect()
             },
-            "u",
+            "phi_dd",
         );
         out.push((
             "mbpc-grid-realignment.png".into(),
@@ -1130,7 +1133,7 @@ mod tests {
                     .map(|n| tr.column(n)[k])
                     .collect()
             },
-            "u",
+            "phi_dd",
         );
         let theta = tr.column("theta");
         let worst = pred

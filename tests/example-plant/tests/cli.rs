@@ -1,0 +1,249 @@
+//! The crane's own binary, run the way docs/custom-plant.md says, with stdout and stderr
+//! piped as under systemd. The page is the script: every code block on it is either one of
+//! this crate's files (compared byte for byte), commands (run, each must succeed), or
+//! the output of a command (compared with what the binary prints now).
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+const BIN: &str = env!("CARGO_BIN_EXE_crane");
+const CRATE: &str = env!("CARGO_MANIFEST_DIR");
+
+/// A fresh directory with the crate's configuration files, as a user's checkout has them.
+fn workdir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("crane-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    for f in ["crane.toml", "crane-free.toml"] {
+        std::fs::copy(Path::new(CRATE).join(f), dir.join(f)).unwrap();
+    }
+    dir
+}
+
+fn crane(dir: &Path, args: &[&str]) -> Output {
+    Command::new(BIN)
+        .args(args)
+        .current_dir(dir)
+        .stdin(Stdio::null())
+        .output()
+        .expect("the crane binary starts")
+}
+
+fn text(b: &[u8]) -> String {
+    String::from_utf8_lossy(b).into_owned()
+}
+
+/// The page's fenced blocks, each with the HTML comment just before it, if any.
+fn blocks(page: &str) -> Vec<(Option<String>, String, String)> {
+    let mut out = Vec::new();
+    let mut lines = page.lines();
+    let mut last_comment = None;
+    while let Some(line) = lines.next() {
+        if let Some(lang) = line.strip_prefix("```") {
+            let mut body = String::new();
+            for l in lines.by_ref() {
+                if l == "```" {
+                    break;
+                }
+                body.push_str(l);
+                body.push('\n');
+            }
+            out.push((last_comment.take(), lang.to_string(), body));
+        } else if line.starts_with("<!--") {
+            last_comment = Some(line.to_string());
+        } else if !line.trim().is_empty() {
+            last_comment = None;
+        }
+    }
+    out
+}
+
+#[test]
+fn every_block_of_the_guide_is_this_crate_its_commands_and_their_output() {
+    let page = std::fs::read_to_string(Path::new(CRATE).join("../../docs/custom-plant.md"))
+        .expect("docs/custom-plant.md");
+    let dir = workdir("guide");
+    let (mut files, mut commands, mut outputs) = (0, 0, 0);
+    for (comment, lang, body) in blocks(&page) {
+        let tag = comment.as_deref().unwrap_or("");
+        if let Some(path) = tag
+            .strip_prefix("<!-- file: ")
+            .and_then(|t| t.strip_suffix(" -->"))
+        {
+            let file = Path::new(CRATE).join("../..").join(path);
+            let on_disk = std::fs::read_to_string(&file).unwrap_or_default();
+            assert_eq!(
+                body, on_disk,
+                "docs/custom-plant.md's copy of {path} differs"
+            );
+            files += 1;
+        } else if let Some(args) = tag
+            .strip_prefix("<!-- output of: ")
+            .and_then(|t| t.strip_suffix(" -->"))
+        {
+            let args: Vec<&str> = args.split_whitespace().collect();
+            let out = crane(&dir, &args);
+            assert!(out.status.success(), "{args:?}: {}", text(&out.stderr));
+            assert_eq!(text(&out.stdout), body, "the page's output of {args:?}");
+            outputs += 1;
+        } else if lang == "sh" {
+            for line in body.lines() {
+                if line.starts_with("cargo new") {
+                    continue; // creating the crate, which this one already is
+                }
+                let args = line
+                    .strip_prefix("cargo run --release -- ")
+                    .unwrap_or_else(|| panic!("a command the test cannot run: {line}"));
+                let args: Vec<&str> = args.split_whitespace().collect();
+                let out = crane(&dir, &args);
+                assert!(
+                    out.status.success(),
+                    "`{line}` failed ({}): {}",
+                    out.status,
+                    text(&out.stderr)
+                );
+                commands += 1;
+            }
+        } else {
+            panic!("a ```{lang} block that no test checks:\n{body}");
+        }
+    }
+    assert_eq!((files, outputs), (6, 3), "blocks of the page");
+    assert!(commands >= 5, "{commands} commands");
+
+    // What the page's `run` left behind: a whole telemetry file in the plant's names,
+    // and statistics with every plan on time.
+    let csv = std::fs::read_to_string(dir.join("crane.csv")).unwrap();
+    let mut rows = csv.lines();
+    assert_eq!(
+        rows.next(),
+        Some("t,x,phi,x_dot,phi_dot,force,alpha,cost,generations,rollouts,setpoint")
+    );
+    let rows: Vec<&str> = rows.collect();
+    assert!(
+        rows.len() >= 90,
+        "{} rows over 2 s at T_s = 20 ms",
+        rows.len()
+    );
+    assert!(
+        rows.iter().all(|r| r.split(',').count() == 11),
+        "whole rows"
+    );
+    let stats: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("crane-stats.json")).unwrap())
+            .unwrap();
+    let plans = &stats["optimizer"];
+    assert!(
+        plans["plans"].as_u64().unwrap_or(0) >= 40,
+        "plans in 2 s at T_c = 40 ms: {plans}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_bad_parameter_is_refused_at_its_line_and_column_with_the_key() {
+    let dir = workdir("bad");
+    let good = std::fs::read_to_string(dir.join("crane.toml")).unwrap();
+    let line = good
+        .lines()
+        .position(|l| l.starts_with("length = 0.6"))
+        .unwrap()
+        + 1;
+    for (from, to, expect) in [
+        (
+            "length = 0.6  ",
+            "length = 9.0  ",
+            format!("bad.toml:{line}:10: key `plant.params.length`: must be in [0.05, 5], got 9"),
+        ),
+        (
+            "length = 0.6  ",
+            "length = \"long\"",
+            format!("bad.toml:{line}:10: key `plant.params.length`: must be in [0.05, 5], got string"),
+        ),
+        (
+            "length = 0.6  ",
+            "lenght = 0.6  ",
+            format!(
+                "bad.toml:{line}:10: key `plant.params.lenght`: unknown parameter; crane takes \
+                 cart_mass, load_mass, length, cart_friction, swing_damping"
+            ),
+        ),
+        (
+            "load_mass = 0.5  ",
+            "load_mass = 50.0 ",
+            "key `plant.params.load_mass`: more than 20 times the cart's: not a crane".to_string(),
+        ),
+        (
+            "channel = \"phi\"",
+            "# no channel",
+            "key `task.channel`: name the coordinate to regulate: `channel = \"…\"` in [task], one of x, phi".to_string(),
+        ),
+        (
+            "force = { amplitude = 15.0 }",
+            "forse = { amplitude = 15.0 }",
+            "key `servo.limits.forse`: unknown key: [servo.limits] takes torque, rate, or a table per input of crane (force)".to_string(),
+        ),
+    ] {
+        assert!(good.contains(from), "{from}");
+        std::fs::write(dir.join("bad.toml"), good.replacen(from, to, 1)).unwrap();
+        // The daemon's "could not start" is exit 1 (docs/daemon.md), the tools' errors 2.
+        for (sub, code) in [
+            (&["check-config", "bad.toml"][..], 2),
+            (&["sim", "--config", "bad.toml"], 2),
+            (&["run", "--config", "bad.toml", "--duration", "1"], 1),
+        ] {
+            let out = crane(&dir, sub);
+            let err = text(&out.stderr);
+            assert_eq!(out.status.code(), Some(code), "{sub:?} with {to}: {err}");
+            assert!(err.contains(&expect), "{sub:?} with {to}:\n{err}\nwanted: {expect}");
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn the_daemon_stops_safely_on_sigterm_and_keeps_its_telemetry() {
+    let dir = workdir("term");
+    let child = Command::new(BIN)
+        .args([
+            "run",
+            "--config",
+            "crane.toml",
+            "--telemetry",
+            "t.csv",
+            "--stats-json",
+            "s.json",
+        ])
+        .current_dir(&dir)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Until the daemon has written rows for half a second of control.
+    let start = Instant::now();
+    while std::fs::read_to_string(dir.join("t.csv")).map_or(0, |s| s.lines().count()) < 25 {
+        assert!(start.elapsed() < Duration::from_secs(60), "no telemetry");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let kill = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(kill.success());
+    let out = child.wait_with_output().unwrap();
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(0), "{err}");
+    assert!(err.contains("actuator commanded safe"), "{err}");
+    let csv = std::fs::read_to_string(dir.join("t.csv")).unwrap();
+    assert!(csv.ends_with('\n'), "the last row is whole");
+    let stats: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("s.json")).unwrap()).unwrap();
+    assert_eq!(
+        stats["telemetry_rows"].as_u64(),
+        Some(csv.lines().count() as u64 - 1),
+        "every row counted was written"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
