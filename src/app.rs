@@ -150,7 +150,11 @@ pub fn assemble<E: EventSink>(
                     Box::new(link)
                 }
             };
-            Box::new(MpcOuter::new(spec, ts, plan_len, link))
+            let outer = MpcOuter::new(spec, ts, plan_len, link);
+            match cfg.console {
+                Some(_) => Box::new(outer.with_revision_column()),
+                None => Box::new(outer),
+            }
         }
     };
     let recorder = Recorder::new(plant.as_ref(), &cfg.task, &cfg.servo.law, outer.as_ref())?;

@@ -69,6 +69,11 @@ pub enum Command {
         /// error before anything is armed; "{run}" in a name picks a fresh run number).
         #[arg(long)]
         force: bool,
+        /// Serve the operator's console here (host:port on loopback, or a socket path),
+        /// over `[console] listen`; tuning still needs the file's token_file and
+        /// [console.tune].
+        #[arg(long)]
+        console: Option<String>,
     },
     /// The servo timing loop alone: print the wake-up latency histogram (like cyclictest).
     Latency {
@@ -107,6 +112,37 @@ pub enum Command {
     CheckConfig {
         /// Configuration file.
         file: PathBuf,
+    },
+    /// The live summary of a running daemon's console ([console] listen).
+    Status {
+        /// The console's address: host:port or a Unix socket path.
+        #[arg(long, default_value = "127.0.0.1:8642")]
+        connect: String,
+    },
+    /// Change tunable keys of a running daemon at its next interval boundary, or save
+    /// the configuration as tuned so far.
+    Tune {
+        /// The console's address: host:port or a Unix socket path.
+        #[arg(long, default_value = "127.0.0.1:8642")]
+        connect: String,
+        /// The token file ([console] token_file); default: $EVOMPC_CONSOLE_TOKEN.
+        #[arg(long)]
+        token_file: Option<PathBuf>,
+        /// Write the configuration as tuned so far here (a valid TOML file).
+        #[arg(long)]
+        save: Option<PathBuf>,
+        /// Changes, e.g. mpc.track[0].weight=2.5 mpc.ea.sigma=0.002.
+        #[arg(required_unless_present = "save")]
+        changes: Vec<String>,
+    },
+    /// Summarise a deadline-miss log for tuning: counts per kind and phase, the worst
+    /// cases, lateness histograms, and what to change.
+    Misses {
+        /// The log ([daemon] deadline_log).
+        file: PathBuf,
+        /// Also draw lateness against time and the histograms here (PNG).
+        #[arg(long)]
+        plot: Option<PathBuf>,
     },
     /// List the plants this program knows (`[plant] kind`), with their states, inputs,
     /// units and default parameters.
@@ -185,6 +221,10 @@ pub enum BenchCommand {
         /// Also write the report as JSON here.
         #[arg(long)]
         json: Option<PathBuf>,
+        /// Run with the console on and this many streaming clients, plus one that never
+        /// reads (0: console as the file says).
+        #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u16).range(0..=255))]
+        console_clients: u16,
     },
     /// The optimizer's rollouts per second inside full generations, beside a plain
     /// rollout loop of the same model (and the C reference, if given).
@@ -440,7 +480,14 @@ fn run(cli: Cli, plants: &Registry) -> anyhow::Result<u8> {
             telemetry,
             stats_json,
             force,
-        } => run_daemon(&config, plants, duration, (telemetry, stats_json), force),
+            console,
+        } => run_daemon(
+            &config,
+            plants,
+            duration,
+            (telemetry, stats_json),
+            (force, console.as_deref()),
+        ),
         Command::Latency {
             period,
             duration,
@@ -467,9 +514,11 @@ fn run(cli: Cli, plants: &Registry) -> anyhow::Result<u8> {
                     config,
                     duration,
                     json,
+                    console_clients,
                 },
         } => {
-            crate::daemon::bench::bench(&Config::load_with(&config, plants)?, duration, json)?;
+            let cfg = Config::load_with(&config, plants)?;
+            crate::daemon::bench::bench(&cfg, duration, json, usize::from(console_clients))?;
             Ok(0)
         }
         Command::Bench {
@@ -501,6 +550,26 @@ fn run(cli: Cli, plants: &Registry) -> anyhow::Result<u8> {
         }
         Command::Probe { config } => probe(&config, &Config::load_with(&config, plants)?),
         Command::CheckConfig { file } => check_config(&file, &Config::load_with(&file, plants)?),
+        Command::Status { connect } => status(&connect),
+        Command::Tune {
+            connect,
+            token_file,
+            save,
+            changes,
+        } => tune(
+            &connect,
+            token_file.as_deref(),
+            save.as_deref(),
+            &changes,
+            plants,
+        ),
+        Command::Misses { file, plot } => {
+            print!("{}", crate::misses::run(&file, plot.as_deref())?);
+            if let Some(p) = plot {
+                println!("wrote {}", p.display());
+            }
+            Ok(0)
+        }
         Command::Plants => {
             print!("{}", describe_plants(plants));
             Ok(0)
@@ -656,6 +725,144 @@ fn check_config(file: &std::path::Path, cfg: &Config) -> anyhow::Result<u8> {
     Ok(0)
 }
 
+/// `evompc status`: `/schema` and `/stats` of a running console, as a few lines.
+fn status(connect: &str) -> anyhow::Result<u8> {
+    use crate::console::client::{parse_address, request};
+    let to = parse_address(connect).map_err(anyhow::Error::msg)?;
+    let get = |path: &str| -> anyhow::Result<serde_json::Value> {
+        let r = request(&to, "GET", path, None, "").map_err(anyhow::Error::msg)?;
+        anyhow::ensure!(r.status == 200, "{to}{path}: HTTP {}: {}", r.status, r.body);
+        Ok(serde_json::from_str(&r.body)?)
+    };
+    let schema = get("/schema")?;
+    let s = get("/stats")?;
+    print!("{}", status_text(&to.to_string(), &schema, &s));
+    Ok(0)
+}
+
+/// The status lines of a console's `/schema` and `/stats`.
+pub fn status_text(at: &str, schema: &serde_json::Value, s: &serde_json::Value) -> String {
+    let f = |v: &serde_json::Value| v.as_f64().map(|x| format!("{x:.1}")).unwrap_or("–".into());
+    let n = |v: &serde_json::Value| v.as_u64().unwrap_or(0);
+    let a = &schema["about"];
+    let state = match s["stop"]["reason"].as_str() {
+        Some(r) => format!("stopped: {r}"),
+        None if n(&s["servo"]["ticks"]) > 0 => "running".into(),
+        None => "starting".into(),
+    };
+    let (sv, o, m) = (&s["servo"], &s["optimizer"], &s["misses"]);
+    let mut out = format!(
+        "{at}: {} (plant {}), {state}, t = {} s, {} rows
+",
+        a["config"].as_str().unwrap_or("?"),
+        a["plant"].as_str().unwrap_or("?"),
+        f(&s["last_row_t"]),
+        n(&s["telemetry_rows"]),
+    );
+    out += &format!(
+        "servo: {} ticks, wake p99 {} µs, tick p99 {} µs, {} overruns
+",
+        n(&sv["ticks"]),
+        f(&sv["wake_latency_us"]["p99"]),
+        f(&sv["tick_us"]["p99"]),
+        n(&sv["overruns"])
+    );
+    out += &format!(
+        "optimizer: {}/{} plans on time, generations/interval median {}, slack min {} µs
+",
+        n(&o["plans_on_time"]),
+        n(&o["plans"]),
+        n(&o["generations_per_interval"]["median"]),
+        f(&o["slack_at_handover_us"]["min"])
+    );
+    out += &format!(
+        "misses: {} ({} late, {} busy, {} exhausted, {} overruns); faults {}, reconnects {}, events dropped {}
+",
+        n(&m["total"]),
+        n(&m["late_plan"]),
+        n(&m["optimizer_busy"]),
+        n(&m["plan_exhausted"]),
+        n(&m["overrun"]),
+        n(&s["driver_faults"]),
+        n(&s["reconnects"]),
+        n(&s["events_dropped"])
+    );
+    let t = &s["tuning"];
+    let values: Vec<String> = t["values"]
+        .as_object()
+        .map(|o| o.iter().map(|(k, v)| format!("{k} = {v}")).collect())
+        .unwrap_or_default();
+    out += &format!(
+        "tuning ({}): revision {} in force{}
+",
+        schema["tuning"].as_str().unwrap_or("?"),
+        n(&t["applied_revision"]),
+        if values.is_empty() {
+            String::new()
+        } else {
+            format!(": {}", values.join(", "))
+        }
+    );
+    out += &format!(
+        "console: {} clients, {} messages dropped for slow clients
+",
+        n(&s["console"]["clients"]),
+        n(&s["console"]["messages_dropped"])
+    );
+    out
+}
+
+/// `evompc tune`: the changes to `POST /tune`, or `--save` of `GET /config`.
+fn tune(
+    connect: &str,
+    token_file: Option<&std::path::Path>,
+    save: Option<&std::path::Path>,
+    changes: &[String],
+    plants: &Registry,
+) -> anyhow::Result<u8> {
+    use crate::console::client::{parse_address, request};
+    let to = parse_address(connect).map_err(anyhow::Error::msg)?;
+    if !changes.is_empty() {
+        let token = match token_file {
+            Some(p) => std::fs::read_to_string(p)
+                .with_context(|| format!("reading {}", p.display()))?
+                .trim()
+                .to_string(),
+            None => std::env::var("EVOMPC_CONSOLE_TOKEN").unwrap_or_default(),
+        };
+        let r = request(&to, "POST", "/tune", Some(&token), &changes.join("\n"))
+            .map_err(anyhow::Error::msg)?;
+        let v: serde_json::Value = serde_json::from_str(&r.body).unwrap_or_default();
+        if r.status != 200 {
+            let why = v["error"].as_str().unwrap_or(&r.body).to_string();
+            anyhow::bail!("refused (HTTP {}): {why}", r.status);
+        }
+        for c in v["changes"].as_array().into_iter().flatten() {
+            let num = |v: &serde_json::Value| v.as_f64().map(|x| x.to_string()).unwrap_or_default();
+            println!(
+                "{}: {} -> {} (revision {}, from the next interval)",
+                c["key"].as_str().unwrap_or("?"),
+                num(&c["old"]),
+                num(&c["new"]),
+                v["revision"]
+            );
+        }
+    }
+    if let Some(path) = save {
+        let r = request(&to, "GET", "/config", None, "").map_err(anyhow::Error::msg)?;
+        anyhow::ensure!(r.status == 200, "{to}/config: HTTP {}", r.status);
+        // What is saved is a configuration this program accepts as it is.
+        Config::parse_with(&r.body, path, plants)?;
+        // Whole or not at all: written beside the target, then renamed over it.
+        let tmp = path.with_extension("toml.tmp");
+        std::fs::write(&tmp, r.body.as_bytes())
+            .and_then(|()| std::fs::rename(&tmp, path))
+            .with_context(|| format!("writing {}", path.display()))?;
+        println!("saved {}", path.display());
+    }
+    Ok(0)
+}
+
 /// `evompc plants`: each registered kind built from an empty table, so with its defaults.
 fn describe_plants(plants: &Registry) -> String {
     use std::fmt::Write;
@@ -717,11 +924,28 @@ fn run_daemon(
     plants: &Registry,
     duration: Option<f64>,
     (telemetry, stats_json): (Option<PathBuf>, Option<PathBuf>),
-    force: bool,
+    (force, console): (bool, Option<&str>),
 ) -> anyhow::Result<u8> {
     use crate::daemon::{signals::SignalThread, ExitCode};
     let signals = SignalThread::install().context("installing signal handlers")?;
-    let code = match Config::load_with(config, plants) {
+    let loaded = Config::load_with(config, plants)
+        .map_err(|e| e.to_string())
+        .and_then(|mut cfg| {
+            if let Some(at) = console {
+                let remote = false;
+                let listen = crate::console::parse_listen(at, remote)
+                    .map_err(|e| format!("--console: {e}"))?;
+                let spec = cfg.console.get_or_insert(crate::console::ConsoleSpec {
+                    listen: listen.clone(),
+                    token_file: None,
+                    max_clients: 32,
+                    tune: Vec::new(),
+                });
+                spec.listen = listen;
+            }
+            Ok(cfg)
+        });
+    let code = match loaded {
         Err(e) => {
             eprintln!(
                 "evompc: error: {}",

@@ -9,7 +9,7 @@
 mod bounds;
 mod mpc;
 mod params;
-mod raw;
+pub(crate) mod raw;
 mod source;
 
 pub use bounds::{MAX_MAGNITUDE, MAX_RUN_DURATION, MAX_SIM_DURATION};
@@ -163,6 +163,8 @@ pub struct Config {
     pub daemon_duration: Option<f64>,
     /// The plants it was validated against, to validate it again (at another period).
     pub registry: Registry,
+    /// The operator's console, if `[console]` is given.
+    pub console: Option<crate::console::ConsoleSpec>,
 }
 
 impl Config {
@@ -294,9 +296,16 @@ impl Config {
             seed,
             daemon_duration: raw.daemon.duration.map(|d| d.0),
             registry: registry.clone(),
+            console: None,
         };
         bounds::check(&cfg, src)?;
         check_rt_optimizer(src, &cfg.daemon, &cfg.controller, &cfg.timing)?;
+        let mut cfg = cfg;
+        cfg.console = raw
+            .console
+            .as_ref()
+            .map(|c| crate::console::spec(c, src, &cfg))
+            .transpose()?;
         Ok(cfg)
     }
 }

@@ -84,6 +84,25 @@ pub struct RawConfig {
     /// The real-time daemon.
     #[serde(default)]
     pub daemon: RawDaemon,
+    /// The operator's console (off without the table).
+    pub console: Option<Spanned<RawConsole>>,
+}
+
+/// `[console]`: the daemon's live endpoint.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawConsole {
+    /// `host:port`, or a Unix socket path (starting with `/` or `.`).
+    pub listen: Spanned<String>,
+    /// Listen on an address other than loopback.
+    #[serde(default)]
+    pub remote: bool,
+    /// File holding the token that tuning needs; without it the console is read-only.
+    pub token_file: Option<Spanned<String>>,
+    /// Most streaming clients at once.
+    pub max_clients: Option<Spanned<u32>>,
+    /// The keys that may be tuned, each with its limits `[min, max]`.
+    pub tune: Option<BTreeMap<String, Spanned<[Finite; 2]>>>,
 }
 
 /// `[plant]` or `[model]`.

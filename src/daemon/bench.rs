@@ -74,8 +74,30 @@ pub fn parse_cyclictest(text: &str) -> Option<Cyclic> {
 }
 
 /// Runs the daemon on `cfg` for `duration` s with cyclictest beside it at the servo's
-/// priority and period; prints and returns the report.
-pub fn bench(cfg: &Config, duration: f64, out: Option<PathBuf>) -> Result<Value, DaemonError> {
+/// priority and period; prints and returns the report. With `console_clients` > 0 the
+/// console is on (on a Unix socket unless the file gives `[console]`) with that many
+/// streaming readers and one client that never reads, to measure what they cost.
+pub fn bench(
+    cfg: &Config,
+    duration: f64,
+    out: Option<PathBuf>,
+    console_clients: usize,
+) -> Result<Value, DaemonError> {
+    let mut cfg = cfg.clone();
+    let readers = if console_clients > 0 {
+        let sock = std::env::temp_dir().join(format!("evompc-bench-{}.sock", std::process::id()));
+        let spec = cfg.console.get_or_insert(crate::console::ConsoleSpec {
+            listen: crate::console::Listen::Unix(sock),
+            token_file: None,
+            max_clients: console_clients + 1,
+            tune: Vec::new(),
+        });
+        spec.max_clients = spec.max_clients.max(console_clients + 1);
+        Some(readers(&spec.listen, console_clients))
+    } else {
+        None
+    };
+    let cfg = &cfg;
     let cyclic = spawn_cyclictest(cfg, duration);
     let outcome = run(
         cfg,
@@ -84,6 +106,16 @@ pub fn bench(cfg: &Config, duration: f64, out: Option<PathBuf>) -> Result<Value,
             ..RunOptions::default()
         },
     )?;
+    let console = readers.map(|handles| {
+        let rows: Vec<u64> = handles.into_iter().filter_map(|h| h.join().ok()).collect();
+        json!({
+            "readers": rows.len(),
+            "stalled_clients": 1,
+            "rows_per_reader_min": rows.iter().min(),
+            "rows_written": outcome.stats["telemetry_rows"],
+            "messages_dropped_for_slow_clients": outcome.stats["console"]["messages_dropped"],
+        })
+    });
     let cyclic = match cyclic {
         Ok(child) => child
             .wait_with_output()
@@ -94,7 +126,9 @@ pub fn bench(cfg: &Config, duration: f64, out: Option<PathBuf>) -> Result<Value,
             None
         }
     };
-    let report = report(cfg, duration, &outcome.stats, cyclic.as_ref());
+    let mut report = report(cfg, duration, &outcome.stats, cyclic.as_ref());
+    report["events_dropped"] = outcome.stats["events_dropped"].clone();
+    report["console"] = console.unwrap_or(Value::Null);
     print_report(&report);
     if let Some(p) = out {
         std::fs::write(
@@ -104,6 +138,55 @@ pub fn bench(cfg: &Config, duration: f64, out: Option<PathBuf>) -> Result<Value,
         .map_err(|e| DaemonError::Io(format!("{}: {e}", p.display())))?;
     }
     Ok(report)
+}
+
+/// `n` clients that read the event stream to its end (counting rows) and one that
+/// connects and never reads; each keeps trying until the console is up.
+fn readers(at: &crate::console::Listen, n: usize) -> Vec<std::thread::JoinHandle<u64>> {
+    use std::io::{BufRead, Write};
+    let connect = |at: &crate::console::Listen| -> Option<Box<dyn std::io::Read + Send>> {
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+        while std::time::Instant::now() < deadline {
+            let req = b"GET /events HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n\r\n";
+            let s: Option<Box<dyn std::io::Read + Send>> = match at {
+                crate::console::Listen::Unix(p) => std::os::unix::net::UnixStream::connect(p)
+                    .and_then(|mut s| s.write_all(req).map(|()| s))
+                    .ok()
+                    .map(|s| Box::new(s) as _),
+                crate::console::Listen::Tcp(a) => std::net::TcpStream::connect(a)
+                    .and_then(|mut s| s.write_all(req).map(|()| s))
+                    .ok()
+                    .map(|s| Box::new(s) as _),
+            };
+            if s.is_some() {
+                return s;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        }
+        None
+    };
+    let mut handles = Vec::new();
+    for i in 0..=n {
+        let at = at.clone();
+        handles.push(std::thread::spawn(move || {
+            let Some(s) = connect(&at) else { return 0 };
+            if i == n {
+                // The stalled client: holds its connection and reads nothing.
+                let _keep = s;
+                std::thread::park();
+                return 0;
+            }
+            std::io::BufReader::new(s)
+                .lines()
+                .map_while(Result::ok)
+                .filter(|l| l == "event: row")
+                .count() as u64
+        }));
+    }
+    // The stalled client's thread is left parked; the others end with the run.
+    let stalled = handles.pop();
+    std::mem::forget(stalled);
+    handles
 }
 
 fn spawn_cyclictest(cfg: &Config, duration: f64) -> std::io::Result<std::process::Child> {
@@ -168,6 +251,21 @@ fn print_report(report: &Value) {
         "optimizer generations per T_c ({} ms): min {} median {} max {}; overruns {}",
         report["interval_ms"], g["min"], g["median"], g["max"], report["overruns"]
     );
+    println!(
+        "misses {}; events dropped by the servo's ring {}",
+        report["misses"]["total"], report["events_dropped"]
+    );
+    let c = &report["console"];
+    if !c.is_null() {
+        println!(
+            "console: {} readers (fewest rows {} of {}) and {} stalled; {} messages dropped for slow clients",
+            c["readers"],
+            c["rows_per_reader_min"],
+            c["rows_written"],
+            c["stalled_clients"],
+            c["messages_dropped_for_slow_clients"]
+        );
+    }
 }
 
 #[cfg(test)]

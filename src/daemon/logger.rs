@@ -32,6 +32,10 @@ pub struct LoggerConfig {
     pub interval: u64,
     /// T_s (s).
     pub sample_period: f64,
+    /// The operator's console, fed with rows, plans and timing as they come.
+    pub console: Option<Arc<crate::console::hub::Hub>>,
+    /// Retunings the optimizer took, to log and to show.
+    pub retuned: Option<crossbeam_channel::Receiver<crate::mpc::threaded::Retuned>>,
 }
 
 /// Shared flags.
@@ -428,6 +432,71 @@ fn use_output<T>(
     }
 }
 
+/// What the console's timing plot shows: the worst wake latency and tick of each window.
+#[derive(Default)]
+struct Window {
+    wake_max_ns: i64,
+    tick_max_ns: i64,
+    ticks: u64,
+}
+
+/// How often the console gets a timing point and fresh statistics.
+const CONSOLE_TIMING: Duration = Duration::from_millis(250);
+const CONSOLE_STATS: Duration = Duration::from_millis(500);
+
+/// Feeds the console, if there is one: timing points, statistics, retunings taken.
+fn feed_console(
+    cfg: &LoggerConfig,
+    stats: &Stats,
+    window: &mut Window,
+    out: &mut Outputs,
+    (last_timing, last_stats): (&mut Instant, &mut Instant),
+    dropped: u64,
+) {
+    let Some(hub) = &cfg.console else { return };
+    if last_timing.elapsed() >= CONSOLE_TIMING {
+        if window.ticks > 0 {
+            hub.event(
+                "timing",
+                &json!({
+                    "t": stats.last_row_t.unwrap_or(0.0),
+                    "wake_max_us": us(window.wake_max_ns),
+                    "tick_max_us": us(window.tick_max_ns),
+                    "misses": stats.deadline_misses(),
+                })
+                .to_string(),
+            );
+        }
+        *window = Window::default();
+        *last_timing = Instant::now();
+    }
+    if last_stats.elapsed() >= CONSOLE_STATS {
+        hub.publish(&stats.to_json(dropped, json!({"live": true})));
+        *last_stats = Instant::now();
+    }
+    let Some(rx) = &cfg.retuned else { return };
+    while let Ok(r) = rx.try_recv() {
+        let changes = hub.applied(r.revision, r.t);
+        let list: Vec<String> = changes
+            .iter()
+            .map(|c| format!("{} {} -> {}", c.key, c.old, c.new))
+            .collect();
+        tracing::info!(
+            "tuning revision {} in force from t = {:.3} s (interval {}): {}",
+            r.revision,
+            r.t,
+            r.k / cfg.interval.max(1),
+            list.join(", ")
+        );
+        let record = json!({
+            "t": r.t, "kind": "tune", "revision": r.revision,
+            "sample": r.k, "interval": r.k / cfg.interval.max(1), "changes": changes,
+        });
+        out.record(&record);
+        hub.event("tune", &record.to_string());
+    }
+}
+
 /// Drains `rx` until the servo is done, then returns the statistics.
 pub fn logger_loop(
     cfg: LoggerConfig,
@@ -439,6 +508,13 @@ pub fn logger_loop(
     let summary_every = Duration::from_secs_f64(cfg.summary_interval);
     let mut last_summary = Instant::now();
     let mut last_flush = Instant::now();
+    let (mut last_timing, mut last_stats) = (Instant::now(), Instant::now());
+    let mut window = Window::default();
+    // The periods a reader of the log (`evompc misses`) needs to judge each miss.
+    out.record(&json!({
+        "t": 0.0, "kind": "start", "servo_period_us": cfg.servo_period * 1e6,
+        "sample_period_us": cfg.sample_period * 1e6, "interval_samples": cfg.interval,
+    }));
     while !flags.shared.abort.load(Ordering::Relaxed) {
         if flags.shared.reopen.swap(false, Ordering::Relaxed) {
             out.reopen();
@@ -447,8 +523,23 @@ pub fn logger_loop(
         let mut n = 0;
         while let Ok(e) = rx.pop() {
             n += 1;
+            if let Event::Tick(t) = &e {
+                window.wake_max_ns = window.wake_max_ns.max(t.wake_ns);
+                window.tick_max_ns = window
+                    .tick_max_ns
+                    .max(t.read_ns + t.compute_ns + t.write_ns);
+                window.ticks += 1;
+            }
             handle(&cfg, e, &mut stats, &mut out);
         }
+        feed_console(
+            &cfg,
+            &stats,
+            &mut window,
+            &mut out,
+            (&mut last_timing, &mut last_stats),
+            flags.dropped.load(Ordering::Relaxed),
+        );
         if last_summary.elapsed() >= summary_every {
             tracing::info!("{}", stats.one_line());
             last_summary = Instant::now();
@@ -482,6 +573,9 @@ fn handle(cfg: &LoggerConfig, e: Event, stats: &mut Stats, out: &mut Outputs) {
             stats.rows += 1;
             stats.last_row_t = row.as_slice().first().copied();
             out.row(&row);
+            if let Some(hub) = &cfg.console {
+                hub.row(&row);
+            }
         }
         Event::Overrun {
             t,
@@ -603,11 +697,22 @@ fn miss(
 fn notice(cfg: &LoggerConfig, n: Notice, stats: &mut Stats, out: &mut Outputs) {
     match n {
         Notice::Plan {
+            k,
             accepted,
             slack_ns,
             generations,
             ..
         } => {
+            if let Some(hub) = &cfg.console {
+                hub.event(
+                    "plan",
+                    &json!({
+                        "t": k as f64 * cfg.sample_period, "slack_us": us(slack_ns),
+                        "generations": generations, "accepted": accepted,
+                    })
+                    .to_string(),
+                );
+            }
             stats.plans += 1;
             if accepted {
                 stats.plans_accepted += 1;

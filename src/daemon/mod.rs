@@ -135,10 +135,19 @@ pub fn run_with(
         miss_log: cfg.daemon.deadline_log.clone(),
         force: opts.force,
     })?;
+    // The console's token is checked before the driver is opened, like every file.
+    let token = cfg
+        .console
+        .as_ref()
+        .and_then(|c| c.token_file.as_ref())
+        .map(|p| crate::console::read_token(p))
+        .transpose()
+        .map_err(|e| DaemonError::Io(format!("console token: {e}")))
+        .inspect_err(|_| files.discard_created())?;
     let mlocked =
         cfg.daemon.lock_memory && rt::lock_memory().map_err(|w| tracing::warn!("{w}")).is_ok();
     let dropped = Arc::new(AtomicU64::new(0));
-    let (slowed, a, rx) =
+    let (slowed, mut a, rx) =
         open_and_assemble(cfg, &dropped).inspect_err(|_| files.discard_created())?;
     // The configuration derived again at the link's period, where the link asked for it.
     let cfg = slowed.as_ref().unwrap_or(cfg);
@@ -149,7 +158,9 @@ pub fn run_with(
         &a.schema,
         shared.clone(),
     );
-    let mut run = start_threads(cfg, opts, a, (rx, outputs), shared, &dropped)
+    let console = open_console(cfg, &mut a, token).inspect_err(|_| files.discard_created())?;
+    let feeds = console.as_ref().map(|c| (c.hub.clone(), c.retuned.clone()));
+    let mut run = start_threads(cfg, opts, a, (rx, outputs, feeds), shared, &dropped)
         .inspect_err(|_| files.discard_created())?;
     let start_ns = match run.armed.recv() {
         Ok(Ok(start)) => {
@@ -188,7 +199,13 @@ pub fn run_with(
         "exit_code": exit_code as u8,
     });
     let dropped = dropped.load(Ordering::Relaxed);
-    let stats = stats_document(&mut run.threads, &summary, dropped, settings);
+    let mut stats = stats_document(&mut run.threads, &summary, dropped, settings);
+    if let Some(c) = &console {
+        let live = c.hub.stats();
+        stats["console"] = live["console"].clone();
+        stats["tuning"] = live["tuning"].clone();
+    }
+    drop(console);
     if let Some(f) = files.stats.as_mut() {
         let text = serde_json::to_string_pretty(&stats).unwrap_or_default();
         f.write(&text)?;
@@ -330,6 +347,92 @@ fn assemble_threaded(
     Ok((a, rx))
 }
 
+/// What the logger feeds the console with, and hears retunings from.
+type ConsoleFeeds = (
+    Arc<crate::console::hub::Hub>,
+    crossbeam_channel::Receiver<crate::mpc::threaded::Retuned>,
+);
+
+/// The console's running parts.
+struct ConsoleParts {
+    hub: Arc<crate::console::hub::Hub>,
+    retuned: crossbeam_channel::Receiver<crate::mpc::threaded::Retuned>,
+    _server: crate::console::server::Console,
+}
+
+/// Starts `[console]`, if configured: the hub, the tuning channel into the optimizer
+/// thread, and the server.
+fn open_console(
+    cfg: &Config,
+    a: &mut Assembly<RingSink>,
+    token: Option<String>,
+) -> Result<Option<ConsoleParts>, DaemonError> {
+    use crate::console::{hub::Hub, server, tune::Tuner};
+    let Some(spec) = &cfg.console else {
+        return Ok(None);
+    };
+    let tuner = Tuner::new(cfg);
+    let hub = Arc::new(Hub::new(
+        a.schema.columns().to_vec(),
+        spec.max_clients,
+        tuner.values(),
+    ));
+    let (tune_tx, tune_rx) = crossbeam_channel::bounded(1);
+    let (ack_tx, ack_rx) = crossbeam_channel::bounded(8);
+    let tunes = a.optimizer.is_some();
+    a.optimizer = a.optimizer.take().map(|side| {
+        side.with_tuning(crate::mpc::threaded::TuningEnds {
+            rx: tune_rx,
+            ack: ack_tx,
+        })
+    });
+    let plant = cfg.plant.build();
+    let (tracked, unit) = match cfg.task {
+        crate::task::TaskSpec::Regulate { channel, .. } => (
+            vec![plant.state_names()[channel].to_string()],
+            plant
+                .state_units()
+                .get(channel)
+                .copied()
+                .unwrap_or("")
+                .to_string(),
+        ),
+        crate::task::TaskSpec::Rectangle => (vec!["x".into(), "y".into()], "m".into()),
+    };
+    let about = json!({
+        "config": cfg.path.display().to_string(),
+        "plant": plant.name(),
+        "tracked": tracked,
+        "tracked_unit": unit,
+        "inputs": plant.input_names(),
+        "input_unit": plant.input_units().first().copied().unwrap_or(""),
+    });
+    let read_only = token.is_none() || !tunes;
+    let server = server::start(
+        spec,
+        hub.clone(),
+        tuner,
+        token,
+        tunes.then_some(tune_tx),
+        about,
+    )
+    .map_err(|e| DaemonError::Io(format!("console: {e}")))?;
+    tracing::info!(
+        "console at {} ({})",
+        spec.listen,
+        if read_only {
+            "read-only"
+        } else {
+            "tuning with the token"
+        }
+    );
+    Ok(Some(ConsoleParts {
+        hub,
+        retuned: ack_rx,
+        _server: server,
+    }))
+}
+
 /// A started daemon: its threads and what the supervisor needs.
 struct Running {
     threads: Threads,
@@ -343,10 +446,18 @@ fn start_threads(
     cfg: &Config,
     opts: &RunOptions,
     a: Assembly<RingSink>,
-    (rx, outputs): (rtrb::Consumer<crate::events::Event>, logger::Outputs),
+    (rx, outputs, console): (
+        rtrb::Consumer<crate::events::Event>,
+        logger::Outputs,
+        Option<ConsoleFeeds>,
+    ),
     shared: &Arc<Shared>,
     dropped: &Arc<AtomicU64>,
 ) -> Result<Running, DaemonError> {
+    let (console, retuned) = match console {
+        Some((hub, rx)) => (Some(hub), Some(rx)),
+        None => (None, None),
+    };
     let flags = LoggerFlags {
         done: Arc::new(AtomicBool::new(false)),
         shared: shared.clone(),
@@ -358,6 +469,8 @@ fn start_threads(
         servo_period: cfg.timing.servo_period,
         interval: a.interval,
         sample_period: cfg.timing.sample_period(),
+        console,
+        retuned,
     };
     let logger_flags = flags.clone();
     let logger = std::thread::Builder::new()

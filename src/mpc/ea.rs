@@ -13,7 +13,7 @@ use rand_pcg::Pcg64Mcg;
 
 use evompc_model::lanes::LANES;
 
-use super::problem::{Evaluation, Problem, Start};
+use super::problem::{Cost, Evaluation, Problem, Start};
 use super::search::{Limits, Optimizer, Status};
 
 /// Where the random chromosomes of each interval are drawn.
@@ -546,6 +546,10 @@ fn evaluate(
 }
 
 impl Optimizer for Ea {
+    fn retune(&mut self, _cost: &Cost, sigma: Option<f64>) {
+        // α(k) follows the new σ from the next generation on (eq. 14).
+        self.s.sigma = sigma;
+    }
     fn start_interval(&mut self, problem: &Problem, start: &Start, shift: usize, pinned: usize) {
         Ea::start_interval(self, problem, start, shift, pinned);
     }

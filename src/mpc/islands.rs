@@ -18,7 +18,7 @@ use std::thread::JoinHandle;
 
 use super::ea::Ea;
 use super::memetic::Memetic;
-use super::problem::{Problem, Start};
+use super::problem::{Cost, Problem, Start};
 use super::search::{Limits, Optimizer, Status};
 use crate::daemon::rt::{self, Placement};
 
@@ -310,6 +310,18 @@ impl Optimizer for Islands {
                 j.member.opt_ref().best_increments(&j.problem, out);
             }
             _ => self.home.opt_ref().best_increments(problem, out),
+        }
+    }
+
+    fn retune(&mut self, cost: &Cost, sigma: Option<f64>) {
+        self.home.opt().retune(cost, sigma);
+        for w in &self.workers {
+            let mut j = w.idle();
+            let Job {
+                member, problem, ..
+            } = &mut *j;
+            problem.set_cost(cost);
+            member.opt().retune(cost, sigma);
         }
     }
 

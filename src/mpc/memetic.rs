@@ -12,7 +12,7 @@ use std::time::Instant;
 
 use super::ea::{Ea, EaSettings};
 use super::grad::{Grad, GradSettings};
-use super::problem::{Problem, Start};
+use super::problem::{Cost, Problem, Start};
 use super::search::{Limits, Optimizer, Status};
 
 /// How the search is shared between the EA and the refinement.
@@ -73,6 +73,9 @@ impl Memetic {
 }
 
 impl Optimizer for Memetic {
+    fn retune(&mut self, cost: &Cost, sigma: Option<f64>) {
+        self.ea.retune(cost, sigma);
+    }
     fn start_interval(&mut self, problem: &Problem, start: &Start, shift: usize, pinned: usize) {
         self.ea.start_interval(problem, start, shift, pinned);
         self.grad.start_interval(problem, start, shift, pinned);

@@ -274,6 +274,28 @@ impl Planner {
         &self.spec
     }
 
+    /// Takes the tunable numbers of `spec` (the same `[mpc]` with other cost weights,
+    /// references or σ) for the searches from now on: the operator's
+    /// console retunes between two intervals. The cost's terms keep their shape, so
+    /// nothing is allocated.
+    pub fn retune(&mut self, spec: &MpcSpec) {
+        // The deadline margin stays the file's here: the snapshots' deadlines are
+        // computed with it, and the optimizer thread moves them by the difference.
+        self.spec.cost.clone_from(&spec.cost);
+        self.problem.set_cost(&spec.cost);
+        let sigma = match &spec.optimizer {
+            super::OptimizerSpec::Ea(s) => s.sigma,
+            super::OptimizerSpec::Memetic(m) => m.ea.sigma,
+            super::OptimizerSpec::Grad(_) => None,
+        };
+        match &mut self.spec.optimizer {
+            super::OptimizerSpec::Ea(s) => s.sigma = sigma,
+            super::OptimizerSpec::Memetic(m) => m.ea.sigma = sigma,
+            super::OptimizerSpec::Grad(_) => {}
+        }
+        self.opt.retune(&spec.cost, sigma);
+    }
+
     /// The problem (for traces and tests).
     pub fn problem_mut(&mut self) -> &mut Problem {
         &mut self.problem

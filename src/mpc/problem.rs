@@ -443,7 +443,14 @@ impl Problem {
     pub fn model(&self) -> &dyn Model {
         self.pred.model.as_ref()
     }
-    /// The cost.
+    /// Replaces the cost's numbers (weights, references) with those of `cost`, which
+    /// has the same terms (a retuning from the console).
+    pub fn set_cost(&mut self, cost: &Cost) {
+        // `clone_from` keeps the vectors' buffers: same terms, new numbers, no allocation.
+        self.cost.clone_from(cost);
+    }
+
+    /// The cost terms.
     pub fn cost(&self) -> &Cost {
         &self.cost
     }

@@ -33,6 +33,8 @@ pub struct PlanMsg {
     pub fresh_from: u64,
     /// Monotonic time (ns) the planner handed it over (0 on the virtual clock).
     pub done_ns: i64,
+    /// The tuning revision the planner searched with (0: the file's values).
+    pub revision: u32,
 }
 
 /// How the servo side reaches a planner. Every method returns at once: the servo thread
@@ -90,6 +92,7 @@ impl PlanLink for InlineLink {
             k: snap.k,
             fresh_from: snap.k + u64::from(self.planner.spec().interval),
             done_ns: 0,
+            revision: 0,
         });
         true
     }
@@ -233,6 +236,9 @@ pub struct MpcOuter {
     health: Health,
     queue: [Option<Notice>; 4],
     inputs: usize,
+    /// The tuning revision of the plan in force, and whether telemetry carries it.
+    revision: u32,
+    revision_column: bool,
 }
 
 impl MpcOuter {
@@ -260,8 +266,18 @@ impl MpcOuter {
             },
             queue: Default::default(),
             inputs,
+            revision: 0,
+            revision_column: false,
             spec: spec.clone(),
         }
+    }
+
+    /// Telemetry gets a `tuning` column: the console's revision of the tunable keys the
+    /// plan in force was searched with (0: the file's values), so a retuning shows in
+    /// the rows from the interval it took effect in.
+    pub fn with_revision_column(mut self) -> Self {
+        self.revision_column = true;
+        self
     }
 
     /// The status of the plan in force.
@@ -305,6 +321,7 @@ impl MpcOuter {
                 self.first_start.get_or_insert(msg.schedule.start);
                 self.playback.install(&mut msg.schedule, k);
                 self.status = Some(msg.status);
+                self.revision = msg.revision;
                 self.health.fresh_plan = true;
             } else {
                 self.miss(MissKind::LatePlan, k, -slack_ns, msg.status.generations);
@@ -422,6 +439,9 @@ impl Outer for MpcOuter {
         } else {
             c.extend((1..=self.inputs).map(|i| format!("setpoint{i}")));
         }
+        if self.revision_column {
+            c.push("tuning".into());
+        }
         c
     }
 
@@ -435,6 +455,9 @@ impl Outer for MpcOuter {
         sp[..self.inputs.min(MAX_AXES)]
             .iter()
             .for_each(|v| push(*v));
+        if self.revision_column {
+            push(f64::from(self.revision));
+        }
     }
 
     fn take_notice(&mut self) -> Option<Notice> {

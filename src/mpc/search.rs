@@ -11,7 +11,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Instant;
 
-use super::problem::{Problem, Start};
+use super::problem::{Cost, Problem, Start};
 
 /// When a search stops: after `max_generations` cycles, at `deadline`, when `cancel` is
 /// raised, or whichever comes first.
@@ -122,4 +122,9 @@ pub trait Optimizer: Send {
     fn place_helpers(&mut self) -> Vec<Result<String, String>> {
         Vec::new()
     }
+    /// Takes a retuned cost (the same terms, other weights or references) into every
+    /// copy of the problem it keeps besides the caller's, and the EA's σ, between two
+    /// intervals (the operator's console). Nothing is allocated: the terms keep their
+    /// shape.
+    fn retune(&mut self, _cost: &Cost, _sigma: Option<f64>) {}
 }

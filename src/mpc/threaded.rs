@@ -41,6 +41,40 @@ pub struct OptimizerSettings {
     pub fail_after: Option<f64>,
 }
 
+/// A retuning for the optimizer thread to take at its next interval boundary: the same
+/// `[mpc]` with other tunable numbers (docs/console.md), validated like the file.
+#[derive(Debug)]
+pub struct Retune {
+    /// The console's count of retunings, this one included.
+    pub revision: u32,
+    /// The `[mpc]` with the new values.
+    pub spec: Box<super::MpcSpec>,
+    /// `[daemon] max_generations` now.
+    pub max_generations: Option<u32>,
+}
+
+/// The optimizer thread took a retuning: from the plan of boundary `k` on, the search
+/// uses it. The spec comes back so that it is freed off the optimizer thread.
+#[derive(Debug)]
+pub struct Retuned {
+    /// Its revision.
+    pub revision: u32,
+    /// The first boundary sample planned with it, and its time (s).
+    pub k: u64,
+    /// Time of that boundary (s).
+    pub t: f64,
+    /// The retuning, returned.
+    pub spec: Box<super::MpcSpec>,
+}
+
+/// The optimizer's ends of the console's tuning channel.
+pub struct TuningEnds {
+    /// Retunings to take.
+    pub rx: crossbeam_channel::Receiver<Retune>,
+    /// Where to say each was taken.
+    pub ack: crossbeam_channel::Sender<Retuned>,
+}
+
 /// Why the optimizer thread's loop returned (a panic is the only other way out).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum OptimizerExit {
@@ -69,6 +103,10 @@ pub struct OptimizerSide {
     me: Arc<OnceLock<Thread>>,
     cancel: Arc<AtomicBool>,
     settings: OptimizerSettings,
+    tuning: Option<TuningEnds>,
+    revision: u32,
+    /// How much earlier than the snapshot's deadline a retuned margin stops the search.
+    margin_shift_ns: i64,
 }
 
 /// Both sides for `planner`. `lockstep` makes [`PlanLink::settle`] wait for each plan
@@ -104,6 +142,9 @@ pub fn link(
             me,
             cancel,
             settings,
+            tuning: None,
+            revision: 0,
+            margin_shift_ns: 0,
         },
     )
 }
@@ -156,6 +197,31 @@ impl OptimizerSide {
     /// The handle slot the thread registers itself in, for unparking it from outside.
     pub fn thread_slot(&self) -> Arc<OnceLock<Thread>> {
         self.me.clone()
+    }
+
+    /// Takes retunings from the console at each interval boundary.
+    pub fn with_tuning(mut self, ends: TuningEnds) -> Self {
+        self.tuning = Some(ends);
+        self
+    }
+
+    /// Takes every retuning that has arrived, at the boundary of `snap`: all of a
+    /// retuning's values change together, between two searches.
+    fn take_retunings(&mut self, snap: &Snapshot) {
+        let Some(ends) = &self.tuning else { return };
+        while let Ok(r) = ends.rx.try_recv() {
+            let file_margin = self.planner.spec().deadline_margin;
+            self.planner.retune(&r.spec);
+            self.settings.generations = r.max_generations;
+            self.margin_shift_ns = ((r.spec.deadline_margin - file_margin) * 1e9) as i64;
+            self.revision = r.revision;
+            let _ = ends.ack.try_send(Retuned {
+                revision: r.revision,
+                k: snap.k,
+                t: snap.t,
+                spec: r.spec,
+            });
+        }
     }
 
     fn cancelled(&self) -> bool {
@@ -217,12 +283,15 @@ impl OptimizerSide {
             if s.delay > 0.0 && snap.t >= s.delay_after {
                 self.stall(s.delay);
             }
+            self.take_retunings(&snap);
+            let s = self.settings;
+            let shift = self.margin_shift_ns;
             let mut limits = Limits {
                 max_generations: s.generations,
                 max_rollouts: self.planner.spec().rollout_budget,
                 deadline: snap
                     .deadline_ns
-                    .map(|d| origin.0 + Duration::from_nanos((d - origin.1).max(0) as u64)),
+                    .map(|d| origin.0 + Duration::from_nanos((d - shift - origin.1).max(0) as u64)),
                 cancel: None,
             };
             limits = limits.with_cancel(self.cancel.clone());
@@ -239,6 +308,7 @@ impl OptimizerSide {
                 k: snap.k,
                 fresh_from: snap.k + u64::from(self.planner.spec().interval),
                 done_ns: now_ns(),
+                revision: self.revision,
             };
             if self.plans.push(msg).is_err() && self.plans.is_abandoned() {
                 return OptimizerExit::HungUp;
