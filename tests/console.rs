@@ -444,7 +444,7 @@ fn which(cmd: &str) -> Result<(), ()> {
 }
 
 #[test]
-fn the_page_in_a_real_browser_plots_the_run_as_it_happens() {
+fn the_page_in_a_real_browser_plots_the_run_as_it_happens_and_tunes_it() {
     let Some(browser) = Browser::open() else {
         return;
     };
@@ -500,6 +500,33 @@ fn the_page_in_a_real_browser_plots_the_run_as_it_happens() {
     if let Some(to) = std::env::var_os("EVOMPC_SCREENSHOT") {
         std::fs::write(to, &png).unwrap();
     }
+    // The page's own tuning controls: a weight, the token, Apply.
+    browser.script(&format!(
+        "document.getElementById('token').value = '{TOKEN}';
+         document.querySelector('#tune-table input[data-key=\"mpc.track[0].weight\"]').value = '4';
+         document.getElementById('apply').click(); return true;"
+    ));
+    let t0 = Instant::now();
+    loop {
+        let said = browser.script("return document.getElementById('tune-result').textContent;");
+        if said == "accepted: revision 1" {
+            break;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "the page's tuning: {said}"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let t0 = Instant::now();
+    while get_json(&to, "/stats")["tuning"]["applied_revision"] != 1 {
+        assert!(t0.elapsed() < Duration::from_secs(5), "never applied");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    assert_eq!(
+        get_json(&to, "/stats")["tuning"]["values"]["mpc.track[0].weight"],
+        4.0
+    );
     drop(browser);
     kill(&child, libc::SIGTERM);
     finish(child);
