@@ -129,7 +129,13 @@ fn an_existing_output_is_kept_unless_forced_and_run_numbers_never_collide() {
 
 #[test]
 fn a_full_disk_keeps_whole_rows_and_a_complete_stats_document() {
-    let (cfg, _) = beam_config("full_disk", "");
+    let (cfg, log) = beam_config("full_disk", "");
+    // Without a miss log the telemetry is the file that fills: on a machine that
+    // overruns a lot, the log would otherwise reach the limit first.
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    let line = format!("deadline_log = \"{}\"\n", log.display());
+    assert!(text.contains(&line));
+    std::fs::write(&cfg, text.replace(&line, "")).unwrap();
     let csv = scratch("full_disk.csv");
     let stats = scratch("full_disk.json");
     let limit: u64 = 24 * 1024;

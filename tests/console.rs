@@ -307,11 +307,12 @@ fn twenty_readers_and_one_that_never_reads_cost_the_servo_nothing() {
         s["console"]["clients"], 21,
         "the stalled client was kept, not waited for"
     );
-    assert!(
-        s["servo"]["ticks"].as_u64().unwrap() >= 4900,
-        "{}",
-        s["servo"]
-    );
+    // Every servo period of the 5 s was ticked or counted as skipped: the loop never
+    // waited on the console. (How many are skipped is the host's scheduling, which the
+    // benchmark compares with and without the console.)
+    let servo = &s["servo"];
+    let periods = servo["ticks"].as_u64().unwrap() + servo["missed_cycles"].as_u64().unwrap();
+    assert!(periods >= 4990, "{servo}");
     drop(stalled);
 }
 

@@ -304,7 +304,7 @@ impl Config {
         cfg.console = raw
             .console
             .as_ref()
-            .map(|c| crate::console::spec(c, src, &cfg))
+            .map(|c| crate::console::spec(c, src))
             .transpose()?;
         Ok(cfg)
     }

@@ -19,7 +19,7 @@ use std::path::PathBuf;
 
 use toml::Spanned;
 
-use crate::config::{Config, ConfigError, Source};
+use crate::config::{ConfigError, Source};
 
 /// Where the console listens.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -139,7 +139,6 @@ pub const MAX_CLIENTS: u32 = 256;
 pub(crate) fn spec(
     raw: &Spanned<crate::config::raw::RawConsole>,
     src: &Source<'_>,
-    _cfg: &Config,
 ) -> Result<ConsoleSpec, ConfigError> {
     let r = raw.get_ref();
     let listen = parse_listen(r.listen.get_ref(), r.remote)

@@ -144,17 +144,22 @@ pub fn bench(
 /// connects and never reads; each keeps trying until the console is up.
 fn readers(at: &crate::console::Listen, n: usize) -> Vec<std::thread::JoinHandle<u64>> {
     use std::io::{BufRead, Write};
+    const WAIT: std::time::Duration = std::time::Duration::from_secs(5);
     let connect = |at: &crate::console::Listen| -> Option<Box<dyn std::io::Read + Send>> {
         let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
         while std::time::Instant::now() < deadline {
             let req = b"GET /events HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n\r\n";
             let s: Option<Box<dyn std::io::Read + Send>> = match at {
+                // The read timeout ends a reader whose stream is not closed at the stop,
+                // so the benchmark never waits for one.
                 crate::console::Listen::Unix(p) => std::os::unix::net::UnixStream::connect(p)
                     .and_then(|mut s| s.write_all(req).map(|()| s))
+                    .and_then(|s| s.set_read_timeout(Some(WAIT)).map(|()| s))
                     .ok()
                     .map(|s| Box::new(s) as _),
                 crate::console::Listen::Tcp(a) => std::net::TcpStream::connect(a)
                     .and_then(|mut s| s.write_all(req).map(|()| s))
+                    .and_then(|s| s.set_read_timeout(Some(WAIT)).map(|()| s))
                     .ok()
                     .map(|s| Box::new(s) as _),
             };
