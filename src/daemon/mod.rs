@@ -272,7 +272,10 @@ fn check_link(cfg: &Config, rtt: Duration) -> Result<Option<Config>, DaemonError
             }
             let slower = ts / n;
             match cfg.with_servo_period(slower) {
-                Ok(c) => {
+                Ok(mut c) => {
+                    // Derived from the file's text: what the command line set on top
+                    // (`run --console`) is carried over.
+                    c.console = cfg.console.clone();
                     tracing::warn!(
                         "{msg}; running at T_servo = {:.3} ms (T_s / {n}) as [driver] slow_link = \"slow-down\" asks, the configuration derived again at that period (velocity filters from their tau)",
                         slower * 1e3
