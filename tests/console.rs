@@ -240,12 +240,26 @@ fn tuning_mid_run_is_validated_like_the_file_and_in_force_from_the_next_interval
         "{} vs {applied_t}",
         rows[first][0]
     );
-    assert!(
-        rows[first][0] <= applied_t + 0.08 + 1e-9,
-        "within one interval of the boundary"
-    );
-    // The miss log and the final statistics record it.
+    // The plan from that boundary's snapshot plays from the next boundary, T_c = 80 ms
+    // on: later only when that plan missed its deadline (a loaded host), which the miss
+    // log then says.
     let log = std::fs::read_to_string(&log).unwrap();
+    let first_t = rows[first][0];
+    if first_t > applied_t + 0.08 + 1e-9 {
+        let missed = log
+            .lines()
+            .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+            .filter(|v| v["kind"] == "late_plan" || v["kind"] == "plan_exhausted")
+            .any(|v| {
+                let t = v["t"].as_f64().unwrap_or(-1.0);
+                t >= applied_t - 1e-9 && t <= first_t + 1e-9
+            });
+        assert!(
+            missed,
+            "in force at {first_t} s, more than one interval after the boundary {applied_t} s, with no missed plan in between: {log}"
+        );
+    }
+    // The miss log and the final statistics record it.
     let tuned: Vec<Value> = log
         .lines()
         .filter_map(|l| serde_json::from_str::<Value>(l).ok())
