@@ -524,7 +524,12 @@ fn the_page_in_a_real_browser_plots_the_run_as_it_happens_and_tunes_it() {
     let t0 = Instant::now();
     loop {
         let said = browser.script("return document.getElementById('tune-result').textContent;");
-        if said == "accepted: revision 1" {
+        // The page's answer, or already the stream's word that it was applied, which
+        // replaces it as soon as the next interval boundary passes.
+        let said = said.as_str().unwrap_or_default();
+        if said == "accepted: revision 1"
+            || (said.starts_with("applied: ") && said.contains("\"revision\":1"))
+        {
             break;
         }
         assert!(
