@@ -74,6 +74,11 @@ fn lab_config(driver: &str, extra_daemon: &str) -> Config {
 }
 
 /// A light job for fault tests: the pendulum PD (eq. 28) holding φ at 0, 1 ms servo.
+/// `[driver]` keys for tests whose subject is not the link's speed: the start-up round
+/// trip check measures this shared VM's pty, whose median has been seen at 0.9-1.2 ms
+/// under load (50 µs when quiet). Refusing a slow link has its own test.
+const ANY_LINK: &str = "slow_link = \"run\"";
+
 fn pd_config(port: &str) -> Config {
     pd_config_with(port, "")
 }
@@ -107,6 +112,13 @@ channel = "phi"
 kp = 5.0
 kd = 0.6
 velocity = "board"
+
+# As config/beam-odrive.toml: a board's motor has a rating. At 1 kHz these gains leave
+# the φ loop under 1 ms of delay margin (kd·T·authority = 1.26), which this shared VM's
+# scheduling stalls (5-7 ms seen by cyclictest) exceed: unbounded, the swing grows past
+# max_angle and a test of a fault ends on bad data first.
+[servo.limits]
+torque = [0.5]
 
 [controller]
 kind = "pd"
@@ -231,7 +243,7 @@ struct FaultRun {
 fn with_fault(name: &str, fault: impl FnOnce(&Emulator) + Send) -> FaultRun {
     let emu = Emulator::start(0.1);
     let tel = scratch(&format!("{name}.csv"));
-    let cfg = pd_config(&emu.path);
+    let cfg = pd_config_with(&emu.path, ANY_LINK);
     let out = std::thread::scope(|s| {
         s.spawn(|| {
             std::thread::sleep(Duration::from_millis(1000));
@@ -440,7 +452,7 @@ fn reconnects_and_rearms_with_backoff_when_configured() {
     let tel = scratch("reconnect.csv");
     let cfg = pd_config_with(
         &emu.path,
-        "on_fault = \"reconnect\"\nreconnect_attempts = 20",
+        &format!("on_fault = \"reconnect\"\nreconnect_attempts = 20\n{ANY_LINK}"),
     );
     assert_eq!(cfg.driver.reconnect_attempts, 20);
     let out = std::thread::scope(|s| {
@@ -617,7 +629,7 @@ fn the_servo_thread_never_waits_on_a_futex_across_a_reconnect() {
     let cfg = scratch("futex-reconnect.toml");
     let text = pd_config_text(
         &emu.path,
-        "on_fault = \"reconnect\"\nreconnect_attempts = 20",
+        &format!("on_fault = \"reconnect\"\nreconnect_attempts = 20\n{ANY_LINK}"),
     );
     std::fs::write(&cfg, text).unwrap();
     let stats = scratch("futex-reconnect.json");
@@ -764,11 +776,19 @@ fn with_1ms_replies_the_beam_job_damps_at_a_period_the_link_allows() {
         out.stats["servo"]["read_us"], out.stats["servo"]["overruns"]
     );
     assert!(damped < 0.5 * free, "{damped} vs free {free}");
-    // One round trip per cycle: the read phase is one delay, not one per query.
-    let read_p50 = out.stats["servo"]["read_us"]["p50"].as_f64().unwrap();
+    // One round trip per cycle, not one per query: the second query of a cycle reaches
+    // the board while the first one's reply (1 ms away) is still in flight. Counted on
+    // the board's side, so a loaded host's slow reads cannot blur it.
+    let in_flight = emu.in_flight_at_query.lock().unwrap().clone();
+    let pipelined = in_flight.iter().filter(|&&n| n >= 1).count();
+    eprintln!(
+        "{pipelined} of {} queries arrived with a reply in flight",
+        in_flight.len()
+    );
     assert!(
-        read_p50 < 1900.0,
-        "read p50 {read_p50} µs: more than one round trip"
+        3 * pipelined >= in_flight.len(),
+        "{pipelined} of {} queries arrived with a reply in flight",
+        in_flight.len()
     );
     // No overrun from the link; this shared VM now and then stalls a thread for up to
     // ~50 ms (see DRIVER), which one 40 ms period cannot absorb: at most one such.
@@ -829,7 +849,7 @@ fn one_reply_50ms_late_is_survived_and_never_answers_another_query() {
     let emu = Emulator::start(0.1);
     let tel = scratch("late-once.csv");
     // A reply 50 ms late, inside the 120 ms the link may be silent here (see DRIVER).
-    let cfg = pd_config(&emu.path);
+    let cfg = pd_config_with(&emu.path, ANY_LINK);
     let out = std::thread::scope(|s| {
         s.spawn(|| {
             std::thread::sleep(Duration::from_millis(1500));

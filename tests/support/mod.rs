@@ -54,6 +54,10 @@ pub struct Emulator {
     pub log: Arc<Mutex<Vec<String>>>,
     /// Every feedback reply sent: the axis asked and the reply text.
     pub answers: Arc<Mutex<Vec<(usize, String)>>>,
+    /// For every feedback query, how many replies were still waiting to leave when it
+    /// arrived: a host that sends one cycle's queries in one write leaves the first
+    /// one's reply in flight when the second arrives; one that waits for each reply never.
+    pub in_flight_at_query: Arc<Mutex<Vec<usize>>>,
     stop: Arc<AtomicBool>,
     handle: Option<JoinHandle<()>>,
 }
@@ -75,6 +79,8 @@ impl Emulator {
         let stop = Arc::new(AtomicBool::new(false));
         let (f, l, s) = (faults.clone(), log.clone(), stop.clone());
         let ans = answers.clone();
+        let in_flight_at_query = Arc::new(Mutex::new(Vec::new()));
+        let in_flight = in_flight_at_query.clone();
         let handle = std::thread::spawn(move || {
             // A board is not at the mercy of the host's scheduler: run the emulator at a
             // real-time priority where the OS allows (below the servo's 80). The tests run
@@ -119,6 +125,9 @@ impl Emulator {
                     let b = if b == b'!' { b'\n' } else { b };
                     let reply = if let Some(line) = reader.push(b) {
                         let line = line.to_vec();
+                        if feedback_axis(&line).is_some() {
+                            in_flight.lock().unwrap().push(outbox.len());
+                        }
                         let reply = emu.handle(&line, &f, &l);
                         if let (Some(r), Some(axis)) = (&reply, feedback_axis(&line)) {
                             let text = String::from_utf8_lossy(r);
@@ -161,6 +170,7 @@ impl Emulator {
             faults,
             log,
             answers,
+            in_flight_at_query,
             stop,
             handle: Some(handle),
         }
