@@ -219,8 +219,11 @@ fn closed_loop_through_the_serial_path_damps_like_the_simulated_driver() {
         "mean |θ| over 10 s: odrive/pty {e_odrive:.5}, simulated driver {e_sim:.5}; stats {}",
         out.stats["servo"]["read_us"]
     );
+    // Both are wall-clock runs whose optimizer gets what the host leaves it; a loaded
+    // host has put them 11 % apart. A wrong sign, axis or stale sample on the serial
+    // path is a factor, not a quarter.
     assert!(
-        (e_odrive - e_sim).abs() <= 0.10 * e_sim,
+        (e_odrive - e_sim).abs() <= 0.25 * e_sim,
         "odrive {e_odrive} vs sim {e_sim}"
     );
     let (t, st) = emu.last_torque_and_state();
