@@ -37,10 +37,6 @@ fn console_config(name: &str, listen: &str) -> (PathBuf, PathBuf) {
     (cfg, log)
 }
 
-fn socket(name: &str) -> Listen {
-    Listen::Unix(scratch(&format!("{name}.sock")))
-}
-
 /// A TCP port nobody listens on right now.
 fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0")
@@ -92,6 +88,36 @@ fn wait_live(to: &Listen, child: &mut Child) {
     }
 }
 
+/// A daemon running `seconds` with its console on a Unix socket, once it is live.
+struct Live {
+    to: Listen,
+    cfg: PathBuf,
+    sock: PathBuf,
+    log: PathBuf,
+    telemetry: PathBuf,
+    stats: PathBuf,
+    child: Child,
+}
+
+fn live_on_socket(name: &str, seconds: &str) -> Live {
+    let sock = scratch(&format!("{name}.sock"));
+    let to = Listen::Unix(sock.clone());
+    let (cfg, log) = console_config(name, &sock.display().to_string());
+    let telemetry = scratch(&format!("{name}.csv"));
+    let stats = scratch(&format!("{name}-stats.json"));
+    let mut child = start(&cfg, seconds, &telemetry, &stats);
+    wait_live(&to, &mut child);
+    Live {
+        to,
+        cfg,
+        sock,
+        log,
+        telemetry,
+        stats,
+        child,
+    }
+}
+
 fn tune(to: &Listen, token: &str, body: &str) -> (u16, Value) {
     let r = request(to, "POST", "/tune", Some(token), body).unwrap();
     (r.status, serde_json::from_str(&r.body).unwrap_or_default())
@@ -106,21 +132,22 @@ fn finish(child: Child) -> String {
 
 #[test]
 fn tuning_mid_run_is_validated_like_the_file_and_in_force_from_the_next_interval() {
-    let to = socket("tune");
-    let Listen::Unix(sock) = &to else {
-        unreachable!()
-    };
-    let (cfg, log) = console_config("tune", &sock.display().to_string());
-    let (telemetry, stats) = (scratch("tune.csv"), scratch("tune-stats.json"));
-    let mut child = start(&cfg, "6", &telemetry, &stats);
-    wait_live(&to, &mut child);
+    let Live {
+        to,
+        cfg,
+        sock,
+        log,
+        telemetry,
+        stats,
+        child,
+    } = live_on_socket("tune", "6");
 
     // A stream gives the schema, then rows in its columns.
     let schema = get_json(&to, "/schema");
     let columns = schema["columns"].as_array().unwrap().len();
     assert_eq!(schema["columns"][columns - 1], "tuning");
     assert_eq!(schema["tuning"], "token");
-    let mut stream = std::os::unix::net::UnixStream::connect(sock).unwrap();
+    let mut stream = std::os::unix::net::UnixStream::connect(&sock).unwrap();
     write!(stream, "GET /events HTTP/1.1\r\nHost: x\r\n\r\n").unwrap();
     let mut lines = BufReader::new(stream).lines();
     let mut rows = 0;
@@ -274,16 +301,15 @@ fn tuning_mid_run_is_validated_like_the_file_and_in_force_from_the_next_interval
 
 #[test]
 fn twenty_readers_and_one_that_never_reads_cost_the_servo_nothing() {
-    let to = socket("many");
-    let Listen::Unix(sock) = &to else {
-        unreachable!()
-    };
-    let (cfg, _) = console_config("many", &sock.display().to_string());
-    let (telemetry, stats) = (scratch("many.csv"), scratch("many-stats.json"));
-    let mut child = start(&cfg, "5", &telemetry, &stats);
-    wait_live(&to, &mut child);
+    let Live {
+        to,
+        sock,
+        stats,
+        child,
+        ..
+    } = live_on_socket("many", "5");
     // One client that subscribes and never reads a byte.
-    let mut stalled = std::os::unix::net::UnixStream::connect(sock).unwrap();
+    let mut stalled = std::os::unix::net::UnixStream::connect(&sock).unwrap();
     write!(stalled, "GET /events HTTP/1.1\r\nHost: x\r\n\r\n").unwrap();
     let readers: Vec<_> = (0..20)
         .map(|_| {
