@@ -2,13 +2,8 @@
 //! good and broken files.
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
-
-fn evompc() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_evompc"));
-    c.current_dir(env!("CARGO_MANIFEST_DIR"));
-    c
-}
+mod common;
+use common::{evompc, output_ok};
 
 fn scratch(name: &str) -> PathBuf {
     let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("cli");
@@ -32,22 +27,17 @@ fn read_csv(path: &Path) -> (Vec<String>, Vec<Vec<f64>>) {
 #[test]
 fn sim_writes_telemetry_whose_theta_gives_the_free_figure() {
     let out = scratch("free.csv");
-    let status = evompc()
-        .args([
-            "sim",
-            "--config",
-            "config/beam-free.toml",
-            "--duration",
-            "15",
-            "--telemetry",
-        ])
-        .arg(&out)
-        .output()
-        .unwrap();
-    assert!(
-        status.status.success(),
-        "{}",
-        String::from_utf8_lossy(&status.stderr)
+    let status = output_ok(
+        evompc()
+            .args([
+                "sim",
+                "--config",
+                "config/beam-free.toml",
+                "--duration",
+                "15",
+                "--telemetry",
+            ])
+            .arg(&out),
     );
     let stdout = String::from_utf8_lossy(&status.stdout);
     assert!(stdout.contains("mean |error| = 0.0553"), "{stdout}");
@@ -136,16 +126,11 @@ fn check_config_rejects_a_broken_file_with_line_and_key() {
 fn bench_optimizer_prints_one_json_object_last_on_stdout() {
     // The report's text, and the object on its last line.
     let bench = |config: &str, extra: &[&str]| {
-        let out = evompc()
-            .args(["bench", "optimizer", "--config", config, "--seconds", "0.2"])
-            .args(extra)
-            .args(["--json", "-"])
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
+        let out = output_ok(
+            evompc()
+                .args(["bench", "optimizer", "--config", config, "--seconds", "0.2"])
+                .args(extra)
+                .args(["--json", "-"]),
         );
         let text = String::from_utf8(out.stdout).unwrap();
         let last = text.lines().last().unwrap().to_string();
@@ -196,15 +181,7 @@ fn bench_optimizer_prints_one_json_object_last_on_stdout() {
 #[test]
 fn sim_summaries_name_each_input_in_the_plants_own_units() {
     let summary = |config: &str| {
-        let out = evompc()
-            .args(["sim", "--config", config, "--duration", "1"])
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+        let out = output_ok(evompc().args(["sim", "--config", config, "--duration", "1"]));
         String::from_utf8(out.stdout).unwrap()
     };
     // The reduced beam's input is an acceleration, never a torque.

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use common::{beam_config, evompc, kill, read_rows, scratch};
+use common::{beam_config, evompc, kill, output_ok, read_rows, scratch};
 use evompc::console::client::{request, request_typed};
 use evompc::console::Listen;
 use serde_json::Value;
@@ -221,15 +221,10 @@ fn tuning_mid_run_is_validated_like_the_file_and_in_force_from_the_next_interval
         "{text}"
     );
     let saved = scratch("tune-saved.toml");
-    let out = evompc()
-        .args(["tune", "--connect", &addr, "--save"])
-        .arg(&saved)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    output_ok(
+        evompc()
+            .args(["tune", "--connect", &addr, "--save"])
+            .arg(&saved),
     );
     let saved_cfg = evompc::config::Config::load(&saved).unwrap();
     let evompc::config::ControllerSpec::Mpc(m) = &saved_cfg.controller else {
@@ -239,16 +234,11 @@ fn tuning_mid_run_is_validated_like_the_file_and_in_force_from_the_next_interval
     // The token from a file, through the command line.
     let token_file = scratch("tune-cli.token");
     std::fs::write(&token_file, TOKEN).unwrap();
-    let out = evompc()
-        .args(["tune", "--connect", &addr, "--token-file"])
-        .arg(&token_file)
-        .arg("daemon.max_generations=300")
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    let out = output_ok(
+        evompc()
+            .args(["tune", "--connect", &addr, "--token-file"])
+            .arg(&token_file)
+            .arg("daemon.max_generations=300"),
     );
     assert!(String::from_utf8_lossy(&out.stdout).contains("daemon.max_generations: 400 -> 300"));
 

@@ -9,7 +9,9 @@ use std::time::{Duration, Instant};
 use serde_json::Value;
 
 mod common;
-use common::{assert_rows_on_the_grid, beam_config, evompc, evompc_run, kill, read_rows, scratch};
+use common::{
+    assert_rows_on_the_grid, beam_config, evompc, evompc_run, kill, output_ok, read_rows, scratch,
+};
 
 const FREE_10S: f64 = 0.05795;
 
@@ -17,17 +19,12 @@ const FREE_10S: f64 = 0.05795;
 fn daemon_damps_the_beam_in_real_time() {
     let (cfg, log) = beam_config("damp", "");
     let (tel, stats) = (scratch("damp.csv"), scratch("damp.json"));
-    let out = evompc_run(&cfg, "12")
-        .args(["--telemetry"])
-        .arg(&tel)
-        .arg("--stats-json")
-        .arg(&stats)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    output_ok(
+        evompc_run(&cfg, "12")
+            .args(["--telemetry"])
+            .arg(&tel)
+            .arg("--stats-json")
+            .arg(&stats),
     );
     let (header, rows) = read_rows(&tel);
     assert_eq!(

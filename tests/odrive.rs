@@ -16,7 +16,7 @@ use evompc_drivers::ErrorKind;
 use support::Emulator;
 
 mod common;
-use common::{futex_calls, servo_tid, strace_available, trace_lines};
+use common::{futex_calls, output_ok, servo_tid, strace_available, trace_lines};
 
 /// One emulator-backed daemon at a time: they are real-time and share two cores.
 static SERIAL: Mutex<()> = Mutex::new(());
@@ -531,17 +531,12 @@ fn the_shipped_odrive_config_drives_the_emulator() {
     let cfg_path = scratch("beam-odrive.toml");
     std::fs::write(&cfg_path, text).unwrap();
     let tel = scratch("beam-odrive.csv");
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_evompc"))
-        .args(["run", "--duration", "8", "--config"])
-        .arg(&cfg_path)
-        .arg("--telemetry")
-        .arg(&tel)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    output_ok(
+        std::process::Command::new(env!("CARGO_BIN_EXE_evompc"))
+            .args(["run", "--duration", "8", "--config"])
+            .arg(&cfg_path)
+            .arg("--telemetry")
+            .arg(&tel),
     );
     let r = rows(&tel);
     assert_rows_to_the_end(&r, 8.0);

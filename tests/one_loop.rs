@@ -9,24 +9,19 @@ use evompc::config::Config;
 use evompc::sim::{RunOptions, Simulation};
 
 mod common;
-use common::{evompc, scratch};
+use common::{evompc, output_ok, scratch};
 
 fn assert_threaded_equals_inline(name: &str, duration: f64) {
     let config = Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("config")
         .join(name);
     let inline = scratch(&format!("{name}.inline.csv"));
-    let out = evompc()
-        .args(["sim", "--config"])
-        .arg(&config)
-        .args(["--duration", &duration.to_string(), "--telemetry"])
-        .arg(&inline)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    output_ok(
+        evompc()
+            .args(["sim", "--config"])
+            .arg(&config)
+            .args(["--duration", &duration.to_string(), "--telemetry"])
+            .arg(&inline),
     );
 
     let threaded = scratch(&format!("{name}.threaded.csv"));

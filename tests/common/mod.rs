@@ -3,7 +3,7 @@
 #![allow(dead_code)]
 
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command};
+use std::process::{Child, Command, Output};
 
 /// A fresh path in the test's scratch directory: whatever an earlier run left there is
 /// removed (outputs are never overwritten without --force).
@@ -42,6 +42,17 @@ pub fn evompc() -> Command {
     let mut c = Command::new(env!("CARGO_BIN_EXE_evompc"));
     c.current_dir(env!("CARGO_MANIFEST_DIR"));
     c
+}
+
+/// Runs `cmd` to its end and asserts that it succeeded, with its stderr as the message.
+pub fn output_ok(cmd: &mut Command) -> Output {
+    let out = cmd.output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
 }
 
 pub fn read_rows(path: &Path) -> (Vec<String>, Vec<Vec<f64>>) {
