@@ -127,11 +127,15 @@ kind = "pd"
 servo_priority = 80
 lock_memory = true
 {}"#,
-        DRIVER.replace("PORT", port).replace(
-            "kind = \"odrive\"",
-            &format!("kind = \"odrive\"\n{driver_extra}")
-        )
+        driver(port, driver_extra)
     )
+}
+
+/// [`DRIVER`] on `port`, with extra `[driver]` keys.
+fn driver(port: &str, extra: &str) -> String {
+    DRIVER
+        .replace("PORT", port)
+        .replace("kind = \"odrive\"", &format!("kind = \"odrive\"\n{extra}"))
 }
 
 fn rows(path: &Path) -> Vec<Vec<f64>> {
@@ -187,7 +191,8 @@ fn closed_loop_through_the_serial_path_damps_like_the_simulated_driver() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let emu = Emulator::start(0.1);
     let tel = scratch("loop-odrive.csv");
-    let cfg = lab_config(&DRIVER.replace("PORT", &emu.path), "");
+    // Its subject is the damping through the serial path, not the link's speed.
+    let cfg = lab_config(&driver(&emu.path, ANY_LINK), "");
     let out = run(
         &cfg,
         &RunOptions {
