@@ -291,13 +291,15 @@ fn tuning_mid_run_is_validated_like_the_file_and_in_force_from_the_next_interval
 
 #[test]
 fn twenty_readers_and_one_that_never_reads_cost_the_servo_nothing() {
+    // Long enough that 21 clients connect before it ends on a loaded host (5 s once
+    // ran out while the test still waited for them, and the socket was gone).
     let Live {
         to,
         sock,
         stats,
         child,
         ..
-    } = live_on_socket("many", "5");
+    } = live_on_socket("many", "8");
     // One client that subscribes and never reads a byte.
     let mut stalled = std::os::unix::net::UnixStream::connect(&sock).unwrap();
     write!(stalled, "GET /events HTTP/1.1\r\nHost: x\r\n\r\n").unwrap();
@@ -337,12 +339,12 @@ fn twenty_readers_and_one_that_never_reads_cost_the_servo_nothing() {
         s["console"]["clients"], 21,
         "the stalled client was kept, not waited for"
     );
-    // Every servo period of the 5 s was ticked or counted as skipped: the loop never
+    // Every servo period of the 8 s was ticked or counted as skipped: the loop never
     // waited on the console. (How many are skipped is the host's scheduling, which the
     // benchmark compares with and without the console.)
     let servo = &s["servo"];
     let periods = servo["ticks"].as_u64().unwrap() + servo["missed_cycles"].as_u64().unwrap();
-    assert!(periods >= 4990, "{servo}");
+    assert!(periods >= 7990, "{servo}");
     drop(stalled);
 }
 
