@@ -158,6 +158,11 @@ pub fn assemble<E: EventSink>(
         }
     };
     let recorder = Recorder::new(plant.as_ref(), &cfg.task, &cfg.servo.law, outer.as_ref())?;
+    // Only the wall clock is ever late.
+    let recorder = match clock {
+        Clock::Monotonic => recorder.with_late_column()?,
+        Clock::Virtual => recorder,
+    };
     let schema = recorder.schema().clone();
     let servo = Servo::new(
         &cfg.servo,

@@ -18,6 +18,22 @@ use crate::sim::{RunOptions, Simulation};
 use crate::task::TaskSpec;
 use crate::telemetry::Summary;
 
+/// `println!` that returns the error instead of panicking on a closed or full stdout.
+macro_rules! outln {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        writeln!(std::io::stdout().lock(), $($arg)*).map_err($crate::cli::StdoutError)?
+    }};
+}
+
+/// `print!` that returns the error instead of panicking.
+macro_rules! out {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        write!(std::io::stdout().lock(), $($arg)*).map_err($crate::cli::StdoutError)?
+    }};
+}
+
 /// Evolutionary model-predictive control for lab rigs.
 #[derive(Debug, Parser)]
 #[command(name = "evompc", version, about)]
@@ -309,38 +325,8 @@ fn measure_seconds(s: &str) -> Result<f64, String> {
     seconds_up_to(s, 86_400.0)
 }
 
-/// Logs to journald when systemd runs us with a journal (JOURNAL_STREAM is set), else
-/// to stderr; journald's absence is not an error. [`App::run`] calls it; a program that
-/// drives `daemon::run_with` itself calls it first, or the daemon's log goes nowhere.
-/// A second call does nothing.
-pub fn init_logging() {
-    use tracing_subscriber::prelude::*;
-    use tracing_subscriber::EnvFilter;
-    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
-    if std::env::var_os("JOURNAL_STREAM").is_some() {
-        if let Ok(journald) = tracing_journald::layer() {
-            let _ = tracing_subscriber::registry()
-                .with(filter)
-                .with(journald)
-                .try_init();
-            return;
-        }
-    }
-    // Colour only for a person at a terminal who has not opted out (no-color.org): a file,
-    // a pipe or the journal gets plain text.
-    use std::io::IsTerminal;
-    let ansi = std::io::stderr().is_terminal()
-        && std::env::var_os("NO_COLOR").is_none_or(|v| v.is_empty());
-    let _ = tracing_subscriber::registry()
-        .with(filter)
-        .with(
-            tracing_subscriber::fmt::layer()
-                .with_writer(std::io::stderr)
-                .with_ansi(ansi)
-                .with_target(false),
-        )
-        .try_init();
-}
+use crate::logging::flush_logs;
+pub use crate::logging::init_logging;
 
 /// A parent may start us with stdin, stdout or stderr closed; the next file we open would
 /// then take that descriptor, and log lines would land in the telemetry. Each closed one
@@ -443,14 +429,37 @@ impl App {
         }
         let cli = Cli::parse_from(args);
         init_logging();
-        match run(cli, &self.registry) {
+        let result = run(cli, &self.registry).and_then(|code| {
+            use std::io::Write;
+            std::io::stdout().flush().map_err(StdoutError)?;
+            Ok(code)
+        });
+        let code = match result {
             Ok(code) => ExitCode::from(code),
+            Err(e) if e.downcast_ref::<StdoutError>().is_some() => {
+                errln(&format!("evompc: error: {e}"));
+                ExitCode::from(crate::daemon::ExitCode::Output as u8)
+            }
             Err(e) => {
-                eprintln!("evompc: error: {}", report(&e));
+                errln(&format!("evompc: error: {}", report(&e)));
                 ExitCode::from(2)
             }
-        }
+        };
+        flush_logs(std::time::Duration::from_millis(50));
+        code
     }
+}
+
+/// Standard output could not be written (a closed pipe, a full disk): the subcommand
+/// ends with this message and exit code 6, never a panic.
+#[derive(Debug, thiserror::Error)]
+#[error("cannot write to standard output: {0}")]
+pub struct StdoutError(#[source] pub std::io::Error);
+
+/// A line on stderr; a stderr that is gone is no reason to panic.
+fn errln(line: &str) {
+    use std::io::Write;
+    let _ = writeln!(std::io::stderr(), "{line}");
 }
 
 /// The `evompc` binary: the built-in plants only.
@@ -518,7 +527,9 @@ fn run(cli: Cli, plants: &Registry) -> anyhow::Result<u8> {
                 },
         } => {
             let cfg = Config::load_with(&config, plants)?;
-            crate::daemon::bench::bench(&cfg, duration, json, usize::from(console_clients))?;
+            let report =
+                crate::daemon::bench::bench(&cfg, duration, json, usize::from(console_clients))?;
+            out!("{}", crate::daemon::bench::text(&report));
             Ok(0)
         }
         Command::Bench {
@@ -539,9 +550,9 @@ fn run(cli: Cli, plants: &Registry) -> anyhow::Result<u8> {
                 reference,
             };
             let report = crate::perf::optimizer(&Config::load_with(&config, plants)?, &opts)?;
-            print!("{}", crate::perf::text(&report));
+            out!("{}", crate::perf::text(&report));
             match json {
-                Some(p) if p.as_os_str() == "-" => println!("{report}"),
+                Some(p) if p.as_os_str() == "-" => outln!("{report}"),
                 Some(p) => std::fs::write(&p, serde_json::to_string_pretty(&report)?)
                     .with_context(|| format!("writing {}", p.display()))?,
                 None => {}
@@ -564,14 +575,14 @@ fn run(cli: Cli, plants: &Registry) -> anyhow::Result<u8> {
             plants,
         ),
         Command::Misses { file, plot } => {
-            print!("{}", crate::misses::run(&file, plot.as_deref())?);
+            out!("{}", crate::misses::run(&file, plot.as_deref())?);
             if let Some(p) = plot {
-                println!("wrote {}", p.display());
+                outln!("wrote {}", p.display());
             }
             Ok(0)
         }
         Command::Plants => {
-            print!("{}", describe_plants(plants));
+            out!("{}", describe_plants(plants));
             Ok(0)
         }
         Command::Experiment {
@@ -588,9 +599,9 @@ fn run(cli: Cli, plants: &Registry) -> anyhow::Result<u8> {
         } => {
             if list {
                 for (n, about) in crate::experiment::list() {
-                    println!("{n:<18} {about}");
+                    outln!("{n:<18} {about}");
                 }
-                println!("{:<18} every experiment above, in order", "all");
+                outln!("{:<18} every experiment above, in order", "all");
                 return Ok(0);
             }
             let opts = crate::experiment::Options {
@@ -608,7 +619,7 @@ fn run(cli: Cli, plants: &Registry) -> anyhow::Result<u8> {
         Command::Merge { dirs, out } => {
             let out = out.unwrap_or_else(|| dirs[0].clone());
             for n in crate::experiment::merge(&dirs, &out)? {
-                println!("{n}: merged into {}", out.display());
+                outln!("{n}: merged into {}", out.display());
             }
             Ok(0)
         }
@@ -618,7 +629,7 @@ fn run(cli: Cli, plants: &Registry) -> anyhow::Result<u8> {
             columns,
         } => {
             crate::plot::plot(&telemetry, &out, &columns)?;
-            println!("wrote {}", out.display());
+            outln!("wrote {}", out.display());
             Ok(0)
         }
     }
@@ -638,10 +649,10 @@ fn experiment(name: &str, opts: &crate::experiment::Options) -> anyhow::Result<u
     for r in &reports {
         if let Some(w) = &r.written {
             for f in &w.files {
-                println!("{}", f.display());
+                outln!("{}", f.display());
             }
         } else {
-            println!("{}", r.partial.display());
+            outln!("{}", r.partial.display());
         }
     }
     Ok(if reports.iter().any(|r| r.interrupted) {
@@ -659,7 +670,7 @@ fn latency(
     json: Option<PathBuf>,
 ) -> anyhow::Result<u8> {
     let report = crate::daemon::latency::measure(period, duration, priority, cpu);
-    print!("{}", report.text());
+    out!("{}", report.text());
     if let Some(p) = json {
         std::fs::write(&p, serde_json::to_string_pretty(&report.json())?)
             .with_context(|| format!("writing {}", p.display()))?;
@@ -688,23 +699,29 @@ fn sim(
     let outcome = Simulation::new(&cfg)
         .run(&opts)
         .with_context(|| format!("simulating {}", config.display()))?;
-    print_summary(&cfg, &outcome.summary);
+    print_summary(&cfg, &outcome.summary)?;
     if let Some(p) = opts.telemetry.as_ref().or(cfg.telemetry.as_ref()) {
-        println!("telemetry: {}", p.display());
+        outln!("telemetry: {}", p.display());
     }
     Ok(0)
 }
 
 fn probe(config: &std::path::Path, cfg: &Config) -> anyhow::Result<u8> {
-    match crate::drivers::probe(&cfg.driver)? {
-        Some(report) => println!("{report}"),
-        None => println!("{}: driver \"sim\": no hardware to probe", config.display()),
+    match crate::drivers::probe(&cfg.driver) {
+        Ok(Some(report)) => outln!("{report}"),
+        Ok(None) => outln!("{}: driver \"sim\": no hardware to probe", config.display()),
+        // The board, not the command line: the exit code `run` gives a driver it cannot
+        // set up (2 is for usage and configuration errors).
+        Err(e) => {
+            errln(&format!("evompc: error: {}: {e}", config.display()));
+            return Ok(crate::daemon::ExitCode::Setup as u8);
+        }
     }
     Ok(0)
 }
 
 fn check_config(file: &std::path::Path, cfg: &Config) -> anyhow::Result<u8> {
-    println!(
+    outln!(
         "{}: ok (plant {}, T_servo {} s, T_s {} s)",
         file.display(),
         cfg.plant.build().name(),
@@ -719,7 +736,7 @@ fn check_config(file: &std::path::Path, cfg: &Config) -> anyhow::Result<u8> {
             .map(|(n, v)| format!("{n} = {v}"))
             .collect();
         if !params.is_empty() {
-            println!("[{table}] {}: {}", spec.kind, params.join(", "));
+            outln!("[{table}] {}: {}", spec.kind, params.join(", "));
         }
     }
     Ok(0)
@@ -736,7 +753,7 @@ fn status(connect: &str) -> anyhow::Result<u8> {
     };
     let schema = get("/schema")?;
     let s = get("/stats")?;
-    print!("{}", status_text(&to.to_string(), &schema, &s));
+    out!("{}", status_text(&to.to_string(), &schema, &s));
     Ok(0)
 }
 
@@ -839,7 +856,7 @@ fn tune(
         }
         for c in v["changes"].as_array().into_iter().flatten() {
             let num = |v: &serde_json::Value| v.as_f64().map(|x| x.to_string()).unwrap_or_default();
-            println!(
+            outln!(
                 "{}: {} -> {} (revision {}, from the next interval)",
                 c["key"].as_str().unwrap_or("?"),
                 num(&c["old"]),
@@ -858,7 +875,7 @@ fn tune(
         std::fs::write(&tmp, r.body.as_bytes())
             .and_then(|()| std::fs::rename(&tmp, path))
             .with_context(|| format!("writing {}", path.display()))?;
-        println!("saved {}", path.display());
+        outln!("saved {}", path.display());
     }
     Ok(0)
 }
@@ -947,10 +964,10 @@ fn run_daemon(
         });
     let code = match loaded {
         Err(e) => {
-            eprintln!(
+            errln(&format!(
                 "evompc: error: {}",
                 crate::config::ConfigError::clean_message(&e.to_string())
-            );
+            ));
             ExitCode::Setup
         }
         Ok(cfg) => {
@@ -964,10 +981,10 @@ fn run_daemon(
             match crate::daemon::run_with(&cfg, &opts, &signals.shared) {
                 Ok(out) => out.exit_code,
                 Err(e) => {
-                    eprintln!(
+                    errln(&format!(
                         "evompc: error: {}",
                         crate::config::ConfigError::clean_message(&e.to_string())
-                    );
+                    ));
                     e.exit_code()
                 }
             }
@@ -977,7 +994,7 @@ fn run_daemon(
     Ok(code as u8)
 }
 
-fn print_summary(cfg: &Config, s: &Summary) {
+fn print_summary(cfg: &Config, s: &Summary) -> anyhow::Result<()> {
     // Names and units are the plant's own (rad/s² for the reduced beam's φ̈_d, N·m for a
     // torque), so a summary never calls an acceleration a torque.
     let plant = cfg.plant.build();
@@ -986,16 +1003,17 @@ fn print_summary(cfg: &Config, s: &Summary) {
         TaskSpec::Regulate { channel, .. } => state_units.get(channel).copied().unwrap_or(""),
         TaskSpec::Rectangle => "m",
     };
-    println!(
+    outln!(
         "simulated {:.3} s, {} samples at T_s = {} s (seed {})",
         s.duration,
         s.samples,
         cfg.timing.sample_period(),
         cfg.seed
     );
-    println!(
+    outln!(
         "mean |error| = {:.5} {unit}   max |error| = {:.5} {unit}",
-        s.mean_error, s.max_error
+        s.mean_error,
+        s.max_error
     );
     for i in 0..s.mean_abs_u.len() {
         let name = plant.input_names().get(i).copied().unwrap_or("u");
@@ -1006,9 +1024,10 @@ fn print_summary(cfg: &Config, s: &Summary) {
         } else {
             String::new()
         };
-        println!(
+        outln!(
             "{name}: mean |u| = {:.5} {u}{cm}   max = {:.5}   min = {:.5}   max |Δu| per T_s = {:.5}",
             s.mean_abs_u[i], s.max_u[i], s.min_u[i], s.max_du[i]
         );
     }
+    Ok(())
 }

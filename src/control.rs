@@ -34,6 +34,26 @@ pub enum Control {
     Stop(StopReason),
 }
 
+/// How the loop treats a gap between two ticks, when the servo thread was held off (a
+/// higher-priority hog, `SIGSTOP`, a VM pause) for longer than an ordinary overrun.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StallSpec {
+    /// A gap of more than this many servo periods is a stall: nothing is integrated
+    /// across it, and the loop commands the safe command until the state is re-read and
+    /// the outer controller is realigned ([`Outer::synced`]).
+    pub after_ticks: u64,
+    /// A gap of more than this many periods ends the run with a safe stop.
+    pub stop_ticks: Option<u64>,
+}
+
+impl StallSpec {
+    /// No stall detection: the virtual clock never skips a tick.
+    pub const NEVER: StallSpec = StallSpec {
+        after_ticks: u64::MAX,
+        stop_ticks: None,
+    };
+}
+
 /// The parts of a closed loop, assembled once by the composition root (`app`).
 pub struct ControlLoop<E: EventSink> {
     driver: Option<Box<dyn Driver>>,
@@ -52,6 +72,10 @@ pub struct ControlLoop<E: EventSink> {
     last_times: TickTimes,
     safe: bool,
     summary: SummaryStats,
+    stall: StallSpec,
+    /// Since a stall or a reconnect: the safe command until the outer controller is
+    /// realigned to a state read after it.
+    recovering: bool,
 }
 
 impl<E: EventSink> ControlLoop<E> {
@@ -86,7 +110,20 @@ impl<E: EventSink> ControlLoop<E> {
             last_times: TickTimes::default(),
             safe: true,
             summary,
+            stall: StallSpec::NEVER,
+            recovering: false,
         }
+    }
+
+    /// Detects stalls as `stall` says (the daemon's wall clock).
+    pub fn with_stall(mut self, stall: StallSpec) -> Self {
+        self.stall = stall;
+        self
+    }
+
+    /// Whether the loop is recovering from a stall or a reconnect.
+    pub fn recovering(&self) -> bool {
+        self.recovering
     }
 
     /// On the wall clock: tick 0 is at monotonic time `origin_ns` (the outer controller
@@ -185,11 +222,42 @@ impl<E: EventSink> ControlLoop<E> {
         self.driver.take()
     }
 
-    /// Installs a reopened, armed driver; the velocity filters start afresh.
+    /// Installs a reopened, armed driver; the velocity filters start afresh, and the loop
+    /// recovers as after a stall: nothing integrated across the outage, the safe command
+    /// until the outer controller is realigned.
     pub fn install_driver(&mut self, d: Box<dyn Driver>) {
         self.driver = Some(d);
         self.servo.reset_filter();
         self.safe = false;
+        self.recovering = true;
+        self.last_tick = None;
+        if let Some(k) = self.last_sample {
+            self.outer.resync(k + 1);
+        }
+    }
+
+    /// Rows for samples `from..to`, from the state read at time `t` (late by the
+    /// difference to each sample's own time), with `out` as the tick's output.
+    fn rows(&mut self, from: u64, to: u64, t: f64, out: &crate::servo::TickOutput) {
+        let Some(driver) = self.driver.as_ref() else {
+            return;
+        };
+        let x: &[f64] = match driver.plant_state() {
+            Some(x) => x,
+            None => {
+                self.recorder
+                    .state_from_measurement(&self.meas, &self.servo, &mut self.state);
+                &self.state[..2 * self.meas.dof]
+            }
+        };
+        let dof = self.recorder.dof();
+        for j in from..to {
+            let tj = (j * self.ratio) as f64 * self.period;
+            let (row, err) = self.recorder.row(tj, t - tj, x, out, self.outer.as_ref());
+            self.summary
+                .add(err, &out.command.torque[..self.inputs], &x[dof..2 * dof]);
+            self.events.push(Event::Row(row));
+        }
     }
 
     /// One servo period at tick index `i` (time `i·T_servo`), woken `wake_ns` late.
@@ -204,11 +272,46 @@ impl<E: EventSink> ControlLoop<E> {
             return Control::Fault(e);
         }
         let t1 = self.clock.now_ns();
+        let gap = self.last_tick.map(|l| i.saturating_sub(l)).unwrap_or(1);
         let k = i / self.ratio;
+        if gap > self.stall.after_ticks {
+            let stalled = gap as f64 * self.period;
+            if self.stall.stop_ticks.is_some_and(|s| gap > s) {
+                self.command_safe(t);
+                // The samples of the gap still get their rows (late, zero command).
+                let out = self.servo.tick_recovering(&self.meas, 1);
+                if let Some(p) = self.last_sample {
+                    self.last_sample = Some(k);
+                    self.rows(p + 1, k + 1, t, &out);
+                }
+                self.events.push(Event::Stall {
+                    t,
+                    gap_s: stalled,
+                    stopped: true,
+                });
+                return Control::Stop(StopReason::Stall(stalled));
+            }
+            self.events.push(Event::Stall {
+                t,
+                gap_s: stalled,
+                stopped: false,
+            });
+            self.recovering = true;
+            self.outer.resync(k);
+        }
         // A sample's nominal time: the tick that opens it may be a later one after an
         // overrun skipped cycles; with consecutive ticks this is exactly `t`.
         let t_sample = (k * self.ratio) as f64 * self.period;
         let at_sample = self.last_sample != Some(k);
+        // More than one period since the last tick after an overrun (or a reconnect).
+        let steps = gap.clamp(1, u64::from(u32::MAX)) as u32;
+        self.last_tick = Some(i);
+        // While recovering, the references come from the state just read (before the outer
+        // controller realigns to them) and the command is the safe one.
+        let recovering_out = self
+            .recovering
+            .then(|| self.servo.tick_recovering(&self.meas, steps));
+        let skipped_from = self.last_sample.map(|p| p + 1).filter(|&p| p < k);
         if at_sample {
             self.last_sample = Some(k);
             let sp = self.outer.sample(k, t_sample, &self.meas, &self.servo);
@@ -221,13 +324,15 @@ impl<E: EventSink> ControlLoop<E> {
                 return Control::Stop(StopReason::PlanHealth);
             }
         }
-        // More than one period since the last tick after an overrun (or a reconnect).
-        let steps = self
-            .last_tick
-            .map(|l| i.saturating_sub(l).clamp(1, u64::from(u32::MAX)) as u32)
-            .unwrap_or(1);
-        self.last_tick = Some(i);
-        let out = self.servo.tick_after(&self.meas, steps);
+        let out = match recovering_out {
+            Some(out) => {
+                if self.outer.synced() {
+                    self.recovering = false;
+                }
+                out
+            }
+            None => self.servo.tick_after(&self.meas, steps),
+        };
         if !out.command.torque[..self.inputs]
             .iter()
             .all(|v| v.is_finite())
@@ -245,19 +350,9 @@ impl<E: EventSink> ControlLoop<E> {
         }
         let t3 = self.clock.now_ns();
         if at_sample {
-            let x: &[f64] = match driver.plant_state() {
-                Some(x) => x,
-                None => {
-                    self.recorder
-                        .state_from_measurement(&self.meas, &self.servo, &mut self.state);
-                    &self.state[..2 * self.meas.dof]
-                }
-            };
-            let dof = self.recorder.dof();
-            let (row, err) = self.recorder.row(t_sample, x, &out, self.outer.as_ref());
-            self.summary
-                .add(err, &out.command.torque[..self.inputs], &x[dof..2 * dof]);
-            self.events.push(Event::Row(row));
+            // Samples an overrun or a stall skipped still get their rows: written now,
+            // from the state read now, and marked late by how much.
+            self.rows(skipped_from.unwrap_or(k), k + 1, t, &out);
         }
         self.last_times = TickTimes {
             wake_ns,

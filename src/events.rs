@@ -44,6 +44,8 @@ pub enum StopReason {
     PlanHealth,
     /// An output (telemetry, deadline log) could not be written, e.g. a full disk.
     Output,
+    /// The servo thread was held off for this long (s), past `[daemon] stall_stop`.
+    Stall(f64),
 }
 
 /// One event from the real-time side.
@@ -63,6 +65,17 @@ pub enum Event {
         late_ns: i64,
         /// The previous tick's phase times.
         times: TickTimes,
+    },
+    /// The servo thread was held off for longer than `[daemon] stall_after`: nothing was
+    /// integrated across the gap, and the safe command is in force until the outer
+    /// controller is realigned (or, past `stall_stop`, the run stops).
+    Stall {
+        /// Time of the tick that found the gap (s).
+        t: f64,
+        /// The gap since the previous tick (s).
+        gap_s: f64,
+        /// Whether it was past the stop bound.
+        stopped: bool,
     },
     /// A telemetry row.
     Row(Row),

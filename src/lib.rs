@@ -17,6 +17,7 @@ pub mod daemon;
 pub mod events;
 pub mod experiment;
 pub mod figure;
+pub mod logging;
 pub mod misses;
 pub mod mpc;
 pub mod outer;

@@ -133,6 +133,15 @@ pub trait Outer: Send {
     fn take_notice(&mut self) -> Option<Notice> {
         None
     }
+    /// The loop lost its timeline at sample `k` (the servo was stalled, or the link was
+    /// reopened): whatever was planned before is stale. A controller that plans drops it
+    /// and reports [`Outer::synced`] false until it has a plan realigned after `k`.
+    fn resync(&mut self, _k: u64) {}
+    /// Whether the setpoints are again based on a state measured after the last
+    /// [`Outer::resync`]; until then the loop commands the safe command.
+    fn synced(&self) -> bool {
+        true
+    }
 }
 
 /// Zero torque.

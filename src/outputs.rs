@@ -237,6 +237,9 @@ pub struct RecordFile {
     file: File,
     /// Bytes of complete records on disk.
     committed: u64,
+    /// Records on disk, and records queued behind them.
+    records: u64,
+    pending_records: u64,
     pending: Vec<u8>,
     regular: bool,
 }
@@ -294,6 +297,8 @@ impl RecordFile {
             path: path.to_path_buf(),
             file,
             committed,
+            records: 0,
+            pending_records: 0,
             pending: Vec::with_capacity(CHUNK * 2),
             regular,
         }
@@ -304,9 +309,20 @@ impl RecordFile {
         &self.path
     }
 
+    /// Complete records on disk (those still queued not counted).
+    pub fn records_on_disk(&self) -> u64 {
+        self.records
+    }
+
+    /// Records queued and not yet written.
+    pub fn records_queued(&self) -> u64 {
+        self.pending_records
+    }
+
     /// Queues one complete record (ending in `\n`); writes when a chunk has gathered.
     pub fn record(&mut self, bytes: &[u8]) -> Result<(), OutputError> {
         self.pending.extend_from_slice(bytes);
+        self.pending_records += 1;
         if self.pending.len() >= CHUNK {
             self.flush()?;
         }
@@ -322,11 +338,13 @@ impl RecordFile {
         match self.file.write_all(&self.pending) {
             Ok(()) => {
                 self.committed += self.pending.len() as u64;
+                self.records += std::mem::take(&mut self.pending_records);
                 self.pending.clear();
                 Ok(())
             }
             Err(e) => {
                 self.pending.clear();
+                self.pending_records = 0;
                 if self.regular {
                     let _ = self.file.set_len(self.committed);
                     let _ = self.file.seek(SeekFrom::Start(self.committed));

@@ -380,6 +380,30 @@ impl Servo {
         out
     }
 
+    /// A tick while the loop recovers from a stall or a reconnect: the command is zero
+    /// (the safe command) and each PD reference is re-derived from the measured state, so
+    /// that nothing integrated across the gap survives and the law takes over from where
+    /// the rig really is once the outer controller has a realigned plan. `steps` as for
+    /// [`Servo::tick_after`] (only the filter uses it). Never allocates.
+    pub fn tick_recovering(&mut self, meas: &Measurement, steps: u32) -> TickOutput {
+        let dof = meas.dof.min(MAX_AXES);
+        self.filter.update_after(&meas.pos[..dof], steps.max(1));
+        let n = self.inputs;
+        if let LawSpec::Pd(loops) = &self.law {
+            for (i, pd) in loops.iter().enumerate().take(n) {
+                self.r[i] = meas.pos[pd.channel];
+                self.r_dot[i] = self.rate(meas, pd.channel, pd.velocity);
+            }
+        }
+        self.accel = [0.0; MAX_AXES];
+        self.last_u = [0.0; MAX_AXES];
+        TickOutput {
+            command: Command::zero(n),
+            reference: self.r,
+            reference_rate: self.r_dot,
+        }
+    }
+
     fn pd(&self, meas: &Measurement, pd: &PdSpec, i: usize) -> f64 {
         let y = meas.pos[pd.channel];
         let y_dot = self.rate(meas, pd.channel, pd.velocity);

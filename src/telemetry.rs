@@ -87,6 +87,9 @@ pub type TelemetryError = crate::outputs::OutputError;
 pub struct CsvSink {
     out: RecordFile,
     line: String,
+    /// `t` of the last row queued, and of the last row on disk.
+    queued_t: Option<f64>,
+    disk_t: Option<f64>,
 }
 
 impl CsvSink {
@@ -107,6 +110,8 @@ impl CsvSink {
         Ok(CsvSink {
             out,
             line: String::with_capacity(512),
+            queued_t: None,
+            disk_t: None,
         })
     }
 
@@ -122,12 +127,25 @@ impl CsvSink {
             let _ = write!(self.line, "{v}");
         }
         self.line.push('\n');
-        self.out.record(self.line.as_bytes())
+        self.out.record(self.line.as_bytes())?;
+        self.queued_t = row.as_slice().first().copied();
+        if self.out.records_queued() == 0 {
+            self.disk_t = self.queued_t;
+        }
+        Ok(())
     }
 
     /// Writes buffered rows through to the file.
     pub fn flush(&mut self) -> Result<(), TelemetryError> {
-        self.out.flush()
+        self.out.flush()?;
+        self.disk_t = self.queued_t;
+        Ok(())
+    }
+
+    /// Rows on disk (the header not counted), and the `t` of the last one: what a
+    /// reader of the file finds, whatever was queued or lost to a full disk.
+    pub fn on_disk(&self) -> (u64, Option<f64>) {
+        (self.out.records_on_disk().saturating_sub(1), self.disk_t)
     }
 }
 
@@ -143,6 +161,7 @@ pub struct Recorder {
     outputs: usize,
     dof: usize,
     pd_loops: usize,
+    late_column: bool,
 }
 
 impl Recorder {
@@ -183,7 +202,19 @@ impl Recorder {
             task: task.clone(),
             inputs,
             pd_loops,
+            late_column: false,
         })
+    }
+
+    /// Rows get a last column `late`: how long after its nominal time (s) the row's state
+    /// was read. It is 0 but after an overrun or a stall, whose skipped samples still get
+    /// rows, written late (the wall clock; the virtual clock is never late).
+    pub fn with_late_column(mut self) -> Result<Self, TooManyColumns> {
+        let mut columns = self.schema.columns.clone();
+        columns.push("late".into());
+        self.schema = Schema::new(columns)?;
+        self.late_column = true;
+        Ok(self)
     }
 
     /// Coordinates of the plant.
@@ -210,9 +241,16 @@ impl Recorder {
         }
     }
 
-    /// One row at time `t` for plant state `x`; also returns the task error. Never
-    /// allocates.
-    pub fn row(&self, t: f64, x: &[f64], tick: &TickOutput, outer: &dyn Outer) -> (Row, f64) {
+    /// One row at time `t` for plant state `x`, read `late` seconds after `t`; also
+    /// returns the task error. Never allocates.
+    pub fn row(
+        &self,
+        t: f64,
+        late: f64,
+        x: &[f64],
+        tick: &TickOutput,
+        outer: &dyn Outer,
+    ) -> (Row, f64) {
         let mut y = [0.0; 2 * MAX_AXES];
         self.model.outputs(x, &mut y[..self.outputs]);
         let err = self.task.error(t, x, &y[..self.outputs]);
@@ -231,6 +269,9 @@ impl Recorder {
             .iter()
             .for_each(|v| row.push(*v));
         outer.values(&mut |v| row.push(v));
+        if self.late_column {
+            row.push(late);
+        }
         (row, err)
     }
 }

@@ -183,7 +183,21 @@ fn a_full_disk_keeps_whole_rows_and_a_complete_stats_document() {
         serde_json::from_str(&std::fs::read_to_string(&stats).unwrap()).unwrap();
     let output_error = doc["output_error"].as_str().unwrap();
     assert!(output_error.contains(&csv.display().to_string()), "{doc}");
-    assert!(doc["telemetry_rows"].as_u64().unwrap() >= rows.len() as u64);
+    // The statistics describe the file, not what was queued for it.
+    assert_eq!(
+        doc["telemetry_rows"].as_u64(),
+        Some(rows.len() as u64),
+        "{doc}"
+    );
+    let last_t: f64 = rows
+        .last()
+        .unwrap()
+        .split(',')
+        .next()
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert_eq!(doc["last_row_t"].as_f64(), Some(last_t), "{doc}");
     assert!(doc["servo"]["ticks"].as_u64().unwrap() > 1000, "{doc}");
     assert_eq!(doc["run"]["exit_code"], 6);
     assert!(doc["stop"]["reason"].as_str().unwrap().contains("output"));

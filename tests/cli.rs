@@ -207,3 +207,105 @@ fn sim_summaries_name_each_input_in_the_plants_own_units() {
         "{arm}"
     );
 }
+
+/// `CMD | true`: a stdout whose reader has gone.
+fn with_closed_stdout(args: &[&str]) -> std::process::Output {
+    use std::os::fd::{FromRawFd, OwnedFd};
+    let mut fds = [0; 2];
+    // SAFETY: pipe(2) fills two fresh descriptors; the read end is closed at once.
+    let write_end = unsafe {
+        assert_eq!(libc::pipe(fds.as_mut_ptr()), 0);
+        drop(OwnedFd::from_raw_fd(fds[0]));
+        OwnedFd::from_raw_fd(fds[1])
+    };
+    evompc()
+        .args(args)
+        .stdout(std::process::Stdio::from(write_end))
+        .stderr(std::process::Stdio::piped())
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn a_closed_or_full_stdout_ends_a_subcommand_with_a_message_and_exit_6() {
+    for args in [
+        &["check-config", "config/beam.toml"][..],
+        &["plants"][..],
+        &[
+            "sim",
+            "--config",
+            "config/beam-free.toml",
+            "--duration",
+            "1",
+        ][..],
+    ] {
+        let out = with_closed_stdout(args);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(6), "{args:?}: {err}");
+        assert!(
+            err.contains("cannot write to standard output") && !err.contains("panicked"),
+            "{args:?}: {err}"
+        );
+    }
+    let full = std::fs::File::options()
+        .write(true)
+        .open("/dev/full")
+        .unwrap();
+    let out = evompc()
+        .args([
+            "sim",
+            "--config",
+            "config/beam-free.toml",
+            "--duration",
+            "1",
+        ])
+        .stdout(full)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(6), "{err}");
+    assert!(err.contains("No space left"), "{err}");
+}
+
+#[test]
+fn probe_of_a_missing_device_says_so_with_the_set_up_exit_code() {
+    let text = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("config/beam-odrive.toml"),
+    )
+    .unwrap()
+    .replace("/dev/ttyACM0", "/dev/evompc-no-such-board");
+    let cfg = scratch("no-board.toml");
+    std::fs::write(&cfg, text).unwrap();
+    let out = evompc()
+        .arg("probe")
+        .arg("--config")
+        .arg(&cfg)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("evompc-no-such-board"), "{err}");
+}
+
+#[test]
+fn a_value_that_fails_its_check_inside_a_table_is_reported_at_its_key() {
+    let cfg = scratch("population.toml");
+    let text = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("config/beam-mbpc.toml"),
+    )
+    .unwrap();
+    let text = text.replacen("population = 20", "population = 0", 1);
+    let line = text
+        .lines()
+        .position(|l| l.starts_with("population = 0"))
+        .expect("the config sets population")
+        + 1;
+    std::fs::write(&cfg, text).unwrap();
+    let out = evompc().arg("check-config").arg(&cfg).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains(&format!("population.toml:{line}:")) && err.contains("mpc.ea.population"),
+        "line {line} expected: {err}"
+    );
+}

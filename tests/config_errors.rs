@@ -89,7 +89,7 @@ fn unknown_state_name() {
 #[test]
 fn pd_channel_must_be_a_coordinate() {
     let text = GOOD.replace("channel = \"phi\"", "channel = \"phi_dot\"");
-    expect_error(&text, 13, "servo.pd[0].channel", "not a coordinate");
+    expect_error(&text, 14, "servo.pd[0].channel", "not a coordinate");
 }
 
 #[test]

@@ -145,7 +145,8 @@ fn tuning_mid_run_is_validated_like_the_file_and_in_force_from_the_next_interval
     // A stream gives the schema, then rows in its columns.
     let schema = get_json(&to, "/schema");
     let columns = schema["columns"].as_array().unwrap().len();
-    assert_eq!(schema["columns"][columns - 1], "tuning");
+    assert_eq!(schema["columns"][columns - 2], "tuning");
+    assert_eq!(schema["columns"][columns - 1], "late");
     assert_eq!(schema["tuning"], "token");
     let mut stream = std::os::unix::net::UnixStream::connect(&sock).unwrap();
     write!(stream, "GET /events HTTP/1.1\r\nHost: x\r\n\r\n").unwrap();
@@ -309,11 +310,18 @@ fn twenty_readers_and_one_that_never_reads_cost_the_servo_nothing() {
             std::thread::spawn(move || {
                 let mut s = std::os::unix::net::UnixStream::connect(&sock).unwrap();
                 write!(s, "GET /events HTTP/1.1\r\nHost: x\r\n\r\n").unwrap();
-                BufReader::new(s)
-                    .lines()
-                    .map_while(Result::ok)
-                    .filter(|l| l == "event: row")
-                    .count()
+                // The rows seen, and the time of the last: the stream runs to the run's end.
+                let (mut n, mut last_t, mut row_next) = (0usize, f64::NAN, false);
+                for l in BufReader::new(s).lines().map_while(Result::ok) {
+                    if row_next {
+                        let v: Vec<Value> =
+                            serde_json::from_str(l.trim_start_matches("data: ")).unwrap();
+                        last_t = v[0].as_f64().unwrap();
+                    }
+                    row_next = l == "event: row";
+                    n += usize::from(row_next);
+                }
+                (n, last_t)
             })
         })
         .collect();
@@ -323,9 +331,17 @@ fn twenty_readers_and_one_that_never_reads_cost_the_servo_nothing() {
         std::thread::sleep(Duration::from_millis(50));
     }
     finish(child);
-    let counts: Vec<usize> = readers.into_iter().map(|r| r.join().unwrap()).collect();
+    let seen: Vec<(usize, f64)> = readers.into_iter().map(|r| r.join().unwrap()).collect();
+    let counts: Vec<usize> = seen.iter().map(|c| c.0).collect();
     let s: Value = serde_json::from_str(&std::fs::read_to_string(&stats).unwrap()).unwrap();
     let rows = s["telemetry_rows"].as_u64().unwrap() as usize;
+    for (_, last_t) in &seen {
+        assert_eq!(
+            Some(*last_t),
+            s["last_row_t"].as_f64(),
+            "every stream ends with the run's final row"
+        );
+    }
     // Every reader saw most of the run's rows; the stalled one cost dropped messages of
     // its own, never an event of the servo's ring and never a tick.
     for c in &counts {
@@ -566,6 +582,102 @@ fn the_page_in_a_real_browser_plots_the_run_as_it_happens_and_tunes_it() {
         4.0
     );
     drop(browser);
+    kill(&child, libc::SIGTERM);
+    finish(child);
+}
+
+/// A process's resident memory and thread count, from /proc.
+fn rss_kib_and_threads(pid: u32) -> (u64, u64) {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    let field = |name: &str| {
+        status
+            .lines()
+            .find(|l| l.starts_with(name))
+            .and_then(|l| l.split_whitespace().nth(1))
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(0)
+    };
+    (field("VmRSS:"), field("Threads:"))
+}
+
+/// Sends `head` (and `body`) on a fresh connection and reads the status line.
+fn raw_status(port: u16, head: &[u8], body: &[u8]) -> String {
+    use std::io::Read;
+    let mut s = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    // The server may answer before it has read everything; what it does not read it
+    // discards, so the writes go through either way.
+    let _ = s.write_all(head).and_then(|()| s.write_all(body));
+    let mut reply = Vec::new();
+    let _ = s.read_to_end(&mut reply);
+    String::from_utf8_lossy(&reply)
+        .lines()
+        .next()
+        .unwrap_or("")
+        .to_string()
+}
+
+#[test]
+fn idle_sockets_cost_no_thread_and_oversized_requests_are_refused_whole() {
+    // A thousand sockets need more descriptors than a test process may have by default.
+    // SAFETY: getrlimit/setrlimit on this process's own limit, raised to its hard cap.
+    unsafe {
+        let mut l = libc::rlimit {
+            rlim_cur: 0,
+            rlim_max: 0,
+        };
+        libc::getrlimit(libc::RLIMIT_NOFILE, &mut l);
+        l.rlim_cur = l.rlim_max.min(8192);
+        libc::setrlimit(libc::RLIMIT_NOFILE, &l);
+    }
+    let port = free_port();
+    let (cfg, _log) = console_config("bounded", &format!("127.0.0.1:{port}"));
+    let (tel, st) = (scratch("bounded.csv"), scratch("bounded.json"));
+    let mut child = start(&cfg, "40", &tel, &st);
+    let to = Listen::Tcp(format!("127.0.0.1:{port}").parse().unwrap());
+    wait_live(&to, &mut child);
+    let (rss0, threads0) = rss_kib_and_threads(child.id());
+    let idle: Vec<_> = (0..1000)
+        .filter_map(|_| std::net::TcpStream::connect(("127.0.0.1", port)).ok())
+        .collect();
+    assert!(idle.len() >= 900, "{} connections opened", idle.len());
+    std::thread::sleep(Duration::from_secs(1));
+    let (rss1, threads1) = rss_kib_and_threads(child.id());
+    assert_eq!(threads1, threads0, "an idle socket costs no thread");
+    assert!(
+        rss1 < rss0 + 20 * 1024,
+        "1000 idle connections took RSS from {rss0} to {rss1} KiB"
+    );
+    drop(idle);
+    // The slots the idle sockets held are free again once their peers have gone.
+    std::thread::sleep(Duration::from_millis(300));
+
+    let big = format!(
+        "GET /stats HTTP/1.1\r\nHost: x\r\nX-Big: {}\r\n\r\n",
+        "a".repeat(1 << 20)
+    );
+    let status = raw_status(port, big.as_bytes(), b"");
+    assert!(status.contains(" 431 "), "a 1 MB header: {status}");
+
+    // weight = 999 past the 64 KiB mark of a 10 MB body: refused whole, nothing applied.
+    let mut body = "mpc.track[0].weight = 9\n".to_string();
+    body.push_str(&"#".repeat(70 << 10));
+    body.push_str("\nmpc.track[0].weight = 999\n");
+    body.push_str(&" ".repeat(10 << 20));
+    let head = format!(
+        "POST /tune HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {TOKEN}\r\n\
+         Content-Length: {}\r\n\r\n",
+        body.len()
+    );
+    let status = raw_status(port, head.as_bytes(), body.as_bytes());
+    assert!(status.contains(" 413 "), "a 10 MB body: {status}");
+    let s = get_json(&to, "/stats");
+    assert_eq!(s["tuning"]["values"]["mpc.track[0].weight"], 1.0, "{s}");
+    assert!(
+        s["console"]["connections_refused"].as_u64().unwrap() > 0,
+        "{}",
+        s["console"]
+    );
     kill(&child, libc::SIGTERM);
     finish(child);
 }

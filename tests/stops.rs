@@ -336,3 +336,109 @@ fn sigquit_and_sigusr_stop_safely_like_sigterm() {
         );
     }
 }
+
+/// A pipe of 4 KiB, already full, whose read end nobody reads: what a daemon's stderr is
+/// when the process that started it stopped reading.
+fn full_pipe() -> (std::os::fd::OwnedFd, std::os::fd::OwnedFd) {
+    use std::os::fd::{AsRawFd, FromRawFd, OwnedFd};
+    let mut fds = [0; 2];
+    // SAFETY: pipe(2) fills two fresh descriptors that we then own; fcntl and write act on
+    // them only.
+    unsafe {
+        assert_eq!(libc::pipe(fds.as_mut_ptr()), 0);
+        let (r, w) = (OwnedFd::from_raw_fd(fds[0]), OwnedFd::from_raw_fd(fds[1]));
+        libc::fcntl(w.as_raw_fd(), libc::F_SETPIPE_SZ, 4096);
+        let flags = libc::fcntl(w.as_raw_fd(), libc::F_GETFL);
+        libc::fcntl(w.as_raw_fd(), libc::F_SETFL, flags | libc::O_NONBLOCK);
+        let junk = [b'x'; 512];
+        while libc::write(w.as_raw_fd(), junk.as_ptr().cast(), junk.len()) > 0 {}
+        libc::fcntl(w.as_raw_fd(), libc::F_SETFL, flags);
+        (r, w)
+    }
+}
+
+#[test]
+fn a_daemon_whose_stderr_is_a_full_pipe_still_stops_within_200_ms() {
+    // A summary line every second and the start-up lines: every write would block.
+    let (cfg, _log) = beam_config("fullpipe", "");
+    let text = std::fs::read_to_string(&cfg)
+        .unwrap()
+        .replace("summary_interval = 10.0", "summary_interval = 1.0");
+    std::fs::write(&cfg, text).unwrap();
+    for stop in ["SIGTERM", "duration", "second SIGINT"] {
+        let (_read_end, write_end) = full_pipe();
+        let st = scratch("fullpipe.json");
+        // The duration ends the run while the test sleeps (start-up takes well under 0.5 s).
+        let seconds = if stop == "duration" { "2.0" } else { "30" };
+        let mut child = evompc_run(&cfg, seconds)
+            .arg("--stats-json")
+            .arg(&st)
+            .stdout(Stdio::null())
+            .stderr(Stdio::from(write_end))
+            .spawn()
+            .unwrap();
+        std::thread::sleep(Duration::from_millis(2500));
+        let sent = Instant::now();
+        match stop {
+            "SIGTERM" => kill(&child, libc::SIGTERM),
+            "second SIGINT" => {
+                kill(&child, libc::SIGINT);
+                kill(&child, libc::SIGINT);
+            }
+            _ => {}
+        }
+        let deadline = sent + Duration::from_secs(5);
+        let status = loop {
+            if let Some(s) = child.try_wait().unwrap() {
+                break Some(s);
+            }
+            if Instant::now() > deadline {
+                break None;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        };
+        let took = sent.elapsed();
+        let Some(status) = status else {
+            let _ = child.kill();
+            panic!("{stop}: still running 5 s later with a full stderr");
+        };
+        let bound = match stop {
+            "duration" => Duration::from_millis(1000),
+            _ => Duration::from_millis(200),
+        };
+        assert!(took < bound, "{stop}: exit {took:?} after the stop");
+        assert!(matches!(status.code(), Some(0 | 130)), "{stop}: {status}");
+        if stop != "second SIGINT" {
+            let s = stats(&st);
+            assert!(
+                s["log_lines_dropped"].is_u64(),
+                "the stats say how many lines stderr did not take: {s}"
+            );
+        }
+    }
+}
+
+#[test]
+fn the_stop_reason_names_the_signal_that_asked_for_it() {
+    let (cfg, _log) = beam_config("signame", "");
+    for (sig, name) in [
+        (libc::SIGQUIT, "SIGQUIT"),
+        (libc::SIGUSR1, "SIGUSR1"),
+        (libc::SIGUSR2, "SIGUSR2"),
+        (libc::SIGTERM, "SIGTERM"),
+    ] {
+        let st = scratch(&format!("signame-{name}.json"));
+        let mut child = evompc_run(&cfg, "30")
+            .arg("--stats-json")
+            .arg(&st)
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(Duration::from_millis(800));
+        kill(&child, sig);
+        assert_eq!(child.wait().unwrap().code(), Some(0), "{name}");
+        let s = stats(&st);
+        assert_eq!(s["stop"]["reason"], format!("signal {name}"), "{s}");
+    }
+}

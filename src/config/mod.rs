@@ -128,7 +128,26 @@ pub struct DaemonSpec {
     pub optimizer_delay_after: f64,
     /// Test hook: the optimizer thread dies at this time (s).
     pub fail_optimizer_after: Option<f64>,
+    /// A gap between two servo ticks longer than this (s) is a stall.
+    pub stall_after: f64,
+    /// A gap longer than this (s) stops the run safely (exit 7).
+    pub stall_stop: Option<f64>,
+    /// A real-time optimizer computes at most this share of every slice, then sleeps for
+    /// the rest, so normal-priority work on its CPU (the board's tty and USB kernel
+    /// threads among it) waits at most one slice.
+    pub optimizer_duty: f64,
+    /// The slice (s).
+    pub optimizer_slice: f64,
 }
+
+/// Servo periods in the default stall bound.
+pub const STALL_AFTER_PERIODS: f64 = 10.0;
+/// Default gap that stops the run (s).
+pub const STALL_STOP_DEFAULT: f64 = 1.0;
+/// Default share of each slice a real-time optimizer computes.
+pub const OPTIMIZER_DUTY_DEFAULT: f64 = 0.75;
+/// Default optimizer slice (s).
+pub const OPTIMIZER_SLICE_DEFAULT: f64 = 0.002;
 
 /// A validated configuration.
 #[derive(Debug, Clone)]
@@ -279,11 +298,12 @@ impl Config {
             }
         }
         let seed = raw.run.seed.unwrap_or(1);
-        let daemon = daemon_spec(&raw, src)?;
+        let driver = driver_spec(&raw, src, &plant, timing.servo_period, seed)?;
+        let daemon = daemon_spec(&raw, src, timing.servo_period, &driver)?;
         let cfg = Config {
             path: path.to_path_buf(),
             text: src.text.into(),
-            driver: driver_spec(&raw, src, &plant, timing.servo_period, seed)?,
+            driver,
             daemon,
             plant,
             model,
@@ -300,6 +320,7 @@ impl Config {
         };
         bounds::check(&cfg, src)?;
         check_rt_optimizer(src, &cfg.daemon, &cfg.controller, &cfg.timing)?;
+        check_rt_budget(src, &cfg.daemon, &cfg.controller)?;
         let mut cfg = cfg;
         cfg.console = raw
             .console
@@ -617,8 +638,15 @@ fn board(
     }
 }
 
-fn daemon_spec(raw: &RawConfig, src: &Source<'_>) -> Result<DaemonSpec, ConfigError> {
+fn daemon_spec(
+    raw: &RawConfig,
+    src: &Source<'_>,
+    servo_period: f64,
+    driver: &DriverSpec,
+) -> Result<DaemonSpec, ConfigError> {
     let d = &raw.daemon;
+    let (stall_after, stall_stop) = stall_bounds(d, src, servo_period, driver)?;
+    let (optimizer_duty, optimizer_slice) = optimizer_slices(d, src, servo_period)?;
     // 0 means "no real-time priority", which is also the default.
     let servo_priority = d.servo_priority.map(|v| v.0).filter(|&v| v > 0);
     // Measured under load (docs/daemon.md): at normal priority a starved optimizer had 32
@@ -668,8 +696,111 @@ fn daemon_spec(raw: &RawConfig, src: &Source<'_>) -> Result<DaemonSpec, ConfigEr
         optimizer_delay: d.optimizer_delay.map(|v| v.0).unwrap_or(0.0),
         optimizer_delay_after: d.optimizer_delay_after.map(|v| v.0).unwrap_or(0.0),
         fail_optimizer_after: d.fail_optimizer_after.map(|v| v.0),
+        stall_after,
+        stall_stop,
+        optimizer_duty,
+        optimizer_slice,
     })
 }
+
+/// `stall_after` and `stall_stop`: a stall must be told from an ordinary overrun (more
+/// than two periods), and seen before the board's own watchdog trips, or the first thing
+/// the rig knows of it is a motor cut by the board.
+fn stall_bounds(
+    d: &raw::RawDaemon,
+    src: &Source<'_>,
+    servo_period: f64,
+    driver: &DriverSpec,
+) -> Result<(f64, Option<f64>), ConfigError> {
+    let watchdog = match &driver.board {
+        Board::Odrive(o) => Some(o.watchdog_timeout),
+        Board::Sim => None,
+    };
+    let default = STALL_AFTER_PERIODS * servo_period;
+    let default = watchdog.map_or(default, |w| default.min(0.5 * w));
+    let after = match &d.stall_after {
+        Some(v) => {
+            let a = v.get_ref().0;
+            if a < 2.0 * servo_period {
+                return Err(src.at(
+                    v,
+                    "daemon.stall_after",
+                    format!("must be at least two servo periods ({} s), got {a} s: a shorter gap is an ordinary overrun", 2.0 * servo_period),
+                ));
+            }
+            if let Some(w) = watchdog.filter(|&w| a >= w) {
+                return Err(src.at(
+                    v,
+                    "daemon.stall_after",
+                    format!("must be below the board's watchdog_timeout ({w} s), got {a} s: the board would cut the motor before the daemon saw the stall"),
+                ));
+            }
+            a
+        }
+        None => default.max(2.0 * servo_period),
+    };
+    let stop = match &d.stall_stop {
+        Some(v) if v.get_ref().0 <= after => {
+            return Err(src.at(
+                v,
+                "daemon.stall_stop",
+                format!(
+                    "must be longer than stall_after ({after} s), got {} s",
+                    v.get_ref().0
+                ),
+            ))
+        }
+        Some(v) => v.get_ref().0,
+        None => STALL_STOP_DEFAULT.max(2.0 * after),
+    };
+    Ok((after, Some(stop)))
+}
+
+/// `optimizer_duty` and `optimizer_slice`: how a real-time optimizer shares its CPU.
+fn optimizer_slices(
+    d: &raw::RawDaemon,
+    src: &Source<'_>,
+    servo_period: f64,
+) -> Result<(f64, f64), ConfigError> {
+    let duty = match &d.optimizer_duty {
+        Some(v) if v.get_ref().0 > MAX_OPTIMIZER_DUTY => {
+            return Err(src.at(
+                v,
+                "daemon.optimizer_duty",
+                format!(
+                    "must be in (0, {MAX_OPTIMIZER_DUTY}], got {}: {}",
+                    v.get_ref().0,
+                    RT_BUDGET_WHY
+                ),
+            ))
+        }
+        Some(v) => v.get_ref().0,
+        None => OPTIMIZER_DUTY_DEFAULT,
+    };
+    let slice = match &d.optimizer_slice {
+        Some(v) if !(servo_period..=MAX_OPTIMIZER_SLICE).contains(&v.get_ref().0) => {
+            return Err(src.at(
+                v,
+                "daemon.optimizer_slice",
+                format!(
+                    "must be between the servo period ({servo_period} s) and {MAX_OPTIMIZER_SLICE} s, got {} s: \
+                     normal-priority work on the optimizer's CPU (the board's tty and USB) waits up to one slice",
+                    v.get_ref().0
+                ),
+            ))
+        }
+        Some(v) => v.get_ref().0,
+        None => OPTIMIZER_SLICE_DEFAULT.max(servo_period),
+    };
+    Ok((duty, slice))
+}
+
+/// Largest share of its CPU a real-time optimizer thread may take: with the servo's
+/// share, inside the kernel's RT budget.
+pub const MAX_OPTIMIZER_DUTY: f64 = RT_RUNTIME_SHARE - SERVO_RT_SHARE;
+/// Longest optimizer slice (s).
+pub const MAX_OPTIMIZER_SLICE: f64 = 0.01;
+const RT_BUDGET_WHY: &str = "Linux gives real-time threads at most sched_rt_runtime_us (95 %) of a CPU per second and then freezes all of them, the servo too; the optimizer must leave the servo and the kernel room on its CPU";
 
 /// A real-time optimizer runs until each deadline, and Linux lets real-time threads have
 /// at most `sched_rt_runtime_us` (95 % by default) of a CPU per second before it freezes
@@ -696,6 +827,43 @@ fn check_rt_optimizer(
         m.deadline_margin
     );
     Err(src.key("mpc.deadline_margin", msg))
+}
+
+/// The real-time budget of a CPU: Linux's default `sched_rt_runtime_us` /
+/// `sched_rt_period_us`. Past it every real-time thread on the CPU is frozen for the rest
+/// of the second, the servo with them.
+pub const RT_RUNTIME_SHARE: f64 = 0.95;
+/// What the servo's ticks may take of a CPU beside an optimizer (measured p99 tick is
+/// about 2 % of a 1 ms period; this leaves room for a slow driver).
+pub const SERVO_RT_SHARE: f64 = 0.1;
+
+/// A real-time optimizer computes at most `optimizer_duty` of each slice per thread; with
+/// islands, as many threads share the optimizer's CPUs. Their share plus the servo's must
+/// stay inside the kernel's RT budget on every CPU, or RT throttling freezes the servo.
+fn check_rt_budget(
+    src: &Source<'_>,
+    daemon: &DaemonSpec,
+    controller: &ControllerSpec,
+) -> Result<(), ConfigError> {
+    let (Some(_), ControllerSpec::Mpc(m)) = (daemon.optimizer_priority, controller) else {
+        return Ok(());
+    };
+    let threads = m.threads.max(1);
+    let per_cpu = match daemon.optimizer_cpus.len() {
+        0 => 1,
+        cpus => threads.div_ceil(cpus),
+    };
+    let load = per_cpu as f64 * daemon.optimizer_duty + SERVO_RT_SHARE;
+    if load <= RT_RUNTIME_SHARE + 1e-12 {
+        return Ok(());
+    }
+    let msg = format!(
+        "{per_cpu} real-time optimizer thread(s) per CPU at duty {} plus the servo's {SERVO_RT_SHARE} \
+         take {load:.2} of a CPU, over the kernel's RT budget of {RT_RUNTIME_SHARE}: RT throttling would \
+         freeze the servo; lower optimizer_duty, give more optimizer_cpus or fewer [mpc] threads",
+        daemon.optimizer_duty
+    );
+    Err(src.key("daemon.optimizer_duty", msg))
 }
 
 /// `[daemon] max_bad_intervals` and `fallback`: the MPC's plan-health policy.
@@ -744,7 +912,14 @@ fn parse_raw(src: &Source<'_>) -> Result<RawConfig, ConfigError> {
             }
             None => path,
         };
-        src.error(inner.span(), &key, message)
+        // A value that fails its own check (a range-checked newtype inside a table) comes
+        // back with the table's span from toml: point at the key itself when the file has it.
+        let span = if src.has(&key) {
+            src.span_of(&key)
+        } else {
+            inner.span()
+        };
+        src.error(span, &key, message)
     })
 }
 

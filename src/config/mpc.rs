@@ -514,7 +514,16 @@ fn ea_settings(c: &Ctx<'_>) -> Result<EaSettings, ConfigError> {
             RandomRegionKind::Full => RandomRegion::Full,
         };
     }
-    s.check().map_err(|msg| src.at(mpc_s, "mpc.ea", msg))?;
+    s.check_field().map_err(|(field, msg)| {
+        // At the key at fault where the file gives it (a default that no longer fits,
+        // e.g. elite against a smaller population, is blamed on the table).
+        let key = format!("mpc.ea.{field}");
+        if src.has(&key) {
+            src.key(&key, msg)
+        } else {
+            src.at(mpc_s, "mpc.ea", msg)
+        }
+    })?;
     Ok(s)
 }
 

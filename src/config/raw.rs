@@ -661,6 +661,14 @@ pub struct RawDaemon {
     pub max_bad_intervals: Option<u32>,
     /// Plan health: the safe law then in force.
     pub fallback: Option<Spanned<SafeLaw>>,
+    /// A gap between two servo ticks longer than this (s) is a stall.
+    pub stall_after: Option<Spanned<Positive>>,
+    /// A gap longer than this (s) stops the run safely.
+    pub stall_stop: Option<Spanned<Positive>>,
+    /// Share of each optimizer slice a real-time optimizer may compute (0 < d ≤ 0.9).
+    pub optimizer_duty: Option<Spanned<Positive>>,
+    /// Length of one optimizer slice (s): computing, then yielding the rest.
+    pub optimizer_slice: Option<Spanned<Positive>>,
 }
 
 /// A real-time scheduling policy.

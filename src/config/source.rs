@@ -215,12 +215,16 @@ impl<'a> Source<'a> {
             other => other,
         }
     }
+    /// An error about `key`, at the key itself where the file gives it, else at
+    /// `spanned` (the table or element a check had in hand, which names where a missing
+    /// key belongs).
     pub(crate) fn at<T>(
         &self,
         spanned: &Spanned<T>,
         key: &str,
         message: impl Into<String>,
     ) -> ConfigError {
-        self.error(Some(spanned.span()), key, message)
+        let own = self.has(key).then(|| self.span_of(key)).flatten();
+        self.error(own.or(Some(spanned.span())), key, message)
     }
 }

@@ -56,6 +56,7 @@ pub struct Hub {
     /// Messages not offered at all because a client was being added at that instant.
     skipped: AtomicU64,
     served: AtomicU64,
+    refused: AtomicU64,
     stats: Mutex<Arc<str>>,
     tuning: Mutex<Tuning>,
 }
@@ -71,6 +72,7 @@ impl Hub {
             dropped: AtomicU64::new(0),
             skipped: AtomicU64::new(0),
             served: AtomicU64::new(0),
+            refused: AtomicU64::new(0),
             stats: Mutex::new(Arc::from("{}")),
             tuning: Mutex::new(Tuning {
                 values: tunable,
@@ -82,6 +84,11 @@ impl Hub {
     /// The telemetry's columns.
     pub fn columns(&self) -> &[String] {
         &self.columns
+    }
+
+    /// The server closed a connection at accept: it had as many open as it takes.
+    pub fn refused_connection(&self) {
+        self.refused.fetch_add(1, Ordering::Relaxed);
     }
 
     /// A new streaming client, or none when `max_clients` are connected.
@@ -154,6 +161,7 @@ impl Hub {
         v["console"] = json!({
             "clients": clients,
             "streams_served": self.served.load(Ordering::Relaxed),
+            "connections_refused": self.refused.load(Ordering::Relaxed),
             "messages_dropped": self.dropped.load(Ordering::Relaxed),
             "messages_skipped": self.skipped.load(Ordering::Relaxed),
         });

@@ -129,7 +129,6 @@ pub fn bench(
     let mut report = report(cfg, duration, &outcome.stats, cyclic.as_ref());
     report["events_dropped"] = outcome.stats["events_dropped"].clone();
     report["console"] = console.unwrap_or(Value::Null);
-    print_report(&report);
     if let Some(p) = out {
         std::fs::write(
             &p,
@@ -231,20 +230,24 @@ fn report(cfg: &Config, duration: f64, s: &Value, cyclic: Option<&Cyclic>) -> Va
     })
 }
 
-fn print_report(report: &Value) {
+/// The report as the table `evompc bench daemon` prints.
+pub fn text(report: &Value) -> String {
+    use std::fmt::Write as _;
+    let mut out = String::new();
     let f = |v: &Value, k: &str| {
         v[k].as_f64()
             .map(|x| format!("{x:.1}"))
             .unwrap_or_else(|| "-".into())
     };
-    println!("{:<34} {:>8} {:>8} {:>8}", "", "p50", "p99", "max");
+    let _ = writeln!(out, "{:<34} {:>8} {:>8} {:>8}", "", "p50", "p99", "max");
     for (name, key) in [
         ("evompc servo wake latency (µs)", "evompc_wake_latency_us"),
         ("cyclictest, same run (µs)", "cyclictest_latency_us"),
         ("servo tick read+compute+write (µs)", "tick_us"),
     ] {
         let v = &report[key];
-        println!(
+        let _ = writeln!(
+            out,
             "{name:<34} {:>8} {:>8} {:>8}",
             f(v, "p50"),
             f(v, "p99"),
@@ -252,17 +255,20 @@ fn print_report(report: &Value) {
         );
     }
     let g = &report["generations_per_interval"];
-    println!(
+    let _ = writeln!(
+        out,
         "optimizer generations per T_c ({} ms): min {} median {} max {}; overruns {}",
         report["interval_ms"], g["min"], g["median"], g["max"], report["overruns"]
     );
-    println!(
+    let _ = writeln!(
+        out,
         "misses {}; events dropped by the servo's ring {}",
         report["misses"]["total"], report["events_dropped"]
     );
     let c = &report["console"];
     if !c.is_null() {
-        println!(
+        let _ = writeln!(
+            out,
             "console: {} readers (fewest rows {} of {}) and {} stalled; {} messages dropped for slow clients",
             c["readers"],
             c["rows_per_reader_min"],
@@ -271,6 +277,7 @@ fn print_report(report: &Value) {
             c["messages_dropped_for_slow_clients"]
         );
     }
+    out
 }
 
 #[cfg(test)]

@@ -95,6 +95,9 @@ pub struct Stats {
     stop: Option<(f64, StopReason, Vec<f64>)>,
     reconnects: u64,
     faults: u64,
+    /// Stalls detected, and the longest gap (s).
+    stalls: u64,
+    longest_stall_s: f64,
     fallback: Option<(f64, u32, &'static str)>,
     output_error: Option<String>,
     /// The current link's counters, and the sum over links replaced by a reconnect.
@@ -125,6 +128,8 @@ impl Stats {
             stop: None,
             reconnects: 0,
             faults: 0,
+            stalls: 0,
+            longest_stall_s: 0.0,
             fallback: None,
             output_error: None,
             link: None,
@@ -279,6 +284,10 @@ impl Stats {
                 "resyncs": c.resyncs,
                 "held_cycles": c.held,
             })),
+            "stalls": {
+                "count": self.stalls,
+                "longest_s": (self.stalls > 0).then_some(self.longest_stall_s),
+            },
             "driver_faults": self.faults,
             "reconnects": self.reconnects,
             "telemetry_rows": self.rows,
@@ -306,6 +315,9 @@ pub fn reason_text(r: &StopReason) -> String {
         StopReason::Internal(s) => format!("internal: {s}"),
         StopReason::PlanHealth => "plan health: the fallback law is \"stop\"".into(),
         StopReason::Output => "an output could not be written (see output_error)".into(),
+        StopReason::Stall(s) => {
+            format!("the servo thread was held off for {s:.3} s, past [daemon] stall_stop")
+        }
     }
 }
 
@@ -348,6 +360,8 @@ pub struct Outputs {
     throttle: Throttle,
     failure: Option<String>,
     shared: Arc<Shared>,
+    /// The telemetry file's rows and last `t` as last seen on disk (none without one).
+    on_disk: Option<(u64, Option<f64>)>,
 }
 
 impl Outputs {
@@ -367,6 +381,7 @@ impl Outputs {
             },
             failure: None,
             shared,
+            on_disk: None,
         };
         if let Some(t) = telemetry {
             match CsvSink::new(t, schema) {
@@ -384,7 +399,11 @@ impl Outputs {
     }
 
     fn row(&mut self, row: &crate::telemetry::Row) {
-        let r = use_output(&mut self.csv, |c| c.write(row));
+        let r = use_output(&mut self.csv, |c| {
+            let r = c.write(row);
+            self.on_disk = Some(c.on_disk());
+            r
+        });
         self.check(r);
     }
 
@@ -396,7 +415,11 @@ impl Outputs {
     }
 
     fn flush(&mut self) {
-        let r = use_output(&mut self.csv, CsvSink::flush);
+        let r = use_output(&mut self.csv, |c| {
+            let r = c.flush();
+            self.on_disk = Some(c.on_disk());
+            r
+        });
         self.check(r);
         let r = use_output(&mut self.log, RecordFile::flush);
         self.check(r);
@@ -558,6 +581,12 @@ pub fn logger_loop(
     }
     out.flush();
     stats.output_error = out.failure.take();
+    // With a telemetry file the counts are the file's: a row lost to a full disk is not
+    // reported as written.
+    if let Some((rows, last_t)) = out.on_disk {
+        stats.rows = rows;
+        stats.last_row_t = last_t;
+    }
     tracing::info!("{}", stats.one_line());
     let dropped = flags.dropped.load(Ordering::Relaxed);
     if dropped > 0 {
@@ -589,6 +618,20 @@ fn handle(cfg: &LoggerConfig, e: Event, stats: &mut Stats, out: &mut Outputs) {
             stats.faults += 1;
             tracing::error!("driver fault at t = {t:.3} s: {cause}; actuator commanded safe; reopening the link");
             out.record(&json!({"t": t, "kind": "driver_fault", "cause": cause.to_string()}));
+        }
+        Event::Stall { t, gap_s, stopped } => {
+            stats.stalls += 1;
+            stats.longest_stall_s = stats.longest_stall_s.max(gap_s);
+            let outcome = if stopped {
+                "past [daemon] stall_stop: stopping safely"
+            } else {
+                "nothing integrated across it; zero torque until the plan is realigned"
+            };
+            tracing::error!(
+                "servo stall at t = {t:.3} s: the servo thread was held off for {:.1} ms; {outcome}",
+                gap_s * 1e3
+            );
+            out.record(&json!({"t": t, "kind": "stall", "gap_s": gap_s, "stopped": stopped}));
         }
         Event::Link(c) => stats.link(c),
         Event::Reconnected {

@@ -53,6 +53,8 @@ pub enum ExitCode {
     PlanHealth = 5,
     /// An output could not be written during the run (a full disk): stopped safely.
     Output = 6,
+    /// The servo thread was held off past `[daemon] stall_stop`: stopped safely.
+    Stall = 7,
     /// Second SIGINT: stopped at once, telemetry not fully drained.
     Interrupted = 130,
 }
@@ -335,8 +337,12 @@ fn assemble_threaded(
         delay: d.optimizer_delay,
         delay_after: d.optimizer_delay_after,
         fail_after: d.fail_optimizer_after,
+        // At normal priority the kernel shares the CPU; a real-time search must itself.
+        duty: d
+            .optimizer_priority
+            .map(|_| crate::mpc::search::Duty::new(d.optimizer_duty, d.optimizer_slice)),
     };
-    let a = app::assemble(
+    let mut a = app::assemble(
         cfg,
         driver,
         Overrides::default(),
@@ -347,7 +353,17 @@ fn assemble_threaded(
             lockstep: false,
         },
     )?;
+    a.control = a.control.with_stall(stall_spec(cfg));
     Ok((a, rx))
+}
+
+/// `[daemon] stall_after`/`stall_stop` in servo periods.
+fn stall_spec(cfg: &Config) -> crate::control::StallSpec {
+    let ticks = |s: f64| (s / cfg.timing.servo_period).floor() as u64;
+    crate::control::StallSpec {
+        after_ticks: ticks(cfg.daemon.stall_after).max(2),
+        stop_ticks: cfg.daemon.stall_stop.map(ticks),
+    }
 }
 
 /// What the logger feeds the console with, and hears retunings from.
@@ -630,7 +646,7 @@ fn supervise(
         reconnector,
         ..
     } = run;
-    let mut watchdog = Watchdog::from_env();
+    let mut watchdog = Watchdog::from_env(Duration::from_secs_f64(cfg.daemon.stall_after));
     let mut internal = None;
     while !threads.servo.ended() {
         std::thread::sleep(Duration::from_millis(20));
@@ -693,6 +709,7 @@ fn exit_code(reason: &StopReason, shared: &Shared) -> ExitCode {
         StopReason::Fault(_) | StopReason::NonFinite => ExitCode::Fault,
         StopReason::PlanHealth => ExitCode::PlanHealth,
         StopReason::Output => ExitCode::Output,
+        StopReason::Stall(_) => ExitCode::Stall,
         StopReason::Internal(_) => ExitCode::Internal,
     }
 }
@@ -708,6 +725,7 @@ fn stats_document(threads: &mut Threads, summary: &Summary, dropped: u64, run: V
         Some(s) => {
             let mut doc = s.to_json(dropped, run);
             doc["control"] = control;
+            doc["log_lines_dropped"] = json!(crate::logging::log_lines_dropped());
             doc
         }
         None => json!({"run": run, "control": control, "error": "logger thread died"}),

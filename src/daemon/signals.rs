@@ -7,7 +7,7 @@
 //! Invariant: a stop request reaches the servo (a flag it reads every tick) and the
 //! optimizer (its cancel flag, read before every rollout, and an unpark) at once.
 
-use std::sync::atomic::{AtomicBool, AtomicU8, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicI32, AtomicU8, Ordering};
 use std::sync::{Arc, OnceLock};
 use std::thread::{JoinHandle, Thread};
 
@@ -29,6 +29,8 @@ pub struct Shared {
     pub abort: AtomicBool,
     /// An output could not be written: the stop that follows is its doing.
     pub output_failed: AtomicBool,
+    /// The signal that asked for the stop (0: none).
+    pub signal: AtomicI32,
     optimizer: OnceLock<(Arc<AtomicBool>, Arc<OnceLock<Thread>>)>,
 }
 
@@ -52,7 +54,7 @@ impl Shared {
         if self.output_failed.load(Ordering::Relaxed) {
             crate::events::StopReason::Output
         } else {
-            crate::events::StopReason::Signal("SIGTERM/SIGINT")
+            crate::events::StopReason::Signal(signal_name(self.signal.load(Ordering::Relaxed)))
         }
     }
 
@@ -81,6 +83,11 @@ impl Shared {
 
     fn on_signal(&self, sig: i32) {
         use signal_hook::consts::{SIGHUP, SIGINT};
+        if sig != SIGHUP {
+            let _ = self
+                .signal
+                .compare_exchange(0, sig, Ordering::Relaxed, Ordering::Relaxed);
+        }
         match sig {
             SIGHUP => self.reopen.store(true, Ordering::Relaxed),
             SIGINT if self.stopping() => {
@@ -90,6 +97,20 @@ impl Shared {
             }
             _ => self.request_stop(),
         }
+    }
+}
+
+/// The name of a stop signal, for the stop reason.
+fn signal_name(sig: i32) -> &'static str {
+    use signal_hook::consts::{SIGINT, SIGQUIT, SIGTERM, SIGUSR1, SIGUSR2};
+    match sig {
+        SIGTERM => "SIGTERM",
+        SIGINT => "SIGINT",
+        SIGQUIT => "SIGQUIT",
+        SIGUSR1 => "SIGUSR1",
+        SIGUSR2 => "SIGUSR2",
+        // A stop asked for by the daemon itself (a dead thread) or its embedder.
+        _ => "stop request",
     }
 }
 

@@ -160,33 +160,59 @@ impl<T> Watched<T> {
     }
 }
 
-/// Feeds systemd's watchdog while the servo's heartbeat advances.
+/// Feeds systemd's watchdog only while the servo's heartbeat keeps advancing, and says
+/// so while it does not: a servo thread held off for longer than `[daemon] stall_after`
+/// gets no ping (systemd then kills and restarts the unit, whose start arms nothing
+/// before the board is safe) and one warning from this thread, which may still run.
 pub struct Watchdog {
     every: Option<Duration>,
-    last_beat: u64,
+    stall_after: Duration,
+    beat: u64,
+    beat_changed: Instant,
     last_ping: Instant,
+    warned: bool,
 }
 
 impl Watchdog {
-    /// From `WATCHDOG_USEC`, if systemd set it.
-    pub fn from_env() -> Self {
+    /// From `WATCHDOG_USEC`, if systemd set it; a heartbeat older than `stall_after` is
+    /// a stall.
+    pub fn from_env(stall_after: Duration) -> Self {
         Watchdog {
             every: sd_notify::watchdog_enabled().map(|wd| wd / 2),
-            last_beat: 0,
+            // The supervisor looks every 20 ms: a shorter bound would see stalls that are not.
+            stall_after: stall_after.max(Duration::from_millis(40)),
+            beat: 0,
+            beat_changed: Instant::now(),
             last_ping: Instant::now(),
+            warned: false,
         }
     }
 
-    /// Pings if due and the servo made progress since the last ping.
+    /// Looks at the heartbeat; pings if due and the servo is not stalled.
     pub fn step(&mut self, heartbeat: &AtomicU64) {
-        let Some(every) = self.every else { return };
-        if self.last_ping.elapsed() >= every {
-            let beat = heartbeat.load(Ordering::Relaxed);
-            if beat != self.last_beat {
-                let _ = sd_notify::notify(&[sd_notify::NotifyState::Watchdog]);
-                self.last_beat = beat;
+        let beat = heartbeat.load(Ordering::Relaxed);
+        let now = Instant::now();
+        if beat != self.beat {
+            self.beat = beat;
+            self.beat_changed = now;
+            if std::mem::take(&mut self.warned) {
+                tracing::warn!("servo thread ticking again");
             }
-            self.last_ping = Instant::now();
+        }
+        let quiet = now.saturating_duration_since(self.beat_changed);
+        let stalled = beat > 0 && quiet > self.stall_after;
+        if stalled && !self.warned {
+            self.warned = true;
+            tracing::error!(
+                "servo thread has not ticked for {} ms (stalled): the board's watchdog is the rig's guard until it resumes{}",
+                quiet.as_millis(),
+                if self.every.is_some() { "; systemd's watchdog is no longer fed" } else { "" }
+            );
+        }
+        let Some(every) = self.every else { return };
+        if !stalled && now.saturating_duration_since(self.last_ping) >= every {
+            let _ = sd_notify::notify(&[sd_notify::NotifyState::Watchdog]);
+            self.last_ping = now;
         }
     }
 }

@@ -21,6 +21,14 @@ use super::{plan, ExperimentError, Job, Options, Params, Plan, Results, RunRecor
 use crate::config::Config;
 use crate::sim::{RunOptions, Simulation};
 
+/// Progress and notes on stderr; a stderr that is gone is no reason to panic.
+macro_rules! eprintln {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        let _ = writeln!(std::io::stderr(), $($arg)*);
+    }};
+}
+
 /// Raised by SIGINT or SIGTERM: no new run starts; a second SIGINT exits at once (130).
 #[derive(Clone)]
 pub struct StopFlag(Arc<AtomicBool>);

@@ -66,28 +66,44 @@ impl EaSettings {
 
     /// Checks the settings are consistent (S < N, 1 ≤ D ≤ N, S' ≤ N, probabilities).
     pub fn check(&self) -> Result<(), String> {
+        self.check_field().map_err(|(_, msg)| msg)
+    }
+
+    /// [`EaSettings::check`], naming the `[mpc.ea]` key at fault.
+    pub fn check_field(&self) -> Result<(), (&'static str, String)> {
         let n = self.population;
         if n < 2 {
-            return Err("population must be at least 2".into());
+            return Err(("population", "population must be at least 2".into()));
         }
         if self.elite >= n {
-            return Err(format!("elite S = {} must be below N = {n}", self.elite));
+            return Err((
+                "elite",
+                format!("elite S = {} must be below N = {n}", self.elite),
+            ));
         }
         if self.mating_pool == 0 || self.mating_pool > n {
-            return Err(format!(
-                "mating pool D = {} must be in 1..=N",
-                self.mating_pool
+            return Err((
+                "mating_pool",
+                format!("mating pool D = {} must be in 1..=N", self.mating_pool),
             ));
         }
         if self.heirs > n {
-            return Err(format!("heirs S' = {} must be at most N = {n}", self.heirs));
+            return Err((
+                "heirs",
+                format!("heirs S' = {} must be at most N = {n}", self.heirs),
+            ));
         }
-        if !(0.0..=1.0).contains(&self.p_mutation) || !(0.0..=1.0).contains(&self.p_crossover) {
-            return Err("probabilities must be in [0, 1]".into());
+        for (key, p) in [
+            ("p_mutation", self.p_mutation),
+            ("p_crossover", self.p_crossover),
+        ] {
+            if !(0.0..=1.0).contains(&p) {
+                return Err((key, "probabilities must be in [0, 1]".into()));
+            }
         }
         if let Some(s) = self.sigma {
             if s.is_nan() || s <= 0.0 {
-                return Err("sigma must be > 0".into());
+                return Err(("sigma", "sigma must be > 0".into()));
             }
         }
         Ok(())

@@ -98,6 +98,7 @@ impl Optimizer for Memetic {
                 .deadline
                 .map(|d| now + d.saturating_duration_since(now).mul_f64(1.0 - share)),
             cancel: limits.cancel.clone(),
+            duty: limits.duty,
         };
         let ea = self.ea.solve(problem, start, &ea_limits);
         self.ea.best_increments(problem, &mut self.best);
@@ -116,6 +117,7 @@ impl Optimizer for Memetic {
             max_rollouts: left,
             deadline: limits.deadline,
             cancel: limits.cancel.clone(),
+            duty: limits.duty,
         };
         let g = self.grad.solve(problem, start, &grad_limits);
         let (cost, err) = self.grad.evaluation();

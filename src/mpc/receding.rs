@@ -179,6 +179,15 @@ impl Playback {
         self.advance(now_k);
     }
 
+    /// Forgets every plan (they were made for a timeline that a stall broke); the
+    /// values held from now on are `held`.
+    pub fn clear(&mut self, held: [f64; MAX_AXES]) {
+        self.active.len = 0;
+        self.pending.len = 0;
+        self.has_pending = false;
+        self.last_sp = held;
+    }
+
     /// The end (exclusive) of the sample range the plans cover.
     pub fn covered_until(&self) -> u64 {
         let a = self.active.end();
@@ -239,6 +248,9 @@ pub struct MpcOuter {
     /// The tuning revision of the plan in force, and whether telemetry carries it.
     revision: u32,
     revision_column: bool,
+    /// Set by [`Outer::resync`] at this sample: no plan made at an earlier boundary is
+    /// taken, and the servo commands the safe command until one made later is in.
+    resync_at: Option<u64>,
 }
 
 impl MpcOuter {
@@ -268,6 +280,7 @@ impl MpcOuter {
             inputs,
             revision: 0,
             revision_column: false,
+            resync_at: None,
             spec: spec.clone(),
         }
     }
@@ -308,7 +321,9 @@ impl MpcOuter {
                 .origin_ns
                 .map(|o| o + (msg.fresh_from as f64 * self.ts * 1e9) as i64 - msg.done_ns)
                 .unwrap_or(0);
-            let on_time = self.applied_k.is_none_or(|a| msg.fresh_from > a);
+            // A plan searched from a state measured before a stall is as stale as a late one.
+            let stale = self.resync_at.is_some_and(|r| msg.k < r);
+            let on_time = !stale && self.applied_k.is_none_or(|a| msg.fresh_from > a);
             self.emit(Notice::Plan {
                 k: msg.k,
                 accepted: on_time,
@@ -323,6 +338,7 @@ impl MpcOuter {
                 self.status = Some(msg.status);
                 self.revision = msg.revision;
                 self.health.fresh_plan = true;
+                self.resync_at = None;
             } else {
                 self.miss(MissKind::LatePlan, k, -slack_ns, msg.status.generations);
             }
@@ -399,6 +415,9 @@ impl Outer for MpcOuter {
             }
         }
         self.applied_k = Some(k);
+        if self.resync_at.is_some() {
+            return Setpoint::Off;
+        }
         match self.playback.planned(k) {
             Some(v) => {
                 self.exhausted = false;
@@ -462,5 +481,25 @@ impl Outer for MpcOuter {
 
     fn take_notice(&mut self) -> Option<Notice> {
         self.queue.iter_mut().find_map(|s| s.take())
+    }
+
+    fn resync(&mut self, k: u64) {
+        self.resync_at = Some(k);
+        self.applied_k = Some(k);
+        // An acceleration plan restarts from rest (φ̈_d = 0 committed); a held reference
+        // stays where it was.
+        let held = match self.spec.setpoint {
+            SetpointKind::Acceleration => [0.0; MAX_AXES],
+            SetpointKind::Hold => self.playback.last(),
+        };
+        self.playback.clear(held);
+        self.exhausted = false;
+        // The stall has a bound of its own; it does not also count against plan health.
+        self.health.bad = 0;
+        self.health.fresh_plan = false;
+    }
+
+    fn synced(&self) -> bool {
+        self.resync_at.is_none()
     }
 }

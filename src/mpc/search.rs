@@ -7,9 +7,10 @@
 //! sequence with a known cost — and read the limits before every rollout, so a deadline
 //! or a cancel is overrun by at most one rollout.
 
+use std::cell::Cell;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use super::problem::{Cost, Problem, Start};
 
@@ -27,6 +28,38 @@ pub struct Limits {
     /// Raised to abandon the search (the daemon is stopping). Read before every rollout,
     /// like the deadline, so a stop is seen within one rollout.
     pub cancel: Option<Arc<AtomicBool>>,
+    /// A real-time search shares its CPU: see [`Duty`].
+    pub duty: Option<Duty>,
+}
+
+/// How a real-time search shares its CPU: it computes for at most `run` of every slice,
+/// then sleeps for `rest`, so that normal-priority work on the same CPU (the kernel
+/// threads that carry a serial board's replies, the board's own tools) waits at most
+/// `run`, and the kernel's RT throttling (95 % of a CPU per second) can never fire. The
+/// check rides on the limits' clock read before every rollout, per thread (each island
+/// worker keeps its own slice).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Duty {
+    /// Longest stretch of computing.
+    pub run: Duration,
+    /// The sleep after it.
+    pub rest: Duration,
+}
+
+impl Duty {
+    /// `share` of every `slice` (share in (0, 1)).
+    pub fn new(share: f64, slice: f64) -> Self {
+        let run = (slice * share).max(1e-5);
+        Duty {
+            run: Duration::from_secs_f64(run),
+            rest: Duration::from_secs_f64((slice - run).max(0.0)),
+        }
+    }
+}
+
+std::thread_local! {
+    /// When this thread's current slice of computing began.
+    static SLICE_START: Cell<Option<Instant>> = const { Cell::new(None) };
 }
 
 impl Limits {
@@ -59,13 +92,68 @@ impl Limits {
         self.cancel = Some(flag);
         self
     }
-    /// Whether the deadline has passed or the search was cancelled.
+    /// Adds a duty cycle.
+    pub fn with_duty(mut self, duty: Option<Duty>) -> Self {
+        self.duty = duty;
+        self
+    }
+    /// Whether the deadline has passed or the search was cancelled. With a [`Duty`], a
+    /// thread that has computed for its whole `run` first sleeps its `rest` (never past
+    /// the deadline).
     #[inline]
     pub fn expired(&self) -> bool {
-        self.cancel
-            .as_ref()
-            .is_some_and(|c| c.load(Ordering::Relaxed))
-            || self.deadline.is_some_and(|d| Instant::now() >= d)
+        let cancelled = || {
+            self.cancel
+                .as_ref()
+                .is_some_and(|c| c.load(Ordering::Relaxed))
+        };
+        if cancelled() {
+            return true;
+        }
+        if self.deadline.is_none() && self.duty.is_none() {
+            return false;
+        }
+        let mut now = Instant::now();
+        if let Some(duty) = self.duty {
+            now = Self::share_cpu(duty, now, self.deadline);
+            if cancelled() {
+                return true;
+            }
+        }
+        self.deadline.is_some_and(|d| now >= d)
+    }
+
+    /// Sleeps the rest of a slice once its run is used up; returns the time after.
+    #[cold]
+    fn yield_slice(duty: Duty, now: Instant, deadline: Option<Instant>) -> Instant {
+        let rest = match deadline {
+            Some(d) => duty.rest.min(d.saturating_duration_since(now)),
+            None => duty.rest,
+        };
+        if !rest.is_zero() {
+            std::thread::sleep(rest);
+        }
+        let after = Instant::now();
+        SLICE_START.with(|s| s.set(Some(after)));
+        after
+    }
+
+    #[inline]
+    fn share_cpu(duty: Duty, now: Instant, deadline: Option<Instant>) -> Instant {
+        let start = SLICE_START.with(|s| match s.get() {
+            // A slice older than a whole slice means the thread slept or waited for work
+            // in between: it begins a fresh one.
+            Some(t) if now.saturating_duration_since(t) < duty.run + duty.rest => t,
+            _ => {
+                s.set(Some(now));
+                now
+            }
+        });
+        if now.saturating_duration_since(start) >= duty.run {
+            Self::yield_slice(duty, now, deadline)
+        } else {
+            now
+        }
     }
     /// Whether the search must stop before its next rollout, `done` rollouts in: the
     /// deadline, a cancel or the rollout budget.

@@ -39,6 +39,8 @@ pub struct OptimizerSettings {
     pub delay_after: f64,
     /// Test hook: panic at the first boundary at or after this time (s).
     pub fail_after: Option<f64>,
+    /// How a real-time optimizer shares its CPU (none at normal priority).
+    pub duty: Option<super::search::Duty>,
 }
 
 /// A retuning for the optimizer thread to take at its next interval boundary: the same
@@ -293,6 +295,7 @@ impl OptimizerSide {
                     .deadline_ns
                     .map(|d| origin.0 + Duration::from_nanos((d - shift - origin.1).max(0) as u64)),
                 cancel: None,
+                duty: s.duty,
             };
             limits = limits.with_cancel(self.cancel.clone());
             let mut schedule = self.recycle.pop().unwrap_or_else(|_| {

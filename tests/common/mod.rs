@@ -70,36 +70,23 @@ pub fn read_rows(path: &Path) -> (Vec<String>, Vec<Vec<f64>>) {
     (header, rows)
 }
 
-/// A row per T_s sample from t = 0 on, consecutive, as the daemon's stats JSON `s`
-/// reports. A sample is played only at a tick, so where an overrun skipped all the ticks
-/// of a sample (a host stall of at least T_s) that sample has no row: gaps are allowed
-/// only then, and no more of them than the skipped cycles (`servo.missed_cycles`) span.
+/// A row per T_s sample from t = 0 on, consecutive and without a gap, as the daemon's
+/// stats JSON `s` reports: a sample whose ticks an overrun skipped still gets its row,
+/// written late and marked in the `late` column (never dropped).
 pub fn assert_rows_on_the_grid(
     rows: &[Vec<f64>],
     ts: f64,
-    servo_period: f64,
+    _servo_period: f64,
     s: &serde_json::Value,
 ) {
-    let missed = s["servo"]["missed_cycles"].as_u64().unwrap_or(0);
-    let per_sample = (ts / servo_period).round() as u64;
-    let mut expected_k = 0u64;
-    let mut gaps = 0u64;
-    for r in rows {
-        let k = (r[0] / ts).round();
+    for (k, r) in rows.iter().enumerate() {
         assert!(
-            (r[0] - k * ts).abs() < 1e-9,
-            "row at t = {} is off the T_s grid",
-            r[0]
+            (r[0] - k as f64 * ts).abs() < 1e-9,
+            "row {k} is at t = {}, not {} (a sample without its row, or off the T_s grid)",
+            r[0],
+            k as f64 * ts
         );
-        let k = k as u64;
-        assert!(k >= expected_k, "rows out of order at t = {}", r[0]);
-        gaps += k - expected_k;
-        expected_k = k + 1;
     }
-    assert!(
-        gaps <= missed / per_sample,
-        "{gaps} samples missing, but only {missed} servo cycles were skipped"
-    );
     assert_eq!(
         s["telemetry_rows"].as_u64(),
         Some(rows.len() as u64),

@@ -118,7 +118,7 @@ fn every_block_of_the_guide_is_this_crate_its_commands_and_their_output() {
     let mut rows = csv.lines();
     assert_eq!(
         rows.next(),
-        Some("t,x,phi,x_dot,phi_dot,force,alpha,cost,generations,rollouts,setpoint")
+        Some("t,x,phi,x_dot,phi_dot,force,alpha,cost,generations,rollouts,setpoint,late")
     );
     let rows: Vec<&str> = rows.collect();
     assert!(
@@ -127,7 +127,7 @@ fn every_block_of_the_guide_is_this_crate_its_commands_and_their_output() {
         rows.len()
     );
     assert!(
-        rows.iter().all(|r| r.split(',').count() == 11),
+        rows.iter().all(|r| r.split(',').count() == 12),
         "whole rows"
     );
     let stats: serde_json::Value =

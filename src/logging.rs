@@ -1,0 +1,87 @@
+//! Where the log lines go: the journal under systemd, else stderr through a bounded
+//! queue and a writer thread of its own, so that a stderr nobody drains (a full pipe)
+//! costs dropped lines, counted, and never a blocked logger or a stop that cannot finish.
+
+/// Logs to journald when systemd runs us with a journal (JOURNAL_STREAM is set), else
+/// to stderr; journald's absence is not an error. [`crate::App::run`] calls it; a program that
+/// drives `daemon::run_with` itself calls it first, or the daemon's log goes nowhere.
+/// A second call does nothing.
+pub fn init_logging() {
+    use tracing_subscriber::prelude::*;
+    use tracing_subscriber::EnvFilter;
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
+    if std::env::var_os("JOURNAL_STREAM").is_some() {
+        if let Ok(journald) = tracing_journald::layer() {
+            let _ = tracing_subscriber::registry()
+                .with(filter)
+                .with(journald)
+                .try_init();
+            return;
+        }
+    }
+    // Colour only for a person at a terminal who has not opted out (no-color.org): a file,
+    // a pipe or the journal gets plain text.
+    use std::io::IsTerminal;
+    let ansi = std::io::stderr().is_terminal()
+        && std::env::var_os("NO_COLOR").is_none_or(|v| v.is_empty());
+    // Lines go through a bounded queue to a writer thread of their own: a stderr pipe that
+    // nobody drains costs dropped lines (counted), never a blocked logger or a stop that
+    // cannot finish.
+    let (writer, guard) = tracing_appender::non_blocking::NonBlockingBuilder::default()
+        .lossy(true)
+        .buffered_lines_limit(LOG_QUEUE_LINES)
+        .thread_name("evompc-stderr")
+        .finish(std::io::stderr());
+    let dropped = writer.error_counter();
+    let installed = tracing_subscriber::registry()
+        .with(filter)
+        .with(
+            tracing_subscriber::fmt::layer()
+                .with_writer(writer)
+                .with_ansi(ansi)
+                .with_target(false),
+        )
+        .try_init()
+        .is_ok();
+    if installed {
+        let _ = LOG_WRITER.set(std::sync::Mutex::new(Some((guard, dropped))));
+    }
+}
+
+/// Lines the stderr writer holds before it drops new ones.
+const LOG_QUEUE_LINES: usize = 4096;
+
+type LogWriter = (
+    tracing_appender::non_blocking::WorkerGuard,
+    tracing_appender::non_blocking::ErrorCounter,
+);
+
+static LOG_WRITER: std::sync::OnceLock<std::sync::Mutex<Option<LogWriter>>> =
+    std::sync::OnceLock::new();
+
+/// Log lines dropped so far because stderr did not take them.
+pub fn log_lines_dropped() -> usize {
+    LOG_WRITER
+        .get()
+        .and_then(|m| m.lock().ok()?.as_ref().map(|(_, c)| c.dropped_lines()))
+        .unwrap_or(0)
+}
+
+/// Lets the stderr writer finish the queued lines for at most `within`: an exit never
+/// waits longer on a pipe that nobody reads.
+pub fn flush_logs(within: std::time::Duration) {
+    let Some(writer) = LOG_WRITER.get().and_then(|m| m.lock().ok()?.take()) else {
+        return;
+    };
+    let (tx, rx) = std::sync::mpsc::channel();
+    let spawned = std::thread::Builder::new()
+        .name("evompc-flush".into())
+        .spawn(move || {
+            // The guard's drop waits for the writer to take the queue.
+            drop(writer);
+            let _ = tx.send(());
+        });
+    if spawned.is_ok() {
+        let _ = rx.recv_timeout(within);
+    }
+}
