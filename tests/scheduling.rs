@@ -10,7 +10,7 @@ use std::process::Stdio;
 use std::time::{Duration, Instant};
 
 mod common;
-use common::{evompc, evompc_run, scratch};
+use common::{evompc, evompc_run, scratch, spawn_quiet};
 
 /// The shipped default job, real-time optimizer included, with its miss log in scratch.
 fn shipped_beam(name: &str, extra: &[(&str, &str)]) -> (PathBuf, PathBuf) {
@@ -108,13 +108,7 @@ fn a_normal_priority_process_answers_within_5_ms_beside_the_default_job() {
     let alone = echo.round_trips(1.5);
     let (cfg, _log) = shipped_beam("beside", &[]);
     let st = scratch("beside.json");
-    let mut daemon = evompc_run(&cfg, "7")
-        .arg("--stats-json")
-        .arg(&st)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut daemon = spawn_quiet(&cfg, "7", &st, &[]);
     std::thread::sleep(Duration::from_millis(800));
     let beside = echo.round_trips(5.0);
     assert!(daemon.wait().unwrap().success());

@@ -9,7 +9,7 @@ use std::time::Duration;
 use serde_json::Value;
 
 mod common;
-use common::{beam_config, evompc_run, kill, read_rows, scratch};
+use common::{beam_config, kill, read_rows, scratch, spawn_quiet};
 
 fn stats(path: &Path) -> Value {
     serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
@@ -29,20 +29,17 @@ fn config(name: &str, daemon_extra: &str) -> (std::path::PathBuf, std::path::Pat
 /// Runs the daemon for `seconds`, stops it with SIGSTOP for `held` from `at` on;
 /// returns the exit code.
 fn run_with_stop(cfg: &Path, seconds: &str, at: f64, held: f64, tel: &Path, st: &Path) -> i32 {
-    let mut child = evompc_run(cfg, seconds)
-        .arg("--telemetry")
-        .arg(tel)
-        .arg("--stats-json")
-        .arg(st)
-        .arg("--force")
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
+    let child = spawn_quiet(
+        cfg,
+        seconds,
+        st,
+        &["--telemetry".as_ref(), tel.as_os_str(), "--force".as_ref()],
+    );
     std::thread::sleep(Duration::from_secs_f64(at));
     kill(&child, libc::SIGSTOP);
     std::thread::sleep(Duration::from_secs_f64(held));
     kill(&child, libc::SIGCONT);
+    let mut child = child;
     child.wait().unwrap().code().unwrap_or(-1)
 }
 

@@ -15,7 +15,7 @@ use serde_json::Value;
 mod common;
 use common::{
     assert_rows_on_the_grid, beam_config, evompc, evompc_run, futex_calls, kill, read_rows,
-    scratch, servo_tid, strace_available,
+    scratch, servo_tid, spawn_quiet, strace_available,
 };
 
 fn stats(path: &Path) -> Value {
@@ -428,13 +428,7 @@ fn the_stop_reason_names_the_signal_that_asked_for_it() {
         (libc::SIGTERM, "SIGTERM"),
     ] {
         let st = scratch(&format!("signame-{name}.json"));
-        let mut child = evompc_run(&cfg, "30")
-            .arg("--stats-json")
-            .arg(&st)
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .unwrap();
+        let mut child = spawn_quiet(&cfg, "30", &st, &[]);
         std::thread::sleep(Duration::from_millis(800));
         kill(&child, sig);
         assert_eq!(child.wait().unwrap().code(), Some(0), "{name}");

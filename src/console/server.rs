@@ -494,48 +494,43 @@ fn tend(c: &mut Conn, now: Instant) {
     }
 }
 
-/// Reads and drops what a lingering client still sends; closes at its end.
-fn discard(c: &mut Conn) {
+/// Reads what the socket has without blocking, kept in `c.input` (up to the largest
+/// request) if `keep`, else dropped; `false` once the peer closed or failed (the
+/// connection is then marked closed).
+fn read_available(c: &mut Conn, keep: bool) -> bool {
     let mut buf = [0u8; 8192];
     loop {
         match c.stream.read(&mut buf) {
             Ok(0) => {
                 c.closed = true;
-                return;
+                return false;
+            }
+            Ok(n) if keep => {
+                c.input.extend_from_slice(&buf[..n]);
+                if c.input.len() > MAX_HEAD + MAX_BODY {
+                    return true;
+                }
             }
             Ok(_) => {}
             Err(e) if e.kind() == ErrorKind::Interrupted => {}
-            Err(e) if e.kind() == ErrorKind::WouldBlock => return,
+            Err(e) if e.kind() == ErrorKind::WouldBlock => return true,
             Err(_) => {
                 c.closed = true;
-                return;
+                return false;
             }
         }
     }
 }
 
+/// Reads and drops what a lingering client still sends; closes at its end.
+fn discard(c: &mut Conn) {
+    read_available(c, false);
+}
+
 /// Reads what is there; answers once the request is whole (or refuses it).
 fn read_request(c: &mut Conn, ctx: &mut Context) {
-    let mut buf = [0u8; 8192];
-    loop {
-        match c.stream.read(&mut buf) {
-            Ok(0) => {
-                c.closed = true;
-                return;
-            }
-            Ok(n) => {
-                c.input.extend_from_slice(&buf[..n]);
-                if c.input.len() > MAX_HEAD + MAX_BODY {
-                    break;
-                }
-            }
-            Err(e) if e.kind() == ErrorKind::WouldBlock => break,
-            Err(e) if e.kind() == ErrorKind::Interrupted => {}
-            Err(_) => {
-                c.closed = true;
-                return;
-            }
-        }
+    if !read_available(c, true) {
+        return;
     }
     let mut headers = [httparse::EMPTY_HEADER; 32];
     let mut req = httparse::Request::new(&mut headers);

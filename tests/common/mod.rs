@@ -146,6 +146,19 @@ pub fn evompc_run(cfg: &Path, seconds: &str) -> Command {
     c
 }
 
+/// `evompc run` for `seconds` with its statistics to `stats` (and `extra` arguments),
+/// stdout and stderr at /dev/null, started.
+pub fn spawn_quiet(cfg: &Path, seconds: &str, stats: &Path, extra: &[&std::ffi::OsStr]) -> Child {
+    evompc_run(cfg, seconds)
+        .arg("--stats-json")
+        .arg(stats)
+        .args(extra)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap()
+}
+
 /// Sends `sig` to a child process.
 pub fn kill(child: &Child, sig: i32) {
     // SAFETY: kill(2) on our own child's pid.
