@@ -2,49 +2,83 @@
 //! queue and a writer thread of its own, so that a stderr nobody drains (a full pipe)
 //! costs dropped lines, counted, and never a blocked logger or a stop that cannot finish.
 
-/// Logs to journald when systemd runs us with a journal (JOURNAL_STREAM is set), else
-/// to stderr; journald's absence is not an error. [`crate::App::run`] calls it; a program that
-/// drives `daemon::run_with` itself calls it first, or the daemon's log goes nowhere.
-/// A second call does nothing.
+/// Logs to stderr through a bounded queue and a writer thread. Under systemd (stderr
+/// connected to the journal: JOURNAL_STREAM is set) each line is the message behind a
+/// syslog priority prefix (`<3>` for an error), which the journal turns into the entry's
+/// priority and stamps itself; elsewhere it is a timestamped line, coloured at a
+/// terminal. [`crate::App::run`] calls it; a program that drives `daemon::run_with`
+/// itself calls it first, or the daemon's log goes nowhere. A second call does nothing.
 pub fn init_logging() {
     use tracing_subscriber::prelude::*;
     use tracing_subscriber::EnvFilter;
     let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
-    if std::env::var_os("JOURNAL_STREAM").is_some() {
-        if let Ok(journald) = tracing_journald::layer() {
-            let _ = tracing_subscriber::registry()
-                .with(filter)
-                .with(journald)
-                .try_init();
-            return;
-        }
-    }
-    // Colour only for a person at a terminal who has not opted out (no-color.org): a file,
-    // a pipe or the journal gets plain text.
-    use std::io::IsTerminal;
-    let ansi = std::io::stderr().is_terminal()
-        && std::env::var_os("NO_COLOR").is_none_or(|v| v.is_empty());
-    // Lines go through a bounded queue to a writer thread of their own: a stderr pipe that
-    // nobody drains costs dropped lines (counted), never a blocked logger or a stop that
-    // cannot finish.
+    // Lines go through a bounded queue to a writer thread of their own: a stderr pipe (or
+    // a journal) that nobody drains costs dropped lines (counted), never a blocked logger
+    // or a stop that cannot finish. The journal's native socket would block the caller.
     let (writer, guard) = tracing_appender::non_blocking::NonBlockingBuilder::default()
         .lossy(true)
         .buffered_lines_limit(LOG_QUEUE_LINES)
         .thread_name("evompc-stderr")
         .finish(std::io::stderr());
     let dropped = writer.error_counter();
-    let installed = tracing_subscriber::registry()
-        .with(filter)
-        .with(
-            tracing_subscriber::fmt::layer()
-                .with_writer(writer)
-                .with_ansi(ansi)
-                .with_target(false),
-        )
-        .try_init()
-        .is_ok();
+    let installed = if std::env::var_os("JOURNAL_STREAM").is_some() {
+        tracing_subscriber::registry()
+            .with(filter)
+            .with(
+                tracing_subscriber::fmt::layer()
+                    .with_writer(writer)
+                    .with_ansi(false)
+                    .event_format(JournalLine),
+            )
+            .try_init()
+    } else {
+        // Colour only for a person at a terminal who has not opted out (no-color.org): a
+        // file or a pipe gets plain text.
+        use std::io::IsTerminal;
+        let ansi = std::io::stderr().is_terminal()
+            && std::env::var_os("NO_COLOR").is_none_or(|v| v.is_empty());
+        tracing_subscriber::registry()
+            .with(filter)
+            .with(
+                tracing_subscriber::fmt::layer()
+                    .with_writer(writer)
+                    .with_ansi(ansi)
+                    .with_target(false),
+            )
+            .try_init()
+    }
+    .is_ok();
     if installed {
         let _ = LOG_WRITER.set(std::sync::Mutex::new(Some((guard, dropped))));
+    }
+}
+
+/// A line for the journal's stream: `<priority>message fields`, no timestamp (the journal
+/// stamps each entry) and no level word (the priority carries it).
+struct JournalLine;
+
+impl<S, N> tracing_subscriber::fmt::FormatEvent<S, N> for JournalLine
+where
+    S: tracing::Subscriber + for<'a> tracing_subscriber::registry::LookupSpan<'a>,
+    N: for<'a> tracing_subscriber::fmt::FormatFields<'a> + 'static,
+{
+    fn format_event(
+        &self,
+        ctx: &tracing_subscriber::fmt::FmtContext<'_, S, N>,
+        mut writer: tracing_subscriber::fmt::format::Writer<'_>,
+        event: &tracing::Event<'_>,
+    ) -> std::fmt::Result {
+        use tracing::Level;
+        // sd-daemon(3) priorities: err, warning, info, debug.
+        let priority = match *event.metadata().level() {
+            Level::ERROR => 3,
+            Level::WARN => 4,
+            Level::INFO => 6,
+            Level::DEBUG | Level::TRACE => 7,
+        };
+        write!(writer, "<{priority}>")?;
+        ctx.field_format().format_fields(writer.by_ref(), event)?;
+        writeln!(writer)
     }
 }
 

@@ -436,3 +436,26 @@ fn the_stop_reason_names_the_signal_that_asked_for_it() {
         assert_eq!(s["stop"]["reason"], format!("signal {name}"), "{s}");
     }
 }
+
+#[test]
+fn under_systemd_every_log_line_carries_its_syslog_priority() {
+    let (cfg, _log) = beam_config("journal", "");
+    let out = evompc_run(&cfg, "0.5")
+        .env("JOURNAL_STREAM", "8:12345")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.lines().count() >= 2, "{err}");
+    for l in err.lines() {
+        assert!(
+            ["<3>", "<4>", "<6>", "<7>"]
+                .iter()
+                .any(|p| l.starts_with(p)),
+            "a line the journal would file without its priority: {l}"
+        );
+    }
+    assert!(err.contains("<6>servo stopped at t = 0.500 s"), "{err}");
+}
