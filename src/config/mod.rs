@@ -299,7 +299,7 @@ impl Config {
         }
         let seed = raw.run.seed.unwrap_or(1);
         let driver = driver_spec(&raw, src, &plant, timing.servo_period, seed)?;
-        let daemon = daemon_spec(&raw, src, timing.servo_period, &driver)?;
+        let daemon = daemon_spec(&raw, src, &timing, &driver)?;
         let cfg = Config {
             path: path.to_path_buf(),
             text: src.text.into(),
@@ -641,12 +641,12 @@ fn board(
 fn daemon_spec(
     raw: &RawConfig,
     src: &Source<'_>,
-    servo_period: f64,
+    timing: &Timing,
     driver: &DriverSpec,
 ) -> Result<DaemonSpec, ConfigError> {
     let d = &raw.daemon;
-    let (stall_after, stall_stop) = stall_bounds(d, src, servo_period, driver)?;
-    let (optimizer_duty, optimizer_slice) = optimizer_slices(d, src, servo_period)?;
+    let (stall_after, stall_stop) = stall_bounds(d, src, timing, driver)?;
+    let (optimizer_duty, optimizer_slice) = optimizer_slices(d, src, timing.servo_period)?;
     // 0 means "no real-time priority", which is also the default.
     let servo_priority = d.servo_priority.map(|v| v.0).filter(|&v| v > 0);
     // Measured under load (docs/daemon.md): at normal priority a starved optimizer had 32
@@ -705,18 +705,21 @@ fn daemon_spec(
 
 /// `stall_after` and `stall_stop`: a stall must be told from an ordinary overrun (more
 /// than two periods), and seen before the board's own watchdog trips, or the first thing
-/// the rig knows of it is a motor cut by the board.
+/// the rig knows of it is a motor cut by the board. By default it is ten servo periods or
+/// half a sample period, whichever is longer: a shorter gap cannot skip a sample, so the
+/// outer loop's timeline holds, and the servo accounts for it as for any overrun.
 fn stall_bounds(
     d: &raw::RawDaemon,
     src: &Source<'_>,
-    servo_period: f64,
+    timing: &Timing,
     driver: &DriverSpec,
 ) -> Result<(f64, Option<f64>), ConfigError> {
+    let servo_period = timing.servo_period;
     let watchdog = match &driver.board {
         Board::Odrive(o) => Some(o.watchdog_timeout),
         Board::Sim => None,
     };
-    let default = STALL_AFTER_PERIODS * servo_period;
+    let default = (STALL_AFTER_PERIODS * servo_period).max(0.5 * timing.sample_period());
     let default = watchdog.map_or(default, |w| default.min(0.5 * w));
     let after = match &d.stall_after {
         Some(v) => {

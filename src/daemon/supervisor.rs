@@ -177,8 +177,14 @@ impl Watchdog {
     /// From `WATCHDOG_USEC`, if systemd set it; a heartbeat older than `stall_after` is
     /// a stall.
     pub fn from_env(stall_after: Duration) -> Self {
+        Self::new(sd_notify::watchdog_enabled().map(|wd| wd / 2), stall_after)
+    }
+
+    /// Pings every `every` (none: no watchdog) while the heartbeat is younger than
+    /// `stall_after`.
+    pub fn new(every: Option<Duration>, stall_after: Duration) -> Self {
         Watchdog {
-            every: sd_notify::watchdog_enabled().map(|wd| wd / 2),
+            every,
             // The supervisor looks every 20 ms: a shorter bound would see stalls that are not.
             stall_after: stall_after.max(Duration::from_millis(40)),
             beat: 0,
@@ -188,8 +194,9 @@ impl Watchdog {
         }
     }
 
-    /// Looks at the heartbeat; pings if due and the servo is not stalled.
-    pub fn step(&mut self, heartbeat: &AtomicU64) {
+    /// Looks at the heartbeat; pings if due and the servo is not stalled. Returns whether
+    /// it pinged.
+    pub fn step(&mut self, heartbeat: &AtomicU64) -> bool {
         let beat = heartbeat.load(Ordering::Relaxed);
         let now = Instant::now();
         if beat != self.beat {
@@ -209,11 +216,20 @@ impl Watchdog {
                 if self.every.is_some() { "; systemd's watchdog is no longer fed" } else { "" }
             );
         }
-        let Some(every) = self.every else { return };
+        let Some(every) = self.every else {
+            return false;
+        };
         if !stalled && now.saturating_duration_since(self.last_ping) >= every {
             let _ = sd_notify::notify(&[sd_notify::NotifyState::Watchdog]);
             self.last_ping = now;
+            return true;
         }
+        false
+    }
+
+    /// Whether the last look found the servo stalled.
+    pub fn stalled(&self) -> bool {
+        self.warned
     }
 }
 
@@ -222,4 +238,32 @@ pub fn thread_died(shared: &Shared, why: &'static str) -> &'static str {
     tracing::error!("{why}; stopping safely");
     shared.request_stop();
     why
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_watchdog_is_fed_only_while_the_servo_ticks() {
+        let beat = AtomicU64::new(1);
+        let mut wd = Watchdog::new(Some(Duration::ZERO), Duration::from_millis(40));
+        let mut pings = 0;
+        for _ in 0..5 {
+            beat.fetch_add(1, Ordering::Relaxed);
+            pings += usize::from(wd.step(&beat));
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        assert_eq!(pings, 5, "a ticking servo feeds it at every look");
+        std::thread::sleep(Duration::from_millis(60));
+        assert!(
+            !wd.step(&beat),
+            "a heartbeat older than stall_after gets no ping"
+        );
+        assert!(wd.stalled());
+        assert!(!wd.step(&beat));
+        beat.fetch_add(1, Ordering::Relaxed);
+        assert!(wd.step(&beat), "fed again once it ticks");
+        assert!(!wd.stalled());
+    }
 }
