@@ -400,3 +400,49 @@ fn the_optimizers_do_not_allocate_over_a_hundred_generations() {
         }
     }
 }
+
+#[test]
+fn the_exact_gradient_does_not_allocate() {
+    use evompc::config::ControllerSpec;
+    use evompc::mpc::problem::Start;
+    for name in [
+        "beam-mbpc.toml",
+        "beam-shaper.toml",
+        "robot-mpc.toml",
+        "beam.toml",
+    ] {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("config")
+            .join(name);
+        let cfg = Config::load(&path).unwrap();
+        let ControllerSpec::Mpc(spec) = &cfg.controller else {
+            panic!("{name} has no MPC");
+        };
+        let mut p = spec.problem(cfg.timing.sample_period()).unwrap();
+        let n = p.model().state_dim();
+        let start = Start {
+            x: vec![0.05; n],
+            u_prev: vec![0.0; p.inputs()],
+            t: 0.0,
+            tau_prev: vec![0.0; p.model().input_dim()],
+            output_offset: vec![0.0; spec.cost.track.len()],
+        };
+        let du = vec![0.1; p.genes()];
+        let mut grad = vec![0.0; p.genes()];
+        COUNT.with(|n| n.set(0));
+        COUNTING.with(|c| c.set(true));
+        for _ in 0..10 {
+            p.gradient(&du, &start, &mut grad).unwrap();
+        }
+        COUNTING.with(|c| c.set(false));
+        assert_eq!(
+            COUNT.with(|n| n.get()),
+            0,
+            "{name}: allocations in the gradient"
+        );
+        assert!(
+            grad.iter().any(|g| *g != 0.0),
+            "{name}: a gradient was computed"
+        );
+    }
+}

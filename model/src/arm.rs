@@ -127,6 +127,46 @@ impl Model for TwoLinkArm {
         dx[2] = (m22 * r1 - m12 * r2) / det;
         dx[3] = (m11 * r2 - m12 * r1) / det;
     }
+    fn derivative_vjp(
+        &self,
+        x: &[f64],
+        u: &[f64],
+        v: &[f64],
+        gx: &mut [f64],
+        gu: &mut [f64],
+    ) -> bool {
+        // q̈ = M(φ)⁻¹ (u − C): μ = M⁻¹ w, wᵀ ∂q̈/∂z = μᵀ (∂u/∂z − ∂C/∂z − ∂M/∂z q̈).
+        let (_, b5, b6, b7) = self.params.betas();
+        let (phi, thd, phd) = (x[1], x[2], x[3]);
+        let (s, c) = phi.sin_cos();
+        let m11 = b5 + 2.0 * b6 * c + b7;
+        let m12 = b6 * c + b7;
+        let m22 = b7;
+        let c1 = -b6 * phd * (2.0 * thd + phd) * s;
+        let c2 = b6 * thd * thd * s;
+        let (r1, r2) = (u[0] - c1, u[1] - c2);
+        let det = m11 * m22 - m12 * m12;
+        let a = (m22 * r1 - m12 * r2) / det;
+        let b = (m11 * r2 - m12 * r1) / det;
+        let (w1, w2) = (v[2], v[3]);
+        let mu1 = (m22 * w1 - m12 * w2) / det;
+        let mu2 = (m11 * w2 - m12 * w1) / det;
+        // ∂C/∂(φ, θ̇, φ̇); nothing depends on θ.
+        let dc1 = [
+            -b6 * phd * (2.0 * thd + phd) * c,
+            -2.0 * b6 * phd * s,
+            -b6 * (2.0 * thd + 2.0 * phd) * s,
+        ];
+        let dc2 = [b6 * thd * thd * c, 2.0 * b6 * thd * s, 0.0];
+        // ∂M/∂φ: m11' = −2 β6 sin φ, m12' = −β6 sin φ, m22' = 0.
+        let (dm11, dm12) = (-2.0 * b6 * s, -b6 * s);
+        gx[1] += -mu1 * (dc1[0] + dm11 * a + dm12 * b) - mu2 * (dc2[0] + dm12 * a);
+        gx[2] += v[0] - mu1 * dc1[1] - mu2 * dc2[1];
+        gx[3] += v[1] - mu1 * dc1[2] - mu2 * dc2[2];
+        gu[0] += mu1;
+        gu[1] += mu2;
+        true
+    }
     fn output_names(&self) -> &[&'static str] {
         &["x", "y"]
     }
@@ -134,6 +174,15 @@ impl Model for TwoLinkArm {
         let (px, py) = self.params.forward_kinematics(x[0], x[1]);
         out[0] = px;
         out[1] = py;
+    }
+    fn outputs_vjp(&self, x: &[f64], v: &[f64], gx: &mut [f64]) -> bool {
+        let p = &self.params;
+        let (s1, c1) = x[0].sin_cos();
+        let (s12, c12) = (x[0] + x[1]).sin_cos();
+        // x = l1 cos θ + l2 cos(θ+φ), y = l1 sin θ + l2 sin(θ+φ).
+        gx[0] += v[0] * (-p.l1 * s1 - p.l2 * s12) + v[1] * (p.l1 * c1 + p.l2 * c12);
+        gx[1] += v[0] * (-p.l2 * s12) + v[1] * (p.l2 * c12);
+        true
     }
     fn energy(&self, x: &[f64]) -> Option<f64> {
         let m = self.params.mass_matrix(x[1]);

@@ -67,6 +67,18 @@ impl BeamParams {
             + self.k1 * theta
             + self.c1d * theta_dot
     }
+
+    /// ∂C1/∂(θ, φ, θ̇, φ̇), given sin φ and cos φ.
+    #[inline]
+    fn c1_partials(&self, s: f64, c: f64, thd: f64, phd: f64) -> [f64; 4] {
+        let mll = self.m * self.l * self.big_l;
+        [
+            self.k1,
+            (2.0 * mll * phd * thd + mll * phd * phd) * c,
+            2.0 * mll * phd * s + self.c1d,
+            2.0 * mll * thd * s + 2.0 * mll * phd * s,
+        ]
+    }
 }
 
 /// The full plant 1, state `[θ, φ, θ̇, φ̇]`, input the motor torque τ (N·m).
@@ -136,6 +148,38 @@ impl Model for BeamPendulum {
         dx[1] = x[3];
         dx[2] = a;
         dx[3] = b;
+    }
+    fn derivative_vjp(
+        &self,
+        x: &[f64],
+        u: &[f64],
+        v: &[f64],
+        gx: &mut [f64],
+        gu: &mut [f64],
+    ) -> bool {
+        // q̈ = B(φ)⁻¹ (τ − C): for an adjoint w of q̈, μ = B⁻¹ w (B is symmetric) and
+        // wᵀ ∂q̈/∂z = μᵀ (∂τ/∂z − ∂C/∂z − ∂B/∂z q̈).
+        let p = &self.params;
+        let (s, c) = x[1].sin_cos();
+        let (a, b) = self.accelerations(x[0], s, c, x[2], x[3], u[0]);
+        let (b11, b12, b22) = p.mass_entries(c);
+        let mll = p.m * p.l * p.big_l;
+        let det = b11 * b22 - b12 * b12;
+        let (w1, w2) = (v[2], v[3]);
+        let mu1 = (b22 * w1 - b12 * w2) / det;
+        let mu2 = (b11 * w2 - b12 * w1) / det;
+        let dc1 = p.c1_partials(s, c, x[2], x[3]);
+        // C2 = −mll θ̇² sin φ + C2d φ̇ + Ccou sgn(φ̇); the sign's subgradient is zero.
+        let dc2 = [0.0, -mll * x[2] * x[2] * c, -2.0 * mll * x[2] * s, p.c2d];
+        // ∂B/∂φ: b11' = 2 mll sin φ, b12' = mll sin φ, b22' = 0.
+        let (db11, db12) = (2.0 * mll * s, mll * s);
+        // dx[0] = θ̇ and dx[1] = φ̇ pass their adjoints to the rates.
+        gx[0] += -mu1 * dc1[0] - mu2 * dc2[0];
+        gx[1] += -mu1 * (dc1[1] + db11 * a + db12 * b) - mu2 * (dc2[1] + db12 * a);
+        gx[2] += v[0] - mu1 * dc1[2] - mu2 * dc2[2];
+        gx[3] += v[1] - mu1 * dc1[3] - mu2 * dc2[3];
+        gu[0] += mu2;
+        true
     }
     fn energy(&self, x: &[f64]) -> Option<f64> {
         let b = self.params.mass_matrix(x[1]);
@@ -209,6 +253,31 @@ impl Model for BeamReduced {
         dx[1] = x[3];
         dx[2] = self.theta_accel(x[0], s, c, x[2], x[3], u[0]);
         dx[3] = u[0];
+    }
+    fn derivative_vjp(
+        &self,
+        x: &[f64],
+        u: &[f64],
+        v: &[f64],
+        gx: &mut [f64],
+        gu: &mut [f64],
+    ) -> bool {
+        // b11 θ̈ = −C1 − b12 φ̈_d: with μ = w / b11 for the adjoint w of θ̈,
+        // w ∂θ̈/∂z = −μ (∂C1/∂z + ∂b12/∂z φ̈_d + ∂b11/∂z θ̈).
+        let p = &self.params;
+        let (s, c) = x[1].sin_cos();
+        let a = self.theta_accel(x[0], s, c, x[2], x[3], u[0]);
+        let (b11, b12, _) = p.mass_entries(c);
+        let mll = p.m * p.l * p.big_l;
+        let mu = v[2] / b11;
+        let dc1 = p.c1_partials(s, c, x[2], x[3]);
+        let (db11, db12) = (2.0 * mll * s, mll * s);
+        gx[0] += -mu * dc1[0];
+        gx[1] += -mu * (dc1[1] + db12 * u[0] + db11 * a);
+        gx[2] += v[0] - mu * dc1[2];
+        gx[3] += v[1] - mu * dc1[3];
+        gu[0] += -mu * b12 + v[3];
+        true
     }
     fn boxed_clone(&self) -> Box<dyn Model> {
         Box::new(*self)

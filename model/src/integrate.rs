@@ -128,3 +128,95 @@ pub fn rk4_step_fixed<M: Model + ?Sized, const N: usize>(
         x[i] += h6 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
     }
 }
+
+/// Reverse mode through RK4 steps, with scratch allocated once: the adjoint of one step
+/// from the model's [`Model::derivative_vjp`] at the four stage points.
+#[derive(Debug, Clone)]
+pub struct Rk4Vjp {
+    /// Stage points x + h/2 k1, x + h/2 k2, x + h k3.
+    z: [Vec<f64>; 3],
+    /// Stage slopes k1, k2, k3.
+    k: [Vec<f64>; 3],
+    /// Adjoints of k1..k4.
+    kb: [Vec<f64>; 4],
+    gz: Vec<f64>,
+}
+
+impl Rk4Vjp {
+    /// Scratch for a state of dimension `n`.
+    pub fn new(n: usize) -> Self {
+        let v = || vec![0.0; n];
+        Rk4Vjp {
+            z: [v(), v(), v()],
+            k: [v(), v(), v()],
+            kb: [v(), v(), v(), v()],
+            gz: v(),
+        }
+    }
+
+    /// One step of length `h` from `x` under `u`, backwards: `lx` holds ∂J/∂x⁺ of the
+    /// step's result and is replaced by ∂J/∂x; ∂J/∂u is added to `lu`. The stages are
+    /// recomputed from `x` with [`Rk4::step`]'s arithmetic. `false` (and nothing changed
+    /// but the scratch) if the model has no vector–Jacobian product.
+    pub fn step_back<M: Model + ?Sized>(
+        &mut self,
+        model: &M,
+        x: &[f64],
+        u: &[f64],
+        h: f64,
+        lx: &mut [f64],
+        lu: &mut [f64],
+    ) -> bool {
+        let n = x.len();
+        let [z2, z3, z4] = &mut self.z;
+        let [k1, k2, k3] = &mut self.k;
+        model.derivative(x, u, k1);
+        for i in 0..n {
+            z2[i] = x[i] + 0.5 * h * k1[i];
+        }
+        model.derivative(z2, u, k2);
+        for i in 0..n {
+            z3[i] = x[i] + 0.5 * h * k2[i];
+        }
+        model.derivative(z3, u, k3);
+        for i in 0..n {
+            z4[i] = x[i] + h * k3[i];
+        }
+        let [kb1, kb2, kb3, kb4] = &mut self.kb;
+        let h6 = h / 6.0;
+        for i in 0..n {
+            kb1[i] = h6 * lx[i];
+            kb2[i] = 2.0 * h6 * lx[i];
+            kb3[i] = 2.0 * h6 * lx[i];
+            kb4[i] = h6 * lx[i];
+        }
+        // lx keeps the identity part of x⁺ = x + …; each stage adds its share.
+        let gz = &mut self.gz;
+        gz.iter_mut().for_each(|g| *g = 0.0);
+        if !model.derivative_vjp(z4, u, kb4, gz, lu) {
+            return false;
+        }
+        for i in 0..n {
+            lx[i] += gz[i];
+            kb3[i] += h * gz[i];
+        }
+        gz.iter_mut().for_each(|g| *g = 0.0);
+        model.derivative_vjp(z3, u, kb3, gz, lu);
+        for i in 0..n {
+            lx[i] += gz[i];
+            kb2[i] += 0.5 * h * gz[i];
+        }
+        gz.iter_mut().for_each(|g| *g = 0.0);
+        model.derivative_vjp(z2, u, kb2, gz, lu);
+        for i in 0..n {
+            lx[i] += gz[i];
+            kb1[i] += 0.5 * h * gz[i];
+        }
+        gz.iter_mut().for_each(|g| *g = 0.0);
+        model.derivative_vjp(x, u, kb1, gz, lu);
+        for i in 0..n {
+            lx[i] += gz[i];
+        }
+        true
+    }
+}

@@ -20,7 +20,7 @@ pub mod linear;
 
 pub use arm::{ArmParams, TwoLinkArm};
 pub use beam::{BeamParams, BeamPendulum, BeamReduced};
-pub use integrate::Rk4;
+pub use integrate::{Rk4, Rk4Vjp};
 
 use std::fmt::Debug;
 
@@ -49,6 +49,27 @@ pub trait Model: Send + Sync + Debug {
     }
     /// Writes the derived outputs named by [`Model::output_names`] into `out`.
     fn outputs(&self, _x: &[f64], _out: &mut [f64]) {}
+    /// The vector–Jacobian product of the derivative at `(x, u)`: adds `vᵀ ∂f/∂x` to `gx`
+    /// and `vᵀ ∂f/∂u` to `gu` (`v` has the state dimension) and returns `true`; a model
+    /// without it returns `false`, and the optimizers then difference its rollouts
+    /// instead. A friction sign or another kink contributes its zero subgradient. Must
+    /// not allocate.
+    fn derivative_vjp(
+        &self,
+        _x: &[f64],
+        _u: &[f64],
+        _v: &[f64],
+        _gx: &mut [f64],
+        _gu: &mut [f64],
+    ) -> bool {
+        false
+    }
+    /// The vector–Jacobian product of [`Model::outputs`] at `x`: adds `vᵀ ∂y/∂x` to `gx`
+    /// and returns `true`, or `false` without it (the default, also right for a model with
+    /// no derived outputs only if nothing tracks one). Must not allocate.
+    fn outputs_vjp(&self, _x: &[f64], _v: &[f64], _gx: &mut [f64]) -> bool {
+        false
+    }
     /// Units of the state entries, in order (`"rad"`, `"m"`, `"rad/s"`…), for summaries
     /// and errors; empty (no unit printed) by default.
     fn state_units(&self) -> &[&'static str] {

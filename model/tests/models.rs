@@ -137,3 +137,96 @@ fn reduced_model_matches_full_model_when_pendulum_tracks() {
     assert_eq!(dx_red[3], 0.0);
     assert!(dx_full[2].is_finite());
 }
+
+/// vᵀ ∂(RK4 step)/∂(x, u) by central differences.
+fn step_vjp_by_differences(
+    m: &dyn Model,
+    x: &[f64],
+    u: &[f64],
+    h: f64,
+    v: &[f64],
+) -> (Vec<f64>, Vec<f64>) {
+    let mut rk = Rk4::for_model(m);
+    let mut f = |x: &[f64], u: &[f64]| {
+        let mut y = x.to_vec();
+        rk.step(m, &mut y, u, h);
+        y.iter().zip(v).map(|(a, b)| a * b).sum::<f64>()
+    };
+    let eps = 1e-6;
+    let mut gx = vec![0.0; x.len()];
+    for i in 0..x.len() {
+        let (mut a, mut b) = (x.to_vec(), x.to_vec());
+        a[i] += eps;
+        b[i] -= eps;
+        gx[i] = (f(&a, u) - f(&b, u)) / (2.0 * eps);
+    }
+    let mut gu = vec![0.0; u.len()];
+    for i in 0..u.len() {
+        let (mut a, mut b) = (u.to_vec(), u.to_vec());
+        a[i] += eps;
+        b[i] -= eps;
+        gu[i] = (f(x, &a) - f(x, &b)) / (2.0 * eps);
+    }
+    (gx, gu)
+}
+
+fn assert_close(what: &str, exact: &[f64], diff: &[f64]) {
+    for (i, (e, d)) in exact.iter().zip(diff).enumerate() {
+        let scale = e.abs().max(d.abs()).max(1e-3);
+        assert!(
+            (e - d).abs() <= 1e-6 * scale,
+            "{what}[{i}]: exact {e}, central differences {d}"
+        );
+    }
+}
+
+#[test]
+fn the_step_vjp_of_every_built_in_model_equals_central_differences() {
+    use evompc_model::{BeamReduced, Rk4Vjp};
+    let beam = BeamParams {
+        c_cou: 0.01,
+        ..BeamParams::default()
+    };
+    let models: Vec<(Box<dyn Model>, f64)> = vec![
+        (Box::new(BeamPendulum::new(beam)), 0.001),
+        (Box::new(BeamReduced::new(BeamParams::default())), 0.04),
+        (Box::new(TwoLinkArm::new(ArmParams::default())), 0.02),
+    ];
+    let points: [[f64; 4]; 3] = [
+        [0.1, 0.3, -0.4, 0.7],
+        [-0.05, -1.2, 0.9, -0.3],
+        [0.02, 2.5, 0.2, 1.1],
+    ];
+    let v = [0.3, -1.1, 0.7, 0.45];
+    for (m, h) in &models {
+        for x in &points {
+            let u: Vec<f64> = (0..m.input_dim()).map(|i| 0.2 - 0.35 * i as f64).collect();
+            let mut lx = v.to_vec();
+            let mut lu = vec![0.0; u.len()];
+            let mut vjp = Rk4Vjp::new(4);
+            assert!(vjp.step_back(m.as_ref(), x, &u, *h, &mut lx, &mut lu));
+            let (gx, gu) = step_vjp_by_differences(m.as_ref(), x, &u, *h, &v);
+            assert_close(&format!("{} ∂/∂x at {x:?}", m.name()), &lx, &gx);
+            assert_close(&format!("{} ∂/∂u at {x:?}", m.name()), &lu, &gu);
+        }
+    }
+    // The arm's tip, a derived output.
+    let arm = TwoLinkArm::new(ArmParams::default());
+    let x = [0.4, 0.9, 0.0, 0.0];
+    let mut g = [0.0; 4];
+    assert!(arm.outputs_vjp(&x, &[0.6, -0.8], &mut g));
+    let y = |x: &[f64]| {
+        let mut o = [0.0; 2];
+        arm.outputs(x, &mut o);
+        0.6 * o[0] - 0.8 * o[1]
+    };
+    let eps = 1e-6;
+    let mut d = [0.0; 4];
+    for i in 0..4 {
+        let (mut a, mut b) = (x, x);
+        a[i] += eps;
+        b[i] -= eps;
+        d[i] = (y(&a) - y(&b)) / (2.0 * eps);
+    }
+    assert_close("arm tip", &g, &d);
+}

@@ -7,7 +7,7 @@
 
 use evompc_model::integrate::{rk4_step_fixed, substeps};
 use evompc_model::lanes::{rk4_step_lanes, LaneModel, Lanes, LANES};
-use evompc_model::{Builtin, Model, Rk4};
+use evompc_model::{Builtin, Model, Rk4, Rk4Vjp};
 
 use crate::servo::{saturate, PdSpec};
 use crate::task::rectangle;
@@ -93,6 +93,17 @@ impl Norm {
             Norm::Abs => e.abs(),
             Norm::Square => e * e,
         }
+    }
+}
+
+/// d‖e‖/de: sign(e) for |e| (0 at the kink), 2e for e².
+#[inline]
+fn norm_slope(norm: Norm, e: f64) -> f64 {
+    match norm {
+        Norm::Abs if e > 0.0 => 1.0,
+        Norm::Abs if e < 0.0 => -1.0,
+        Norm::Abs => 0.0,
+        Norm::Square => 2.0 * e,
     }
 }
 
@@ -304,6 +315,37 @@ pub struct Problem {
     du_lanes: Vec<f64>,
     /// Whether the EA evaluates in batches (`[mpc] batch`, where the model allows).
     batch: bool,
+    /// Reverse mode's scratch, where the model has a vector–Jacobian product.
+    adjoint: Option<Adjoint>,
+}
+
+/// What [`Problem::gradient`] keeps between its forward and backward passes, sized once.
+#[derive(Debug)]
+struct Adjoint {
+    rk: Rk4Vjp,
+    /// The state at the start of every RK4 sub-step, and after the last.
+    traj: Vec<f64>,
+    /// The model's input over each sample.
+    model_in: Vec<f64>,
+    /// Per sample and input, which piece of the inner loop's saturations was in force.
+    piece: Vec<Piece>,
+    /// ∂J/∂u(j), the absolute inputs, per sample.
+    du_of_u: Vec<f64>,
+    lx: Vec<f64>,
+    lmin: Vec<f64>,
+    ltau: Vec<f64>,
+    ly: Vec<f64>,
+}
+
+/// The piece of the predicted inner loop's saturated PD in force (its subgradient).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Piece {
+    /// The PD's own value.
+    Law,
+    /// Held to the previous torque ± the rate limit.
+    Rate,
+    /// At the amplitude limit.
+    Amplitude,
 }
 
 /// A problem that cannot be set up.
@@ -390,10 +432,52 @@ impl Problem {
             du: vec![0.0; acc],
             du_lanes: vec![0.0; LANES * acc],
             batch: false,
+            adjoint: None,
             blocks,
             offsets,
             cost,
-        })
+        }
+        .with_adjoint())
+    }
+
+    /// Reverse mode's scratch, if the model (and, for a tracked derived output, its
+    /// outputs) has vector–Jacobian products: probed once on a zero state.
+    fn with_adjoint(mut self) -> Self {
+        let model = self.pred.model.as_ref();
+        let (n, m) = (model.state_dim(), model.input_dim());
+        let (zx, zu) = (vec![0.0; n], vec![0.0; m]);
+        let (mut gx, mut gu) = (vec![0.0; n], vec![0.0; m]);
+        let mut ok = model.derivative_vjp(&zx, &zu, &zx, &mut gx, &mut gu);
+        if self
+            .cost
+            .track
+            .iter()
+            .any(|t| matches!(t.output, Output::Derived(_)))
+        {
+            let zy = vec![0.0; model.output_names().len()];
+            ok &= model.outputs_vjp(&zx, &zy, &mut gx);
+        }
+        if ok {
+            let (h, steps) = (self.horizon(), self.pred.steps.max(1));
+            self.adjoint = Some(Adjoint {
+                rk: Rk4Vjp::new(n),
+                traj: vec![0.0; (h * steps + 1) * n],
+                model_in: vec![0.0; h * m],
+                piece: vec![Piece::Law; h * m],
+                du_of_u: vec![0.0; h * self.blocks.len()],
+                lx: vec![0.0; n],
+                lmin: vec![0.0; m],
+                ltau: vec![0.0; m],
+                ly: vec![0.0; model.output_names().len()],
+            });
+        }
+        self
+    }
+
+    /// Whether [`Problem::gradient`] is exact (reverse mode through the model's
+    /// vector–Jacobian products) rather than unavailable.
+    pub fn has_exact_gradient(&self) -> bool {
+        self.adjoint.is_some()
     }
 
     /// Whether rollouts can be batched ([`Problem::rollout_batch`]): a built-in beam
@@ -629,6 +713,243 @@ impl Problem {
             } else {
                 0.0
             },
+        }
+    }
+
+    /// J of the increments `du_all` (block after block) from `start`, and its gradient
+    /// ∂J/∂Δu into `grad` by reverse mode: one forward pass that keeps every RK4
+    /// sub-step's state, then one backward pass through the cost terms, the RK4 stages
+    /// (the model's vector–Jacobian products), the predicted inner loop and the
+    /// accumulation u(j) = u(j−1) + Δu(j). At a kink (|e| = 0, a penalty's bound, a
+    /// saturation's corner, a friction sign) it takes one one-sided derivative, a
+    /// subgradient. `None` if the model has no vector–Jacobian product
+    /// ([`Problem::has_exact_gradient`]). Never allocates.
+    pub fn gradient(
+        &mut self,
+        du_all: &[f64],
+        start: &Start,
+        grad: &mut [f64],
+    ) -> Option<Evaluation> {
+        let mut adj = self.adjoint.take()?;
+        let ev = self.gradient_with(&mut adj, du_all, start, grad);
+        self.adjoint = Some(adj);
+        Some(ev)
+    }
+
+    fn gradient_with(
+        &mut self,
+        adj: &mut Adjoint,
+        du_all: &[f64],
+        start: &Start,
+        grad: &mut [f64],
+    ) -> Evaluation {
+        let ev = self.forward_keep(adj, du_all, start);
+        grad.iter_mut().for_each(|g| *g = 0.0);
+        if !ev.cost.is_finite() {
+            return ev;
+        }
+        let (n, m) = (self.x.len(), self.blocks.len());
+        let (horizon, steps, h) = (self.horizon(), self.pred.steps.max(1), self.pred.h);
+        let dof = self.pred.model.dof();
+        adj.lx.iter_mut().for_each(|v| *v = 0.0);
+        adj.ltau.iter_mut().for_each(|v| *v = 0.0);
+        for j in (1..=horizon).rev() {
+            if j >= self.cost.from {
+                let at = j * steps * n;
+                let x = &adj.traj[at..at + n];
+                self.cost_state_gradient(x, start, j, &mut adj.lx, &mut adj.ly);
+            }
+            adj.lmin.iter_mut().for_each(|v| *v = 0.0);
+            let min = &adj.model_in[(j - 1) * m..j * m];
+            for s in (0..steps).rev() {
+                let at = ((j - 1) * steps + s) * n;
+                adj.rk.step_back(
+                    self.pred.model.as_ref(),
+                    &adj.traj[at..at + n],
+                    min,
+                    h,
+                    &mut adj.lx,
+                    &mut adj.lmin,
+                );
+            }
+            let lu = &mut adj.du_of_u[(j - 1) * m..j * m];
+            match &self.pred.inner {
+                None => lu.copy_from_slice(&adj.lmin),
+                Some(inner) => {
+                    // τ(j) = sat(PD(sp, x(j−1)), τ(j−1)); the next sample's rate limit reads
+                    // τ(j) back, whose adjoint `ltau` carries.
+                    for (i, pd) in inner.pd.iter().enumerate() {
+                        let lt = adj.lmin[i] + adj.ltau[i];
+                        let (lsp, lprev) = match adj.piece[(j - 1) * m + i] {
+                            Piece::Law => {
+                                adj.lx[pd.channel] -= pd.kp * lt;
+                                adj.lx[dof + pd.channel] -= pd.kd * lt;
+                                (pd.kp * lt, 0.0)
+                            }
+                            Piece::Rate => (0.0, lt),
+                            Piece::Amplitude => (0.0, 0.0),
+                        };
+                        lu[i] = lsp;
+                        adj.ltau[i] = lprev;
+                    }
+                }
+            }
+        }
+        // u(j) = u_prev + Σ_{k ≤ j} Δu(k): ∂J/∂Δu(k) = Σ_{j ≥ k} ∂J/∂u(j), plus the
+        // increment terms.
+        for (i, b) in self.blocks.iter().enumerate() {
+            let off = self.offsets[i];
+            let mut suffix = 0.0;
+            for j in (0..b.horizon).rev() {
+                suffix += adj.du_of_u[j * m + i];
+                let du = du_all[off + j];
+                let mut g = suffix;
+                for t in self.cost.increments.iter().filter(|t| t.input == i) {
+                    g += t.weight * norm_slope(t.norm, du);
+                }
+                grad[off + j] = g;
+            }
+        }
+        ev
+    }
+
+    /// [`Problem::rollout_increments`]'s J, keeping what the backward pass needs.
+    fn forward_keep(&mut self, adj: &mut Adjoint, du_all: &[f64], start: &Start) -> Evaluation {
+        let (n, m) = (self.x.len(), self.blocks.len());
+        let (horizon, steps, h) = (self.horizon(), self.pred.steps.max(1), self.pred.h);
+        self.x.copy_from_slice(&start.x);
+        self.u.copy_from_slice(&start.u_prev);
+        self.tau.copy_from_slice(&start.tau_prev);
+        adj.traj[..n].copy_from_slice(&self.x);
+        let mut cost = 0.0;
+        let mut err = (0.0, 0usize);
+        if self.cost.from == 0 {
+            cost += self.cost_at(&start.x, start, 0, &mut err);
+        }
+        for j in 1..=horizon {
+            for i in 0..m {
+                let du = du_all[self.offsets[i] + j - 1];
+                self.u[i] += du;
+                for t in self.cost.increments.iter().filter(|t| t.input == i) {
+                    cost += t.weight * t.norm.apply(du);
+                }
+            }
+            let min = &mut adj.model_in[(j - 1) * m..j * m];
+            match &self.pred.inner {
+                None => min.copy_from_slice(&self.u),
+                Some(inner) => {
+                    let dof = self.pred.model.dof();
+                    for (i, pd) in inner.pd.iter().enumerate() {
+                        let raw = pd.kp * (self.u[i] - self.x[pd.channel])
+                            - pd.kd * self.x[dof + pd.channel];
+                        let (lo, hi) = (
+                            self.tau[i] - inner.step_limit[i],
+                            self.tau[i] + inner.step_limit[i],
+                        );
+                        let stepped = saturate(raw, lo, hi);
+                        let t = saturate(stepped, -inner.torque_limit[i], inner.torque_limit[i]);
+                        adj.piece[(j - 1) * m + i] = if t != stepped {
+                            Piece::Amplitude
+                        } else if stepped != raw {
+                            Piece::Rate
+                        } else {
+                            Piece::Law
+                        };
+                        self.tau[i] = t;
+                        min[i] = t;
+                    }
+                }
+            }
+            for s in 0..steps {
+                self.pred
+                    .rk
+                    .step(self.pred.model.as_ref(), &mut self.x, min, h);
+                let at = ((j - 1) * steps + s + 1) * n;
+                adj.traj[at..at + n].copy_from_slice(&self.x);
+            }
+            if j >= self.cost.from {
+                let x = std::mem::take(&mut self.x);
+                cost += self.cost_at(&x, start, j, &mut err);
+                self.x = x;
+            }
+        }
+        if !cost.is_finite() {
+            cost = f64::INFINITY;
+        }
+        Evaluation {
+            cost,
+            mean_abs_error: if err.1 > 0 { err.0 / err.1 as f64 } else { 0.0 },
+        }
+    }
+
+    /// The tracking and penalty terms at prediction sample `j`, state `x`; adds |e| to
+    /// `err` for Ē*.
+    fn cost_at(&mut self, x: &[f64], start: &Start, j: usize, err: &mut (f64, usize)) -> f64 {
+        if !self.y.is_empty() {
+            self.pred.model.outputs(x, &mut self.y);
+        }
+        let t = start.t + j as f64 * self.pred.ts;
+        let mut c = 0.0;
+        for (k, term) in self.cost.track.iter().enumerate() {
+            let e = self.error(term, k, x, start, t);
+            c += term.weight * term.norm.apply(e);
+            err.0 += e.abs();
+            err.1 += 1;
+        }
+        for p in &self.cost.penalties {
+            c += p.weight * (x[p.state].abs() - p.bound).max(0.0);
+        }
+        c
+    }
+
+    /// A tracking term's error at state `x` (outputs in `self.y`), time `t`.
+    fn error(&self, term: &TrackTerm, k: usize, x: &[f64], start: &Start, t: f64) -> f64 {
+        let yv = match term.output {
+            Output::State(i) => x[i],
+            Output::Derived(i) => self.y[i],
+        } + start.output_offset.get(k).copied().unwrap_or(0.0);
+        let e = yv - term.reference.at(t);
+        if term.wrap {
+            evompc_model::wrap_angle(e)
+        } else {
+            e
+        }
+    }
+
+    /// Adds ∂(tracking + penalties at sample j)/∂x to `lx`.
+    fn cost_state_gradient(
+        &mut self,
+        x: &[f64],
+        start: &Start,
+        j: usize,
+        lx: &mut [f64],
+        ly: &mut [f64],
+    ) {
+        if !self.y.is_empty() {
+            self.pred.model.outputs(x, &mut self.y);
+        }
+        let t = start.t + j as f64 * self.pred.ts;
+        ly.iter_mut().for_each(|v| *v = 0.0);
+        let mut derived = false;
+        for (k, term) in self.cost.track.iter().enumerate() {
+            // wrap() has slope 1 wherever it is continuous.
+            let slope = term.weight * norm_slope(term.norm, self.error(term, k, x, start, t));
+            match term.output {
+                Output::State(i) => lx[i] += slope,
+                Output::Derived(i) => {
+                    ly[i] += slope;
+                    derived = true;
+                }
+            }
+        }
+        if derived {
+            self.pred.model.outputs_vjp(x, ly, lx);
+        }
+        for p in &self.cost.penalties {
+            let v = x[p.state];
+            if v.abs() > p.bound {
+                lx[p.state] += p.weight * v.signum();
+            }
         }
     }
 

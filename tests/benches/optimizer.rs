@@ -1,6 +1,7 @@
 //! Optimizer throughput per shipped MPC configuration: rollouts per second (one cost
 //! evaluation of a chromosome over the horizon) and generations per second (one interval
-//! with K generations, heredity included). Run: `cargo bench --bench optimizer`.
+//! with K generations, heredity included), and the exact gradient beside a plain
+//! increments rollout (its cost in rollouts). Run: `cargo bench --bench optimizer`.
 
 // criterion_group! generates an undocumented public function.
 #![allow(missing_docs)]
@@ -90,5 +91,26 @@ fn deadline(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, rollouts, generations, deadline);
+/// The exact gradient (reverse mode) against one rollout of the same increments.
+fn gradient(c: &mut Criterion) {
+    let mut g = c.benchmark_group("gradient_vs_rollout");
+    for name in CONFIGS {
+        let (mut planner, snap) = setup(name);
+        let mut out = Schedule::with_capacity(planner.plan_len(), 4);
+        planner.plan(&snap, &Limits::generations(1), &mut out);
+        let start = planner.last_start().clone();
+        let p = planner.problem_mut();
+        let du = vec![0.05; p.genes()];
+        let mut grad = vec![0.0; p.genes()];
+        g.bench_function(format!("{name}/rollout"), |b| {
+            b.iter(|| p.rollout_increments(&du, &start, None))
+        });
+        g.bench_function(format!("{name}/gradient"), |b| {
+            b.iter(|| p.gradient(&du, &start, &mut grad))
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, rollouts, generations, deadline, gradient);
 criterion_main!(benches);
