@@ -90,6 +90,38 @@ impl TwoLinkArm {
     pub fn new(params: ArmParams) -> Self {
         TwoLinkArm { params }
     }
+
+    /// The terms of q̈ = M(φ)⁻¹ (u − C(q, q̇)) that the derivative and its
+    /// vector–Jacobian product share.
+    #[inline]
+    fn dynamics(&self, x: &[f64], u: &[f64]) -> ArmDynamics {
+        let (_, b5, b6, b7) = self.params.betas();
+        let (phi, thd, phd) = (x[1], x[2], x[3]);
+        let (s, c) = phi.sin_cos();
+        let m11 = b5 + 2.0 * b6 * c + b7;
+        let m12 = b6 * c + b7;
+        let m22 = b7;
+        let c1 = -b6 * phd * (2.0 * thd + phd) * s;
+        let c2 = b6 * thd * thd * s;
+        let (r1, r2) = (u[0] - c1, u[1] - c2);
+        let det = m11 * m22 - m12 * m12;
+        ArmDynamics {
+            s,
+            c,
+            m: [m11, m12, m22],
+            det,
+            qdd: [(m22 * r1 - m12 * r2) / det, (m11 * r2 - m12 * r1) / det],
+        }
+    }
+}
+
+/// sin φ, cos φ, the inertia entries m11, m12, m22, det M and q̈ at one point.
+struct ArmDynamics {
+    s: f64,
+    c: f64,
+    m: [f64; 3],
+    det: f64,
+    qdd: [f64; 2],
 }
 
 impl Model for TwoLinkArm {
@@ -112,20 +144,11 @@ impl Model for TwoLinkArm {
         2
     }
     fn derivative(&self, x: &[f64], u: &[f64], dx: &mut [f64]) {
-        let (_, b5, b6, b7) = self.params.betas();
-        let (phi, thd, phd) = (x[1], x[2], x[3]);
-        let (s, c) = phi.sin_cos();
-        let m11 = b5 + 2.0 * b6 * c + b7;
-        let m12 = b6 * c + b7;
-        let m22 = b7;
-        let c1 = -b6 * phd * (2.0 * thd + phd) * s;
-        let c2 = b6 * thd * thd * s;
-        let (r1, r2) = (u[0] - c1, u[1] - c2);
-        let det = m11 * m22 - m12 * m12;
-        dx[0] = thd;
-        dx[1] = phd;
-        dx[2] = (m22 * r1 - m12 * r2) / det;
-        dx[3] = (m11 * r2 - m12 * r1) / det;
+        let d = self.dynamics(x, u);
+        dx[0] = x[2];
+        dx[1] = x[3];
+        dx[2] = d.qdd[0];
+        dx[3] = d.qdd[1];
     }
     fn derivative_vjp(
         &self,
@@ -136,18 +159,15 @@ impl Model for TwoLinkArm {
         gu: &mut [f64],
     ) -> bool {
         // q̈ = M(φ)⁻¹ (u − C): μ = M⁻¹ w, wᵀ ∂q̈/∂z = μᵀ (∂u/∂z − ∂C/∂z − ∂M/∂z q̈).
-        let (_, b5, b6, b7) = self.params.betas();
-        let (phi, thd, phd) = (x[1], x[2], x[3]);
-        let (s, c) = phi.sin_cos();
-        let m11 = b5 + 2.0 * b6 * c + b7;
-        let m12 = b6 * c + b7;
-        let m22 = b7;
-        let c1 = -b6 * phd * (2.0 * thd + phd) * s;
-        let c2 = b6 * thd * thd * s;
-        let (r1, r2) = (u[0] - c1, u[1] - c2);
-        let det = m11 * m22 - m12 * m12;
-        let a = (m22 * r1 - m12 * r2) / det;
-        let b = (m11 * r2 - m12 * r1) / det;
+        let b6 = self.params.betas().2;
+        let (thd, phd) = (x[2], x[3]);
+        let ArmDynamics {
+            s,
+            c,
+            m: [m11, m12, m22],
+            det,
+            qdd: [a, b],
+        } = self.dynamics(x, u);
         let (w1, w2) = (v[2], v[3]);
         let mu1 = (m22 * w1 - m12 * w2) / det;
         let mu2 = (m11 * w2 - m12 * w1) / det;
