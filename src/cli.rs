@@ -739,7 +739,25 @@ fn check_config(file: &std::path::Path, cfg: &Config) -> anyhow::Result<u8> {
             outln!("[{table}] {}: {}", spec.kind, params.join(", "));
         }
     }
+    if let crate::config::ControllerSpec::Mpc(spec) = &cfg.controller {
+        let problem = spec
+            .problem(cfg.timing.sample_period())
+            .map_err(anyhow::Error::msg)?;
+        outln!("[mpc] gradient: {}", gradient_kind(&problem));
+    }
     Ok(0)
+}
+
+/// How the problem's gradient is had, for `check-config`.
+fn gradient_kind(problem: &crate::mpc::problem::Problem) -> String {
+    if problem.has_exact_gradient() {
+        "exact (reverse mode through the model's vector-Jacobian products)".into()
+    } else {
+        format!(
+            "forward differences (model {} has no derivative_vjp; docs/custom-plant.md)",
+            problem.model().name()
+        )
+    }
 }
 
 /// `evompc status`: `/schema` and `/stats` of a running console, as a few lines.

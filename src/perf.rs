@@ -359,6 +359,16 @@ pub fn optimizer(cfg: &Config, opts: &Options) -> Result<Value, PerfError> {
         "plain_rollouts_per_s": plain_rps,
         "problem_rollouts_per_s": problem_rps,
         "ea_rollouts_per_s": ea_rps,
+        // Whether a gradient of this problem is exact or differenced (the gradient and
+        // memetic optimizers, and PANOC in the peer benchmark, pay for it accordingly).
+        "gradient": if Planner::new(mpc, cfg.timing.sample_period(), 1)?
+            .problem_mut()
+            .has_exact_gradient()
+        {
+            "exact"
+        } else {
+            "differences"
+        },
         "ea_rollouts_per_s_per_thread": per_core,
         "ratio": per_core / plain_rps,
         "generations_per_s": gps,

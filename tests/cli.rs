@@ -154,6 +154,10 @@ fn bench_optimizer_prints_one_json_object_last_on_stdout() {
     positive(&v, &last, &scalar);
     assert_eq!(v["horizon"], 12);
     assert_eq!(v["threads"], 2);
+    assert_eq!(
+        v["gradient"], "exact",
+        "the arm has vector-Jacobian products"
+    );
     // The arm has no lanes: no batched figures, said as null rather than left out.
     assert!(v["batch_rollouts_per_s"].is_null(), "{last}");
     // A beam has them, beside the scalar ones.
