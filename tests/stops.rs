@@ -365,10 +365,16 @@ fn a_daemon_whose_stderr_is_a_full_pipe_still_stops_within_200_ms() {
         .unwrap()
         .replace("summary_interval = 10.0", "summary_interval = 1.0");
     std::fs::write(&cfg, text).unwrap();
+    // The same 2 s run with stderr at /dev/null, from spawn to exit: what a duration stop
+    // takes with nothing in its way.
+    let spawned = Instant::now();
+    let st = scratch("fullpipe-free.json");
+    let mut free = spawn_quiet(&cfg, "2.0", &st, &[]);
+    assert!(free.wait().unwrap().success());
+    let unhindered = spawned.elapsed();
     for stop in ["SIGTERM", "duration", "second SIGINT"] {
         let (_read_end, write_end) = full_pipe();
         let st = scratch("fullpipe.json");
-        // The duration ends the run while the test sleeps (start-up takes well under 0.5 s).
         let seconds = if stop == "duration" { "2.0" } else { "30" };
         let mut child = evompc_run(&cfg, seconds)
             .arg("--stats-json")
@@ -377,7 +383,10 @@ fn a_daemon_whose_stderr_is_a_full_pipe_still_stops_within_200_ms() {
             .stderr(Stdio::from(write_end))
             .spawn()
             .unwrap();
-        std::thread::sleep(Duration::from_millis(2500));
+        let spawned = Instant::now();
+        if stop != "duration" {
+            std::thread::sleep(Duration::from_millis(2500));
+        }
         let sent = Instant::now();
         match stop {
             "SIGTERM" => kill(&child, libc::SIGTERM),
@@ -402,11 +411,18 @@ fn a_daemon_whose_stderr_is_a_full_pipe_still_stops_within_200_ms() {
             let _ = child.kill();
             panic!("{stop}: still running 5 s later with a full stderr");
         };
-        let bound = match stop {
-            "duration" => Duration::from_millis(1000),
-            _ => Duration::from_millis(200),
-        };
-        assert!(took < bound, "{stop}: exit {took:?} after the stop");
+        if stop == "duration" {
+            let run = spawned.elapsed();
+            assert!(
+                run < unhindered + Duration::from_millis(200),
+                "a 2 s run took {run:?} with a full stderr, {unhindered:?} without"
+            );
+        } else {
+            assert!(
+                took < Duration::from_millis(200),
+                "{stop}: exit {took:?} after the stop"
+            );
+        }
         assert!(matches!(status.code(), Some(0 | 130)), "{stop}: {status}");
         if stop != "second SIGINT" {
             let s = stats(&st);
