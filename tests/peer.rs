@@ -22,6 +22,12 @@ fn panoc(starts: usize) -> OptimizerFactory {
     Box::new(move |p: &Problem| Box::new(panoc::Panoc::new(p, starts, 1)) as Box<dyn Optimizer>)
 }
 
+fn panoc_exact(starts: usize) -> OptimizerFactory {
+    Box::new(move |p: &Problem| {
+        Box::new(panoc::Panoc::new(p, starts, 1).with_exact_gradient(p)) as Box<dyn Optimizer>
+    })
+}
+
 fn run(text: &str, make: Option<OptimizerFactory>) -> Outcome {
     let cfg = Config::parse(text, Path::new("beam-mbpc.toml")).unwrap();
     let mut sim = Simulation::new(&cfg);
@@ -79,4 +85,44 @@ fn panoc_honours_the_rollout_budget_and_the_iteration_cap() {
     // At most 2 iterations per start, 4 starts.
     assert!(s.generations <= 8 && !s.deadline_hit, "{s:?}");
     assert!(out.len == planner.plan_len());
+}
+
+#[test]
+fn panoc_with_the_exact_gradient_damps_the_beam_and_charges_each_gradient() {
+    let t = text();
+    let free = run(
+        &t.replace("generations = 8", "generations = 1\nrollout_budget = 1"),
+        None,
+    );
+    let a = run(&t, Some(panoc_exact(2)));
+    assert!(
+        a.summary.mean_error < 0.7 * free.summary.mean_error,
+        "PANOC with the exact gradient {} against one rollout per interval {}",
+        a.summary.mean_error,
+        free.summary.mean_error
+    );
+    let cfg = Config::parse(&t, Path::new("beam-mbpc.toml")).unwrap();
+    let ControllerSpec::Mpc(spec) = &cfg.controller else {
+        panic!("an MPC config")
+    };
+    let mut planner =
+        Planner::with_optimizer(spec, cfg.timing.sample_period(), panoc_exact(1)).unwrap();
+    let mut snap = Snapshot::empty();
+    snap.x[0] = 0.1;
+    let mut out = Schedule::with_capacity(planner.plan_len(), 1);
+    let s = planner.plan(
+        &snap,
+        &Limits::generations(1000).with_max_rollouts(Some(150)),
+        &mut out,
+    );
+    assert!(s.rollouts <= 150 && s.deadline_hit, "{s:?}");
+    // Five iterations: a gradient is charged 4 rollouts, where differences cost 33.
+    snap.k = 1;
+    let s = planner.plan(&snap, &Limits::generations(5), &mut out);
+    assert!(s.generations <= 5 && !s.deadline_hit, "{s:?}");
+    assert!(
+        s.rollouts >= 4 && s.rollouts < 5 * 33,
+        "5 iterations took {} rollouts",
+        s.rollouts
+    );
 }

@@ -58,6 +58,8 @@ enum Method {
     Islands,
     MemeticIslands,
     Panoc(usize),
+    /// PANOC given the problem's exact gradient (reverse mode), `starts` starts.
+    PanocExact(usize),
 }
 
 impl Method {
@@ -70,6 +72,8 @@ impl Method {
             Method::MemeticIslands => "memetic, 2 islands".into(),
             Method::Panoc(1) => "PANOC, warm start".into(),
             Method::Panoc(s) => format!("PANOC, {s} starts"),
+            Method::PanocExact(1) => "PANOC, exact gradient, warm start".into(),
+            Method::PanocExact(s) => format!("PANOC, exact gradient, {s} starts"),
         }
     }
 }
@@ -93,7 +97,7 @@ impl Run {
 }
 
 /// The methods compared, in the order of the table and the legend.
-const RUNS: [Run; 10] = [
+const RUNS: [Run; 12] = [
     Run {
         method: Method::Ea,
         batched: false,
@@ -132,6 +136,14 @@ const RUNS: [Run; 10] = [
     },
     Run {
         method: Method::Panoc(4),
+        batched: false,
+    },
+    Run {
+        method: Method::PanocExact(1),
+        batched: false,
+    },
+    Run {
+        method: Method::PanocExact(4),
         batched: false,
     },
 ];
@@ -178,6 +190,9 @@ fn build(
             )
         }
         Method::Panoc(s) => Box::new(panoc::Panoc::new(problem, s, seed)),
+        Method::PanocExact(s) => {
+            Box::new(panoc::Panoc::new(problem, s, seed).with_exact_gradient(problem))
+        }
     }
 }
 
@@ -275,8 +290,8 @@ fn ladder(method: Method) -> &'static [u32] {
             &[1, 2, 4, 8, 16, 32, 64, 128]
         }
         Method::Grad => &[1, 2, 4, 8, 16, 32, 64],
-        Method::Panoc(1) => &[1, 2, 4, 8, 16, 32, 64, 128],
-        Method::Panoc(_) => &[1, 2, 4, 8, 16, 32],
+        Method::Panoc(1) | Method::PanocExact(1) => &[1, 2, 4, 8, 16, 32, 64, 128],
+        Method::Panoc(_) | Method::PanocExact(_) => &[1, 2, 4, 8, 16, 32],
     }
 }
 
@@ -362,6 +377,8 @@ fn quality_vs_time() {
             Method::Islands | Method::MemeticIslands => 3,
             Method::Panoc(1) => 4,
             Method::Panoc(_) => 6,
+            Method::PanocExact(1) => 5,
+            Method::PanocExact(_) => 7,
         };
         let series = |stroke| {
             Series::line(r.label(), curve.clone())
@@ -369,7 +386,7 @@ fn quality_vs_time() {
                 .coloured(colour)
         };
         match r.method {
-            Method::Panoc(_) => {
+            Method::Panoc(_) | Method::PanocExact(_) => {
                 for p in panels.iter_mut() {
                     p.series.push(series(Stroke::Marked));
                 }

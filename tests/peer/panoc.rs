@@ -1,10 +1,12 @@
 //! PANOC (crate `optimization_engine`, OpEn) as an evompc [`Optimizer`], for the peer
 //! benchmark and the quality-versus-time sweep: the same `Problem`, decision variables
 //! the increments Δu in the box ΔU±, amplitude bounds by the same projection the
-//! gradient baseline uses, the cost J of that projection. OpEn needs a gradient; the
-//! beam's model has no adjoint here, so it is forward differences on the `Problem`
-//! (one rollout per decision variable), the gradient baseline's own kind. Starts: the
-//! previous solution shifted (warm start), then `starts - 1` uniform random points.
+//! gradient baseline uses, the cost J of that projection. OpEn needs a gradient: forward
+//! differences on the `Problem` (one rollout per decision variable, the gradient
+//! baseline's own kind), or with [`Panoc::with_exact_gradient`] the problem's exact one
+//! (`Problem::gradient`, reverse mode), charged [`GRADIENT_ROLLOUTS`] rollouts like any
+//! evompc optimizer would be. Starts: the previous solution shifted (warm start), then
+//! `starts - 1` uniform random points.
 //!
 //! Invariant: the limits are honoured like evompc's optimizers do: `max_generations`
 //! is PANOC iterations per start, `max_rollouts` counts every cost evaluation, a deadline
@@ -19,9 +21,15 @@ use optimization_engine::constraints::Rectangle;
 use optimization_engine::panoc::{PANOCCache, PANOCOptimizer};
 use optimization_engine::{Problem as OpenProblem, SolverError};
 
+/// What one exact gradient is charged against a rollout budget: it measured 2.2 to 3.5
+/// rollouts on the shipped configurations (`cargo bench --bench optimizer --
+/// gradient_vs_rollout`); the next whole number above.
+pub const GRADIENT_ROLLOUTS: u32 = 4;
+
 /// PANOC with `starts` starting points per interval.
 pub struct Panoc {
     starts: usize,
+    exact: bool,
     z: Vec<f64>,
     u: Vec<f64>,
     best: Vec<f64>,
@@ -52,6 +60,7 @@ impl Panoc {
         let range = lo.iter().zip(&hi).map(|(l, h)| h - l).collect();
         Panoc {
             starts: starts.max(1),
+            exact: false,
             z: vec![0.0; g],
             u: vec![0.0; g],
             best: vec![0.0; g],
@@ -67,6 +76,12 @@ impl Panoc {
             best_cost: f64::INFINITY,
             best_err: 0.0,
         }
+    }
+
+    /// The same solver given the problem's exact gradient, where the model has one.
+    pub fn with_exact_gradient(mut self, problem: &Problem) -> Self {
+        self.exact = problem.has_exact_gradient();
+        self
     }
 
     fn uniform(&mut self) -> f64 {
@@ -154,7 +169,33 @@ impl Optimizer for Panoc {
                 *c = eval(z)?;
                 Ok(())
             };
+            let exact = self.exact;
             let gradient = |z: &[f64], g: &mut [f64]| -> Result<(), SolverError> {
+                if exact {
+                    if rollouts.get() > 0 && limits.spent(rollouts.get() + GRADIENT_ROLLOUTS - 1) {
+                        return Err(SolverError::Cost("the interval's limits are spent"));
+                    }
+                    let mut t = self.trial.borrow_mut();
+                    t.copy_from_slice(z);
+                    let mut p = problem_cell.borrow_mut();
+                    p.project(&mut t, &start.u_prev, pinned);
+                    let ev = p.gradient(&t, start, g).expect("an exact gradient");
+                    rollouts.set(rollouts.get() + GRADIENT_ROLLOUTS);
+                    let mut best = seen.borrow_mut();
+                    if ev.cost < best.0 {
+                        best.0 = ev.cost;
+                        best.1 = ev.mean_abs_error;
+                        best.2.copy_from_slice(&t);
+                    }
+                    // The cost is J of the projection: where it clipped (and on the
+                    // pinned samples) z has no effect.
+                    for v in 0..z.len() {
+                        if v % self.horizon < pinned || t[v] != z[v] {
+                            g[v] = 0.0;
+                        }
+                    }
+                    return Ok(());
+                }
                 let base = eval(z)?;
                 let mut zz = z.to_vec();
                 for v in 0..z.len() {
