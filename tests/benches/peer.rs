@@ -377,8 +377,9 @@ fn quality_vs_time() {
             Method::Islands | Method::MemeticIslands => 3,
             Method::Panoc(1) => 4,
             Method::Panoc(_) => 6,
-            Method::PanocExact(1) => 5,
-            Method::PanocExact(_) => 7,
+            // The same colour as the differenced PANOC, dashed: the same solver, exact.
+            Method::PanocExact(1) => 4,
+            Method::PanocExact(_) => 6,
         };
         let series = |stroke| {
             Series::line(r.label(), curve.clone())
@@ -386,9 +387,14 @@ fn quality_vs_time() {
                 .coloured(colour)
         };
         match r.method {
-            Method::Panoc(_) | Method::PanocExact(_) => {
+            Method::Panoc(_) => {
                 for p in panels.iter_mut() {
                     p.series.push(series(Stroke::Marked));
+                }
+            }
+            Method::PanocExact(_) => {
+                for p in panels.iter_mut() {
+                    p.series.push(series(Stroke::Dashed));
                 }
             }
             _ => panels[usize::from(r.batched)]
