@@ -42,23 +42,29 @@ fn run(text: &str, make: Option<OptimizerFactory>) -> Outcome {
     .unwrap()
 }
 
+/// A run of mbpc case A with one rollout per interval: the shifted plan kept, hardly
+/// control at all; what a damping optimizer must clearly beat.
+fn one_rollout_per_interval(t: &str) -> f64 {
+    run(
+        &t.replace("generations = 8", "generations = 1\nrollout_budget = 1"),
+        None,
+    )
+    .summary
+    .mean_error
+}
+
 #[test]
 fn panoc_damps_the_beam_in_evompcs_loop_and_repeats() {
     let t = text();
-    let free = run(
-        &t.replace("generations = 8", "generations = 1\nrollout_budget = 1"),
-        None,
-    );
+    let free = one_rollout_per_interval(&t);
     let a = run(&t, Some(panoc(2)));
     let b = run(&t, Some(panoc(2)));
     assert_eq!(a.rows, b.rows, "same seed, same run");
     assert!(a.plans.intervals >= 99, "{:?}", a.plans);
-    // One rollout per interval keeps the shifted plan: hardly control at all.
     assert!(
-        a.summary.mean_error < 0.7 * free.summary.mean_error,
-        "PANOC {} against one rollout per interval {}",
+        a.summary.mean_error < 0.7 * free,
+        "PANOC {} against one rollout per interval {free}",
         a.summary.mean_error,
-        free.summary.mean_error
     );
 }
 
@@ -90,16 +96,12 @@ fn panoc_honours_the_rollout_budget_and_the_iteration_cap() {
 #[test]
 fn panoc_with_the_exact_gradient_damps_the_beam_and_charges_each_gradient() {
     let t = text();
-    let free = run(
-        &t.replace("generations = 8", "generations = 1\nrollout_budget = 1"),
-        None,
-    );
+    let free = one_rollout_per_interval(&t);
     let a = run(&t, Some(panoc_exact(2)));
     assert!(
-        a.summary.mean_error < 0.7 * free.summary.mean_error,
-        "PANOC with the exact gradient {} against one rollout per interval {}",
+        a.summary.mean_error < 0.7 * free,
+        "PANOC with the exact gradient {} against one rollout per interval {free}",
         a.summary.mean_error,
-        free.summary.mean_error
     );
     let cfg = Config::parse(&t, Path::new("beam-mbpc.toml")).unwrap();
     let ControllerSpec::Mpc(spec) = &cfg.controller else {
