@@ -121,11 +121,6 @@ impl<E: EventSink> ControlLoop<E> {
         self
     }
 
-    /// Whether the loop is recovering from a stall or a reconnect.
-    pub fn recovering(&self) -> bool {
-        self.recovering
-    }
-
     /// On the wall clock: tick 0 is at monotonic time `origin_ns` (the outer controller
     /// derives its deadlines from it).
     pub fn start(&mut self, origin_ns: i64) {

@@ -131,7 +131,7 @@ pub struct DaemonSpec {
     /// A gap between two servo ticks longer than this (s) is a stall.
     pub stall_after: f64,
     /// A gap longer than this (s) stops the run safely (exit 7).
-    pub stall_stop: Option<f64>,
+    pub stall_stop: f64,
     /// A real-time optimizer computes at most this share of every slice, then sleeps for
     /// the rest, so normal-priority work on its CPU (the board's tty and USB kernel
     /// threads among it) waits at most one slice.
@@ -713,7 +713,7 @@ fn stall_bounds(
     src: &Source<'_>,
     timing: &Timing,
     driver: &DriverSpec,
-) -> Result<(f64, Option<f64>), ConfigError> {
+) -> Result<(f64, f64), ConfigError> {
     let servo_period = timing.servo_period;
     let watchdog = match &driver.board {
         Board::Odrive(o) => Some(o.watchdog_timeout),
@@ -756,7 +756,7 @@ fn stall_bounds(
         Some(v) => v.get_ref().0,
         None => STALL_STOP_DEFAULT.max(2.0 * after),
     };
-    Ok((after, Some(stop)))
+    Ok((after, stop))
 }
 
 /// `optimizer_duty` and `optimizer_slice`: how a real-time optimizer shares its CPU.

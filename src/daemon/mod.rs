@@ -362,7 +362,7 @@ fn stall_spec(cfg: &Config) -> crate::control::StallSpec {
     let ticks = |s: f64| (s / cfg.timing.servo_period).floor() as u64;
     crate::control::StallSpec {
         after_ticks: ticks(cfg.daemon.stall_after).max(2),
-        stop_ticks: cfg.daemon.stall_stop.map(ticks),
+        stop_ticks: Some(ticks(cfg.daemon.stall_stop)),
     }
 }
 

@@ -229,6 +229,32 @@ fn advance_lanes<M: LaneModel>(m: &M, x: &mut [Lanes; 4], u: &Lanes, steps: usiz
     }
 }
 
+impl InnerPrediction {
+    /// Input `i`'s torque from setpoint `sp`, the model state `x` (positions then rates,
+    /// `dof` each) and the previous torque: the PD on the model's own rates (it has no
+    /// sensor noise), held within the rate and amplitude limits; and which piece of
+    /// that saturation is in force.
+    #[inline]
+    fn torque(&self, i: usize, sp: f64, x: &[f64], tau_prev: f64, dof: usize) -> (f64, Piece) {
+        let pd = &self.pd[i];
+        let raw = pd.kp * (sp - x[pd.channel]) - pd.kd * x[dof + pd.channel];
+        let stepped = saturate(
+            raw,
+            tau_prev - self.step_limit[i],
+            tau_prev + self.step_limit[i],
+        );
+        let t = saturate(stepped, -self.torque_limit[i], self.torque_limit[i]);
+        let piece = if t != stepped {
+            Piece::Amplitude
+        } else if stepped != raw {
+            Piece::Rate
+        } else {
+            Piece::Law
+        };
+        (t, piece)
+    }
+}
+
 impl Predictor {
     /// Whether [`Predictor::advance_batch`] can run: a built-in beam (one input, four
     /// states) with or without the inner loop.
@@ -271,15 +297,8 @@ impl Predictor {
             None => self.model_in.copy_from_slice(sp),
             Some(inner) => {
                 let dof = self.model.dof();
-                for (i, pd) in inner.pd.iter().enumerate() {
-                    // The prediction uses the model's own rates: it has no sensor noise.
-                    let raw = pd.kp * (sp[i] - x[pd.channel]) - pd.kd * x[dof + pd.channel];
-                    let stepped = saturate(
-                        raw,
-                        tau[i] - inner.step_limit[i],
-                        tau[i] + inner.step_limit[i],
-                    );
-                    let t = saturate(stepped, -inner.torque_limit[i], inner.torque_limit[i]);
+                for i in 0..inner.pd.len() {
+                    let (t, _) = inner.torque(i, sp[i], x, tau[i], dof);
                     tau[i] = t;
                     self.model_in[i] = t;
                 }
@@ -685,14 +704,7 @@ impl Problem {
             }
             let t = start.t + j as f64 * self.pred.ts;
             for (k, term) in self.cost.track.iter().enumerate() {
-                let yv = match term.output {
-                    Output::State(i) => self.x[i],
-                    Output::Derived(i) => self.y[i],
-                } + start.output_offset.get(k).copied().unwrap_or(0.0);
-                let mut e = yv - term.reference.at(t);
-                if term.wrap {
-                    e = evompc_model::wrap_angle(e);
-                }
+                let e = self.error(term, k, &self.x, start, t);
                 track += term.weight * term.norm.apply(e);
                 err_sum += e.abs();
                 err_count += 1;
@@ -839,22 +851,9 @@ impl Problem {
                 None => min.copy_from_slice(&self.u),
                 Some(inner) => {
                     let dof = self.pred.model.dof();
-                    for (i, pd) in inner.pd.iter().enumerate() {
-                        let raw = pd.kp * (self.u[i] - self.x[pd.channel])
-                            - pd.kd * self.x[dof + pd.channel];
-                        let (lo, hi) = (
-                            self.tau[i] - inner.step_limit[i],
-                            self.tau[i] + inner.step_limit[i],
-                        );
-                        let stepped = saturate(raw, lo, hi);
-                        let t = saturate(stepped, -inner.torque_limit[i], inner.torque_limit[i]);
-                        adj.piece[(j - 1) * m + i] = if t != stepped {
-                            Piece::Amplitude
-                        } else if stepped != raw {
-                            Piece::Rate
-                        } else {
-                            Piece::Law
-                        };
+                    for i in 0..inner.pd.len() {
+                        let (t, piece) = inner.torque(i, self.u[i], &self.x, self.tau[i], dof);
+                        adj.piece[(j - 1) * m + i] = piece;
                         self.tau[i] = t;
                         min[i] = t;
                     }

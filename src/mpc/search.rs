@@ -92,11 +92,6 @@ impl Limits {
         self.cancel = Some(flag);
         self
     }
-    /// Adds a duty cycle.
-    pub fn with_duty(mut self, duty: Option<Duty>) -> Self {
-        self.duty = duty;
-        self
-    }
     /// Whether the deadline has passed or the search was cancelled. With a [`Duty`], a
     /// thread that has computed for its whole `run` first sleeps its `rest` (never past
     /// the deadline).
