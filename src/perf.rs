@@ -361,10 +361,7 @@ pub fn optimizer(cfg: &Config, opts: &Options) -> Result<Value, PerfError> {
         "ea_rollouts_per_s": ea_rps,
         // Whether a gradient of this problem is exact or differenced (the gradient and
         // memetic optimizers, and PANOC in the peer benchmark, pay for it accordingly).
-        "gradient": if Planner::new(mpc, cfg.timing.sample_period(), 1)?
-            .problem_mut()
-            .has_exact_gradient()
-        {
+        "gradient": if mpc.problem(cfg.timing.sample_period())?.has_exact_gradient() {
             "exact"
         } else {
             "differences"
