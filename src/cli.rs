@@ -744,6 +744,15 @@ fn check_config(file: &std::path::Path, cfg: &Config) -> anyhow::Result<u8> {
             .problem(cfg.timing.sample_period())
             .map_err(anyhow::Error::msg)?;
         outln!("[mpc] gradient: {}", gradient_kind(&problem));
+        outln!(
+            "[mpc] rollouts: {}",
+            match (problem.batched(), problem.batchable()) {
+                (true, _) => "batched (4 lanes, branch-free sin/cos)",
+                (false, true) => "scalar (batch = false in the file)",
+                (false, false) =>
+                    "scalar (batched rollouts exist for the built-in beam models only)",
+            }
+        );
     }
     Ok(0)
 }

@@ -168,8 +168,8 @@ fn register_font() {
     });
 }
 
-/// Colour-blind-safe palette (Okabe–Ito), in legend order.
-const PALETTE: [RGBColor; 7] = [
+/// Colour-blind-safe palette (Okabe–Ito, and a purple for an eighth series), in legend order.
+const PALETTE: [RGBColor; 8] = [
     RGBColor(0, 114, 178),
     RGBColor(213, 94, 0),
     RGBColor(0, 158, 115),
@@ -177,6 +177,7 @@ const PALETTE: [RGBColor; 7] = [
     RGBColor(230, 159, 0),
     RGBColor(86, 180, 233),
     RGBColor(0, 0, 0),
+    RGBColor(117, 112, 179),
 ];
 
 /// The range the finite values cover, widened by 5 % (and made non-empty).

@@ -9,13 +9,18 @@ use evompc::config::{Config, ControllerSpec};
 use evompc::mpc::planner::{Planner, Schedule, Snapshot};
 use evompc::mpc::Limits;
 
-fn planner(name: &str) -> (Planner, Snapshot) {
-    let cfg = Config::load(
-        Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("config")
-            .join(name),
-    )
-    .unwrap();
+/// The optimizers every test here runs.
+const OPTIMIZERS: [&str; 5] = ["ea", "grad", "memetic", "mppi", "cem"];
+
+fn planner_with(name: &str, optimizer: &str) -> (Planner, Snapshot) {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("config")
+        .join(name);
+    let text = std::fs::read_to_string(&path).unwrap().replace(
+        "optimizer = \"ea\"",
+        &format!("optimizer = \"{optimizer}\""),
+    );
+    let cfg = Config::parse(&text, &path).unwrap();
     let ControllerSpec::Mpc(spec) = &cfg.controller else {
         panic!("not an MPC config")
     };
@@ -28,9 +33,12 @@ fn planner(name: &str) -> (Planner, Snapshot) {
 }
 
 #[test]
-fn deadline_is_overrun_by_at_most_about_one_rollout() {
-    for name in ["beam-mbpc.toml", "beam-shaper.toml", "robot-mpc.toml"] {
-        let (mut p, mut snap) = planner(name);
+fn deadline_is_overrun_by_at_most_about_one_batch() {
+    for (name, opt) in ["beam-mbpc.toml", "beam-shaper.toml", "robot-mpc.toml"]
+        .into_iter()
+        .flat_map(|n| OPTIMIZERS.map(|o| (n, o)))
+    {
+        let (mut p, mut snap) = planner_with(name, opt);
         let mut out = Schedule::with_capacity(p.plan_len(), 4);
         // Time one rollout's worth: a full interval with a known count of rollouts.
         let t0 = Instant::now();
@@ -47,11 +55,47 @@ fn deadline_is_overrun_by_at_most_about_one_rollout() {
             assert!(st.best_cost.is_finite());
             assert!(st.rollouts >= 1);
         }
-        eprintln!("{name}: one rollout ≈ {per_rollout:?}, worst overrun {worst:?} over 50 calls");
-        // Generous: a loaded machine may preempt us for a few ms.
-        assert!(
-            worst < per_rollout * 2 + Duration::from_millis(20),
-            "{name}: overrun {worst:?}"
+        eprintln!(
+            "{name} {opt}: one rollout ≈ {per_rollout:?}, worst overrun {worst:?} over 50 calls"
         );
+        // The unit between two reads of the clock: a batch of 4 lanes, or one exact
+        // gradient (3 rollouts' charge, up to 3.5 in time); generous beyond it, since a
+        // loaded machine may preempt us for a few ms.
+        assert!(
+            worst < per_rollout * 5 + Duration::from_millis(20),
+            "{name} {opt}: overrun {worst:?}"
+        );
+    }
+}
+
+/// A rollout budget is a hard cap for every optimizer, and every optimizer spends it
+/// nearly all when the generations allow more.
+#[test]
+fn every_optimizer_honours_its_rollout_budget() {
+    for name in ["beam-mbpc.toml", "beam-shaper.toml", "robot-mpc.toml"] {
+        for opt in OPTIMIZERS {
+            let (mut p, mut snap) = planner_with(name, opt);
+            let mut out = Schedule::with_capacity(p.plan_len(), 4);
+            for (k, budget) in [(0u64, 1u32), (1, 2), (2, 37), (3, 101), (4, 400)] {
+                snap.k = k;
+                let limits = Limits::generations(100_000).with_max_rollouts(Some(budget));
+                let st = p.plan(&snap, &limits, &mut out);
+                assert!(
+                    (1..=budget).contains(&st.rollouts),
+                    "{name} {opt}: {} rollouts against a budget of {budget}",
+                    st.rollouts
+                );
+                assert!(st.best_cost.is_finite());
+                // The gradient optimizer (alone or as the memetic refinement) may stop
+                // short where no descent is left.
+                if !matches!(opt, "grad" | "memetic") && budget > 8 {
+                    assert!(
+                        st.rollouts + 8 >= budget,
+                        "{name} {opt}: only {} of {budget} rollouts spent",
+                        st.rollouts
+                    );
+                }
+            }
+        }
     }
 }

@@ -1,6 +1,7 @@
 //! The evolutionary MPC in the closed loop on the simulator: the three chapter variants
 //! through their shipped configurations, the robot's constraint experiments, the gradient
-//! baseline on the same configurations, and repeatability by seed.
+//! optimizer and the sampling planners on the same configurations, and repeatability by
+//! seed.
 
 use std::path::Path;
 
@@ -170,11 +171,16 @@ fn gradient_baseline_runs_on_the_same_configs() {
         eprintln!("grad on {name}: mean error {:.5}", out.summary.mean_error);
         assert!(out.summary.mean_error.is_finite());
         assert!(column(&out, "cost").iter().all(|c| c.is_finite()));
+        // It stops where no descent is left: on the shaper the predicted PD saturates,
+        // and a saturated torque has no slope in r_s, so most intervals keep their heir.
         let gens = column(&out, "generations");
-        assert!(
-            gens.iter().all(|&g| g >= 1.0),
-            "{name}: gradient steps per T_c"
-        );
+        let stepped = gens.iter().filter(|&&g| g >= 1.0).count();
+        let want = if name == "beam-shaper.toml" {
+            1
+        } else {
+            gens.len() / 2 + 1
+        };
+        assert!(stepped >= want, "{name}: gradient steps in {stepped} rows");
     }
     // On the MBPC it still damps the beam well below the free response.
     let text = config_text("beam-mbpc.toml").replace("optimizer = \"ea\"", "optimizer = \"grad\"");
@@ -259,7 +265,9 @@ fn memetic_is_never_worse_than_its_ea_and_damps_the_beam() {
             memetic.best_cost <= ea.best_cost,
             "seed {seed}: {memetic:?} against {ea:?}"
         );
-        assert!(memetic.rollouts > ea.rollouts && memetic.generations == ea.generations + 2);
+        // 2 steps from each of up to 3 starting points: the heir and the EA's best 2.
+        assert!(memetic.rollouts > ea.rollouts);
+        assert!((ea.generations + 2..=ea.generations + 6).contains(&memetic.generations));
         improved += usize::from(memetic.best_cost < ea.best_cost);
     }
     assert!(
@@ -310,4 +318,85 @@ fn islands_refuse_the_gradient_baseline() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("mpc.threads") && e.contains("grad.toml:"), "{e}");
+}
+
+/// The sampling planners in the chapter's loops: on the reference shaper they damp the
+/// beam below the inner PD alone, inside the saturation; on the arm they track the
+/// rectangle inside every torque and rate bound (Exp 2) and hold the joint-rate penalty
+/// (Exp 3); a seed repeats its run bit for bit and another seed gives another one.
+#[test]
+fn mppi_and_cem_damp_the_beam_and_keep_the_arms_bounds() {
+    for opt in ["mppi", "cem"] {
+        let with =
+            |text: String| text.replace("optimizer = \"ea\"", &format!("optimizer = \"{opt}\""));
+        let shaper = with(config_text("beam-shaper.toml"));
+        let out = run_text(&shaper, 15.0, 1);
+        let e = out.summary.mean_error;
+        eprintln!("{opt} on the shaper: mean |θ| {e:.5} (PD alone {PD_15S})");
+        assert!(e < PD_15S, "{opt}: mean |θ| {e}");
+        assert!(max_abs(&column(&out, "u")) <= 0.2 + 1e-12);
+        let rs = column(&out, "setpoint");
+        assert!(max_abs(&rs) <= 0.4 + 1e-9 && max_step(&rs) <= 0.01 + 1e-9);
+
+        let out = run_text(&with(robot_exp2()), 16.0, 1);
+        let (u1, u2) = (column(&out, "u1"), column(&out, "u2"));
+        eprintln!(
+            "{opt} on robot Exp 2: mean tip error {:.4} m",
+            out.summary.mean_error
+        );
+        assert!(max_abs(&u1) <= 10.0 + 1e-9 && max_abs(&u2) <= 2.0 + 1e-9);
+        assert!(max_step(&u1) <= 3.0 + 1e-9 && max_step(&u2) <= 0.3 + 1e-9);
+        assert!(
+            out.summary.mean_error < 0.05,
+            "{opt}: tip error {}",
+            out.summary.mean_error
+        );
+
+        let out = run_text(&with(config_text("robot-mpc.toml")), 16.0, 1);
+        let (th, ph) = (out.summary.max_abs_rate[0], out.summary.max_abs_rate[1]);
+        eprintln!("{opt} on robot Exp 3: max |θ̇| {th:.4}, max |φ̇| {ph:.4} rad/s");
+        assert!(
+            th <= 0.9 * 1.05 && ph <= 0.9 * 1.05,
+            "{opt}: rates {th}, {ph}"
+        );
+
+        let mbpc = with(config_text("beam-mbpc.toml"));
+        let (a, b, c) = (
+            run_text(&mbpc, 4.0, 42),
+            run_text(&mbpc, 4.0, 42),
+            run_text(&mbpc, 4.0, 43),
+        );
+        assert_eq!(a.rows, b.rows, "{opt}: bit-for-bit repeatable");
+        assert_ne!(
+            column(&a, "setpoint"),
+            column(&c, "setpoint"),
+            "{opt}: the seed matters"
+        );
+    }
+}
+
+/// The gradient optimizer with exact derivatives against the same optimizer with forward
+/// differences, at the same number of steps on the MBPC: both damp the beam, and the
+/// exact one spends a fraction of the rollouts.
+#[test]
+fn the_exact_gradient_buys_the_same_steps_for_fewer_rollouts() {
+    let grad = config_text("beam-mbpc.toml").replace("optimizer = \"ea\"", "optimizer = \"grad\"");
+    let exact = run_text(&grad, 10.0, 1);
+    let differenced = run_text(
+        &format!("{grad}\n[mpc.grad]\nderivatives = \"differences\"\n"),
+        10.0,
+        1,
+    );
+    let total = |o: &Outcome| column(o, "rollouts").iter().sum::<f64>();
+    eprintln!(
+        "grad exact: mean |θ| {:.5}, {} rollouts; differences: {:.5}, {} rollouts",
+        exact.summary.mean_error,
+        total(&exact),
+        differenced.summary.mean_error,
+        total(&differenced)
+    );
+    for o in [&exact, &differenced] {
+        assert!(o.summary.mean_error <= 0.4 * FREE_10S);
+    }
+    assert!(total(&exact) < 0.5 * total(&differenced));
 }

@@ -352,6 +352,10 @@ fn the_optimizers_do_not_allocate_over_a_hundred_generations() {
             ("ea", true),
             ("grad", true),
             ("memetic", true),
+            ("mppi", false),
+            ("cem", false),
+            ("mppi", true),
+            ("cem", true),
         ] {
             // The arm has no lanes (`[mpc] batch` is refused for it).
             if batch && name == "robot-mpc.toml" {
@@ -386,11 +390,17 @@ fn the_optimizers_do_not_allocate_over_a_hundred_generations() {
                 generations += planner.plan(&snap, &limits, &mut out).generations;
             }
             COUNTING.with(|c| c.set(false));
-            // The memetic optimizer adds its 2 refinement steps to the 100 generations.
-            let expected = if optimizer == "memetic" { 510 } else { 500 };
-            assert_eq!(
-                generations, expected,
-                "{name} {optimizer}: 100 cycles per interval"
+            // The memetic optimizer adds 2 refinement steps from each of up to 3 points to
+            // the 100 generations; the gradient optimizer stops early where no descent is
+            // left.
+            let expected = match optimizer {
+                "memetic" => 500..=530,
+                "grad" => 5..=500,
+                _ => 500..=500,
+            };
+            assert!(
+                expected.contains(&generations),
+                "{name} {optimizer}: {generations} cycles in 5 intervals of 100"
             );
             assert_eq!(
                 COUNT.with(|n| n.get()),

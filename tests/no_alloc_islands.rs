@@ -30,7 +30,7 @@ static GLOBAL: Counting = Counting(bump);
 #[test]
 fn islands_do_not_allocate_over_a_hundred_generations() {
     for name in ["beam-mbpc.toml", "beam-shaper.toml", "robot-mpc.toml"] {
-        for optimizer in ["ea", "memetic"] {
+        for optimizer in ["ea", "memetic", "mppi", "cem"] {
             let text = std::fs::read_to_string(
                 Path::new(env!("CARGO_MANIFEST_DIR"))
                     .join("config")
@@ -65,9 +65,17 @@ fn islands_do_not_allocate_over_a_hundred_generations() {
                 generations += planner.plan(&snap, &limits, &mut out).generations;
             }
             COUNTING.store(false, Ordering::Relaxed);
-            // Two islands, each 100 generations (+ 2 refinement steps for memetic).
-            let expected = if optimizer == "memetic" { 1020 } else { 1000 };
-            assert_eq!(generations, expected, "{name} {optimizer}");
+            // Two islands, each 100 generations (rounds, for the samplers), the memetic
+            // ones + 2 refinement steps from each of up to 3 starting points.
+            let expected = if optimizer == "memetic" {
+                1000..=1060
+            } else {
+                1000..=1000
+            };
+            assert!(
+                expected.contains(&generations),
+                "{name} {optimizer}: {generations} generations"
+            );
             assert_eq!(
                 COUNT.load(Ordering::Relaxed),
                 0,

@@ -383,6 +383,7 @@ fn check_mpc(m: &MpcSpec, cfg: &Config, src: &Source<'_>) -> Result<(), ConfigEr
         OptimizerSpec::Ea(e) => (Some(e), None),
         OptimizerSpec::Grad(g) => (None, Some(g)),
         OptimizerSpec::Memetic(s) => (Some(&s.ea), Some(&s.grad)),
+        OptimizerSpec::Sampling(_) => (None, None),
     };
     if let Some(e) = ea {
         if e.population > MAX_POPULATION {
@@ -530,8 +531,10 @@ fn candidates(m: &MpcSpec) -> f64 {
         OptimizerSpec::Grad(g) => step(g),
         // An upper bound: as if every generation were followed by the refinement's steps.
         OptimizerSpec::Memetic(s) => {
-            s.ea.population as f64 + f64::from(s.refine_steps) * step(&s.grad)
+            s.ea.population as f64
+                + f64::from(1 + s.refine_best) * f64::from(s.refine_steps) * step(&s.grad)
         }
+        OptimizerSpec::Sampling(s) => s.samples as f64,
     }
 }
 

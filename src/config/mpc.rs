@@ -6,18 +6,19 @@ use evompc_model::Model;
 use toml::Spanned;
 
 use super::raw::{
-    HorizonKind, NormKind, OptimizerKind, RandomRegionKind, RawConfig, RawMpc, RawReference,
-    RealignSource, SetpointKind,
+    DerivativesKind, HorizonKind, NormKind, OptimizerKind, RandomRegionKind, RawConfig, RawMpc,
+    RawReference, RealignSource, SetpointKind,
 };
 use super::source::{ConfigError, Source};
 use crate::mpc::ea::{EaSettings, RandomRegion};
-use crate::mpc::grad::GradSettings;
+use crate::mpc::grad::{Derivatives, GradSettings};
 use crate::mpc::islands::MAX_THREADS;
-use crate::mpc::memetic::MemeticSettings;
+use crate::mpc::memetic::{MemeticSettings, MAX_REFINED};
 use crate::mpc::problem::{
     Cost, IncrementTerm, InnerPrediction, InputBlock, Norm, Output, PenaltyTerm, Reference,
     TrackTerm,
 };
+use crate::mpc::sampling::{SamplingKind, SamplingSettings};
 use crate::mpc::{MpcSpec, OptimizerSpec};
 use crate::servo::{LawSpec, ServoSpec, VelocitySource};
 
@@ -94,24 +95,27 @@ pub(super) fn mpc_spec(
                 return Err(src.at(
                     t,
                     "mpc.threads",
-                    "islands need optimizer = \"ea\" or \"memetic\": the gradient baseline \
-                     is deterministic, so every island would find the same point",
+                    "islands need a randomised optimizer (ea, memetic, mppi or cem): the \
+                     gradient optimizer is deterministic, so every island would find the \
+                     same point",
                 ));
             }
             n
         }
     };
 
+    let lanes = matches!(
+        m.builtin(),
+        Some(evompc_model::Builtin::Beam(_)) | Some(evompc_model::Builtin::BeamReduced(_))
+    ) && blocks.len() == 1
+        && cost
+            .track
+            .iter()
+            .all(|t| matches!(t.output, Output::State(_)));
+    // The fast path wherever it exists, unless the file asks for the scalar one.
     let batch = match &mpc.batch {
+        None => lanes,
         Some(b) if *b.get_ref() => {
-            let lanes = matches!(
-                m.builtin(),
-                Some(evompc_model::Builtin::Beam(_)) | Some(evompc_model::Builtin::BeamReduced(_))
-            ) && blocks.len() == 1
-                && cost
-                    .track
-                    .iter()
-                    .all(|t| matches!(t.output, Output::State(_)));
             if !lanes {
                 return Err(src.at(
                     b,
@@ -457,9 +461,9 @@ fn realign(c: &Ctx<'_>, servo: &ServoSpec) -> Result<Vec<RealignSource>, ConfigE
 fn optimizer(c: &Ctx<'_>) -> Result<OptimizerSpec, ConfigError> {
     Ok(match c.mpc.optimizer {
         OptimizerKind::Ea => OptimizerSpec::Ea(ea_settings(c)?),
-        OptimizerKind::Grad => OptimizerSpec::Grad(grad_settings(c)),
+        OptimizerKind::Grad => OptimizerSpec::Grad(grad_settings(c)?),
         OptimizerKind::Memetic => {
-            let mut m = MemeticSettings::new(ea_settings(c)?, grad_settings(c));
+            let mut m = MemeticSettings::new(ea_settings(c)?, grad_settings(c)?);
             if let Some(r) = &c.mpc.memetic {
                 if let Some(v) = r.refine_steps {
                     m.refine_steps = v;
@@ -467,11 +471,20 @@ fn optimizer(c: &Ctx<'_>) -> Result<OptimizerSpec, ConfigError> {
                 if let Some(v) = r.refine_share {
                     m.refine_share = v.0;
                 }
+                if let Some(v) = r.refine_best {
+                    m.refine_best = v;
+                }
             }
             if m.refine_steps == 0 {
                 return Err(c.src.key(
                     "mpc.memetic.refine_steps",
                     "must be at least 1: with none the memetic optimizer is the EA",
+                ));
+            }
+            if m.refine_best == 0 || m.refine_best > MAX_REFINED {
+                return Err(c.src.key(
+                    "mpc.memetic.refine_best",
+                    format!("must be 1..={MAX_REFINED}: the EA candidates refined besides the gradient's heir"),
                 ));
             }
             if !(m.refine_share > 0.0 && m.refine_share < 1.0) {
@@ -482,7 +495,71 @@ fn optimizer(c: &Ctx<'_>) -> Result<OptimizerSpec, ConfigError> {
             }
             OptimizerSpec::Memetic(m)
         }
+        OptimizerKind::Mppi => OptimizerSpec::Sampling(sampling_settings(c, "mppi")?),
+        OptimizerKind::Cem => OptimizerSpec::Sampling(sampling_settings(c, "cem")?),
     })
+}
+
+/// `[mpc.mppi]` or `[mpc.cem]` over the defaults; a key the other planner reads is
+/// refused by name.
+fn sampling_settings(c: &Ctx<'_>, table: &str) -> Result<SamplingSettings, ConfigError> {
+    let mppi = table == "mppi";
+    let (mut s, raw, other) = if mppi {
+        (SamplingSettings::mppi(), &c.mpc.mppi, "cem")
+    } else {
+        (SamplingSettings::cem(), &c.mpc.cem, "mppi")
+    };
+    let other_raw = if mppi { &c.mpc.cem } else { &c.mpc.mppi };
+    if other_raw.is_some() {
+        return Err(c.src.at(
+            c.span,
+            &format!("mpc.{other}"),
+            format!("is read only with optimizer = \"{other}\"; this file runs \"{table}\""),
+        ));
+    }
+    if let Some(r) = raw {
+        let wrong = if mppi {
+            [
+                ("elite", r.elite.is_some()),
+                ("smoothing", r.smoothing.is_some()),
+            ]
+        } else {
+            [("temperature", r.temperature.is_some()), ("", false)]
+        };
+        if let Some((k, _)) = wrong.iter().find(|(_, set)| *set) {
+            return Err(c.src.key(
+                &format!("mpc.{table}.{k}"),
+                format!("is a setting of the other sampling planner, not of {table}"),
+            ));
+        }
+        if let Some(v) = r.samples {
+            s.samples = v as usize;
+        }
+        if let Some(v) = r.noise {
+            s.noise = v.0;
+        }
+        if let Some(v) = r.min_noise {
+            s.min_noise = v.0;
+        }
+        s.kind = match s.kind {
+            SamplingKind::Mppi { temperature } => SamplingKind::Mppi {
+                temperature: r.temperature.map_or(temperature, |v| v.0),
+            },
+            SamplingKind::Cem { elite, smoothing } => SamplingKind::Cem {
+                elite: r.elite.map_or(elite, |v| v as usize),
+                smoothing: r.smoothing.map_or(smoothing, |v| v.0),
+            },
+        };
+    }
+    s.check_field().map_err(|(field, msg)| {
+        let key = format!("mpc.{table}.{field}");
+        if c.src.has(&key) {
+            c.src.key(&key, msg)
+        } else {
+            c.src.at(c.span, &format!("mpc.{table}"), msg)
+        }
+    })?;
+    Ok(s)
 }
 
 /// `[mpc.ea]` over the chapter's defaults.
@@ -528,7 +605,7 @@ fn ea_settings(c: &Ctx<'_>) -> Result<EaSettings, ConfigError> {
 }
 
 /// `[mpc.grad]` over the defaults.
-fn grad_settings(c: &Ctx<'_>) -> GradSettings {
+fn grad_settings(c: &Ctx<'_>) -> Result<GradSettings, ConfigError> {
     let mpc = c.mpc;
     let mut g = GradSettings::default();
     if let Some(r) = &mpc.grad {
@@ -544,6 +621,17 @@ fn grad_settings(c: &Ctx<'_>) -> GradSettings {
         if let Some(v) = r.max_backtracks {
             g.max_backtracks = v;
         }
+        if let Some(v) = r.memory {
+            g.memory = v;
+        }
+        if let Some(v) = r.smoothing {
+            g.smoothing = v.0;
+        }
+        g.derivatives = match r.derivatives {
+            DerivativesKind::Auto => Derivatives::Auto,
+            DerivativesKind::Differences => Derivatives::Differences,
+        };
     }
-    g
+    g.check().map_err(|m| c.src.key("mpc.grad.memory", m))?;
+    Ok(g)
 }

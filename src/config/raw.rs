@@ -395,8 +395,12 @@ pub enum OptimizerKind {
     Ea,
     /// The projected-gradient baseline.
     Grad,
-    /// The EA with gradient refinement of its best candidate.
+    /// The EA with gradient refinement of its best candidates.
     Memetic,
+    /// Model-predictive path integral (sampling).
+    Mppi,
+    /// The cross-entropy method (sampling).
+    Cem,
 }
 
 /// How random chromosomes are drawn.
@@ -462,6 +466,10 @@ pub struct RawMpc {
     pub grad: Option<RawGrad>,
     /// Memetic settings.
     pub memetic: Option<RawMemetic>,
+    /// MPPI settings.
+    pub mppi: Option<RawSampling>,
+    /// CEM settings.
+    pub cem: Option<RawSampling>,
     /// One block per model input.
     #[serde(default)]
     pub input: Vec<Spanned<RawInput>>,
@@ -513,6 +521,24 @@ pub struct RawGrad {
     pub shrink: Option<Probability>,
     /// Backtracks per step.
     pub max_backtracks: Option<u32>,
+    /// Steps of memory of the nonmonotone acceptance (1: monotone).
+    pub memory: Option<u32>,
+    /// Rounding of |e| in the exact gradient, as a fraction of Ē* (0: subgradient).
+    pub smoothing: Option<NonNegative>,
+    /// `auto` (exact where the model can) or `differences`.
+    #[serde(default)]
+    pub derivatives: DerivativesKind,
+}
+
+/// How the gradient optimizer takes its derivatives.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum DerivativesKind {
+    /// Exact where the model has a vector–Jacobian product, differences otherwise.
+    #[default]
+    Auto,
+    /// Forward differences always.
+    Differences,
 }
 
 /// `[mpc.memetic]`.
@@ -523,6 +549,26 @@ pub struct RawMemetic {
     pub refine_steps: Option<u32>,
     /// Share of a deadline or rollout budget given to the refinement.
     pub refine_share: Option<Probability>,
+    /// Distinct EA candidates refined besides the gradient's own heir.
+    pub refine_best: Option<u32>,
+}
+
+/// `[mpc.mppi]` or `[mpc.cem]`; each key only where its planner reads it.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawSampling {
+    /// Rollouts per round.
+    pub samples: Option<u32>,
+    /// Initial spread (fraction of the increment range).
+    pub noise: Option<Positive>,
+    /// CEM's floor on the spread (fraction of the increment range).
+    pub min_noise: Option<NonNegative>,
+    /// MPPI: λ as a fraction of the round's mean excess cost.
+    pub temperature: Option<Positive>,
+    /// CEM: samples in the refit.
+    pub elite: Option<u32>,
+    /// CEM: share of the old fit kept.
+    pub smoothing: Option<NonNegative>,
 }
 
 /// `[[mpc.input]]`.

@@ -75,7 +75,14 @@ struct Edit(Table);
 impl Edit {
     fn of(text: &str) -> Edit {
         // The shipped files are parsed by the test suite; failure here is a build defect.
-        Edit(toml::from_str(text).expect("a shipped configuration parses"))
+        let mut t: Table = toml::from_str(text).expect("a shipped configuration parses");
+        // The chapter's tables (docs/reproduction/) are the scalar evaluation's, the
+        // arithmetic of the recorded runs: batched costs agree to 1e-9 but a seed's run
+        // then differs in its last digits.
+        if let Some(Value::Table(mpc)) = t.get_mut("mpc") {
+            mpc.entry("batch").or_insert(Value::Boolean(false));
+        }
+        Edit(t)
     }
 
     fn slot<'a>(t: &'a mut Table, path: &str) -> (&'a mut Table, String) {

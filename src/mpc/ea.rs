@@ -198,6 +198,17 @@ impl Ea {
         &self.cost
     }
 
+    /// The increments chromosome `row` of the population (best first) decodes to.
+    pub fn increments_of(&self, problem: &Problem, row: usize, out: &mut [f64]) {
+        let (g, h) = (self.genes, self.horizon);
+        let genes = &self.pop[row * g..(row + 1) * g];
+        for (b, blk) in problem.blocks().iter().enumerate() {
+            for j in 0..h {
+                out[b * h + j] = blk.decode(genes[b * h + j]);
+            }
+        }
+    }
+
     /// Genes per chromosome.
     pub fn genes(&self) -> usize {
         self.genes
@@ -576,12 +587,7 @@ impl Optimizer for Ea {
         Ea::solve(self, problem, start, limits)
     }
     fn best_increments(&self, problem: &Problem, out: &mut [f64]) {
-        let h = problem.horizon();
-        for (b, blk) in problem.blocks().iter().enumerate() {
-            for j in 0..h {
-                out[b * h + j] = blk.decode(self.best()[b * h + j]);
-            }
-        }
+        self.increments_of(problem, 0, out);
     }
 }
 

@@ -1,23 +1,47 @@
-//! The gradient baseline of experiments.md: projected steepest descent on the same
-//! problem, derivatives by forward differences (one perturbed rollout per decision
-//! variable, the base rollout reused), a backtracking (Armijo) step, and the same warm
-//! start as the EA (the previous solution shifted, tail held).
+//! The gradient optimizer (`optimizer = "grad"`), the baseline of experiments.md and the
+//! memetic optimizer's refinement: spectral projected gradient on the same problem. The
+//! derivatives are exact where the model has a vector–Jacobian product
+//! ([`Problem::gradient`], reverse mode, about [`GRADIENT_ROLLOUTS`] rollouts) and forward
+//! differences otherwise (one rollout per decision variable, the base rollout reused).
+//! The step length is Barzilai–Borwein's, accepted by a nonmonotone Armijo backtrack:
+//! the cost's |e| terms are kinked, and a monotone steepest descent zigzags to a halt on
+//! them where a spectral step with a few intervals of memory keeps going.
 //!
-//! Invariant: like the EA, all buffers are allocated in [`Grad::new`]; a "cycle" is one
-//! gradient step, the unit the chapter's Tables 6 and 13 compare against EA generations.
+//! Invariant: every buffer is allocated in [`Grad::new`]; a "cycle" is one gradient step,
+//! the unit the chapter's Tables 6 and 13 compare against EA generations; the solution
+//! handed out is the best point evaluated, never the last trial.
 
 use evompc_model::lanes::LANES;
 
 use super::problem::{Evaluation, Problem, Start};
 use super::search::{Limits, Optimizer, Status};
 
+/// What one exact gradient is charged, in rollouts, against a rollout budget and in the
+/// status: a forward pass that keeps every stage and a backward pass, 2.2–3.5 rollouts of
+/// time by `cargo bench --bench optimizer -- gradient_vs_rollout`.
+pub const GRADIENT_ROLLOUTS: u32 = 3;
+
+/// Longest nonmonotone memory.
+const MAX_MEMORY: usize = 16;
+
+/// How the derivatives are taken.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Derivatives {
+    /// Exact (reverse mode) where the model provides its vector–Jacobian product,
+    /// forward differences otherwise.
+    #[default]
+    Auto,
+    /// Forward differences always (for comparison with the exact gradient).
+    Differences,
+}
+
 /// Step-size and difference settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct GradSettings {
     /// Forward-difference step, as a fraction of each block's increment range.
     pub fd_step: f64,
-    /// First trial step, as a fraction of the increment range along the normalised
-    /// (max-norm) descent direction.
+    /// First trial step of an interval, as a fraction of the increment range along the
+    /// normalised (max-norm) descent direction; later steps are spectral.
     pub initial_step: f64,
     /// Step shrink factor per backtrack.
     pub shrink: f64,
@@ -25,6 +49,13 @@ pub struct GradSettings {
     pub max_backtracks: u32,
     /// Armijo sufficient-decrease constant.
     pub armijo: f64,
+    /// Steps of memory of the nonmonotone acceptance (1: monotone).
+    pub memory: u32,
+    /// Exact or differenced derivatives.
+    pub derivatives: Derivatives,
+    /// The exact gradient's rounding of the tracking terms' |e|, as a fraction of Ē*
+    /// ([`Problem::gradient_smoothed`]; 0: the plain subgradient).
+    pub smoothing: f64,
 }
 
 impl Default for GradSettings {
@@ -35,28 +66,64 @@ impl Default for GradSettings {
             shrink: 0.5,
             max_backtracks: 8,
             armijo: 1e-4,
+            memory: 5,
+            derivatives: Derivatives::Auto,
+            smoothing: 0.5,
         }
     }
 }
 
-/// The baseline's state.
+impl GradSettings {
+    /// Whether the settings are usable.
+    pub fn check(&self) -> Result<(), String> {
+        if self.memory == 0 || self.memory as usize > MAX_MEMORY {
+            return Err(format!("memory must be 1..={MAX_MEMORY}"));
+        }
+        Ok(())
+    }
+}
+
+/// The optimizer's state.
 #[derive(Debug, Clone)]
 pub struct Grad {
     s: GradSettings,
+    exact: bool,
+    /// The current iterate, its cost and gradient.
     z: Vec<f64>,
+    cost: f64,
+    err: f64,
+    grad: Vec<f64>,
+    /// The trial point and, when it was evaluated with its gradient, that gradient.
     trial: Vec<f64>,
+    trial_grad: Vec<f64>,
+    /// The best point evaluated this interval.
+    best: Vec<f64>,
+    best_cost: f64,
+    best_err: f64,
     /// [`LANES`] difference points, for batched rollouts.
     lanes: Vec<f64>,
-    grad: Vec<f64>,
     range: Vec<f64>,
     horizon: usize,
     pinned: usize,
-    cost: f64,
-    err: f64,
+    history: [f64; MAX_MEMORY],
+    /// The last step length accepted, the first guess of the next step without a
+    /// spectral one (consecutive intervals' problems are alike).
+    carried: Option<f64>,
+}
+
+/// Why a gradient could not be had.
+enum Cut {
+    /// The limits ran out.
+    Limits,
+    /// No descent is left from this point (stationary on the feasible set, or its cost
+    /// is not finite).
+    Stuck,
+    /// Every backtrack of the step was rejected: it was too long.
+    Rejected,
 }
 
 impl Grad {
-    /// A baseline for `problem`.
+    /// An optimizer for `problem`.
     pub fn new(problem: &Problem, settings: GradSettings) -> Self {
         let g = problem.genes();
         let h = problem.horizon();
@@ -67,35 +134,283 @@ impl Grad {
             }
         }
         Grad {
+            exact: problem.has_exact_gradient() && settings.derivatives == Derivatives::Auto,
             s: settings,
             z: vec![0.0; g],
-            trial: vec![0.0; g],
-            lanes: vec![0.0; LANES * g],
+            cost: f64::INFINITY,
+            err: 0.0,
             grad: vec![0.0; g],
+            trial: vec![0.0; g],
+            trial_grad: vec![0.0; g],
+            best: vec![0.0; g],
+            best_cost: f64::INFINITY,
+            best_err: 0.0,
+            lanes: vec![0.0; LANES * g],
             range,
             horizon: h,
             pinned: 0,
-            cost: f64::INFINITY,
-            err: 0.0,
+            history: [f64::NEG_INFINITY; MAX_MEMORY],
+            carried: None,
         }
     }
 
-    /// The current solution's increments.
+    /// Whether the derivatives are exact (reverse mode) rather than differenced.
+    pub fn exact(&self) -> bool {
+        self.exact
+    }
+
+    /// The best solution's increments.
     pub fn solution(&self) -> &[f64] {
-        &self.z
+        &self.best
     }
 
     /// Starts the next `solve` from `du` (projected onto the bounds) instead of the
-    /// warm start: the memetic optimizer hands over the EA's best this way.
+    /// current solution: the memetic optimizer hands over the EA's candidates this way.
     pub(crate) fn set_solution(&mut self, problem: &Problem, start: &Start, du: &[f64]) {
         self.z.copy_from_slice(du);
         problem.project(&mut self.z, &start.u_prev, self.pinned);
+        self.best.copy_from_slice(&self.z);
         self.cost = f64::INFINITY;
+        self.best_cost = f64::INFINITY;
     }
 
-    /// J and Ē* of the current solution, after a `solve`.
+    /// J and Ē* of the best solution, after a `solve`.
     pub(crate) fn evaluation(&self) -> (f64, f64) {
-        (self.cost, self.err)
+        (self.best_cost, self.best_err)
+    }
+
+    fn note_best(&mut self) {
+        if self.cost < self.best_cost {
+            self.best.copy_from_slice(&self.z);
+            (self.best_cost, self.best_err) = (self.cost, self.err);
+        }
+    }
+
+    /// The cost, Ē* and gradient at `self.z`, `rollouts` counting what it spent.
+    fn gradient_at_z(
+        &mut self,
+        problem: &mut Problem,
+        start: &Start,
+        limits: &Limits,
+        base: Option<Evaluation>,
+        rollouts: &mut u32,
+    ) -> Result<(), Cut> {
+        if self.exact {
+            if limits
+                .max_rollouts
+                .is_some_and(|m| *rollouts + GRADIENT_ROLLOUTS > m)
+                || limits.expired()
+            {
+                return Err(Cut::Limits);
+            }
+            let ev = problem
+                .gradient_smoothed(&self.z, start, &mut self.grad, self.s.smoothing)
+                .expect("an exact gradient was promised by the problem");
+            *rollouts += GRADIENT_ROLLOUTS;
+            mask_pinned(&mut self.grad, self.horizon, self.pinned);
+            (self.cost, self.err) = (ev.cost, ev.mean_abs_error);
+        } else {
+            let ev = match base {
+                Some(ev) => ev,
+                None => {
+                    if limits.spent(*rollouts) {
+                        return Err(Cut::Limits);
+                    }
+                    *rollouts += 1;
+                    problem.rollout_increments_one(&self.z, start)
+                }
+            };
+            (self.cost, self.err) = (ev.cost, ev.mean_abs_error);
+            if self.cost.is_finite() {
+                self.differences(problem, start, limits, rollouts)?;
+            }
+        }
+        if self.cost.is_finite() {
+            Ok(())
+        } else {
+            Err(Cut::Stuck)
+        }
+    }
+
+    /// Forward differences around `self.z` (cost known), up to [`LANES`] at a time.
+    fn differences(
+        &mut self,
+        problem: &mut Problem,
+        start: &Start,
+        limits: &Limits,
+        rollouts: &mut u32,
+    ) -> Result<(), Cut> {
+        let (g, h) = (self.z.len(), self.horizon);
+        let mut evs = [Evaluation {
+            cost: 0.0,
+            mean_abs_error: 0.0,
+        }; LANES];
+        let batched = problem.batched();
+        let mut v = 0;
+        while v < g {
+            if limits.spent(*rollouts) {
+                return Err(Cut::Limits);
+            }
+            let room = if batched {
+                limits
+                    .max_rollouts
+                    .map_or(LANES, |m| m.saturating_sub(*rollouts) as usize)
+                    .clamp(1, LANES)
+            } else {
+                1
+            };
+            let (mut vars, mut deltas, mut k) = ([0usize; LANES], [0.0; LANES], 0);
+            while v < g && k < room {
+                self.grad[v] = 0.0;
+                if v % h >= self.pinned {
+                    let row = &mut self.lanes[k * g..(k + 1) * g];
+                    deltas[k] = fd_point(
+                        &self.s,
+                        &self.z,
+                        &self.range,
+                        problem,
+                        start,
+                        self.pinned,
+                        v,
+                        row,
+                    );
+                    vars[k] = v;
+                    k += 1;
+                }
+                v += 1;
+            }
+            if k == 0 {
+                continue;
+            }
+            if batched {
+                problem.rollout_increments_batch(&self.lanes[..k * g], k, start, &mut evs);
+            } else {
+                evs[0] = problem.rollout_increments(&self.lanes[..g], start, None);
+            }
+            *rollouts += k as u32;
+            for i in 0..k {
+                if deltas[i] != 0.0 && evs[i].cost.is_finite() {
+                    self.grad[vars[i]] = (evs[i].cost - self.cost) / deltas[i];
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The step length along −∇J: Barzilai–Borwein's s·s / s·y after an accepted step
+    /// (`prev` holds them); otherwise `fallback` (the last step taken, carried over
+    /// intervals) or, at the very first, the length that moves the variable of the
+    /// steepest scaled slope by `initial_step` of its range. Never more than moves any
+    /// variable by its whole range.
+    fn step_length(&self, prev: Option<(f64, f64)>, fallback: Option<f64>) -> f64 {
+        let scaled = (0..self.z.len())
+            .map(|v| self.grad[v].abs() / self.range[v])
+            .fold(0.0f64, f64::max);
+        let most = 1.0 / scaled;
+        let l = match (prev, fallback) {
+            (Some((ss, sy)), _) if sy > 0.0 => ss / sy,
+            (_, Some(l)) => l,
+            _ => self.s.initial_step / scaled,
+        };
+        l.min(most)
+    }
+
+    /// One step from `self.z` (cost and gradient known): the projected spectral step,
+    /// backtracked until it is accepted against the worst of the last `memory` costs.
+    /// Returns s·s, s·y and the length of the accepted step, or why none was.
+    fn step(
+        &mut self,
+        problem: &mut Problem,
+        start: &Start,
+        limits: &Limits,
+        lambda: f64,
+        cycle: usize,
+        rollouts: &mut u32,
+    ) -> Result<(f64, f64, f64), Cut> {
+        let g = self.z.len();
+        for v in 0..g {
+            self.trial[v] = self.z[v] - lambda * self.grad[v];
+        }
+        problem.project(&mut self.trial, &start.u_prev, self.pinned);
+        // The projected direction d = P(z − λ∇J) − z, kept in `lanes`' first row.
+        let (d, _) = self.lanes.split_at_mut(g);
+        let mut slope = 0.0;
+        for v in 0..g {
+            d[v] = self.trial[v] - self.z[v];
+            slope += self.grad[v] * d[v];
+        }
+        if slope >= 0.0 {
+            return Err(Cut::Stuck);
+        }
+        let memory = (self.s.memory as usize).min(cycle + 1);
+        let reference = self.history[..memory]
+            .iter()
+            .fold(f64::NEG_INFINITY, |m, &c| m.max(c));
+        let mut t = 1.0;
+        for backtrack in 0..=self.s.max_backtracks {
+            if backtrack > 0 {
+                for v in 0..g {
+                    self.trial[v] = self.z[v] + t * self.lanes[v];
+                }
+                problem.project(&mut self.trial, &start.u_prev, self.pinned);
+            }
+            // The first trial is usually taken: evaluate it with its gradient at once.
+            let with_gradient = backtrack == 0 && self.exact;
+            let ev = if with_gradient {
+                if limits
+                    .max_rollouts
+                    .is_some_and(|m| *rollouts + GRADIENT_ROLLOUTS > m)
+                    || limits.expired()
+                {
+                    return Err(Cut::Limits);
+                }
+                *rollouts += GRADIENT_ROLLOUTS;
+                let ev = problem
+                    .gradient_smoothed(&self.trial, start, &mut self.trial_grad, self.s.smoothing)
+                    .expect("an exact gradient was promised by the problem");
+                mask_pinned(&mut self.trial_grad, self.horizon, self.pinned);
+                ev
+            } else {
+                if limits.spent(*rollouts) {
+                    return Err(Cut::Limits);
+                }
+                *rollouts += 1;
+                problem.rollout_increments_one(&self.trial, start)
+            };
+            if ev.cost <= reference + self.s.armijo * t * slope {
+                let (mut ss, mut sy) = (0.0, 0.0);
+                // s·y needs the new gradient: taken here unless the trial brought it.
+                std::mem::swap(&mut self.z, &mut self.trial);
+                if with_gradient {
+                    std::mem::swap(&mut self.grad, &mut self.trial_grad);
+                    (self.cost, self.err) = (ev.cost, ev.mean_abs_error);
+                } else {
+                    self.trial_grad.copy_from_slice(&self.grad);
+                    if let Err(e) = self.gradient_at_z(problem, start, limits, Some(ev), rollouts) {
+                        // The point is still the better one: keep it as a candidate.
+                        (self.cost, self.err) = (ev.cost, ev.mean_abs_error);
+                        self.note_best();
+                        return Err(e);
+                    }
+                }
+                for v in 0..g {
+                    let s = self.z[v] - self.trial[v];
+                    ss += s * s;
+                    sy += s * (self.grad[v] - self.trial_grad[v]);
+                }
+                self.note_best();
+                return Ok((ss, sy, t * lambda));
+            }
+            t *= self.s.shrink;
+        }
+        Err(Cut::Rejected)
+    }
+}
+
+/// Zeroes the derivatives of the committed (pinned) samples: they are not searched.
+fn mask_pinned(grad: &mut [f64], horizon: usize, pinned: usize) {
+    for blk in grad.chunks_exact_mut(horizon) {
+        blk[..pinned].iter_mut().for_each(|g| *g = 0.0);
     }
 }
 
@@ -132,6 +447,7 @@ impl Optimizer for Grad {
     fn start_interval(&mut self, problem: &Problem, start: &Start, shift: usize, pinned: usize) {
         let h = self.horizon;
         let k = shift.min(h);
+        self.z.copy_from_slice(&self.best);
         for b in 0..problem.inputs() {
             let blk = &mut self.z[b * h..(b + 1) * h];
             blk.copy_within(k.., 0);
@@ -141,7 +457,9 @@ impl Optimizer for Grad {
         }
         self.pinned = pinned.min(h);
         problem.project(&mut self.z, &start.u_prev, self.pinned);
+        self.best.copy_from_slice(&self.z);
         self.cost = f64::INFINITY;
+        self.best_cost = f64::INFINITY;
     }
 
     fn pin(&mut self, problem: &Problem, start: &Start, committed_du: &[f64]) {
@@ -152,114 +470,85 @@ impl Optimizer for Grad {
             }
         }
         problem.project(&mut self.z, &start.u_prev, p);
+        self.best.copy_from_slice(&self.z);
     }
 
     fn solve(&mut self, problem: &mut Problem, start: &Start, limits: &Limits) -> Status {
-        let h = self.horizon;
-        let g = self.z.len();
-        let ev = problem.rollout_increments_one(&self.z, start);
-        let mut rollouts = 1u32;
-        self.cost = ev.cost;
-        self.err = ev.mean_abs_error;
+        let mut rollouts = 0u32;
         let mut cycles = 0u32;
-        let mut cut = false;
-        let mut evs = [Evaluation {
-            cost: 0.0,
-            mean_abs_error: 0.0,
-        }; LANES];
-        let batched = problem.batched();
-        'cycles: while limits.more_generations(cycles) {
-            // Forward differences, reusing the base rollout; up to LANES at a time.
-            let mut v = 0;
-            while v < g {
-                if limits.spent(rollouts) {
-                    cut = true;
-                    break 'cycles;
-                }
-                let room = if batched {
-                    limits
-                        .max_rollouts
-                        .map_or(LANES, |m| m.saturating_sub(rollouts) as usize)
-                        .clamp(1, LANES)
-                } else {
-                    1
-                };
-                let (mut vars, mut deltas, mut k) = ([0usize; LANES], [0.0; LANES], 0);
-                while v < g && k < room {
-                    self.grad[v] = 0.0;
-                    if v % h >= self.pinned {
-                        let row = &mut self.lanes[k * g..(k + 1) * g];
-                        deltas[k] = fd_point(
-                            &self.s,
-                            &self.z,
-                            &self.range,
-                            problem,
-                            start,
-                            self.pinned,
-                            v,
-                            row,
-                        );
-                        vars[k] = v;
-                        k += 1;
-                    }
-                    v += 1;
-                }
-                if k == 0 {
-                    continue;
-                }
-                if batched {
-                    problem.rollout_increments_batch(&self.lanes[..k * g], k, start, &mut evs);
-                } else {
-                    evs[0] = problem.rollout_increments(&self.lanes[..g], start, None);
-                }
-                rollouts += k as u32;
-                for i in 0..k {
-                    if deltas[i] != 0.0 && evs[i].cost.is_finite() {
-                        self.grad[vars[i]] = (evs[i].cost - self.cost) / deltas[i];
-                    }
-                }
-            }
-            let gmax = self.grad.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-            if gmax == 0.0 || !gmax.is_finite() {
-                cycles += 1;
-                continue;
-            }
-            let mut t = self.s.initial_step;
-            for _ in 0..=self.s.max_backtracks {
-                if limits.spent(rollouts) {
-                    cut = true;
-                    break 'cycles;
-                }
-                for v in 0..g {
-                    self.trial[v] = self.z[v] - t * self.range[v] * self.grad[v] / gmax;
-                }
-                problem.project(&mut self.trial, &start.u_prev, self.pinned);
-                let decrease: f64 = (0..g)
-                    .map(|v| self.grad[v] * (self.trial[v] - self.z[v]))
-                    .sum();
-                let ev = problem.rollout_increments_one(&self.trial, start);
-                rollouts += 1;
-                if ev.cost <= self.cost + self.s.armijo * decrease {
-                    self.z.copy_from_slice(&self.trial);
-                    self.cost = ev.cost;
-                    self.err = ev.mean_abs_error;
+        // At least the starting point's cost, so that a best sequence is known; a budget
+        // too small for one exact gradient buys that cost alone.
+        let small = limits.max_rollouts.is_some_and(|m| m < GRADIENT_ROLLOUTS);
+        let first = if small {
+            rollouts += 1;
+            let ev = problem.rollout_increments_one(&self.z, start);
+            (self.cost, self.err) = (ev.cost, ev.mean_abs_error);
+            Err(Cut::Limits)
+        } else if self.exact {
+            self.gradient_at_z(problem, start, &Limits::default(), None, &mut rollouts)
+        } else {
+            rollouts += 1;
+            let ev = problem.rollout_increments_one(&self.z, start);
+            self.gradient_at_z(problem, start, limits, Some(ev), &mut rollouts)
+        };
+        (self.best_cost, self.best_err) = (f64::INFINITY, 0.0);
+        self.note_best();
+        let mut cut = matches!(first, Err(Cut::Limits));
+        if first.is_ok() {
+            self.history[0] = self.cost;
+            let mut prev = None;
+            // Each interval opens with the long first step: on these kinked, nonconvex
+            // costs a long step that is accepted often lands in a better basin.
+            self.carried = None;
+            while limits.more_generations(cycles) {
+                let lambda = self.step_length(prev, self.carried);
+                if !(lambda.is_finite() && lambda > 0.0) {
                     break;
                 }
-                t *= self.s.shrink;
+                match self.step(
+                    problem,
+                    start,
+                    limits,
+                    lambda,
+                    cycles as usize,
+                    &mut rollouts,
+                ) {
+                    Ok((ss, sy, taken)) => {
+                        prev = Some((ss, sy));
+                        self.carried = Some(taken);
+                    }
+                    Err(Cut::Limits) => {
+                        cut = true;
+                        break;
+                    }
+                    Err(Cut::Rejected) => {
+                        // Shorter than the shortest backtrack, from the same point.
+                        let shortest = self.s.shrink.powi(self.s.max_backtracks as i32 + 1);
+                        prev = None;
+                        self.carried = Some(lambda * shortest);
+                        if lambda * shortest < f64::EPSILON * self.step_length(None, None) {
+                            break;
+                        }
+                    }
+                    Err(Cut::Stuck) => break,
+                }
+                cycles += 1;
+                self.history[cycles as usize % self.s.memory as usize] = self.cost;
             }
-            cycles += 1;
         }
+        // The next interval inherits the best point, not the last iterate.
+        self.z.copy_from_slice(&self.best);
         Status {
             generations: cycles,
             rollouts,
-            best_cost: self.cost,
-            mean_abs_error: self.err,
+            best_cost: self.best_cost,
+            mean_abs_error: self.best_err,
             alpha: 1.0,
             deadline_hit: cut,
         }
     }
 
     fn best_increments(&self, _problem: &Problem, out: &mut [f64]) {
-        out.copy_from_slice(&self.z);
+        out.copy_from_slice(&self.best);
     }
 }

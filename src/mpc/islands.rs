@@ -1,8 +1,9 @@
 //! The island model (`[mpc] threads = N`): N populations of the EA (or of the memetic
-//! optimizer), one per worker, searching the same interval at once. Island 0 runs on the
-//! calling thread (the optimizer thread, or the simulator's), islands 1..N on workers
-//! created with the optimizer; at each interval boundary the best chromosome of all
-//! islands migrates into every other island as one more heir, and the plan is the best
+//! optimizer, or N sampling planners), one per worker, searching the same interval at
+//! once. Island 0 runs on the calling thread (the optimizer thread, or the simulator's),
+//! islands 1..N on workers created with the optimizer; at each interval boundary the best
+//! sequence of all islands migrates into every other island as one more heir (a
+//! chromosome between EAs, increments between samplers), and the plan is the best
 //! island's best.
 //!
 //! Invariant: nothing is allocated after [`Islands::new`]. A worker owns its island
@@ -19,43 +20,63 @@ use std::thread::JoinHandle;
 use super::ea::Ea;
 use super::memetic::Memetic;
 use super::problem::{Cost, Problem, Start};
+use super::sampling::Sampler;
 use super::search::{Limits, Optimizer, Status};
 use crate::daemon::rt::{self, Placement};
 
 /// Most islands a configuration may ask for.
 pub const MAX_THREADS: usize = 64;
 
-/// One island's optimizer: an EA, or the memetic optimizer around one.
+/// One island's optimizer: an EA, the memetic optimizer around one, or a sampler.
 pub enum Member {
     /// The EA.
     Ea(Box<Ea>),
     /// The memetic optimizer.
     Memetic(Box<Memetic>),
+    /// A sampling planner (MPPI or CEM).
+    Sampler(Box<Sampler>),
+}
+
+/// What migrates: the best island's best, in the form its kind of island keeps.
+struct Migrant {
+    genes: Vec<i32>,
+    du: Vec<f64>,
 }
 
 impl Member {
-    fn ea(&self) -> &Ea {
+    fn ea(&self) -> Option<&Ea> {
         match self {
-            Member::Ea(e) => e.as_ref(),
-            Member::Memetic(m) => m.ea(),
+            Member::Ea(e) => Some(e.as_ref()),
+            Member::Memetic(m) => Some(m.ea()),
+            Member::Sampler(_) => None,
         }
     }
-    fn ea_mut(&mut self) -> &mut Ea {
+    /// Copies this island's best into `m`.
+    fn emigrate(&self, problem: &Problem, m: &mut Migrant) {
+        match self.ea() {
+            Some(ea) => m.genes.copy_from_slice(ea.best()),
+            None => self.opt_ref().best_increments(problem, &mut m.du),
+        }
+    }
+    fn immigrate(&mut self, m: &Migrant) {
         match self {
-            Member::Ea(e) => e.as_mut(),
-            Member::Memetic(m) => m.ea_mut(),
+            Member::Ea(e) => e.immigrate(&m.genes),
+            Member::Memetic(x) => x.ea_mut().immigrate(&m.genes),
+            Member::Sampler(x) => x.immigrate(&m.du),
         }
     }
     fn opt(&mut self) -> &mut dyn Optimizer {
         match self {
             Member::Ea(e) => e.as_mut(),
             Member::Memetic(m) => m.as_mut(),
+            Member::Sampler(x) => x.as_mut(),
         }
     }
     fn opt_ref(&self) -> &dyn Optimizer {
         match self {
             Member::Ea(e) => e.as_ref(),
             Member::Memetic(m) => m.as_ref(),
+            Member::Sampler(x) => x.as_ref(),
         }
     }
 }
@@ -164,7 +185,7 @@ pub struct Islands {
     workers: Vec<Worker>,
     /// The island whose best was the plan of the last search.
     best: Option<usize>,
-    migrant: Vec<i32>,
+    migrant: Migrant,
     budgets: Vec<Option<u32>>,
 }
 
@@ -181,7 +202,19 @@ impl Islands {
         if problems.len() != members.len() {
             return Err("one problem per worker island".into());
         }
-        let genes = home.ea().genes();
+        let Some(genes) = problems.first().map(Problem::genes) else {
+            // One island: nothing ever migrates.
+            return Ok(Islands {
+                home,
+                workers: Vec::new(),
+                best: None,
+                migrant: Migrant {
+                    genes: Vec::new(),
+                    du: Vec::new(),
+                },
+                budgets: vec![None],
+            });
+        };
         let workers = members
             .zip(problems)
             .enumerate()
@@ -210,7 +243,10 @@ impl Islands {
             home,
             workers,
             best: None,
-            migrant: vec![0; genes],
+            migrant: Migrant {
+                genes: vec![0; genes],
+                du: vec![0.0; genes],
+            },
             budgets: vec![None; n],
         })
     }
@@ -223,20 +259,20 @@ impl Islands {
 
 impl Optimizer for Islands {
     fn start_interval(&mut self, problem: &Problem, start: &Start, shift: usize, pinned: usize) {
-        if let Some(b) = self.best {
+        if let Some(b) = self.best.filter(|_| !self.workers.is_empty()) {
             // Every island but the best receives the best chromosome of the last search.
             if b == 0 {
-                self.migrant.copy_from_slice(self.home.ea().best());
+                self.home.emigrate(problem, &mut self.migrant);
             } else {
                 let j = self.workers[b - 1].idle();
-                self.migrant.copy_from_slice(j.member.ea().best());
+                j.member.emigrate(&j.problem, &mut self.migrant);
             }
             if b != 0 {
-                self.home.ea_mut().immigrate(&self.migrant);
+                self.home.immigrate(&self.migrant);
             }
             for (i, w) in self.workers.iter().enumerate() {
                 if i + 1 != b {
-                    w.idle().member.ea_mut().immigrate(&self.migrant);
+                    w.idle().member.immigrate(&self.migrant);
                 }
             }
         }
@@ -464,9 +500,15 @@ mod tests {
         let heirs = EaSettings::chapter(None).heirs;
         let row = |i: usize, r: usize| -> Vec<i32> {
             let pop = if i == 0 {
-                isl.home.ea().population().to_vec()
+                isl.home.ea().unwrap().population().to_vec()
             } else {
-                isl.workers[i - 1].idle().member.ea().population().to_vec()
+                isl.workers[i - 1]
+                    .idle()
+                    .member
+                    .ea()
+                    .unwrap()
+                    .population()
+                    .to_vec()
             };
             pop[r * g..(r + 1) * g].to_vec()
         };

@@ -1,12 +1,15 @@
 //! The memetic optimizer (`optimizer = "memetic"`): the EA's global search, then the
-//! gradient baseline's projected steepest descent started from the EA's best candidate;
-//! the refined sequence goes back into the population, so heredity carries it on.
+//! gradient optimizer's projected spectral descent started from several points — the
+//! gradient's own heir (its last refined plan, shifted) and the EA's best few distinct
+//! candidates; the best refined sequence goes back into the population, so the EA's
+//! heredity carries it on as well as the gradient's.
 //!
 //! Invariant: both halves are allocated in [`Memetic::new`], and a search spends what
 //! the limits allow in two shares. On the virtual clock: K generations, then
-//! `refine_steps` gradient steps. Under a deadline: the EA gets the first
-//! 1 − `refine_share` of the time left, the refinement the rest. Under a rollout budget:
-//! the same split in rollouts.
+//! `refine_steps` gradient steps from each starting point. Under a deadline: the EA gets
+//! the first 1 − `refine_share` of the time left, the refinement the rest, shared evenly
+//! among the starting points still to go. Under a rollout budget: the same split in
+//! rollouts.
 
 use std::time::Instant;
 
@@ -15,6 +18,9 @@ use super::grad::{Grad, GradSettings};
 use super::problem::{Cost, Problem, Start};
 use super::search::{Limits, Optimizer, Status};
 
+/// Most EA candidates one search refines.
+pub const MAX_REFINED: u32 = 8;
+
 /// How the search is shared between the EA and the refinement.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct MemeticSettings {
@@ -22,20 +28,26 @@ pub struct MemeticSettings {
     pub ea: EaSettings,
     /// The refinement's settings.
     pub grad: GradSettings,
-    /// Gradient steps after the K generations, on the virtual clock.
+    /// Gradient steps from each starting point after the K generations, on the virtual
+    /// clock.
     pub refine_steps: u32,
     /// Share of a deadline's time, or of a rollout budget, given to the refinement.
     pub refine_share: f64,
+    /// Distinct EA candidates refined, best first (1..=[`MAX_REFINED`]), besides the
+    /// gradient's own heir.
+    pub refine_best: u32,
 }
 
 impl MemeticSettings {
-    /// The given halves with the default split: 2 steps, a quarter of the time.
+    /// The given halves with the default split: 2 steps from each of the heir and the
+    /// EA's best 2, a quarter of the time.
     pub fn new(ea: EaSettings, grad: GradSettings) -> Self {
         MemeticSettings {
             ea,
             grad,
             refine_steps: 2,
             refine_share: 0.25,
+            refine_best: 2,
         }
     }
 }
@@ -47,21 +59,26 @@ pub struct Memetic {
     grad: Grad,
     /// The best increments of the last search.
     best: Vec<f64>,
+    /// A starting point's increments.
+    candidate: Vec<f64>,
 }
 
 impl Memetic {
     /// A memetic optimizer for `problem`, seeded.
     pub fn new(problem: &Problem, settings: MemeticSettings, seed: u64) -> Result<Self, String> {
+        if settings.refine_best == 0 || settings.refine_best > MAX_REFINED {
+            return Err(format!("refine_best must be 1..={MAX_REFINED}"));
+        }
+        settings.grad.check()?;
         Ok(Memetic {
             ea: Ea::new(problem, settings.ea, seed)?,
             grad: Grad::new(problem, settings.grad),
             best: vec![0.0; problem.genes()],
+            candidate: vec![0.0; problem.genes()],
             s: settings,
         })
     }
-}
 
-impl Memetic {
     /// The EA half (its best chromosome holds the refinement when that was better).
     pub fn ea(&self) -> &Ea {
         &self.ea
@@ -69,6 +86,53 @@ impl Memetic {
     /// The EA half, for migration.
     pub fn ea_mut(&mut self) -> &mut Ea {
         &mut self.ea
+    }
+
+    /// Up to `refine_best` distinct rows of the EA's population, best first.
+    fn starting_rows(&self) -> ([usize; MAX_REFINED as usize], usize) {
+        let (pop, g) = (self.ea.population(), self.ea.genes());
+        let costs = self.ea.costs();
+        let mut rows = [0usize; MAX_REFINED as usize];
+        let mut n = 0;
+        for r in 0..costs.len() {
+            if n == self.s.refine_best as usize || !costs[r].is_finite() {
+                break;
+            }
+            let row = &pop[r * g..(r + 1) * g];
+            if rows[..n].iter().all(|&q| &pop[q * g..(q + 1) * g] != row) {
+                rows[n] = r;
+                n += 1;
+            }
+        }
+        (rows, n)
+    }
+
+    /// The refinement's limits for the `i`-th of `n` starting points, `spent` rollouts
+    /// of `budget` gone.
+    fn share(
+        &self,
+        limits: &Limits,
+        budget: Option<u32>,
+        spent: u32,
+        i: usize,
+        n: usize,
+    ) -> Limits {
+        let to_go = (n - i) as u32;
+        let now = Instant::now();
+        Limits {
+            // Under a deadline the refinement runs until its share of it; on the
+            // virtual clock, for its fixed number of steps.
+            max_generations: match limits.deadline {
+                Some(_) => None,
+                None => Some(self.s.refine_steps),
+            },
+            max_rollouts: budget.map(|b| b.saturating_sub(spent) / to_go),
+            deadline: limits
+                .deadline
+                .map(|d| now + d.saturating_duration_since(now) / to_go),
+            cancel: limits.cancel.clone(),
+            duty: limits.duty,
+        }
     }
 }
 
@@ -102,40 +166,56 @@ impl Optimizer for Memetic {
         };
         let ea = self.ea.solve(problem, start, &ea_limits);
         self.ea.best_increments(problem, &mut self.best);
-        let left = limits.max_rollouts.map(|b| b.saturating_sub(ea.rollouts));
-        if left == Some(0) || limits.expired() {
-            return ea;
-        }
-        self.grad.set_solution(problem, start, &self.best);
-        let grad_limits = Limits {
-            // Under a deadline the refinement runs until it; on the virtual clock, for
-            // its fixed number of steps.
-            max_generations: match limits.deadline {
-                Some(_) => None,
-                None => Some(self.s.refine_steps),
-            },
-            max_rollouts: left,
-            deadline: limits.deadline,
-            cancel: limits.cancel.clone(),
-            duty: limits.duty,
-        };
-        let g = self.grad.solve(problem, start, &grad_limits);
-        let (cost, err) = self.grad.evaluation();
-        let refined = cost < ea.best_cost;
-        if refined {
-            self.best.copy_from_slice(self.grad.solution());
-            self.ea.adopt(problem, start, &self.best, cost, err);
-        }
-        Status {
-            generations: ea.generations + g.generations,
-            rollouts: ea.rollouts + g.rollouts,
-            best_cost: if refined { cost } else { ea.best_cost },
-            mean_abs_error: if refined { err } else { ea.mean_abs_error },
-            alpha: ea.alpha,
+        let budget = limits.max_rollouts.map(|b| b.saturating_sub(ea.rollouts));
+        let mut out = Status {
             // The EA's share ends at its own cut-off by design; only the refinement
             // runs into the interval's real deadline.
-            deadline_hit: g.deadline_hit,
+            deadline_hit: false,
+            ..ea
+        };
+        let (rows, n_rows) = self.starting_rows();
+        let points = 1 + n_rows;
+        let mut spent = 0u32;
+        let mut refined = false;
+        for i in 0..points {
+            if budget.is_some_and(|b| spent >= b) || limits.expired() {
+                out.deadline_hit = true;
+                break;
+            }
+            if i > 0 {
+                // The heir (i = 0) is where the gradient's own heredity left it.
+                self.ea
+                    .increments_of(problem, rows[i - 1], &mut self.candidate);
+                self.grad.set_solution(problem, start, &self.candidate);
+            }
+            let g = self.grad.solve(
+                problem,
+                start,
+                &self.share(limits, budget, spent, i, points),
+            );
+            spent += g.rollouts;
+            out.generations += g.generations;
+            out.rollouts += g.rollouts;
+            out.deadline_hit |= g.deadline_hit && limits.expired();
+            let (cost, err) = self.grad.evaluation();
+            if cost < out.best_cost {
+                self.best.copy_from_slice(self.grad.solution());
+                (out.best_cost, out.mean_abs_error) = (cost, err);
+                refined = true;
+            }
         }
+        // Both heredities carry the best: the gradient's next heir and the EA's best.
+        self.grad.set_solution(problem, start, &self.best);
+        if refined {
+            self.ea.adopt(
+                problem,
+                start,
+                &self.best,
+                out.best_cost,
+                out.mean_abs_error,
+            );
+        }
+        out
     }
 
     fn best_increments(&self, _problem: &Problem, out: &mut [f64]) {

@@ -12,6 +12,7 @@ pub mod memetic;
 pub mod planner;
 pub mod problem;
 pub mod receding;
+pub mod sampling;
 pub mod search;
 pub mod threaded;
 
@@ -32,8 +33,10 @@ pub enum OptimizerSpec {
     Ea(EaSettings),
     /// The gradient baseline.
     Grad(GradSettings),
-    /// The EA, then gradient steps from its best candidate.
+    /// The EA, then gradient steps from its best candidates.
     Memetic(memetic::MemeticSettings),
+    /// A sampling planner: MPPI or CEM.
+    Sampling(sampling::SamplingSettings),
 }
 
 /// A validated `[mpc]`.
@@ -55,7 +58,7 @@ pub struct MpcSpec {
     pub rollout_budget: Option<u32>,
     /// Islands searching at once (1: the optimizer alone).
     pub threads: usize,
-    /// The EA evaluates its candidates in batches (`evompc_model::lanes`).
+    /// The optimizer evaluates its candidates in batches (`evompc_model::lanes`).
     pub batch: bool,
     /// How the servo reads the sequence.
     pub setpoint: SetpointKind,

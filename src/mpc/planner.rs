@@ -13,6 +13,7 @@ use super::grad::Grad;
 use super::islands::{Islands, Member};
 use super::memetic::Memetic;
 use super::problem::{Output, Problem, ProblemError, Start};
+use super::sampling::Sampler;
 use super::search::{Limits, Optimizer, Status};
 use super::{FeedbackKind, HorizonKind, MpcSpec, OptimizerSpec, RealignSource};
 use crate::servo::{Servo, VelocitySource};
@@ -133,6 +134,9 @@ fn configured(
         (OptimizerSpec::Memetic(s), 1) => {
             Box::new(Memetic::new(problem, *s, seed).map_err(ProblemError)?)
         }
+        (OptimizerSpec::Sampling(s), 1) => {
+            Box::new(Sampler::new(problem, *s, seed).map_err(ProblemError)?)
+        }
         (o, threads) => {
             let members = (0..threads)
                 .map(|i| island(o, problem, island_seed(seed, i)))
@@ -155,6 +159,9 @@ fn island(o: &OptimizerSpec, problem: &Problem, seed: u64) -> Result<Member, Pro
         }
         OptimizerSpec::Memetic(m) => Member::Memetic(Box::new(
             Memetic::new(problem, *m, seed).map_err(ProblemError)?,
+        )),
+        OptimizerSpec::Sampling(s) => Member::Sampler(Box::new(
+            Sampler::new(problem, *s, seed).map_err(ProblemError)?,
         )),
         OptimizerSpec::Grad(_) => {
             return Err(ProblemError(
@@ -286,12 +293,12 @@ impl Planner {
         let sigma = match &spec.optimizer {
             super::OptimizerSpec::Ea(s) => s.sigma,
             super::OptimizerSpec::Memetic(m) => m.ea.sigma,
-            super::OptimizerSpec::Grad(_) => None,
+            super::OptimizerSpec::Grad(_) | super::OptimizerSpec::Sampling(_) => None,
         };
         match &mut self.spec.optimizer {
             super::OptimizerSpec::Ea(s) => s.sigma = sigma,
             super::OptimizerSpec::Memetic(m) => m.ea.sigma = sigma,
-            super::OptimizerSpec::Grad(_) => {}
+            super::OptimizerSpec::Grad(_) | super::OptimizerSpec::Sampling(_) => {}
         }
         self.opt.retune(&spec.cost, sigma);
     }

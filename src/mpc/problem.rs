@@ -96,10 +96,11 @@ impl Norm {
     }
 }
 
-/// d‖e‖/de: sign(e) for |e| (0 at the kink), 2e for e².
+/// d‖e‖/de: sign(e) for |e| (0 at the kink; e/δ within `width` δ of it), 2e for e².
 #[inline]
-fn norm_slope(norm: Norm, e: f64) -> f64 {
+fn norm_slope(norm: Norm, e: f64, width: f64) -> f64 {
     match norm {
+        Norm::Abs if width > 0.0 => (e / width).clamp(-1.0, 1.0),
         Norm::Abs if e > 0.0 => 1.0,
         Norm::Abs if e < 0.0 => -1.0,
         Norm::Abs => 0.0,
@@ -336,6 +337,8 @@ pub struct Problem {
     batch: bool,
     /// Reverse mode's scratch, where the model has a vector–Jacobian product.
     adjoint: Option<Adjoint>,
+    /// The current gradient's smoothing width of |e| (0: the subgradient).
+    kink_width: f64,
 }
 
 /// What [`Problem::gradient`] keeps between its forward and backward passes, sized once.
@@ -452,6 +455,7 @@ impl Problem {
             du_lanes: vec![0.0; LANES * acc],
             batch: false,
             adjoint: None,
+            kink_width: 0.0,
             blocks,
             offsets,
             cost,
@@ -742,8 +746,22 @@ impl Problem {
         start: &Start,
         grad: &mut [f64],
     ) -> Option<Evaluation> {
+        self.gradient_smoothed(du_all, start, grad, 0.0)
+    }
+
+    /// [`Problem::gradient`] with the tracking terms' |e| rounded off for the derivative
+    /// only: within δ = `smoothing` × Ē* of zero the slope is e/δ (Huber's), so that at
+    /// an optimum of |·| terms, where many errors sit on their kinks, the direction still
+    /// descends. The evaluation returned is the true cost's.
+    pub fn gradient_smoothed(
+        &mut self,
+        du_all: &[f64],
+        start: &Start,
+        grad: &mut [f64],
+        smoothing: f64,
+    ) -> Option<Evaluation> {
         let mut adj = self.adjoint.take()?;
-        let ev = self.gradient_with(&mut adj, du_all, start, grad);
+        let ev = self.gradient_with(&mut adj, du_all, start, grad, smoothing);
         self.adjoint = Some(adj);
         Some(ev)
     }
@@ -754,8 +772,10 @@ impl Problem {
         du_all: &[f64],
         start: &Start,
         grad: &mut [f64],
+        smoothing: f64,
     ) -> Evaluation {
         let ev = self.forward_keep(adj, du_all, start);
+        self.kink_width = smoothing * ev.mean_abs_error;
         grad.iter_mut().for_each(|g| *g = 0.0);
         if !ev.cost.is_finite() {
             return ev;
@@ -817,7 +837,7 @@ impl Problem {
                 let du = du_all[off + j];
                 let mut g = suffix;
                 for t in self.cost.increments.iter().filter(|t| t.input == i) {
-                    g += t.weight * norm_slope(t.norm, du);
+                    g += t.weight * norm_slope(t.norm, du, 0.0);
                 }
                 grad[off + j] = g;
             }
@@ -932,7 +952,8 @@ impl Problem {
         let mut derived = false;
         for (k, term) in self.cost.track.iter().enumerate() {
             // wrap() has slope 1 wherever it is continuous.
-            let slope = term.weight * norm_slope(term.norm, self.error(term, k, x, start, t));
+            let e = self.error(term, k, x, start, t);
+            let slope = term.weight * norm_slope(term.norm, e, self.kink_width);
             match term.output {
                 Output::State(i) => lx[i] += slope,
                 Output::Derived(i) => {

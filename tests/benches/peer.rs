@@ -29,11 +29,12 @@ use criterion::Criterion;
 use evompc::config::{Config, ControllerSpec};
 use evompc::figure::{Figure, Panel, Series, Stroke};
 use evompc::mpc::ea::Ea;
-use evompc::mpc::grad::Grad;
+use evompc::mpc::grad::{Derivatives, Grad, GradSettings};
 use evompc::mpc::islands::{Islands, Member};
 use evompc::mpc::memetic::Memetic;
 use evompc::mpc::planner::{OptimizerFactory, Planner, Schedule, Snapshot};
 use evompc::mpc::problem::{Problem, Start};
+use evompc::mpc::sampling::{Sampler, SamplingSettings};
 use evompc::mpc::{Limits, MpcSpec, Optimizer, OptimizerSpec, Status};
 use evompc::sim::{RunOptions, Simulation};
 
@@ -60,6 +61,13 @@ enum Method {
     Panoc(usize),
     /// PANOC given the problem's exact gradient (reverse mode), `starts` starts.
     PanocExact(usize),
+    /// The gradient optimizer on forward differences.
+    GradDifferences,
+    /// The sampling planners.
+    Mppi,
+    Cem,
+    /// MPPI on 2 islands.
+    MppiIslands,
 }
 
 impl Method {
@@ -74,6 +82,10 @@ impl Method {
             Method::Panoc(s) => format!("PANOC, {s} starts"),
             Method::PanocExact(1) => "PANOC, exact gradient, warm start".into(),
             Method::PanocExact(s) => format!("PANOC, exact gradient, {s} starts"),
+            Method::GradDifferences => "gradient, differences".into(),
+            Method::Mppi => "MPPI".into(),
+            Method::Cem => "CEM".into(),
+            Method::MppiIslands => "MPPI, 2 islands".into(),
         }
     }
 }
@@ -97,7 +109,7 @@ impl Run {
 }
 
 /// The methods compared, in the order of the table and the legend.
-const RUNS: [Run; 12] = [
+const RUNS: [Run; 16] = [
     Run {
         method: Method::Ea,
         batched: false,
@@ -123,11 +135,27 @@ const RUNS: [Run; 12] = [
         batched: true,
     },
     Run {
+        method: Method::GradDifferences,
+        batched: true,
+    },
+    Run {
         method: Method::Memetic,
         batched: true,
     },
     Run {
         method: Method::MemeticIslands,
+        batched: true,
+    },
+    Run {
+        method: Method::Mppi,
+        batched: true,
+    },
+    Run {
+        method: Method::Cem,
+        batched: true,
+    },
+    Run {
+        method: Method::MppiIslands,
         batched: true,
     },
     Run {
@@ -163,13 +191,27 @@ fn build(
     match method {
         Method::Ea => Box::new(Ea::new(problem, ea, seed).expect("ea")),
         Method::Grad => Box::new(Grad::new(problem, Default::default())),
+        Method::GradDifferences => Box::new(Grad::new(
+            problem,
+            GradSettings {
+                derivatives: Derivatives::Differences,
+                ..Default::default()
+            },
+        )),
+        Method::Mppi => {
+            Box::new(Sampler::new(problem, SamplingSettings::mppi(), seed).expect("mppi"))
+        }
+        Method::Cem => Box::new(Sampler::new(problem, SamplingSettings::cem(), seed).expect("cem")),
         Method::Memetic => Box::new(Memetic::new(problem, memetic, seed).expect("memetic")),
-        Method::Islands | Method::MemeticIslands => {
+        Method::Islands | Method::MemeticIslands | Method::MppiIslands => {
             let members = (0..2)
                 .map(|i| match method {
                     Method::Islands => {
                         Member::Ea(Box::new(Ea::new(problem, ea, seed + i).expect("ea")))
                     }
+                    Method::MppiIslands => Member::Sampler(Box::new(
+                        Sampler::new(problem, SamplingSettings::mppi(), seed + i).expect("mppi"),
+                    )),
                     _ => Member::Memetic(Box::new(
                         Memetic::new(problem, memetic, seed + i).expect("memetic"),
                     )),
@@ -289,7 +331,9 @@ fn ladder(method: Method) -> &'static [u32] {
         Method::Ea | Method::Islands | Method::Memetic | Method::MemeticIslands => {
             &[1, 2, 4, 8, 16, 32, 64, 128]
         }
-        Method::Grad => &[1, 2, 4, 8, 16, 32, 64],
+        Method::Grad => &[1, 2, 4, 8, 16, 32, 64, 128, 256],
+        Method::GradDifferences => &[1, 2, 4, 8, 16, 32, 64],
+        Method::Mppi | Method::Cem | Method::MppiIslands => &[1, 2, 4, 8, 16, 32, 64],
         Method::Panoc(1) | Method::PanocExact(1) => &[1, 2, 4, 8, 16, 32, 64, 128],
         Method::Panoc(_) | Method::PanocExact(_) => &[1, 2, 4, 8, 16, 32],
     }
@@ -372,7 +416,9 @@ fn quality_vs_time() {
         }
         let colour = match r.method {
             Method::Ea => 0,
-            Method::Grad => 1,
+            Method::Grad | Method::GradDifferences => 1,
+            Method::Mppi | Method::MppiIslands => 5,
+            Method::Cem => 7,
             Method::Memetic => 2,
             Method::Islands | Method::MemeticIslands => 3,
             Method::Panoc(1) => 4,
@@ -397,6 +443,10 @@ fn quality_vs_time() {
                     p.series.push(series(Stroke::Dashed));
                 }
             }
+            // Differences against the exact gradient, and islands against one: dashed.
+            Method::GradDifferences | Method::MppiIslands => panels[usize::from(r.batched)]
+                .series
+                .push(series(Stroke::Dashed)),
             _ => panels[usize::from(r.batched)]
                 .series
                 .push(series(Stroke::Solid)),
