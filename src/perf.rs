@@ -309,7 +309,8 @@ pub fn optimizer(cfg: &Config, opts: &Options) -> Result<Value, PerfError> {
         .filter(|_| matches!(model_spec.builtin(), Some(Builtin::BeamReduced(_))));
     let c_before = reference_path.map(|p| reference(p, s)).transpose()?;
     let x0: Vec<f64> = cfg.plant.initial.clone();
-    // The scalar path whatever the file says; the batched one is measured beside it.
+    // Both paths whatever the file says; the `ea_*` figures are the one the file runs.
+    let runs_batched = mpc.batch;
     let mut scalar = (**mpc).clone();
     scalar.batch = false;
     let mpc = &scalar.clone();
@@ -337,10 +338,16 @@ pub fn optimizer(cfg: &Config, opts: &Options) -> Result<Value, PerfError> {
         (Some(a), Some(b)) => Some(0.5 * (a + b)),
         _ => None,
     };
+    let scalar_per_core = ea_rps / threads as f64;
+    let scalar_gps = gps;
+    let (ea_rps, gps, intervals) = match (&ea_batched, runs_batched) {
+        (Some(b), true) => (b.rollouts_per_s, b.generations_per_s, b.intervals),
+        _ => (ea_rps, gps, intervals),
+    };
     let per_core = ea_rps / threads as f64;
     // The share of an interval not spent in rollouts: selection, crossover, mutation,
     // repair, sorting (per rollout: 1/ea − 1/problem, over 1/ea).
-    let bookkeeping = (1.0 - per_core / problem_rps).max(0.0);
+    let bookkeeping = (1.0 - scalar_per_core / problem_rps).max(0.0);
     let ea_b = ea_batched
         .as_ref()
         .map(|f| f.rollouts_per_s / threads as f64);
@@ -358,7 +365,12 @@ pub fn optimizer(cfg: &Config, opts: &Options) -> Result<Value, PerfError> {
         "seconds_per_figure": s,
         "plain_rollouts_per_s": plain_rps,
         "problem_rollouts_per_s": problem_rps,
+        // The evaluation the file's `[mpc] batch` (default: batched where possible) runs.
+        "path": if runs_batched && ea_batched.is_some() { "batched" } else { "scalar" },
         "ea_rollouts_per_s": ea_rps,
+        "ea_scalar_rollouts_per_s_per_thread": scalar_per_core,
+        "ea_scalar_generations_per_s": scalar_gps,
+        "ea_scalar_over_c": c.map(|c| scalar_per_core / c),
         // Whether a gradient of this problem is exact or differenced (the gradient and
         // memetic optimizers, and PANOC in the peer benchmark, pay for it accordingly).
         "gradient": if mpc.problem(cfg.timing.sample_period())?.has_exact_gradient() {
@@ -367,7 +379,7 @@ pub fn optimizer(cfg: &Config, opts: &Options) -> Result<Value, PerfError> {
             "differences"
         },
         "ea_rollouts_per_s_per_thread": per_core,
-        "ratio": per_core / plain_rps,
+        "ratio": scalar_per_core / plain_rps,
         "generations_per_s": gps,
         "intervals": intervals,
         "ms_per_interval": 1e3 * s / intervals.max(1) as f64,
@@ -407,10 +419,10 @@ pub fn text(v: &Value) -> String {
         1e6 / f("problem_rollouts_per_s")
     );
     s += &format!(
-        "  EA inside generations         {:>12.0} rollouts/s per thread  {:.2} µs each  ({:.0} generations/s in all)\n",
-        f("ea_rollouts_per_s_per_thread"),
-        1e6 / f("ea_rollouts_per_s_per_thread"),
-        f("generations_per_s")
+        "  EA inside generations, scalar {:>12.0} rollouts/s per thread  {:.2} µs each  ({:.0} generations/s in all)\n",
+        f("ea_scalar_rollouts_per_s_per_thread"),
+        1e6 / f("ea_scalar_rollouts_per_s_per_thread"),
+        f("ea_scalar_generations_per_s")
     );
     s += &format!(
         "  EA / plain loop               {:.2}×;  bookkeeping {:.0} % of an interval\n",
@@ -428,11 +440,16 @@ pub fn text(v: &Value) -> String {
             100.0 * f("batched_bookkeeping_fraction")
         );
     }
+    s += &format!(
+        "  the file runs the {} path: EA {:.0} rollouts/s per thread\n",
+        v["path"].as_str().unwrap_or("?"),
+        f("ea_rollouts_per_s_per_thread")
+    );
     if let Some(c) = v["c_rollouts_per_s"].as_f64() {
         s += &format!(
-            "  C reference (mean of before and after) {:.0} rollouts/s: EA {:.2}×, plain {:.2}×\n",
+            "  C reference (mean of before and after) {:.0} rollouts/s: EA scalar {:.2}×, plain {:.2}×\n",
             c,
-            f("ea_over_c"),
+            f("ea_scalar_over_c"),
             f("plain_over_c")
         );
         if let Some(e) = v["ea_batched_over_c"].as_f64() {

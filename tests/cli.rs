@@ -173,6 +173,15 @@ fn bench_optimizer_prints_one_json_object_last_on_stdout() {
         ],
     );
     assert!(text.contains("batched, 4 lanes"), "{text}");
+    // The headline figure is the path the file runs: batched by default on a beam, the
+    // scalar one beside it.
+    assert_eq!(b["path"], "batched", "{last}");
+    assert_eq!(
+        b["ea_rollouts_per_s_per_thread"], b["ea_batched_rollouts_per_s_per_thread"],
+        "{last}"
+    );
+    positive(&b, &last, &["ea_scalar_rollouts_per_s_per_thread"]);
+    assert_eq!(v["path"], "scalar", "the arm runs the scalar path");
     // Without an MPC there is nothing to measure, and the error says so.
     let free = evompc()
         .args(["bench", "optimizer", "--config", "config/beam-free.toml"])
