@@ -196,18 +196,16 @@ impl Grad {
         rollouts: &mut u32,
     ) -> Result<(), Cut> {
         if self.exact {
-            if limits
-                .max_rollouts
-                .is_some_and(|m| *rollouts + GRADIENT_ROLLOUTS > m)
-                || limits.expired()
-            {
-                return Err(Cut::Limits);
-            }
-            let ev = problem
-                .gradient_smoothed(&self.z, start, &mut self.grad, self.s.smoothing)
-                .expect("an exact gradient was promised by the problem");
-            *rollouts += GRADIENT_ROLLOUTS;
-            mask_pinned(&mut self.grad, self.horizon, self.pinned);
+            let shape = (self.s.smoothing, self.horizon, self.pinned);
+            let ev = exact_gradient(
+                problem,
+                start,
+                limits,
+                &self.z,
+                &mut self.grad,
+                shape,
+                rollouts,
+            )?;
             (self.cost, self.err) = (ev.cost, ev.mean_abs_error);
         } else {
             let ev = match base {
@@ -357,19 +355,16 @@ impl Grad {
             // The first trial is usually taken: evaluate it with its gradient at once.
             let with_gradient = backtrack == 0 && self.exact;
             let ev = if with_gradient {
-                if limits
-                    .max_rollouts
-                    .is_some_and(|m| *rollouts + GRADIENT_ROLLOUTS > m)
-                    || limits.expired()
-                {
-                    return Err(Cut::Limits);
-                }
-                *rollouts += GRADIENT_ROLLOUTS;
-                let ev = problem
-                    .gradient_smoothed(&self.trial, start, &mut self.trial_grad, self.s.smoothing)
-                    .expect("an exact gradient was promised by the problem");
-                mask_pinned(&mut self.trial_grad, self.horizon, self.pinned);
-                ev
+                let shape = (self.s.smoothing, self.horizon, self.pinned);
+                exact_gradient(
+                    problem,
+                    start,
+                    limits,
+                    &self.trial,
+                    &mut self.trial_grad,
+                    shape,
+                    rollouts,
+                )?
             } else {
                 if limits.spent(*rollouts) {
                     return Err(Cut::Limits);
@@ -405,6 +400,32 @@ impl Grad {
         }
         Err(Cut::Rejected)
     }
+}
+
+/// The exact (smoothed) gradient at `point` into `grad`, if the limits leave room for
+/// its charge; `shape` is the smoothing, the horizon and the pinned samples, whose
+/// derivatives are zeroed.
+fn exact_gradient(
+    problem: &mut Problem,
+    start: &Start,
+    limits: &Limits,
+    point: &[f64],
+    grad: &mut [f64],
+    (smoothing, horizon, pinned): (f64, usize, usize),
+    rollouts: &mut u32,
+) -> Result<Evaluation, Cut> {
+    let over = limits
+        .max_rollouts
+        .is_some_and(|m| *rollouts + GRADIENT_ROLLOUTS > m);
+    if over || limits.expired() {
+        return Err(Cut::Limits);
+    }
+    let ev = problem
+        .gradient_smoothed(point, start, grad, smoothing)
+        .expect("an exact gradient was promised by the problem");
+    *rollouts += GRADIENT_ROLLOUTS;
+    mask_pinned(grad, horizon, pinned);
+    Ok(ev)
 }
 
 /// Zeroes the derivatives of the committed (pinned) samples: they are not searched.
