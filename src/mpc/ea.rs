@@ -594,33 +594,15 @@ impl Optimizer for Ea {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::mpc::problem::{Cost, InputBlock, Norm, Output, Reference, TrackTerm};
-    use evompc_model::BeamReduced;
+    use crate::mpc::problem::{fixture, InputBlock};
     use proptest::prelude::*;
 
     fn block(u: Option<(f64, f64)>) -> InputBlock {
-        InputBlock {
-            horizon: 8,
-            du_min: -8.0,
-            du_max: 8.0,
-            u_bounds: u,
-            levels: 4000,
-        }
+        fixture::block(8, u)
     }
 
     fn problem(blocks: Vec<InputBlock>) -> Problem {
-        let model = Box::new(BeamReduced::default());
-        let cost = Cost {
-            track: vec![TrackTerm {
-                output: Output::State(0),
-                reference: Reference::Constant(0.0),
-                weight: 1.0,
-                norm: Norm::Abs,
-                wrap: false,
-            }],
-            ..Cost::default()
-        };
-        Problem::new(model, 0.04, 0.04, blocks, cost, None).unwrap()
+        fixture::theta_abs(blocks)
     }
 
     fn start(u_prev: f64) -> Start {

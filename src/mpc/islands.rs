@@ -402,29 +402,10 @@ impl Drop for Islands {
 mod tests {
     use super::*;
     use crate::mpc::ea::EaSettings;
-    use crate::mpc::problem::{Cost, InputBlock, Norm, Output, Reference, TrackTerm};
-    use evompc_model::BeamReduced;
+    use crate::mpc::problem::fixture;
 
     fn problem() -> Problem {
-        let block = InputBlock {
-            horizon: 8,
-            du_min: -8.0,
-            du_max: 8.0,
-            u_bounds: Some((-40.0, 40.0)),
-            levels: 4000,
-        };
-        let cost = Cost {
-            track: vec![TrackTerm {
-                output: Output::State(0),
-                reference: Reference::Constant(0.0),
-                weight: 1.0,
-                norm: Norm::Abs,
-                wrap: false,
-            }],
-            ..Cost::default()
-        };
-        let model = Box::new(BeamReduced::default());
-        Problem::new(model, 0.04, 0.04, vec![block], cost, None).unwrap()
+        fixture::theta_abs(vec![fixture::block(8, Some((-40.0, 40.0)))])
     }
 
     fn start(t: f64) -> Start {

@@ -1096,3 +1096,45 @@ impl Problem {
         }
     }
 }
+
+/// The optimizers' unit tests' problem: the reduced beam at T_s = 0.04 with one RK4 step
+/// per sample, J = Σ|θ|, one φ̈_d block of ΔU± = ±8 in 4000 levels.
+#[cfg(test)]
+pub(crate) mod fixture {
+    use super::{Cost, InputBlock, Norm, Output, Problem, Reference, TrackTerm};
+    use evompc_model::BeamReduced;
+
+    /// The φ̈_d block over `horizon` samples, with amplitude bounds `u_bounds`.
+    pub(crate) fn block(horizon: usize, u_bounds: Option<(f64, f64)>) -> InputBlock {
+        InputBlock {
+            horizon,
+            du_min: -8.0,
+            du_max: 8.0,
+            u_bounds,
+            levels: 4000,
+        }
+    }
+
+    /// The problem over `blocks`.
+    pub(crate) fn theta_abs(blocks: Vec<InputBlock>) -> Problem {
+        let cost = Cost {
+            track: vec![TrackTerm {
+                output: Output::State(0),
+                reference: Reference::Constant(0.0),
+                weight: 1.0,
+                norm: Norm::Abs,
+                wrap: false,
+            }],
+            ..Cost::default()
+        };
+        Problem::new(
+            Box::new(BeamReduced::default()),
+            0.04,
+            0.04,
+            blocks,
+            cost,
+            None,
+        )
+        .expect("the fixture is a valid problem")
+    }
+}

@@ -423,36 +423,10 @@ impl Optimizer for Sampler {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::mpc::problem::{Cost, InputBlock, Norm, Output, Reference, TrackTerm};
-    use evompc_model::BeamReduced;
+    use crate::mpc::problem::fixture;
 
     fn problem(batch: bool) -> Problem {
-        let block = InputBlock {
-            horizon: 16,
-            du_min: -8.0,
-            du_max: 8.0,
-            u_bounds: Some((-40.0, 40.0)),
-            levels: 4000,
-        };
-        let cost = Cost {
-            track: vec![TrackTerm {
-                output: Output::State(0),
-                reference: Reference::Constant(0.0),
-                weight: 1.0,
-                norm: Norm::Abs,
-                wrap: false,
-            }],
-            ..Cost::default()
-        };
-        let mut p = Problem::new(
-            Box::new(BeamReduced::default()),
-            0.04,
-            0.04,
-            vec![block],
-            cost,
-            None,
-        )
-        .unwrap();
+        let mut p = fixture::theta_abs(vec![fixture::block(16, Some((-40.0, 40.0)))]);
         p.set_batch(batch);
         p
     }
