@@ -255,6 +255,55 @@ impl<E: EventSink> ControlLoop<E> {
         }
     }
 
+    /// A gap of `gap` ticks before sample `k`: past `stall.after_ticks` it is a stall,
+    /// logged, with the outer controller resynchronised; past `stall.stop_ticks` it
+    /// stops the run safely, the gap's samples still getting their rows (late, the safe
+    /// command). The tick's answer when it stops.
+    fn on_gap(&mut self, gap: u64, k: u64, t: f64) -> Option<Control> {
+        if gap <= self.stall.after_ticks {
+            return None;
+        }
+        let stalled = gap as f64 * self.period;
+        if self.stall.stop_ticks.is_some_and(|s| gap > s) {
+            self.command_safe(t);
+            let out = self.servo.tick_recovering(&self.meas, 1);
+            if let Some(p) = self.last_sample {
+                self.last_sample = Some(k);
+                self.rows(p + 1, k + 1, t, &out);
+            }
+            self.events.push(Event::Stall {
+                t,
+                gap_s: stalled,
+                stopped: true,
+            });
+            return Some(Control::Stop(StopReason::Stall(stalled)));
+        }
+        self.events.push(Event::Stall {
+            t,
+            gap_s: stalled,
+            stopped: false,
+        });
+        self.recovering = true;
+        self.outer.resync(k);
+        None
+    }
+
+    /// Opens sample `k`: the outer controller's setpoint for it, its notices forwarded.
+    /// True when the plan-health policy halts the run (the safe command is then in force).
+    fn open_sample(&mut self, k: u64, t_sample: f64, t: f64) -> bool {
+        self.last_sample = Some(k);
+        let sp = self.outer.sample(k, t_sample, &self.meas, &self.servo);
+        self.servo.set_setpoint(sp);
+        while let Some(n) = self.outer.take_notice() {
+            self.events.push(Event::Notice(n));
+        }
+        if self.outer.halt() {
+            self.command_safe(t);
+            return true;
+        }
+        false
+    }
+
     /// One servo period at tick index `i` (time `i·T_servo`), woken `wake_ns` late.
     pub fn tick(&mut self, i: u64, wake_ns: i64) -> Control {
         let t = i as f64 * self.period;
@@ -269,30 +318,8 @@ impl<E: EventSink> ControlLoop<E> {
         let t1 = self.clock.now_ns();
         let gap = self.last_tick.map(|l| i.saturating_sub(l)).unwrap_or(1);
         let k = i / self.ratio;
-        if gap > self.stall.after_ticks {
-            let stalled = gap as f64 * self.period;
-            if self.stall.stop_ticks.is_some_and(|s| gap > s) {
-                self.command_safe(t);
-                // The samples of the gap still get their rows (late, zero command).
-                let out = self.servo.tick_recovering(&self.meas, 1);
-                if let Some(p) = self.last_sample {
-                    self.last_sample = Some(k);
-                    self.rows(p + 1, k + 1, t, &out);
-                }
-                self.events.push(Event::Stall {
-                    t,
-                    gap_s: stalled,
-                    stopped: true,
-                });
-                return Control::Stop(StopReason::Stall(stalled));
-            }
-            self.events.push(Event::Stall {
-                t,
-                gap_s: stalled,
-                stopped: false,
-            });
-            self.recovering = true;
-            self.outer.resync(k);
+        if let Some(stop) = self.on_gap(gap, k, t) {
+            return stop;
         }
         // A sample's nominal time: the tick that opens it may be a later one after an
         // overrun skipped cycles; with consecutive ticks this is exactly `t`.
@@ -307,17 +334,8 @@ impl<E: EventSink> ControlLoop<E> {
             .recovering
             .then(|| self.servo.tick_recovering(&self.meas, steps));
         let skipped_from = self.last_sample.map(|p| p + 1).filter(|&p| p < k);
-        if at_sample {
-            self.last_sample = Some(k);
-            let sp = self.outer.sample(k, t_sample, &self.meas, &self.servo);
-            self.servo.set_setpoint(sp);
-            while let Some(n) = self.outer.take_notice() {
-                self.events.push(Event::Notice(n));
-            }
-            if self.outer.halt() {
-                self.command_safe(t);
-                return Control::Stop(StopReason::PlanHealth);
-            }
+        if at_sample && self.open_sample(k, t_sample, t) {
+            return Control::Stop(StopReason::PlanHealth);
         }
         let out = match recovering_out {
             Some(out) => {

@@ -201,6 +201,72 @@ fn range(values: impl Iterator<Item = f64>, log: bool) -> (f64, f64) {
     (lo - pad, hi + pad)
 }
 
+/// The mesh, the series and the legend of one panel on `$chart`, whatever its axes'
+/// coordinate types (linear or log on each), which is why it is a macro: plotters gives
+/// each combination its own chart type.
+macro_rules! panel_body {
+    ($chart:expr, $p:expr, $pts:expr, $label:expr, $legend:expr) => {{
+        let (p, pts, label, legend): (&Panel, Vec<Vec<(f64, f64)>>, _, bool) =
+            ($p, $pts, $label, $legend);
+        let mut chart = $chart;
+        // A log axis labels every minor tick by default, and they overlap: a log axis
+        // gets fewer, plainly formatted labels; a linear one keeps plotters' own.
+        // Whole numbers (cycles, rollouts) as such; below 1 (milliseconds) two digits.
+        let decades = |v: &f64| {
+            if *v >= 1.0 {
+                format!("{v:.0}")
+            } else {
+                two_digits(*v)
+            }
+        };
+        let two = |v: &f64| two_digits(*v);
+        let mut mesh = chart.configure_mesh();
+        mesh.x_desc(&p.x_label)
+            .y_desc(&p.y_label)
+            .label_style(label.clone())
+            .axis_desc_style(label.clone())
+            .light_line_style(RGBColor(235, 235, 235));
+        if p.log_x {
+            mesh.x_labels(6).x_label_formatter(&decades);
+        }
+        if p.log_y {
+            mesh.y_labels(6).y_label_formatter(&two);
+        }
+        mesh.draw().map_err(text)?;
+        for (i, (s, pts)) in p.series.iter().zip(pts).enumerate() {
+            let c = PALETTE[s.colour.unwrap_or(i) % PALETTE.len()];
+            let style = c.stroke_width(2);
+            let drawn = match s.stroke {
+                Stroke::Solid => chart.draw_series(LineSeries::new(pts, style)),
+                Stroke::Dashed => chart.draw_series(DashedLineSeries::new(pts, 8, 5, style)),
+                Stroke::Marked => {
+                    chart
+                        .draw_series(pts.iter().map(|&q| Circle::new(q, 3, c.filled())))
+                        .map_err(text)?;
+                    chart.draw_series(LineSeries::new(pts, style))
+                }
+            }
+            .map_err(text)?;
+            if !s.label.is_empty() {
+                drawn.label(&s.label).legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2))
+                });
+            }
+        }
+        if legend {
+            chart
+                .configure_series_labels()
+                .position(SeriesLabelPosition::UpperRight)
+                .label_font(label.clone())
+                .background_style(WHITE.mix(0.85))
+                .border_style(RGBColor(150, 150, 150))
+                .draw()
+                .map_err(text)?;
+        }
+        Ok(())
+    }};
+}
+
 fn draw_panel(area: &DrawingArea<BitMapBackend<'_>, Shift>, p: &Panel) -> Result<(), String> {
     let finite = |s: &Series| {
         s.points
@@ -221,77 +287,38 @@ fn draw_panel(area: &DrawingArea<BitMapBackend<'_>, Shift>, p: &Panel) -> Result
         .y_label_area_size(70);
     let label = (FONT, 13).into_font();
     let legend = !p.series.iter().all(|s| s.label.is_empty());
-    macro_rules! body {
-        ($chart:expr) => {{
-            let mut chart = $chart;
-            // A log axis labels every minor tick by default, and they overlap: a log axis
-            // gets fewer, plainly formatted labels; a linear one keeps plotters' own.
-            // Whole numbers (cycles, rollouts) as such; below 1 (milliseconds) two digits.
-            let decades = |v: &f64| {
-                if *v >= 1.0 {
-                    format!("{v:.0}")
-                } else {
-                    two_digits(*v)
-                }
-            };
-            let two = |v: &f64| two_digits(*v);
-            let mut mesh = chart.configure_mesh();
-            mesh.x_desc(&p.x_label)
-                .y_desc(&p.y_label)
-                .label_style(label.clone())
-                .axis_desc_style(label.clone())
-                .light_line_style(RGBColor(235, 235, 235));
-            if p.log_x {
-                mesh.x_labels(6).x_label_formatter(&decades);
-            }
-            if p.log_y {
-                mesh.y_labels(6).y_label_formatter(&two);
-            }
-            mesh.draw().map_err(text)?;
-            for (i, (s, pts)) in p.series.iter().zip(pts).enumerate() {
-                let c = PALETTE[s.colour.unwrap_or(i) % PALETTE.len()];
-                let style = c.stroke_width(2);
-                let drawn = match s.stroke {
-                    Stroke::Solid => chart.draw_series(LineSeries::new(pts, style)),
-                    Stroke::Dashed => chart.draw_series(DashedLineSeries::new(pts, 8, 5, style)),
-                    Stroke::Marked => {
-                        chart
-                            .draw_series(pts.iter().map(|&q| Circle::new(q, 3, c.filled())))
-                            .map_err(text)?;
-                        chart.draw_series(LineSeries::new(pts, style))
-                    }
-                }
-                .map_err(text)?;
-                if !s.label.is_empty() {
-                    drawn.label(&s.label).legend(move |(x, y)| {
-                        PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2))
-                    });
-                }
-            }
-            if legend {
-                chart
-                    .configure_series_labels()
-                    .position(SeriesLabelPosition::UpperRight)
-                    .label_font(label.clone())
-                    .background_style(WHITE.mix(0.85))
-                    .border_style(RGBColor(150, 150, 150))
-                    .draw()
-                    .map_err(text)?;
-            }
-            Ok(())
-        }};
-    }
     match (p.log_x, p.log_y) {
-        (true, true) => body!(b
-            .build_cartesian_2d((x0..x1).log_scale(), (y0..y1).log_scale())
-            .map_err(text)?),
-        (true, false) => body!(b
-            .build_cartesian_2d((x0..x1).log_scale(), y0..y1)
-            .map_err(text)?),
-        (false, true) => body!(b
-            .build_cartesian_2d(x0..x1, (y0..y1).log_scale())
-            .map_err(text)?),
-        (false, false) => body!(b.build_cartesian_2d(x0..x1, y0..y1).map_err(text)?),
+        (true, true) => panel_body!(
+            b.build_cartesian_2d((x0..x1).log_scale(), (y0..y1).log_scale())
+                .map_err(text)?,
+            p,
+            pts,
+            label,
+            legend
+        ),
+        (true, false) => panel_body!(
+            b.build_cartesian_2d((x0..x1).log_scale(), y0..y1)
+                .map_err(text)?,
+            p,
+            pts,
+            label,
+            legend
+        ),
+        (false, true) => panel_body!(
+            b.build_cartesian_2d(x0..x1, (y0..y1).log_scale())
+                .map_err(text)?,
+            p,
+            pts,
+            label,
+            legend
+        ),
+        (false, false) => panel_body!(
+            b.build_cartesian_2d(x0..x1, y0..y1).map_err(text)?,
+            p,
+            pts,
+            label,
+            legend
+        ),
     }
 }
 

@@ -352,15 +352,39 @@ impl Summary {
     }
 }
 
+/// Why `evompc misses` could not finish.
+#[derive(Debug, thiserror::Error)]
+pub enum MissesError {
+    /// The log could not be read.
+    #[error("reading {path}: {source}")]
+    Read {
+        /// The log's path.
+        path: String,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// The figure could not be written.
+    #[error("{path}: {message}")]
+    Plot {
+        /// The figure's path.
+        path: String,
+        /// Why.
+        message: String,
+    },
+}
+
 /// `evompc misses FILE [--plot OUT]`.
-pub fn run(file: &Path, plot: Option<&Path>) -> anyhow::Result<String> {
-    use anyhow::Context;
-    let text =
-        std::fs::read_to_string(file).with_context(|| format!("reading {}", file.display()))?;
+pub fn run(file: &Path, plot: Option<&Path>) -> Result<String, MissesError> {
+    let text = std::fs::read_to_string(file).map_err(|source| MissesError::Read {
+        path: file.display().to_string(),
+        source,
+    })?;
     let s = summarise(&text);
     if let Some(p) = plot {
-        s.plot(p)
-            .map_err(|e| anyhow::anyhow!("{}: {}", p.display(), e.message))?;
+        s.plot(p).map_err(|e| MissesError::Plot {
+            path: p.display().to_string(),
+            message: e.message,
+        })?;
     }
     Ok(s.text(&file.display().to_string()))
 }

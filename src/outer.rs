@@ -6,13 +6,11 @@
 //! controller wants logged it reports as a [`Notice`], which the loop forwards.
 
 use evompc_drivers::{Measurement, MAX_AXES};
-use serde::Deserialize;
 
 use crate::servo::{ReferenceMode, Servo, Setpoint};
 
 /// The safe outer law the plan-health policy falls back to.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
-#[serde(rename_all = "kebab-case")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum SafeLaw {
     /// Hold the PD references still (a direct law holds its last values).
     #[default]

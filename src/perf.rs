@@ -294,6 +294,36 @@ fn reference(path: &Path, seconds: f64) -> Result<f64, PerfError> {
     run(((probe * seconds) as u64).max(20_000))
 }
 
+/// The batched figures (raw rollouts per second, and inside the EA's generations)
+/// wherever the model has lanes, whatever `[mpc] batch` says.
+fn batched_figures(
+    cfg: &Config,
+    scalar: &crate::mpc::MpcSpec,
+    k: u32,
+    s: f64,
+) -> Result<(Option<f64>, Option<EaFigures>), PerfError> {
+    let mut batched = scalar.clone();
+    batched.batch = true;
+    let batchable = Planner::new(&batched, cfg.timing.sample_period(), 1)?
+        .problem_mut()
+        .batchable();
+    if !batchable {
+        return Ok((None, None));
+    }
+    let b = problem_loop(cfg, &batched, s, true)?;
+    Ok((Some(b), Some(ea_loop(cfg, &batched, k, 1, s)?)))
+}
+
+/// Whether the problem's gradient is exact or differenced (the gradient and memetic
+/// optimizers, and PANOC in the peer benchmark, pay for it accordingly).
+fn gradient_kind(mpc: &crate::mpc::MpcSpec, ts: f64) -> Result<&'static str, PerfError> {
+    Ok(if mpc.problem(ts)?.has_exact_gradient() {
+        "exact"
+    } else {
+        "differences"
+    })
+}
+
 /// Runs the benchmark on `cfg`; the report as JSON (also printed as text by the caller).
 pub fn optimizer(cfg: &Config, opts: &Options) -> Result<Value, PerfError> {
     let ControllerSpec::Mpc(mpc) = &cfg.controller else {
@@ -321,25 +351,11 @@ pub fn optimizer(cfg: &Config, opts: &Options) -> Result<Value, PerfError> {
     scalar.threads = threads;
     let f = ea_loop(cfg, &scalar, k, 1, s)?;
     let (ea_rps, gps, intervals) = (f.rollouts_per_s, f.generations_per_s, f.intervals);
-    // The batched figures, wherever the model has lanes, whatever `[mpc] batch` says.
-    let mut batched = scalar.clone();
-    batched.batch = true;
-    let batchable = Planner::new(&batched, cfg.timing.sample_period(), 1)?
-        .problem_mut()
-        .batchable();
-    let (batch_rps, ea_batched) = if batchable {
-        let b = problem_loop(cfg, &batched, s, true)?;
-        (Some(b), Some(ea_loop(cfg, &batched, k, 1, s)?))
-    } else {
-        (None, None)
-    };
+    let (batch_rps, ea_batched) = batched_figures(cfg, &scalar, k, s)?;
+    // The C loop before and after, averaged: the machine's speed drifts.
     let c_after = reference_path.map(|p| reference(p, s)).transpose()?;
-    let c = match (c_before, c_after) {
-        (Some(a), Some(b)) => Some(0.5 * (a + b)),
-        _ => None,
-    };
+    let c = c_before.zip(c_after).map(|(a, b)| 0.5 * (a + b));
     let scalar_per_core = ea_rps / threads as f64;
-    let scalar_gps = gps;
     let (ea_rps, gps, intervals) = match (&ea_batched, runs_batched) {
         (Some(b), true) => (b.rollouts_per_s, b.generations_per_s, b.intervals),
         _ => (ea_rps, gps, intervals),
@@ -369,15 +385,9 @@ pub fn optimizer(cfg: &Config, opts: &Options) -> Result<Value, PerfError> {
         "path": if runs_batched && ea_batched.is_some() { "batched" } else { "scalar" },
         "ea_rollouts_per_s": ea_rps,
         "ea_scalar_rollouts_per_s_per_thread": scalar_per_core,
-        "ea_scalar_generations_per_s": scalar_gps,
+        "ea_scalar_generations_per_s": f.generations_per_s,
         "ea_scalar_over_c": c.map(|c| scalar_per_core / c),
-        // Whether a gradient of this problem is exact or differenced (the gradient and
-        // memetic optimizers, and PANOC in the peer benchmark, pay for it accordingly).
-        "gradient": if mpc.problem(cfg.timing.sample_period())?.has_exact_gradient() {
-            "exact"
-        } else {
-            "differences"
-        },
+        "gradient": gradient_kind(mpc, cfg.timing.sample_period())?,
         "ea_rollouts_per_s_per_thread": per_core,
         "ratio": scalar_per_core / plain_rps,
         "generations_per_s": gps,

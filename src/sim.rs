@@ -10,7 +10,7 @@
 use evompc_drivers::DriverError;
 use evompc_model::Model;
 
-pub use crate::app::RunOptions;
+use crate::app::RunOptions;
 use crate::app::{self, AssembleError, Overrides, Planning};
 use crate::clock::Clock;
 use crate::config::Config;

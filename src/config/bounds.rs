@@ -352,6 +352,13 @@ fn check_mpc(m: &MpcSpec, cfg: &Config, src: &Source<'_>) -> Result<(), ConfigEr
             ),
         ));
     }
+    check_mpc_numbers(m, src)?;
+    check_mpc_search(m, ts, src)
+}
+
+/// Every number of the blocks and the cost terms within [`MAX_MAGNITUDE`], and L within
+/// [`MAX_LEVELS`].
+fn check_mpc_numbers(m: &MpcSpec, src: &Source<'_>) -> Result<(), ConfigError> {
     for (i, b) in m.blocks.iter().enumerate() {
         magnitudes(src, &format!("mpc.input[{i}].du"), &[b.du_min, b.du_max])?;
         if let Some((lo, hi)) = b.u_bounds {
@@ -377,6 +384,13 @@ fn check_mpc(m: &MpcSpec, cfg: &Config, src: &Source<'_>) -> Result<(), ConfigEr
         magnitude(src, &format!("mpc.penalty[{i}].bound"), p.bound)?;
         magnitude(src, &format!("mpc.penalty[{i}].weight"), p.weight)?;
     }
+    Ok(())
+}
+
+/// The optimizer's settings against the blocks, and the search's memory and work
+/// against their budgets.
+fn check_mpc_search(m: &MpcSpec, ts: f64, src: &Source<'_>) -> Result<(), ConfigError> {
+    let (tc, nu) = (ts * m.interval as f64, m.blocks[0].horizon);
     let inputs = m.blocks.len() as f64;
     // The memetic optimizer is both halves: each is checked like the optimizer alone.
     let (ea, grad) = match &m.optimizer {

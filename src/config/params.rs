@@ -1,5 +1,5 @@
 //! `[plant.params]` / `[model.params]`: the table a registered plant's constructor reads
-//! its parameters from ([`crate::plants::Registry`]).
+//! its parameters from ([`super::plants::Registry`]).
 //!
 //! Invariant: every read is one line in the constructor and fails with the same
 //! `file:line:col: key …` error as the rest of the file; every key the file gives is read

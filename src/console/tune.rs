@@ -3,15 +3,15 @@
 //! Invariant: a change is written into the configuration's own text at the key's
 //! position and the whole text is validated again with the same registry, so a value
 //! the file would refuse is refused with the file's error text; only keys that
-//! `[console.tune]` lists (a subset of [`super::TUNABLE`]) change, within its limits.
+//! `[console.tune]` lists (a subset of [`crate::config::console::TUNABLE`]) change, within its limits.
 
 use std::path::PathBuf;
 
 use super::hub::Change;
-use super::{value_at, TuneLimit, TUNABLE};
+use crate::config::console::{value_at, TuneLimit, TUNABLE};
+use crate::config::plants::Registry;
 use crate::config::{Config, ConfigError, Source};
 use crate::mpc::threaded::Retune;
-use crate::plants::Registry;
 
 /// Why a tuning was refused.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]

@@ -5,9 +5,9 @@
 use hdrhistogram::Histogram;
 use serde_json::{json, Value};
 
-use super::rt::{self, RtReport};
 use crate::clock::{now_ns, sleep_until_ns};
-use crate::config::RtPolicy;
+use crate::rt::RtPolicy;
+use crate::rt::{self, RtReport};
 
 /// The result of a latency run.
 pub struct LatencyReport {

@@ -51,23 +51,7 @@ pub fn run(
     loop {
         let scheduled = start_ns + i as i64 * period_ns;
         sleep_until_ns(scheduled);
-        let late = now_ns() - scheduled;
-        let mut wake = late;
-        if late >= period_ns {
-            // Skip the cycles we slept through instead of running them back to back, but
-            // never past the last one: the run's final sample is always played and
-            // recorded, late if need be.
-            let missed = ((late / period_ns) as u64).min(last_tick.saturating_sub(i));
-            control.report(Event::Overrun {
-                t: i as f64 * period,
-                tick: i,
-                missed,
-                late_ns: late,
-                times: control.last_times(),
-            });
-            i += missed;
-            wake = late - missed as i64 * period_ns;
-        }
+        let wake = skip_overrun(control, &mut i, now_ns() - scheduled, period_ns, last_tick);
         let t = i.min(last_tick) as f64 * period;
         if shared.stop.load(Ordering::Relaxed) != RUN {
             return control.finish(t, shared.stop_reason());
@@ -119,4 +103,30 @@ pub fn run(
         }
         i += 1;
     }
+}
+
+/// A wake-up `late` ns after tick `i`'s deadline: a whole period or more late skips the
+/// cycles slept through (never past the last one, so the run's final sample is always
+/// played and recorded, late if need be) and reports the overrun. How late the tick
+/// that runs now woke.
+fn skip_overrun(
+    control: &mut ControlLoop<RingSink>,
+    i: &mut u64,
+    late: i64,
+    period_ns: i64,
+    last_tick: u64,
+) -> i64 {
+    if late < period_ns {
+        return late;
+    }
+    let missed = ((late / period_ns) as u64).min(last_tick.saturating_sub(*i));
+    control.report(Event::Overrun {
+        t: *i as f64 * control.period(),
+        tick: *i,
+        missed,
+        late_ns: late,
+        times: control.last_times(),
+    });
+    *i += missed;
+    late - missed as i64 * period_ns
 }

@@ -13,9 +13,9 @@
 //! of any set of shards covering every job gives the files an unsharded run gives. The
 //! one exception is `ts_over_tr`, a measured CPU time.
 
+mod plans;
 pub mod report;
 mod runner;
-mod suite;
 
 use std::path::{Path, PathBuf};
 
@@ -157,7 +157,7 @@ impl Default for Options {
 
 /// The experiments, in the order `all` runs them, with one line each.
 pub fn list() -> Vec<(&'static str, &'static str)> {
-    suite::SUITE.iter().map(|d| (d.name, d.about)).collect()
+    plans::SUITE.iter().map(|d| (d.name, d.about)).collect()
 }
 
 /// The parameters a plan is built from; recorded in every partial file so that `merge`
@@ -454,7 +454,7 @@ impl Results {
 
 /// Builds the plan of experiment `name`.
 pub fn plan(name: &str, params: Params) -> Result<Plan, ExperimentError> {
-    let def = suite::SUITE
+    let def = plans::SUITE
         .iter()
         .find(|d| d.name == name)
         .ok_or_else(|| ExperimentError::Unknown(name.to_string()))?;
@@ -468,7 +468,7 @@ pub fn run(
     progress: &mut dyn Progress,
 ) -> Result<Vec<RunReport>, ExperimentError> {
     let names: Vec<&str> = if name == "all" {
-        suite::SUITE.iter().map(|d| d.name).collect()
+        plans::SUITE.iter().map(|d| d.name).collect()
     } else {
         vec![name]
     };

@@ -18,8 +18,9 @@ use serde::{Deserialize, Serialize};
 
 use super::report::{self, Written};
 use super::{plan, ExperimentError, Job, Options, Params, Plan, Results, RunRecord, Shard, Trace};
+use crate::app::RunOptions;
 use crate::config::Config;
-use crate::sim::{RunOptions, Simulation};
+use crate::sim::Simulation;
 
 /// Progress and notes on stderr; a stderr that is gone is no reason to panic.
 macro_rules! eprintln {
@@ -217,7 +218,6 @@ pub fn execute(
 ) -> Result<RunReport, ExperimentError> {
     let started = Instant::now();
     let jobs = plan.jobs();
-    let fingerprint = plan.fingerprint();
     let part = partial_path(&opts.out, plan.name, opts.shard);
     let whole = opts.shard == Shard::WHOLE;
     if whole && !opts.force && !opts.resume {
@@ -228,118 +228,16 @@ pub fn execute(
             }
         }
     }
-    let mut kept: Vec<RunRecord> = Vec::new();
-    let resuming = opts.resume && part.exists();
-    let mut torn = false;
-    if resuming {
-        let (h, records, ends_torn) = read_partial(&part)?;
-        torn = ends_torn;
-        if h.fingerprint != fingerprint {
-            return Err(ExperimentError::Invalid(format!(
-                "{}: made with other options or another version of evompc; --force starts over",
-                part.display()
-            )));
-        }
-        kept = records.into_iter().filter(|r| r.job < jobs.len()).collect();
-    } else if part.exists() && !opts.force {
-        return Err(refuse_existing(&part));
-    }
+    let (kept, torn) = kept_runs(plan, opts, &part, jobs.len())?;
     let mut have = vec![false; jobs.len()];
     kept.iter().for_each(|r| have[r.job] = true);
     let todo: Vec<usize> = (0..jobs.len())
         .filter(|&j| opts.shard.owns(j) && !have[j])
         .collect();
     let shard_jobs = (0..jobs.len()).filter(|&j| opts.shard.owns(j)).count();
-
-    let mut file = if resuming {
-        OpenOptions::new()
-            .append(true)
-            .open(&part)
-            .map_err(|e| ExperimentError::io(&part, e))?
-    } else {
-        let mut f = File::create(&part).map_err(|e| ExperimentError::io(&part, e))?;
-        let header = Header {
-            experiment: plan.name.to_string(),
-            fingerprint,
-            jobs: jobs.len(),
-            shard: opts.shard,
-            params: plan.params,
-            version: env!("CARGO_PKG_VERSION").to_string(),
-        };
-        let mut line = serde_json::to_vec(&header).expect("a header serialises");
-        line.push(b'\n');
-        f.write_all(&line)
-            .map_err(|e| ExperimentError::io(&part, e))?;
-        f
-    };
-    if torn {
-        // A torn last line from a hard kill must not glue onto the next record.
-        file.write_all(b"\n")
-            .map_err(|e| ExperimentError::io(&part, e))?;
-    }
-
+    let file = open_partial(plan, opts, &part, jobs.len(), torn)?;
     progress.start(plan.name, todo.len(), jobs.len());
-    struct Shared<'a> {
-        file: File,
-        records: Vec<RunRecord>,
-        error: Option<ExperimentError>,
-        done: usize,
-        progress: &'a mut dyn Progress,
-    }
-    let shared = Mutex::new(Shared {
-        file,
-        records: Vec::new(),
-        error: None,
-        done: 0,
-        progress,
-    });
-    let threads = opts.threads.unwrap_or(0);
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(threads)
-        .thread_name(|i| format!("experiment-{i}"))
-        .build()
-        .map_err(|e| ExperimentError::Pool(e.to_string()))?;
-    let failed = AtomicBool::new(false);
-    let todo_n = todo.len();
-    pool.install(|| {
-        // One job per task, so work stealing balances runs of very different cost.
-        todo.par_iter().with_max_len(1).for_each(|&j| {
-            if stop.raised() || failed.load(Ordering::Relaxed) {
-                return;
-            }
-            let rec = run_job(plan, j, jobs[j]);
-            let mut s = shared.lock().unwrap_or_else(|p| p.into_inner());
-            match rec {
-                Ok(r) => {
-                    let mut line = serde_json::to_vec(&r).expect("a record serialises");
-                    line.push(b'\n');
-                    if let Err(e) = s.file.write_all(&line) {
-                        failed.store(true, Ordering::Relaxed);
-                        s.error.get_or_insert(ExperimentError::io(&part, e));
-                    }
-                    s.records.push(r);
-                    s.done += 1;
-                    let done = s.done;
-                    s.progress.advance(done, todo_n);
-                }
-                Err(e) => {
-                    failed.store(true, Ordering::Relaxed);
-                    s.error.get_or_insert(e);
-                }
-            }
-        });
-    });
-    let Shared {
-        file,
-        records,
-        error,
-        progress,
-        ..
-    } = shared.into_inner().unwrap_or_else(|p| p.into_inner());
-    file.sync_all().map_err(|e| ExperimentError::io(&part, e))?;
-    if let Some(e) = error {
-        return Err(e);
-    }
+    let (records, progress) = run_jobs(plan, &jobs, &todo, opts, stop, (file, &part), progress)?;
     let ran = records.len();
     let interrupted = ran < todo.len();
     let written = if whole {
@@ -364,11 +262,145 @@ pub fn execute(
     Ok(r)
 }
 
-/// See [`super::merge`].
-pub fn merge(dirs: &[PathBuf], out: &Path) -> Result<Vec<String>, ExperimentError> {
-    // Per experiment: the first header, and each file with its records.
-    type Files = Vec<(PathBuf, Vec<RunRecord>)>;
-    let mut groups: Vec<(Header, Files)> = Vec::new();
+/// The finished runs a `--resume` keeps from the partial file, and whether its last line
+/// is torn; nothing without `--resume`, where an existing partial file needs `--force`.
+fn kept_runs(
+    plan: &Plan,
+    opts: &Options,
+    part: &Path,
+    jobs: usize,
+) -> Result<(Vec<RunRecord>, bool), ExperimentError> {
+    if opts.resume && part.exists() {
+        let (h, records, torn) = read_partial(part)?;
+        if h.fingerprint != plan.fingerprint() {
+            return Err(ExperimentError::Invalid(format!(
+                "{}: made with other options or another version of evompc; --force starts over",
+                part.display()
+            )));
+        }
+        Ok((records.into_iter().filter(|r| r.job < jobs).collect(), torn))
+    } else if part.exists() && !opts.force {
+        Err(refuse_existing(part))
+    } else {
+        Ok((Vec::new(), false))
+    }
+}
+
+/// The partial file, appended to when resuming, else created with its header.
+fn open_partial(
+    plan: &Plan,
+    opts: &Options,
+    part: &Path,
+    jobs: usize,
+    torn: bool,
+) -> Result<File, ExperimentError> {
+    let io = |e| ExperimentError::io(part, e);
+    let mut file = if opts.resume && part.exists() {
+        OpenOptions::new().append(true).open(part).map_err(io)?
+    } else {
+        let mut f = File::create(part).map_err(io)?;
+        let header = Header {
+            experiment: plan.name.to_string(),
+            fingerprint: plan.fingerprint(),
+            jobs,
+            shard: opts.shard,
+            params: plan.params,
+            version: env!("CARGO_PKG_VERSION").to_string(),
+        };
+        let mut line = serde_json::to_vec(&header).expect("a header serialises");
+        line.push(b'\n');
+        f.write_all(&line).map_err(io)?;
+        f
+    };
+    if torn {
+        // A torn last line from a hard kill must not glue onto the next record.
+        file.write_all(b"\n").map_err(io)?;
+    }
+    Ok(file)
+}
+
+/// What the job threads share: the partial file each finished run is appended to.
+struct JobLog<'a> {
+    file: File,
+    records: Vec<RunRecord>,
+    error: Option<ExperimentError>,
+    done: usize,
+    progress: &'a mut dyn Progress,
+}
+
+/// Runs `todo` on the pool, each finished run appended to the partial file at once, until
+/// the end, a stop or the first failure; the runs finished, in the order they finished.
+fn run_jobs<'a>(
+    plan: &Plan,
+    jobs: &[Job],
+    todo: &[usize],
+    opts: &Options,
+    stop: &StopFlag,
+    (file, part): (File, &Path),
+    progress: &'a mut dyn Progress,
+) -> Result<(Vec<RunRecord>, &'a mut dyn Progress), ExperimentError> {
+    let shared = Mutex::new(JobLog {
+        file,
+        records: Vec::new(),
+        error: None,
+        done: 0,
+        progress,
+    });
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(opts.threads.unwrap_or(0))
+        .thread_name(|i| format!("experiment-{i}"))
+        .build()
+        .map_err(|e| ExperimentError::Pool(e.to_string()))?;
+    let failed = AtomicBool::new(false);
+    pool.install(|| {
+        // One job per task, so work stealing balances runs of very different cost.
+        todo.par_iter().with_max_len(1).for_each(|&j| {
+            if stop.raised() || failed.load(Ordering::Relaxed) {
+                return;
+            }
+            let rec = run_job(plan, j, jobs[j]);
+            let mut s = shared.lock().unwrap_or_else(|p| p.into_inner());
+            match rec {
+                Ok(r) => {
+                    let mut line = serde_json::to_vec(&r).expect("a record serialises");
+                    line.push(b'\n');
+                    if let Err(e) = s.file.write_all(&line) {
+                        failed.store(true, Ordering::Relaxed);
+                        s.error.get_or_insert(ExperimentError::io(part, e));
+                    }
+                    s.records.push(r);
+                    s.done += 1;
+                    let done = s.done;
+                    s.progress.advance(done, todo.len());
+                }
+                Err(e) => {
+                    failed.store(true, Ordering::Relaxed);
+                    s.error.get_or_insert(e);
+                }
+            }
+        });
+    });
+    let JobLog {
+        file,
+        records,
+        error,
+        progress,
+        ..
+    } = shared.into_inner().unwrap_or_else(|p| p.into_inner());
+    file.sync_all().map_err(|e| ExperimentError::io(part, e))?;
+    match error {
+        Some(e) => Err(e),
+        None => Ok((records, progress)),
+    }
+}
+
+/// Per experiment: the first header, and each partial file with its records.
+type Groups = Vec<(Header, Vec<(PathBuf, Vec<RunRecord>)>)>;
+
+/// Every partial file of `dirs` (`NAME.part-I-of-N.jsonl`, `NAME.runs.jsonl`), grouped by
+/// experiment; files of one experiment made with other options are refused.
+fn partial_files(dirs: &[PathBuf]) -> Result<Groups, ExperimentError> {
+    let mut groups: Groups = Vec::new();
     for dir in dirs {
         let entries = std::fs::read_dir(dir).map_err(|e| ExperimentError::io(dir, e))?;
         let mut paths: Vec<PathBuf> = entries
@@ -405,6 +437,12 @@ pub fn merge(dirs: &[PathBuf], out: &Path) -> Result<Vec<String>, ExperimentErro
             }
         }
     }
+    Ok(groups)
+}
+
+/// See [`super::merge`].
+pub fn merge(dirs: &[PathBuf], out: &Path) -> Result<Vec<String>, ExperimentError> {
+    let mut groups = partial_files(dirs)?;
     if groups.is_empty() {
         return Err(ExperimentError::Invalid(format!(
             "no partial files (NAME.part-I-of-N.jsonl, NAME.runs.jsonl) in {}",

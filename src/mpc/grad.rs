@@ -313,6 +313,35 @@ impl Grad {
         l.min(most)
     }
 
+    /// The cost at `self.trial`, with its gradient into `trial_grad` if `with_gradient`,
+    /// when the limits leave room for the charge.
+    fn evaluate_trial(
+        &mut self,
+        problem: &mut Problem,
+        start: &Start,
+        limits: &Limits,
+        with_gradient: bool,
+        rollouts: &mut u32,
+    ) -> Result<Evaluation, Cut> {
+        if with_gradient {
+            let shape = (self.s.smoothing, self.horizon, self.pinned);
+            return exact_gradient(
+                problem,
+                start,
+                limits,
+                &self.trial,
+                &mut self.trial_grad,
+                shape,
+                rollouts,
+            );
+        }
+        if limits.spent(*rollouts) {
+            return Err(Cut::Limits);
+        }
+        *rollouts += 1;
+        Ok(problem.rollout_increments_one(&self.trial, start))
+    }
+
     /// One step from `self.z` (cost and gradient known): the projected spectral step,
     /// backtracked until it is accepted against the worst of the last `memory` costs.
     /// Returns s·s, s·y and the length of the accepted step, or why none was.
@@ -354,24 +383,7 @@ impl Grad {
             }
             // The first trial is usually taken: evaluate it with its gradient at once.
             let with_gradient = backtrack == 0 && self.exact;
-            let ev = if with_gradient {
-                let shape = (self.s.smoothing, self.horizon, self.pinned);
-                exact_gradient(
-                    problem,
-                    start,
-                    limits,
-                    &self.trial,
-                    &mut self.trial_grad,
-                    shape,
-                    rollouts,
-                )?
-            } else {
-                if limits.spent(*rollouts) {
-                    return Err(Cut::Limits);
-                }
-                *rollouts += 1;
-                problem.rollout_increments_one(&self.trial, start)
-            };
+            let ev = self.evaluate_trial(problem, start, limits, with_gradient, rollouts)?;
             if ev.cost <= reference + self.s.armijo * t * slope {
                 let (mut ss, mut sy) = (0.0, 0.0);
                 // s·y needs the new gradient: taken here unless the trial brought it.

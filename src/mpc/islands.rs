@@ -22,7 +22,7 @@ use super::memetic::Memetic;
 use super::problem::{Cost, Problem, Start};
 use super::sampling::Sampler;
 use super::search::{Limits, Optimizer, Status};
-use crate::daemon::rt::{self, Placement};
+use crate::rt::{self, Placement};
 
 /// Most islands a configuration may ask for.
 pub const MAX_THREADS: usize = 64;

@@ -17,7 +17,6 @@ pub mod search;
 pub mod threaded;
 
 use evompc_model::Model;
-use serde::Deserialize;
 
 pub use crate::outer::SafeLaw;
 
@@ -98,8 +97,7 @@ impl MpcSpec {
 }
 
 /// How the horizon relates to the committed samples (experiments.md).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
-#[serde(rename_all = "kebab-case")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum HorizonKind {
     /// The committed H samples are predicted once; candidates cover N_u samples after.
     #[default]
@@ -109,8 +107,7 @@ pub enum HorizonKind {
 }
 
 /// How the servo reads the MPC's sequence.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
-#[serde(rename_all = "kebab-case")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum SetpointKind {
     /// The value is held: a torque (law none) or a PD reference r_s.
     #[default]
@@ -120,8 +117,7 @@ pub enum SetpointKind {
 }
 
 /// How measurements enter the model at each interval.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
-#[serde(rename_all = "kebab-case")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum FeedbackKind {
     /// Realign the model state to the measured/estimated state (section 6.2.1).
     #[default]
@@ -131,8 +127,7 @@ pub enum FeedbackKind {
 }
 
 /// Where one model state is realigned from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
-#[serde(rename_all = "kebab-case")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum RealignSource {
     /// The driver's position, or its rate (the filter's where the driver has none).
     Measured,
@@ -143,8 +138,7 @@ pub enum RealignSource {
 }
 
 /// What the servo does when no plan covers the current sample.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
-#[serde(rename_all = "kebab-case")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum ExhaustedAction {
     /// Hold the last setpoint (a PD reference stands still).
     #[default]

@@ -6,18 +6,22 @@
 //!    steps, the memetic optimizer at K = 32, the EA and the memetic optimizer on 2
 //!    islands at K = 32, PANOC from
 //!    the warm start (32 iterations) and PANOC with 4 starts × 32 iterations.
-//! 2. quality against time: the closed loop on the virtual clock for 10 s at a ladder of
-//!    budgets per method, 3 seeds each; ē (mean |θ|) against the measured wall time per
-//!    interval of the optimizer's `solve`. Written to `target/peer/quality-vs-time.csv`
-//!    and `.png`, with ē at 2 ms per interval interpolated on each curve.
+//! 2. quality against time: the closed loop on the virtual clock at a ladder of budgets
+//!    per method, 3 seeds each; ē against the measured wall time per interval of the
+//!    optimizer's `solve`, for mbpc case A (10 s, mean |θ|) and for robot Exp 2 (16 s,
+//!    mean tip error; the arm has no lanes, so scalar only). Written to
+//!    `target/peer/quality-vs-time{,-arm}.{csv,png}`, with ē at 2 ms per interval
+//!    interpolated on each curve and, for every budget from 0.25 to 8 ms, the best ē any
+//!    ladder point reached within it: evompc on one thread, on two, and PANOC with the
+//!    exact gradient.
 //!
-//! Run: `cargo bench --bench peer` (about four minutes on two cores).
+//! Run: `cargo bench --bench peer` (about twenty minutes on two cores).
 //! `cargo bench --bench peer -- --quick` shortens criterion's part only.
 
 // criterion_group! generates an undocumented public function.
 #![allow(missing_docs)]
 
-#[path = "../peer/panoc.rs"]
+#[path = "../suite/peer/panoc.rs"]
 mod panoc;
 
 use std::path::{Path, PathBuf};
@@ -36,7 +40,8 @@ use evompc::mpc::planner::{OptimizerFactory, Planner, Schedule, Snapshot};
 use evompc::mpc::problem::{Problem, Start};
 use evompc::mpc::sampling::{Sampler, SamplingSettings};
 use evompc::mpc::{Limits, MpcSpec, Optimizer, OptimizerSpec, Status};
-use evompc::sim::{RunOptions, Simulation};
+use evompc::sim::Simulation;
+use evompc::RunOptions;
 
 fn config() -> Config {
     Config::load(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/beam-mbpc.toml"))
@@ -46,7 +51,7 @@ fn config() -> Config {
 fn spec(cfg: &Config) -> MpcSpec {
     match &cfg.controller {
         ControllerSpec::Mpc(s) => (**s).clone(),
-        _ => panic!("beam-mbpc.toml is an MPC config"),
+        _ => panic!("the peer benchmark's configs are MPC configs"),
     }
 }
 
@@ -185,7 +190,7 @@ fn build(
     seed: u64,
 ) -> Box<dyn Optimizer> {
     let OptimizerSpec::Ea(ea) = spec.optimizer else {
-        panic!("beam-mbpc.toml runs the EA")
+        panic!("the peer benchmark's configs run the EA")
     };
     let memetic = evompc::mpc::memetic::MemeticSettings::new(ea, Default::default());
     match method {
@@ -296,34 +301,106 @@ struct Point {
     std_e: f64,
 }
 
-fn closed_loop(cfg: &Config, run: Run, budget: u32, seed: u64) -> (f64, f64) {
-    let method = run.method;
-    let mut spec = spec(cfg);
-    spec.batch = run.batched;
-    let ts = cfg.timing.sample_period();
-    let ns = Arc::new(AtomicU64::new(0));
-    let (sp, theirs) = (spec.clone(), ns.clone());
-    let make: OptimizerFactory = Box::new(move |p: &Problem| {
-        Box::new(Timed {
-            inner: build(method, &sp, ts, p, seed),
-            ns: theirs,
-        }) as Box<dyn Optimizer>
-    });
-    let text = std::fs::read_to_string(&cfg.path)
-        .expect("config")
-        .replace("generations = 8", &format!("generations = {budget}"))
-        .replace("[mpc]\n", &format!("[mpc]\nbatch = {}\n", run.batched));
-    let mut c = Config::parse(&text, &cfg.path).expect("config with K");
-    c.set_seed(seed);
-    let out = Simulation::new(&c)
-        .with_optimizer(make)
-        .run(&RunOptions {
-            duration: Some(10.0),
-            ..RunOptions::default()
-        })
-        .expect("closed loop");
-    let ms = ns.load(Ordering::Relaxed) as f64 / 1e6 / out.plans.intervals.max(1) as f64;
-    (ms, out.summary.mean_error)
+/// One closed loop of the quality ladder: a shipped file, edited.
+struct Case {
+    /// The stem of the CSV and the figure in `target/peer/`.
+    stem: &'static str,
+    title: &'static str,
+    /// The shipped file the case starts from, relative to the repository.
+    file: &'static str,
+    /// Removed from the file's `[mpc]` table (the arm's Exp 2 has no penalty).
+    drop: &'static [&'static str],
+    duration: f64,
+    y_label: &'static str,
+    runs: &'static [Run],
+}
+
+/// mbpc case A (`config/beam-mbpc.toml`, H = 1), every method on both paths.
+const BEAM: Case = Case {
+    stem: "quality-vs-time",
+    title: "mbpc case A, H = 1: quality against the optimizer's time per interval (3 seeds)",
+    file: "config/beam-mbpc.toml",
+    drop: &[],
+    duration: 10.0,
+    y_label: "ē = mean |θ| over 10 s (rad)",
+    runs: &RUNS,
+};
+
+/// Robot Exp 2 (`config/robot-mpc.toml` without the joint-rate penalty): the arm has no
+/// lanes, so every method runs its scalar path.
+const ARM: Case = Case {
+    stem: "quality-vs-time-arm",
+    title: "robot Exp 2: quality against the optimizer's time per interval (3 seeds)",
+    file: "config/robot-mpc.toml",
+    drop: &["penalty"],
+    duration: 16.0,
+    y_label: "ē = mean tip error over 16 s (m)",
+    runs: &ARM_RUNS,
+};
+
+const fn scalar(method: Method) -> Run {
+    Run {
+        method,
+        batched: false,
+    }
+}
+
+const ARM_RUNS: [Run; 10] = [
+    scalar(Method::Ea),
+    scalar(Method::Grad),
+    scalar(Method::GradDifferences),
+    scalar(Method::Memetic),
+    scalar(Method::Islands),
+    scalar(Method::Mppi),
+    scalar(Method::Cem),
+    scalar(Method::Panoc(1)),
+    scalar(Method::PanocExact(1)),
+    scalar(Method::PanocExact(4)),
+];
+
+impl Case {
+    /// The case's configuration with `budget` cycles per interval on `run`'s path.
+    fn config(&self, run: Run, budget: u32, seed: u64) -> Config {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join(self.file);
+        let text = std::fs::read_to_string(&path).expect("shipped config");
+        let mut doc: toml::Table = text.parse().expect("shipped TOML");
+        let mpc = doc
+            .get_mut("mpc")
+            .and_then(toml::Value::as_table_mut)
+            .expect("[mpc]");
+        for key in self.drop {
+            mpc.remove(*key);
+        }
+        mpc.insert("generations".into(), i64::from(budget).into());
+        mpc.insert("batch".into(), run.batched.into());
+        let mut c = Config::parse(&doc.to_string(), &path).expect("edited config");
+        c.set_seed(seed);
+        c
+    }
+
+    /// (ms of `solve` per interval, ē) of one closed loop on the virtual clock.
+    fn closed_loop(&self, run: Run, budget: u32, seed: u64) -> (f64, f64) {
+        let c = self.config(run, budget, seed);
+        let (method, sp) = (run.method, spec(&c));
+        let ts = c.timing.sample_period();
+        let ns = Arc::new(AtomicU64::new(0));
+        let theirs = ns.clone();
+        let make: OptimizerFactory = Box::new(move |p: &Problem| {
+            Box::new(Timed {
+                inner: build(method, &sp, ts, p, seed),
+                ns: theirs,
+            }) as Box<dyn Optimizer>
+        });
+        let out = Simulation::new(&c)
+            .with_optimizer(make)
+            .run(&RunOptions {
+                duration: Some(self.duration),
+                ..RunOptions::default()
+            })
+            .expect("closed loop");
+        let ms = ns.load(Ordering::Relaxed) as f64 / 1e6 / out.plans.intervals.max(1) as f64;
+        (ms, out.summary.mean_error)
+    }
 }
 
 fn ladder(method: Method) -> &'static [u32] {
@@ -333,7 +410,7 @@ fn ladder(method: Method) -> &'static [u32] {
         }
         Method::Grad => &[1, 2, 4, 8, 16, 32, 64, 128, 256],
         Method::GradDifferences => &[1, 2, 4, 8, 16, 32, 64],
-        Method::Mppi | Method::Cem | Method::MppiIslands => &[1, 2, 4, 8, 16, 32, 64],
+        Method::Mppi | Method::Cem | Method::MppiIslands => &[1, 2, 4, 8, 16, 32, 64, 128],
         Method::Panoc(1) | Method::PanocExact(1) => &[1, 2, 4, 8, 16, 32, 64, 128],
         Method::Panoc(_) | Method::PanocExact(_) => &[1, 2, 4, 8, 16, 32],
     }
@@ -350,21 +427,33 @@ fn at_ms(points: &[(f64, f64)], ms: f64) -> Option<f64> {
     })
 }
 
-fn quality_vs_time() {
-    let cfg = config();
+/// The best ē of the points of `runs` that took at most `ms` per interval, and whose.
+fn best_within(points: &[Point], ms: f64, keep: impl Fn(Run) -> bool) -> Option<(f64, String)> {
+    points
+        .iter()
+        .filter(|p| keep(p.run) && p.ms_per_interval <= ms)
+        .min_by(|a, b| a.mean_e.total_cmp(&b.mean_e))
+        .map(|p| (p.mean_e, format!("{}, {}", p.run.label(), p.budget)))
+}
+
+/// Per-interval budgets of the issue-21 target: 0.25 to 8 ms.
+const BUDGETS_MS: [f64; 6] = [0.25, 0.5, 1.0, 2.0, 4.0, 8.0];
+
+fn quality_vs_time(case: &Case) {
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("target/peer");
     std::fs::create_dir_all(&dir).expect("target/peer");
+    println!("\n{}", case.title);
     let seeds = [1u64, 2, 3];
     let mut points = Vec::new();
-    for r in RUNS {
+    for &r in case.runs {
         for &k in ladder(r.method) {
-            let runs: Vec<(f64, f64)> = seeds.iter().map(|&s| closed_loop(&cfg, r, k, s)).collect();
+            let runs: Vec<(f64, f64)> = seeds.iter().map(|&s| case.closed_loop(r, k, s)).collect();
             let n = runs.len() as f64;
             let ms = runs.iter().map(|r| r.0).sum::<f64>() / n;
             let mean = runs.iter().map(|r| r.1).sum::<f64>() / n;
             let var = runs.iter().map(|r| (r.1 - mean).powi(2)).sum::<f64>() / (n - 1.0);
             println!(
-                "{:<30} budget {k:>4}: {ms:>8.3} ms per interval, ē = {mean:.5} (sd {:.5})",
+                "{:<34} budget {k:>4}: {ms:>8.3} ms per interval, ē = {mean:.5} (sd {:.5})",
                 r.label(),
                 var.sqrt()
             );
@@ -388,31 +477,36 @@ fn quality_vs_time() {
             p.std_e
         );
     }
-    std::fs::write(dir.join("quality-vs-time.csv"), csv).expect("csv");
-    // Two panels, each with PANOC for reference: the scalar path and the batched one.
-    let mut panels = [false, true].map(|batched| {
-        let mut p = Panel::new(
-            if batched {
-                "batched evaluation ([mpc] batch = true)"
-            } else {
-                "scalar evaluation"
-            },
-            "wall time of the search per interval T_c (ms, log)",
-            "ē = mean |θ| over 10 s (rad)",
-        );
-        p.log_x = true;
-        p
-    });
+    std::fs::write(dir.join(format!("{}.csv", case.stem)), csv).expect("csv");
+    let any_batched = case.runs.iter().any(|r| r.batched);
+    // The scalar path and, where there is one, the batched path; PANOC on each.
+    let mut panels: Vec<Panel> = [false, true]
+        .into_iter()
+        .filter(|&b| !b || any_batched)
+        .map(|batched| {
+            let mut p = Panel::new(
+                if batched {
+                    "batched evaluation ([mpc] batch = true)"
+                } else {
+                    "scalar evaluation"
+                },
+                "wall time of the search per interval T_c (ms, log)",
+                case.y_label,
+            );
+            p.log_x = true;
+            p
+        })
+        .collect();
     println!("\nē at 2 ms per interval (interpolated):");
-    for r in RUNS {
+    for &r in case.runs {
         let curve: Vec<(f64, f64)> = points
             .iter()
             .filter(|p| p.run == r)
             .map(|p| (p.ms_per_interval, p.mean_e))
             .collect();
         match at_ms(&curve, 2.0) {
-            Some(e) => println!("  {:<30} {e:.5}", r.label()),
-            None => println!("  {:<30} (2 ms is outside its ladder)", r.label()),
+            Some(e) => println!("  {:<34} {e:.5}", r.label()),
+            None => println!("  {:<34} (2 ms is outside its ladder)", r.label()),
         }
         let colour = match r.method {
             Method::Ea => 0,
@@ -421,17 +515,16 @@ fn quality_vs_time() {
             Method::Cem => 7,
             Method::Memetic => 2,
             Method::Islands | Method::MemeticIslands => 3,
-            Method::Panoc(1) => 4,
-            Method::Panoc(_) => 6,
-            // The same colour as the differenced PANOC, dashed: the same solver, exact.
-            Method::PanocExact(1) => 4,
-            Method::PanocExact(_) => 6,
+            // The exact PANOC lines take the differenced ones' colours, dashed.
+            Method::Panoc(1) | Method::PanocExact(1) => 4,
+            Method::Panoc(_) | Method::PanocExact(_) => 6,
         };
         let series = |stroke| {
             Series::line(r.label(), curve.clone())
                 .stroked(stroke)
                 .coloured(colour)
         };
+        let own = usize::from(r.batched).min(panels.len() - 1);
         match r.method {
             Method::Panoc(_) => {
                 for p in panels.iter_mut() {
@@ -444,25 +537,48 @@ fn quality_vs_time() {
                 }
             }
             // Differences against the exact gradient, and islands against one: dashed.
-            Method::GradDifferences | Method::MppiIslands => panels[usize::from(r.batched)]
-                .series
-                .push(series(Stroke::Dashed)),
-            _ => panels[usize::from(r.batched)]
-                .series
-                .push(series(Stroke::Solid)),
+            Method::GradDifferences | Method::MppiIslands => {
+                panels[own].series.push(series(Stroke::Dashed))
+            }
+            _ => panels[own].series.push(series(Stroke::Solid)),
         }
     }
-    let png = dir.join("quality-vs-time.png");
-    let title = "mbpc case A, H = 1: quality against the optimizer's time per interval (3 seeds)";
-    Figure::stacked(title, panels.to_vec())
+    let panoc_exact = |r: Run| matches!(r.method, Method::PanocExact(_));
+    let two_threads = |r: Run| {
+        matches!(
+            r.method,
+            Method::Islands | Method::MemeticIslands | Method::MppiIslands
+        )
+    };
+    let peer = |r: Run| matches!(r.method, Method::Panoc(_) | Method::PanocExact(_));
+    println!("\nthe best ē within each budget per interval (any ladder point at or under it):");
+    println!(
+        "  {:>6}  {:<44} {:<44} PANOC, exact gradient",
+        "ms", "evompc, one thread", "evompc, two threads"
+    );
+    let show = |b: Option<(f64, String)>| b.map_or("—".into(), |(e, w)| format!("{e:.5} ({w})"));
+    for ms in BUDGETS_MS {
+        let one = best_within(&points, ms, |r| !peer(r) && !two_threads(r));
+        let two = best_within(&points, ms, |r| !peer(r));
+        let them = best_within(&points, ms, panoc_exact);
+        println!(
+            "  {ms:>6}  {:<44} {:<44} {}",
+            show(one),
+            show(two),
+            show(them)
+        );
+    }
+    let png = dir.join(format!("{}.png", case.stem));
+    Figure::stacked(case.title, panels)
         .save(&png)
         .expect("figure");
-    println!("wrote {} and quality-vs-time.csv", png.display());
+    println!("wrote {} and {}.csv", png.display(), case.stem);
 }
 
 fn main() {
     let mut c = Criterion::default().configure_from_args();
     one_interval(&mut c);
     c.final_summary();
-    quality_vs_time();
+    quality_vs_time(&ARM);
+    quality_vs_time(&BEAM);
 }

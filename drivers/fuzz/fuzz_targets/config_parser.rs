@@ -1,13 +1,14 @@
 //! Fuzzes the configuration layer: any bytes are either rejected with a position (a
 //! syntax or key error at `fuzz.toml:line:col`) or give a Config that simulates a fifth of
 //! a second to the end with finite telemetry. The suite's property test
-//! (tests/config_mutants.rs) does the same on mutants of the shipped configs.
+//! (tests/suite/config_mutants.rs) does the same on mutants of the shipped configs.
 #![no_main]
 
 use std::path::Path;
 
 use evompc::config::{Config, ConfigError};
-use evompc::sim::{RunOptions, Simulation};
+use evompc::sim::Simulation;
+use evompc::RunOptions;
 use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(|data: &[u8]| {

@@ -5,7 +5,8 @@ use std::path::Path;
 
 use evompc::config::Config;
 use evompc::plants::Registry;
-use evompc::sim::{RunOptions, Simulation};
+use evompc::sim::Simulation;
+use evompc::RunOptions;
 
 /// Mean |phi| over the file's 10 s, on the virtual clock (the same every run).
 fn mean_swing(file: &str, plants: &Registry) -> f64 {

@@ -1,0 +1,72 @@
+//! `evompc experiment` and `evompc merge`: the chapter's experiment plans.
+
+use std::path::{Path, PathBuf};
+
+use super::args::ExperimentArgs;
+
+/// `evompc experiment`.
+pub(super) fn command(a: ExperimentArgs) -> anyhow::Result<u8> {
+    run(
+        a.name.as_deref(),
+        a.list,
+        crate::experiment::Options {
+            out: a.out,
+            runs: a.runs,
+            seed: a.seed,
+            threads: a.threads.map(usize::from),
+            shard: a.shard.unwrap_or(crate::experiment::Shard::WHOLE),
+            duration: a.duration,
+            force: a.force,
+            resume: a.resume,
+        },
+    )
+}
+
+/// `evompc experiment [NAME] [--list]`; exit 130 when a signal cut it short (its
+/// finished runs are kept).
+fn run(name: Option<&str>, list: bool, opts: crate::experiment::Options) -> anyhow::Result<u8> {
+    if list {
+        for (n, about) in crate::experiment::list() {
+            outln!("{n:<18} {about}");
+        }
+        outln!("{:<18} every experiment above, in order", "all");
+        return Ok(0);
+    }
+    experiment(name.unwrap_or("all"), &opts)
+}
+
+/// `evompc merge DIR… [--out DIR]`: shards into one result (the first directory by default).
+pub(super) fn merge(dirs: &[PathBuf], out: Option<PathBuf>) -> anyhow::Result<u8> {
+    let out = out.unwrap_or_else(|| dirs[0].clone());
+    for n in crate::experiment::merge(dirs, &out)? {
+        outln!("{n}: merged into {}", Path::new(&out).display());
+    }
+    Ok(0)
+}
+
+/// The plan (or every plan) with a progress bar on a terminal, else progress lines.
+fn experiment(name: &str, opts: &crate::experiment::Options) -> anyhow::Result<u8> {
+    use std::io::IsTerminal;
+    let mut bar = crate::experiment::Bar::new();
+    let mut lines = crate::experiment::Lines::default();
+    let progress: &mut dyn crate::experiment::Progress = if std::io::stderr().is_terminal() {
+        &mut bar
+    } else {
+        &mut lines
+    };
+    let reports = crate::experiment::run(name, opts, progress)?;
+    for r in &reports {
+        if let Some(w) = &r.written {
+            for f in &w.files {
+                outln!("{}", f.display());
+            }
+        } else {
+            outln!("{}", r.partial.display());
+        }
+    }
+    Ok(if reports.iter().any(|r| r.interrupted) {
+        130
+    } else {
+        0
+    })
+}

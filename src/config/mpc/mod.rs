@@ -1,0 +1,346 @@
+//! Validation of `[mpc]` into [`MpcSpec`]: names resolved against the prediction model,
+//! the three chapter variants (MBPC, reference shaper, direct torques) checked for the
+//! pieces they need.
+
+use evompc_model::Model;
+use toml::Spanned;
+
+use super::raw::{
+    DerivativesKind, HorizonKind, NormKind, OptimizerKind, RandomRegionKind, RawConfig, RawMpc,
+    RawReference, SetpointKind,
+};
+use super::source::{ConfigError, Source};
+use crate::mpc::ea::{EaSettings, RandomRegion};
+use crate::mpc::grad::{Derivatives, GradSettings};
+use crate::mpc::islands::MAX_THREADS;
+use crate::mpc::memetic::{MemeticSettings, MAX_REFINED};
+use crate::mpc::problem::{
+    Cost, IncrementTerm, InnerPrediction, InputBlock, Norm, Output, PenaltyTerm, Reference,
+    TrackTerm,
+};
+use crate::mpc::sampling::{SamplingKind, SamplingSettings};
+use crate::mpc::{MpcSpec, OptimizerSpec, RealignSource};
+use crate::servo::{LawSpec, ServoSpec, VelocitySource};
+
+mod cost;
+mod optimizer;
+
+use cost::cost;
+use optimizer::optimizer;
+
+/// What every part of `[mpc]` is validated against.
+struct Ctx<'a> {
+    src: &'a Source<'a>,
+    mpc: &'a RawMpc,
+    span: &'a Spanned<RawMpc>,
+    model: &'a dyn Model,
+}
+
+pub(super) fn mpc_spec(
+    raw: &RawConfig,
+    src: &Source<'_>,
+    model: Option<(Box<dyn Model>, f64)>,
+    plant: &dyn Model,
+    servo: &ServoSpec,
+    ts: f64,
+    kind_span: &Spanned<super::ControllerKind>,
+) -> Result<MpcSpec, ConfigError> {
+    let Some(mpc_s) = &raw.mpc else {
+        return Err(src.at(kind_span, "controller.kind", "\"mpc\" needs an [mpc] table"));
+    };
+    let mpc: &RawMpc = mpc_s.get_ref();
+    let Some((m, model_substep)) = model else {
+        return Err(src.at(
+            kind_span,
+            "controller.kind",
+            "\"mpc\" needs a [model] table (the prediction model)",
+        ));
+    };
+    let dof = m.dof();
+    if dof != plant.dof() {
+        return Err(src.at(
+            mpc_s,
+            "model.kind",
+            format!(
+                "the prediction model has {dof} coordinates, the plant {}: realignment needs the same",
+                plant.dof()
+            ),
+        ));
+    }
+    let interval = match &mpc.interval {
+        None => 1,
+        Some(h) if *h.get_ref() >= 1 => *h.get_ref(),
+        Some(h) => return Err(src.at(h, "mpc.interval", "H must be >= 1")),
+    };
+    let generations = mpc.generations.as_ref().map(|k| *k.get_ref()).unwrap_or(8);
+    let c = Ctx {
+        src,
+        mpc,
+        span: mpc_s,
+        model: m.as_ref(),
+    };
+    let blocks = blocks(&c, interval)?;
+    let cost = cost(&c, blocks.len(), blocks[0].horizon)?;
+    let inner = inner(&c, servo, ts)?;
+    let realign = realign(&c, servo)?;
+    let optimizer = optimizer(&c)?;
+    let threads = threads(&c, &optimizer)?;
+    let batch = batch(&c, m.as_ref(), &blocks, &cost)?;
+    Ok(MpcSpec {
+        model: m.clone(),
+        model_substep,
+        optimizer,
+        horizon: mpc.horizon.into(),
+        interval,
+        generations,
+        rollout_budget: mpc.rollout_budget,
+        threads,
+        batch,
+        setpoint: mpc.setpoint.into(),
+        feedback: mpc.feedback.into(),
+        realign,
+        blocks,
+        cost,
+        inner,
+        deadline_margin: mpc.deadline_margin.map(|d| d.0).unwrap_or(0.002),
+        // Set from `[daemon]` by the caller.
+        on_exhausted: Default::default(),
+        health: Default::default(),
+    })
+}
+
+/// `[mpc] threads`: islands, which need a randomised optimizer.
+fn threads(c: &Ctx<'_>, optimizer: &OptimizerSpec) -> Result<usize, ConfigError> {
+    let Some(t) = &c.mpc.threads else {
+        return Ok(1);
+    };
+    let n = *t.get_ref() as usize;
+    if !(1..=MAX_THREADS).contains(&n) {
+        return Err(c
+            .src
+            .at(t, "mpc.threads", format!("must be in 1..={MAX_THREADS}")));
+    }
+    if n > 1 && matches!(optimizer, OptimizerSpec::Grad(_)) {
+        return Err(c.src.at(
+            t,
+            "mpc.threads",
+            "islands need a randomised optimizer (ea, memetic, mppi or cem): the \
+             gradient optimizer is deterministic, so every island would find the \
+             same point",
+        ));
+    }
+    Ok(n)
+}
+
+/// `[mpc] batch`: the fast path wherever it exists (the built-in beams, one input,
+/// tracked states), unless the file asks for the scalar one.
+fn batch(
+    c: &Ctx<'_>,
+    m: &dyn Model,
+    blocks: &[InputBlock],
+    cost: &Cost,
+) -> Result<bool, ConfigError> {
+    let lanes = matches!(
+        m.builtin(),
+        Some(evompc_model::Builtin::Beam(_)) | Some(evompc_model::Builtin::BeamReduced(_))
+    ) && blocks.len() == 1
+        && cost
+            .track
+            .iter()
+            .all(|t| matches!(t.output, Output::State(_)));
+    match &c.mpc.batch {
+        None => Ok(lanes),
+        Some(b) if *b.get_ref() && !lanes => Err(c.src.at(
+            b,
+            "mpc.batch",
+            "batched rollouts exist for the built-in beam models (one input, tracked \
+             states); this prediction model has none: leave batch out",
+        )),
+        Some(b) => Ok(*b.get_ref()),
+    }
+}
+
+/// `[[mpc.input]]`: one decision block per model input.
+fn blocks(c: &Ctx<'_>, interval: u32) -> Result<Vec<InputBlock>, ConfigError> {
+    let (src, mpc, mpc_s, m) = (c.src, c.mpc, c.span, c.model);
+    if mpc.input.len() != m.input_dim() {
+        return Err(src.at(
+            mpc_s,
+            "mpc.input",
+            format!(
+                "needs one [[mpc.input]] per model input ({} for {}: {}), got {}",
+                m.input_dim(),
+                m.name(),
+                m.input_names().join(", "),
+                mpc.input.len()
+            ),
+        ));
+    }
+    let mut blocks = Vec::new();
+    for (i, inp) in mpc.input.iter().enumerate() {
+        let r = inp.get_ref();
+        let key = format!("mpc.input[{i}]");
+        if let Some(name) = r.name.as_deref().filter(|n| *n != m.input_names()[i]) {
+            return Err(src.at(
+                inp,
+                &format!("{key}.name"),
+                format!(
+                    "block {i} is {}'s input \"{}\", not \"{}\" (blocks follow the model's inputs: {})",
+                    m.name(),
+                    m.input_names()[i],
+                    super::ConfigError::quote(name),
+                    m.input_names().join(", ")
+                ),
+            ));
+        }
+        let (du_min, du_max) = (r.du[0].0, r.du[1].0);
+        if du_min >= du_max {
+            return Err(src.at(inp, &format!("{key}.du"), "needs ΔU⁻ < ΔU⁺"));
+        }
+        let u_bounds = match &r.u {
+            Some([lo, hi]) if lo.0 < hi.0 => Some((lo.0, hi.0)),
+            Some(_) => return Err(src.at(inp, &format!("{key}.u"), "needs U⁻ < U⁺")),
+            None => None,
+        };
+        let levels = r.levels.unwrap_or(4000);
+        if levels < 2 {
+            return Err(src.at(inp, &format!("{key}.levels"), "L must be >= 2"));
+        }
+        if r.horizon == 0 {
+            return Err(src.at(inp, &format!("{key}.horizon"), "N_u must be >= 1"));
+        }
+        if blocks
+            .first()
+            .is_some_and(|b: &InputBlock| b.horizon != r.horizon as usize)
+        {
+            return Err(src.at(
+                inp,
+                &format!("{key}.horizon"),
+                "every input needs the same N_u (Note 2)",
+            ));
+        }
+        blocks.push(InputBlock {
+            horizon: r.horizon as usize,
+            du_min,
+            du_max,
+            u_bounds,
+            levels,
+        });
+    }
+    let horizon_len = blocks[0].horizon;
+    if mpc.horizon == HorizonKind::Pinned && horizon_len <= interval as usize {
+        return Err(src.at(
+            mpc_s,
+            "mpc.horizon",
+            format!("\"pinned\" needs N_u > H (N_u = {horizon_len}, H = {interval})"),
+        ));
+    }
+    Ok(blocks)
+}
+
+/// `predict_inner`: the servo's PD loops inside the prediction (the reference shaper).
+fn inner(c: &Ctx<'_>, servo: &ServoSpec, ts: f64) -> Result<Option<InnerPrediction>, ConfigError> {
+    let (src, mpc, mpc_s, m) = (c.src, c.mpc, c.span, c.model);
+    let pd_loops = match &servo.law {
+        LawSpec::Pd(l) => Some(l),
+        LawSpec::Direct => None,
+    };
+    if mpc.setpoint == SetpointKind::Acceleration && pd_loops.is_none() {
+        return Err(src.at(
+            mpc_s,
+            "mpc.setpoint",
+            "\"acceleration\" needs servo.law = \"pd\"",
+        ));
+    }
+    let inner = if mpc.predict_inner {
+        let Some(loops) = pd_loops else {
+            return Err(src.at(mpc_s, "mpc.predict_inner", "needs servo.law = \"pd\""));
+        };
+        if loops.len() != m.input_dim() {
+            return Err(src.at(
+                mpc_s,
+                "mpc.predict_inner",
+                "needs one PD loop per model input",
+            ));
+        }
+        Some(InnerPrediction {
+            pd: loops.clone(),
+            torque_limit: servo
+                .torque_limit
+                .iter()
+                .map(|l| l.unwrap_or(f64::INFINITY))
+                .collect(),
+            step_limit: servo
+                .rate_limit
+                .iter()
+                .map(|l| l.map(|r| r * ts).unwrap_or(f64::INFINITY))
+                .collect(),
+        })
+    } else {
+        None
+    };
+    Ok(inner)
+}
+
+/// `realign`: where each model state comes from at an interval boundary.
+fn realign(c: &Ctx<'_>, servo: &ServoSpec) -> Result<Vec<RealignSource>, ConfigError> {
+    let (src, mpc, m) = (c.src, c.mpc, c.model);
+    let names = m.state_names();
+    let dof = m.dof();
+    let pd_loops = match &servo.law {
+        LawSpec::Pd(l) => Some(l),
+        LawSpec::Direct => None,
+    };
+    let mut realign: Vec<RealignSource> = (0..names.len())
+        .map(|s| {
+            if s < dof {
+                RealignSource::Measured
+            } else {
+                match servo.velocity {
+                    VelocitySource::Measured => RealignSource::Measured,
+                    VelocitySource::Filter => RealignSource::Filter,
+                }
+            }
+        })
+        .collect();
+    if let Some(map) = &mpc.realign {
+        for (name, source) in map.get_ref() {
+            let source = RealignSource::from(*source);
+            let key = format!("mpc.realign.{name}");
+            let s = names.iter().position(|n| n == name).ok_or_else(|| {
+                src.at(
+                    map,
+                    &key,
+                    format!("unknown state; {} has {}", m.name(), names.join(", ")),
+                )
+            })?;
+            if s >= 2 * dof {
+                return Err(src.at(
+                    map,
+                    &key,
+                    "only coordinates and their rates can be realigned",
+                ));
+            }
+            if source == RealignSource::Filter && s < dof {
+                return Err(src.at(
+                    map,
+                    &key,
+                    "\"filter\" gives rates; positions are \"measured\" or \"reference\"",
+                ));
+            }
+            if source == RealignSource::Reference {
+                let coord = s % dof;
+                let has = pd_loops.is_some_and(|l| l.iter().any(|p| p.channel == coord));
+                if !has {
+                    return Err(src.at(
+                        map,
+                        &key,
+                        "\"reference\" needs a [[servo.pd]] loop on this coordinate",
+                    ));
+                }
+            }
+            realign[s] = source;
+        }
+    }
+    Ok(realign)
+}

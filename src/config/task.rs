@@ -1,0 +1,62 @@
+//! `[task]`: what the loop regulates or tracks, validated into [`TaskSpec`].
+
+use super::*;
+
+pub(super) fn task_spec(
+    raw: &RawConfig,
+    src: &Source<'_>,
+    model: &dyn Model,
+) -> Result<TaskSpec, ConfigError> {
+    let names = model.state_names();
+    // A built-in plant's task is the chapter's (θ for the beams, the rectangle for the
+    // arm). A custom plant declares none: with more than one coordinate, which one is
+    // regulated changes what every figure means, so it must be named.
+    let candidates = &names[..model.dof().min(names.len())];
+    let unnamed = |key: &str| {
+        src.key(
+            key,
+            format!(
+                "name the coordinate to regulate: `channel = \"…\"` in [task], one of {} \
+                 (a custom plant with {} coordinates has no default)",
+                candidates.join(", "),
+                candidates.len()
+            ),
+        )
+    };
+    let builtin = model.builtin();
+    let custom = builtin.is_none();
+    let Some(task) = &raw.task else {
+        if custom && candidates.len() > 1 {
+            return Err(unnamed("task"));
+        }
+        return Ok(match builtin {
+            Some(evompc_model::Builtin::Arm(_)) => TaskSpec::Rectangle,
+            _ => TaskSpec::Regulate {
+                channel: 0,
+                target: 0.0,
+                wrap: model.is_periodic(0),
+            },
+        });
+    };
+    match task.kind {
+        TaskKind::Regulate => {
+            let channel = match &task.channel {
+                None if custom && candidates.len() > 1 => return Err(unnamed("task.channel")),
+                None => 0,
+                Some(c) => names.iter().position(|n| n == c.get_ref()).ok_or_else(|| {
+                    src.at(
+                        c,
+                        "task.channel",
+                        format!("unknown state; use one of {}", names.join(", ")),
+                    )
+                })?,
+            };
+            Ok(TaskSpec::Regulate {
+                wrap: model.is_periodic(channel),
+                channel,
+                target: task.target.map(|t| t.0).unwrap_or(0.0),
+            })
+        }
+        TaskKind::Rectangle => Ok(TaskSpec::Rectangle),
+    }
+}

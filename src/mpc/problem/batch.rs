@@ -1,0 +1,128 @@
+//! Four candidates at once, one per lane, with the vectorised sin/cos.
+
+use super::*;
+
+impl Problem {
+    /// Evaluates `count` (1..=[`LANES`]) consecutive chromosomes of `genes` at once, one
+    /// per lane, into `out[..count]`. The lanes do [`Problem::rollout`]'s arithmetic in its
+    /// order, with the vectorised sin/cos of `evompc_model::lanes`: costs equal the scalar
+    /// ones to about 1e-12 relative (tested). Needs [`Problem::batchable`]. Never allocates.
+    pub fn rollout_batch(
+        &mut self,
+        genes: &[i32],
+        count: usize,
+        start: &Start,
+        out: &mut [Evaluation],
+    ) {
+        debug_assert!(self.batchable() && (1..=LANES).contains(&count));
+        let g = self.genes();
+        let b = self.blocks[0];
+        for l in 0..LANES {
+            // Unused lanes repeat the first chromosome; their results are dropped.
+            let src = if l < count { l } else { 0 };
+            for j in 0..g {
+                self.du_lanes[l * g + j] = b.decode(genes[src * g + j]);
+            }
+        }
+        self.batch_lanes(count, start, out);
+    }
+
+    /// [`Problem::rollout_increments`] of `count` (1..=[`LANES`]) consecutive sequences of
+    /// `du` at once: the gradient's finite differences batched. Needs
+    /// [`Problem::batchable`]. Never allocates.
+    pub fn rollout_increments_batch(
+        &mut self,
+        du: &[f64],
+        count: usize,
+        start: &Start,
+        out: &mut [Evaluation],
+    ) {
+        debug_assert!(self.batchable() && (1..=LANES).contains(&count));
+        let g = self.genes();
+        for l in 0..LANES {
+            let src = if l < count { l } else { 0 };
+            self.du_lanes[l * g..(l + 1) * g].copy_from_slice(&du[src * g..(src + 1) * g]);
+        }
+        self.batch_lanes(count, start, out);
+    }
+
+    /// One increments sequence: through the lanes when batched, so that every rollout of
+    /// a batched search takes the same arithmetic.
+    pub fn rollout_increments_one(&mut self, du: &[f64], start: &Start) -> Evaluation {
+        if !self.batched() {
+            return self.rollout_increments(du, start, None);
+        }
+        let mut ev = [Evaluation {
+            cost: 0.0,
+            mean_abs_error: 0.0,
+        }; 1];
+        self.rollout_increments_batch(du, 1, start, &mut ev);
+        ev[0]
+    }
+
+    /// The rollouts of the sequences in `du_lanes`, results of the first `count` lanes.
+    pub(super) fn batch_lanes(&mut self, count: usize, start: &Start, out: &mut [Evaluation]) {
+        let g = self.genes();
+        let mut x = [[0.0; LANES]; 4];
+        for (s, xs) in x.iter_mut().enumerate() {
+            *xs = [start.x[s]; LANES];
+        }
+        let mut u = [start.u_prev[0]; LANES];
+        let mut tau = [start.tau_prev[0]; LANES];
+        let z = [0.0; LANES];
+        let (mut track, mut err_sum, mut penalty, mut increments) = (z, z, z, z);
+        let mut err_count = 0usize;
+        for j in 0..=g {
+            if j > 0 {
+                for l in 0..LANES {
+                    let du = self.du_lanes[l * g + j - 1];
+                    u[l] += du;
+                    for t in &self.cost.increments {
+                        increments[l] += t.weight * t.norm.apply(du);
+                    }
+                }
+                self.pred.advance_batch(&mut x, &u, &mut tau);
+            }
+            if j < self.cost.from {
+                continue;
+            }
+            let t = start.t + j as f64 * self.pred.ts;
+            for (k, term) in self.cost.track.iter().enumerate() {
+                let Output::State(i) = term.output else {
+                    continue;
+                };
+                let off = start.output_offset.get(k).copied().unwrap_or(0.0);
+                let r = term.reference.at(t);
+                for l in 0..LANES {
+                    let mut e = (x[i][l] + off) - r;
+                    if term.wrap {
+                        e = evompc_model::wrap_angle(e);
+                    }
+                    track[l] += term.weight * term.norm.apply(e);
+                    err_sum[l] += e.abs();
+                }
+                err_count += 1;
+            }
+            for p in &self.cost.penalties {
+                for l in 0..LANES {
+                    penalty[l] += p.weight * (x[p.state][l].abs() - p.bound).max(0.0);
+                }
+            }
+        }
+        for (l, ev) in out.iter_mut().enumerate().take(count) {
+            let cost = track[l] + increments[l] + penalty[l];
+            *ev = Evaluation {
+                cost: if cost.is_finite() {
+                    cost
+                } else {
+                    f64::INFINITY
+                },
+                mean_abs_error: if err_count > 0 {
+                    err_sum[l] / err_count as f64
+                } else {
+                    0.0
+                },
+            };
+        }
+    }
+}

@@ -1,0 +1,163 @@
+//! The prediction model as the rollout steps it: fixed RK4 sub-steps per sample, on
+//! lanes where the model has them, closed by the predicted inner PD when asked.
+
+use super::*;
+
+/// The inner loop inside the prediction (reference shaper): the PD laws on the model's
+/// own states, sampled at T_s and held, then amplitude and rate saturation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct InnerPrediction {
+    /// One PD per model input.
+    pub pd: Vec<PdSpec>,
+    /// |τ_i| bounds.
+    pub torque_limit: Vec<f64>,
+    /// |Δτ_i| bounds per T_s.
+    pub step_limit: Vec<f64>,
+}
+
+/// The prediction model with its integrator and the inner loop closed around it.
+#[derive(Debug)]
+pub(super) struct Predictor {
+    pub(super) model: Box<dyn Model>,
+    /// The same model by value when it is a built-in one: the rollouts' RK4 stages then
+    /// call it directly, on a fixed-size state, instead of through the box.
+    pub(super) builtin: Option<Builtin>,
+    pub(super) rk: Rk4,
+    pub(super) substep: f64,
+    pub(super) ts: f64,
+    /// RK4 sub-steps per T_s and their length, as `Rk4::advance` would derive them.
+    pub(super) steps: usize,
+    pub(super) h: f64,
+    pub(super) inner: Option<InnerPrediction>,
+    pub(super) model_in: Vec<f64>,
+}
+
+/// `steps` RK4 steps of `h` on a 4-state model of known type: the arithmetic of
+/// `Rk4::advance`, so a rollout gives the same bits either way.
+#[inline]
+pub(super) fn advance_fixed<M: Model>(m: &M, x: &mut [f64], u: &[f64], steps: usize, h: f64) {
+    let x: &mut [f64; 4] = x.try_into().expect("built-in models have 4 states");
+    for _ in 0..steps {
+        rk4_step_fixed(m, x, u, h);
+    }
+}
+
+/// `steps` RK4 steps of `h` on every lane: [`advance_fixed`] batched.
+#[inline]
+pub(super) fn advance_lanes<M: LaneModel>(
+    m: &M,
+    x: &mut [Lanes; 4],
+    u: &Lanes,
+    steps: usize,
+    h: f64,
+) {
+    for _ in 0..steps {
+        rk4_step_lanes(m, x, u, h);
+    }
+}
+
+impl InnerPrediction {
+    /// Input `i`'s torque from setpoint `sp`, the model state `x` (positions then rates,
+    /// `dof` each) and the previous torque: the PD on the model's own rates (it has no
+    /// sensor noise), held within the rate and amplitude limits; and which piece of
+    /// that saturation is in force.
+    #[inline]
+    pub(super) fn torque(
+        &self,
+        i: usize,
+        sp: f64,
+        x: &[f64],
+        tau_prev: f64,
+        dof: usize,
+    ) -> (f64, Piece) {
+        let pd = &self.pd[i];
+        let raw = pd.kp * (sp - x[pd.channel]) - pd.kd * x[dof + pd.channel];
+        let stepped = saturate(
+            raw,
+            tau_prev - self.step_limit[i],
+            tau_prev + self.step_limit[i],
+        );
+        let t = saturate(stepped, -self.torque_limit[i], self.torque_limit[i]);
+        let piece = if t != stepped {
+            Piece::Amplitude
+        } else if stepped != raw {
+            Piece::Rate
+        } else {
+            Piece::Law
+        };
+        (t, piece)
+    }
+}
+
+impl Predictor {
+    /// Whether [`Predictor::advance_batch`] can run: a built-in beam (one input, four
+    /// states) with or without the inner loop.
+    pub(super) fn batchable(&self) -> bool {
+        matches!(
+            self.builtin,
+            Some(Builtin::BeamReduced(_)) | Some(Builtin::Beam(_))
+        )
+    }
+
+    /// [`Predictor::advance`] on [`LANES`] states at once (one input per lane).
+    pub(super) fn advance_batch(&self, x: &mut [Lanes; 4], sp: &Lanes, tau: &mut Lanes) {
+        let mut u = *sp;
+        if let Some(inner) = &self.inner {
+            let (pd, dof) = (&inner.pd[0], self.model.dof());
+            for l in 0..LANES {
+                let raw = pd.kp * (sp[l] - x[pd.channel][l]) - pd.kd * x[dof + pd.channel][l];
+                let stepped = saturate(
+                    raw,
+                    tau[l] - inner.step_limit[0],
+                    tau[l] + inner.step_limit[0],
+                );
+                let t = saturate(stepped, -inner.torque_limit[0], inner.torque_limit[0]);
+                tau[l] = t;
+                u[l] = t;
+            }
+        }
+        match &self.builtin {
+            Some(Builtin::BeamReduced(m)) => advance_lanes(m, x, &u, self.steps, self.h),
+            Some(Builtin::Beam(m)) => advance_lanes(m, x, &u, self.steps, self.h),
+            // Refused by `batchable`.
+            _ => {}
+        }
+    }
+
+    /// Advances `x` one T_s under setpoint `sp` (the model input, or the inner loop's
+    /// reference); `tau` carries the inner loop's last torques for its rate limit.
+    pub(super) fn advance(&mut self, x: &mut [f64], sp: &[f64], tau: &mut [f64]) {
+        match &self.inner {
+            None => self.model_in.copy_from_slice(sp),
+            Some(inner) => {
+                let dof = self.model.dof();
+                for i in 0..inner.pd.len() {
+                    let (t, _) = inner.torque(i, sp[i], x, tau[i], dof);
+                    tau[i] = t;
+                    self.model_in[i] = t;
+                }
+            }
+        }
+        let (u, steps, h) = (&self.model_in[..], self.steps, self.h);
+        match &self.builtin {
+            Some(Builtin::BeamReduced(m)) => advance_fixed(m, x, u, steps, h),
+            Some(Builtin::Beam(m)) => advance_fixed(m, x, u, steps, h),
+            Some(Builtin::Arm(m)) => advance_fixed(m, x, u, steps, h),
+            None => {
+                self.rk
+                    .advance(self.model.as_ref(), x, u, self.ts, self.substep);
+            }
+        }
+    }
+}
+
+/// The piece of the predicted inner loop's saturated PD in force (its subgradient).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum Piece {
+    /// The PD's own value.
+    Law,
+    /// Held to the previous torque ± the rate limit.
+    Rate,
+    /// At the amplitude limit.
+    Amplitude,
+}
