@@ -104,7 +104,7 @@ pub enum Event {
     Stopped {
         /// Time since start (s).
         t: f64,
-        /// Why.
+        /// Why it stopped.
         reason: StopReason,
         /// The last command the driver accepted (zero after a safe stop).
         last_command: Command,

@@ -39,7 +39,7 @@ pub struct Series {
     pub label: String,
     /// Points; non-finite ones are left out.
     pub points: Vec<(f64, f64)>,
-    /// Stroke.
+    /// How the curve is drawn: solid, dashed or marked.
     pub stroke: Stroke,
     /// Palette entry, if not the series' place in the panel (a bound drawn as two lines).
     pub colour: Option<usize>,
@@ -76,7 +76,7 @@ pub struct Panel {
     pub x_label: String,
     /// y-axis label, with its unit.
     pub y_label: String,
-    /// Curves.
+    /// The curves, drawn in order (the legend lists them so).
     pub series: Vec<Series>,
     /// A logarithmic x axis (cycles, rollouts).
     pub log_x: bool,

@@ -360,7 +360,7 @@ pub enum MissesError {
     Read {
         /// The log's path.
         path: String,
-        /// Why.
+        /// The operating system's reason.
         source: std::io::Error,
     },
     /// The figure could not be written.
@@ -368,7 +368,7 @@ pub enum MissesError {
     Plot {
         /// The figure's path.
         path: String,
-        /// Why.
+        /// What the plotting library said.
         message: String,
     },
 }

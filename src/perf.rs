@@ -45,7 +45,7 @@ pub enum PerfError {
 
 /// What to measure.
 #[derive(Debug, Clone)]
-pub struct Options {
+pub struct BenchOptions {
     /// Seconds per measured figure.
     pub seconds: f64,
     /// Islands searching at once (`[mpc] threads`).
@@ -325,7 +325,7 @@ fn gradient_kind(mpc: &crate::mpc::MpcSpec, ts: f64) -> Result<&'static str, Per
 }
 
 /// Runs the benchmark on `cfg`; the report as JSON (also printed as text by the caller).
-pub fn optimizer(cfg: &Config, opts: &Options) -> Result<Value, PerfError> {
+pub fn optimizer(cfg: &Config, opts: &BenchOptions) -> Result<Value, PerfError> {
     let ControllerSpec::Mpc(mpc) = &cfg.controller else {
         return Err(PerfError::NotMpc(cfg.path.clone()));
     };

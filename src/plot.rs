@@ -16,7 +16,7 @@ pub enum PlotError {
     Read {
         /// The file.
         path: PathBuf,
-        /// Why.
+        /// The underlying error.
         #[source]
         source: csv::Error,
     },
@@ -27,7 +27,7 @@ pub enum PlotError {
         path: PathBuf,
         /// Line (1-based, the header is line 1).
         line: u64,
-        /// Column.
+        /// The column asked for.
         column: String,
         /// The text found.
         value: String,
@@ -52,7 +52,7 @@ pub enum PlotError {
 pub struct Table {
     /// Column names.
     pub columns: Vec<String>,
-    /// Rows.
+    /// The values, one row per sample.
     pub rows: Vec<Vec<f64>>,
 }
 

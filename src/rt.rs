@@ -17,10 +17,10 @@ use thread_priority::{ThreadPriority, ThreadPriorityValue};
 /// A real-time scheduling policy.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum RtPolicy {
-    /// SCHED_FIFO.
+    /// SCHED_FIFO: runs until it blocks or a higher priority preempts it.
     #[default]
     Fifo,
-    /// SCHED_RR.
+    /// SCHED_RR: SCHED_FIFO with a time slice among equal priorities.
     Rr,
 }
 

@@ -48,7 +48,7 @@ pub enum SimError {
 /// The result of a run.
 #[derive(Debug, Clone)]
 pub struct Outcome {
-    /// Statistics.
+    /// The task error and input statistics of the run.
     pub summary: Summary,
     /// Column names.
     pub schema: Schema,

@@ -18,7 +18,7 @@ use evompc::app::{self, Overrides, Planning};
 use evompc::clock::{now_ns, Clock};
 use evompc::config::Config;
 use evompc::daemon::servo::{self, Reopened};
-use evompc::daemon::signals::Shared;
+use evompc::daemon::signals::StopState;
 use evompc::daemon::supervisor::reconnect_rings;
 use evompc::events::{Event, RingSink, StopReason};
 use evompc::mpc::threaded::OptimizerSettings;
@@ -74,7 +74,7 @@ fn run_counted(
     fault_at: Option<f64>,
 ) -> Counted {
     let cfg = config(name);
-    let sim = cfg.driver.sim.open().unwrap();
+    let sim = cfg.driver().sim.open().unwrap();
     let faults = sim.faults();
     let dropped = Arc::new(AtomicU64::new(0));
     let (tx, mut events) = rtrb::RingBuffer::new(1 << 15);
@@ -114,7 +114,7 @@ fn run_counted(
         seen
     });
     let (mut ends, supervisor_side) = reconnect_rings(1);
-    let spare = cfg.driver.sim.clone();
+    let spare = cfg.driver().sim.clone();
     let start = now_ns() + 2_000_000;
     let (mut retired, mut install) = supervisor_side.into_rings();
     let supervisor = fault_at.map(|at| {
@@ -136,9 +136,9 @@ fn run_counted(
     });
     control.arm(0.0).unwrap();
     control.start(start);
-    let shared = Shared::default();
+    let shared = StopState::default();
     let heartbeat = AtomicU64::new(0);
-    let last_tick = (seconds / cfg.timing.servo_period).round() as u64;
+    let last_tick = (seconds / cfg.timing().servo_period).round() as u64;
     COUNT.with(|n| n.set(0));
     COUNTING.with(|c| c.set(true));
     let reason = servo::run(
@@ -290,7 +290,7 @@ impl InstantBoard {
 }
 
 #[test]
-fn the_odrive_cycle_does_not_allocate_pipelined_or_across_a_late_reply() {
+fn the_odrive_cycle_and_safe_stop_do_not_allocate_pipelined_or_across_a_late_reply() {
     use evompc::drivers::odrive::{ChannelMap, OdriveDriver, OdriveOptions};
     use evompc_drivers::{Command, Measurement};
     let ch = |axis| ChannelMap {
@@ -323,9 +323,15 @@ fn the_odrive_cycle_does_not_allocate_pipelined_or_across_a_late_reply() {
         d.read(t, &mut m).unwrap();
         d.write(t, &cmd).unwrap();
     }
+    // The safe stop is on the real-time path too: every way out of a tick goes through it.
+    d.safe_stop(2.0).unwrap();
     let after = COUNT.with(|n| n.get());
     COUNTING.with(|c| c.set(false));
-    assert_eq!(after - before, 0, "the pipelined cycle allocated");
+    assert_eq!(
+        after - before,
+        0,
+        "the pipelined cycle or the safe stop allocated"
+    );
     let c = d.counters();
     assert_eq!((c.timeouts, c.late), (1, 1), "{c:?}");
     assert!(c.held >= 1, "{c:?}");
@@ -372,13 +378,13 @@ fn the_optimizers_do_not_allocate_over_a_hundred_generations() {
                 &format!("optimizer = \"{optimizer}\"\nbatch = {batch}"),
             );
             let cfg = Config::parse(&text, Path::new(name)).unwrap();
-            let ControllerSpec::Mpc(spec) = &cfg.controller else {
+            let ControllerSpec::Mpc(spec) = cfg.controller() else {
                 panic!("{name} has no MPC");
             };
-            let ts = cfg.timing.sample_period();
+            let ts = cfg.timing().sample_period();
             let mut planner = Planner::new(spec, ts, 7).unwrap();
             let mut snap = Snapshot::empty();
-            snap.x[..cfg.plant.initial.len()].copy_from_slice(&cfg.plant.initial);
+            snap.x[..cfg.plant().initial.len()].copy_from_slice(&cfg.plant().initial);
             let mut out = Schedule::with_capacity(planner.plan_len(), spec.blocks.len());
             let limits = Limits::generations(100);
             COUNT.with(|n| n.set(0));
@@ -425,10 +431,10 @@ fn the_exact_gradient_does_not_allocate() {
             .join("config")
             .join(name);
         let cfg = Config::load(&path).unwrap();
-        let ControllerSpec::Mpc(spec) = &cfg.controller else {
+        let ControllerSpec::Mpc(spec) = cfg.controller() else {
             panic!("{name} has no MPC");
         };
-        let mut p = spec.problem(cfg.timing.sample_period()).unwrap();
+        let mut p = spec.problem(cfg.timing().sample_period()).unwrap();
         let n = p.model().state_dim();
         let start = Start {
             x: vec![0.05; n],

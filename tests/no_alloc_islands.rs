@@ -46,14 +46,14 @@ fn islands_do_not_allocate_over_a_hundred_generations() {
                 ),
             );
             let cfg = Config::parse(&text, Path::new(name)).unwrap();
-            let ControllerSpec::Mpc(spec) = &cfg.controller else {
+            let ControllerSpec::Mpc(spec) = cfg.controller() else {
                 panic!("{name} has no MPC");
             };
             assert_eq!(spec.threads, 2, "{name}: the key reached the spec");
-            let ts = cfg.timing.sample_period();
+            let ts = cfg.timing().sample_period();
             let mut planner = Planner::new(spec, ts, 7).unwrap();
             let mut snap = Snapshot::empty();
-            snap.x[..cfg.plant.initial.len()].copy_from_slice(&cfg.plant.initial);
+            snap.x[..cfg.plant().initial.len()].copy_from_slice(&cfg.plant().initial);
             let mut out = Schedule::with_capacity(planner.plan_len(), spec.blocks.len());
             let limits = Limits::generations(100);
             COUNT.store(0, Ordering::Relaxed);

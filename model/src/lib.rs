@@ -94,7 +94,9 @@ pub trait Model: Send + Sync + Debug {
     fn boxed_clone(&self) -> Box<dyn Model>;
     /// The built-in model this is, as a concrete value, so that a hot loop (the
     /// optimizer's rollouts) can call it without dynamic dispatch. `None` for a user's
-    /// model, which then goes through the trait object.
+    /// model, which then goes through the trait object. Hidden from the documentation: a
+    /// model of one's own leaves it at its default, and the enum is evompc's own.
+    #[doc(hidden)]
     fn builtin(&self) -> Option<Builtin> {
         None
     }
@@ -109,6 +111,7 @@ pub trait Model: Send + Sync + Debug {
     }
 }
 
+#[doc(hidden)]
 /// The built-in models by value (they are small and `Copy`): see [`Model::builtin`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Builtin {

@@ -119,23 +119,39 @@ fn mass_matrices_are_symmetric_positive_definite() {
 }
 
 #[test]
-fn reduced_model_matches_full_model_when_pendulum_tracks() {
-    // With the pendulum clamped (φ ≡ 0) both models are the same mass-spring-damper.
+fn the_reduced_model_is_the_full_models_first_row_given_its_pendulum_acceleration() {
+    // Eq. 6 is eq. 4's first row with φ̈ made the input: fed the full model's own φ̈, the
+    // reduced model's θ̈ is the full model's, at any state and torque (the Coulomb
+    // friction and the centripetal terms included, since both take them from eq. 4).
     use evompc_model::BeamReduced;
-    let full = BeamPendulum::default();
-    let reduced = BeamReduced::default();
-    let mut dx_full = [0.0; 4];
-    let mut dx_red = [0.0; 4];
-    let x = [0.05, 0.0, 0.3, 0.0];
-    full.derivative(&x, &[0.0], &mut dx_full);
-    reduced.derivative(&x, &[0.0], &mut dx_red);
-    // The full model's θ̈ differs by the pendulum reaction; the reduced one assumes φ̈ = 0.
-    let p = BeamParams::default();
-    let b = p.mass_matrix(0.0);
-    let expected = -(p.k1 * x[0] + p.c1d * x[2]) / b[(0, 0)];
-    assert!((dx_red[2] - expected).abs() < 1e-12);
-    assert_eq!(dx_red[3], 0.0);
-    assert!(dx_full[2].is_finite());
+    let (full, reduced) = (BeamPendulum::default(), BeamReduced::default());
+    let mut seed = 0x9e37_79b9_7f4a_7c15u64;
+    let mut uniform = |lo: f64, hi: f64| {
+        seed = seed
+            .wrapping_mul(6_364_136_223_846_793_005)
+            .wrapping_add(1_442_695_040_888_963_407);
+        lo + (hi - lo) * ((seed >> 11) as f64 / (1u64 << 53) as f64)
+    };
+    for _ in 0..1000 {
+        let x = [
+            uniform(-0.3, 0.3),
+            uniform(-3.0, 3.0),
+            uniform(-5.0, 5.0),
+            uniform(-20.0, 20.0),
+        ];
+        let u = uniform(-0.2, 0.2);
+        let (mut df, mut dr) = ([0.0; 4], [0.0; 4]);
+        full.derivative(&x, &[u], &mut df);
+        reduced.derivative(&x, &[df[3]], &mut dr);
+        assert_eq!(dr[..2], df[..2], "the rates at {x:?}");
+        assert_eq!(dr[3], df[3], "φ̈ is the input at {x:?}");
+        assert!(
+            (dr[2] - df[2]).abs() <= 1e-12 * (1.0 + df[2].abs()),
+            "θ̈ at {x:?}, u = {u}: reduced {} against full {}",
+            dr[2],
+            df[2]
+        );
+    }
 }
 
 /// vᵀ ∂(RK4 step)/∂(x, u) by central differences.

@@ -13,7 +13,7 @@ pub struct Cli {
     pub command: Command,
 }
 
-/// Subcommands.
+/// The subcommands, each with its flags.
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Run the closed loop on the simulated driver with a virtual clock, as fast as the
@@ -26,7 +26,7 @@ pub enum Command {
     /// Benchmarks: the daemon beside cyclictest, or the optimizer's rollouts against a
     /// plain loop.
     Bench {
-        /// Which.
+        /// The benchmark to run.
         #[command(subcommand)]
         which: BenchCommand,
     },

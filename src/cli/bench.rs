@@ -32,7 +32,7 @@ pub(super) fn run(which: BenchCommand, plants: &Registry) -> anyhow::Result<u8> 
             reference,
             json,
         } => {
-            let opts = crate::perf::Options {
+            let opts = crate::perf::BenchOptions {
                 seconds,
                 threads: usize::from(threads),
                 generations,

@@ -9,7 +9,7 @@ pub(super) fn command(a: ExperimentArgs) -> anyhow::Result<u8> {
     run(
         a.name.as_deref(),
         a.list,
-        crate::experiment::Options {
+        crate::experiment::ExperimentOptions {
             out: a.out,
             runs: a.runs,
             seed: a.seed,
@@ -24,7 +24,11 @@ pub(super) fn command(a: ExperimentArgs) -> anyhow::Result<u8> {
 
 /// `evompc experiment [NAME] [--list]`; exit 130 when a signal cut it short (its
 /// finished runs are kept).
-fn run(name: Option<&str>, list: bool, opts: crate::experiment::Options) -> anyhow::Result<u8> {
+fn run(
+    name: Option<&str>,
+    list: bool,
+    opts: crate::experiment::ExperimentOptions,
+) -> anyhow::Result<u8> {
     if list {
         for (n, about) in crate::experiment::list() {
             outln!("{n:<18} {about}");
@@ -45,7 +49,7 @@ pub(super) fn merge(dirs: &[PathBuf], out: Option<PathBuf>) -> anyhow::Result<u8
 }
 
 /// The plan (or every plan) with a progress bar on a terminal, else progress lines.
-fn experiment(name: &str, opts: &crate::experiment::Options) -> anyhow::Result<u8> {
+fn experiment(name: &str, opts: &crate::experiment::ExperimentOptions) -> anyhow::Result<u8> {
     use std::io::IsTerminal;
     let mut bar = crate::experiment::Bar::new();
     let mut lines = crate::experiment::Lines::default();

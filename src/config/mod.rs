@@ -111,7 +111,7 @@ pub enum ControllerSpec {
     Free,
     /// The inner PD loops with constant references (rad), one per loop.
     Pd {
-        /// References.
+        /// The constant reference of each PD loop.
         reference: Vec<f64>,
     },
     /// The evolutionary MPC.
@@ -122,40 +122,133 @@ pub enum ControllerSpec {
 #[derive(Debug, Clone)]
 pub struct Config {
     /// Where it was read from.
-    pub path: PathBuf,
+    pub(crate) path: PathBuf,
     /// The text it was read from, to derive it again at another servo period.
-    pub text: std::sync::Arc<str>,
+    pub(crate) text: std::sync::Arc<str>,
     /// The simulated plant.
-    pub plant: PlantSpec,
+    pub(crate) plant: PlantSpec,
     /// The prediction model (MPC).
-    pub model: Option<PlantSpec>,
-    /// Periods.
-    pub timing: Timing,
+    pub(crate) model: Option<PlantSpec>,
+    /// The servo and sample periods.
+    pub(crate) timing: Timing,
     /// Inner loop.
-    pub servo: ServoSpec,
+    pub(crate) servo: ServoSpec,
     /// Outer controller.
-    pub controller: ControllerSpec,
+    pub(crate) controller: ControllerSpec,
     /// Control task.
-    pub task: TaskSpec,
-    /// Driver.
-    pub driver: DriverSpec,
+    pub(crate) task: TaskSpec,
+    /// The simulated rig or a board, and its reconnect policy.
+    pub(crate) driver: DriverSpec,
     /// Telemetry CSV path from the file.
-    pub telemetry: Option<PathBuf>,
+    pub(crate) telemetry: Option<PathBuf>,
     /// Default run length (s).
-    pub duration: Option<f64>,
-    /// Seed.
-    pub seed: u64,
+    pub(crate) duration: Option<f64>,
+    /// The seed of every random choice (run i of an experiment adds i).
+    pub(crate) seed: u64,
     /// The real-time daemon.
-    pub daemon: DaemonSpec,
+    pub(crate) daemon: DaemonSpec,
     /// `[daemon] duration`: stop the daemon after this long (s).
-    pub daemon_duration: Option<f64>,
+    pub(crate) daemon_duration: Option<f64>,
     /// The plants it was validated against, to validate it again (at another period).
-    pub registry: Registry,
+    pub(crate) registry: Registry,
     /// The operator's console, if `[console]` is given.
-    pub console: Option<console::ConsoleSpec>,
+    pub(crate) console: Option<console::ConsoleSpec>,
 }
 
 impl Config {
+    /// Where it was read from.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// The text it was read from.
+    pub fn text(&self) -> &str {
+        &self.text
+    }
+
+    /// The simulated plant (the simulated driver integrates it).
+    pub fn plant(&self) -> &PlantSpec {
+        &self.plant
+    }
+
+    /// The prediction model of an MPC, where `[model]` gives one.
+    pub fn model(&self) -> Option<&PlantSpec> {
+        self.model.as_ref()
+    }
+
+    /// The servo and sample periods.
+    pub fn timing(&self) -> &Timing {
+        &self.timing
+    }
+
+    /// The inner loop.
+    pub fn servo(&self) -> &ServoSpec {
+        &self.servo
+    }
+
+    /// The outer controller.
+    pub fn controller(&self) -> &ControllerSpec {
+        &self.controller
+    }
+
+    /// What the loop regulates or tracks.
+    pub fn task(&self) -> &TaskSpec {
+        &self.task
+    }
+
+    /// The driver: the simulated rig or a board.
+    pub fn driver(&self) -> &DriverSpec {
+        &self.driver
+    }
+
+    /// The telemetry CSV the file names, if any.
+    pub fn telemetry(&self) -> Option<&std::path::Path> {
+        self.telemetry.as_deref()
+    }
+
+    /// The run length the file gives (s), if any.
+    pub fn duration(&self) -> Option<f64> {
+        self.duration
+    }
+
+    /// The seed of every random choice.
+    pub fn seed(&self) -> u64 {
+        self.seed
+    }
+
+    /// The real-time daemon's settings.
+    pub fn daemon(&self) -> &DaemonSpec {
+        &self.daemon
+    }
+
+    /// `[daemon] duration`: how long the daemon runs (s), if given.
+    pub fn daemon_duration(&self) -> Option<f64> {
+        self.daemon_duration
+    }
+
+    /// The plants it was validated against.
+    pub fn registry(&self) -> &Registry {
+        &self.registry
+    }
+
+    /// The operator's console, if `[console]` is given.
+    pub fn console(&self) -> Option<&console::ConsoleSpec> {
+        self.console.as_ref()
+    }
+
+    /// The same configuration made safe to run many of in one process, one after another:
+    /// the simulated driver without reconnects, no telemetry or deadline-miss log, no
+    /// real-time optimizer. For tests that run generated configurations.
+    #[doc(hidden)]
+    pub fn detached(mut self) -> Config {
+        self.driver.board = evompc_drivers::Board::Sim;
+        self.driver.reconnect_attempts = 0;
+        self.telemetry = None;
+        self.daemon.deadline_log = None;
+        self.daemon.optimizer_priority = None;
+        self
+    }
+
     /// The daemon's default run length: `[run] duration` if the file sets one explicitly
     /// for the daemon, else run until a signal.
     pub fn duration_for_daemon(&self) -> Option<f64> {

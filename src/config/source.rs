@@ -14,7 +14,7 @@ pub enum ConfigError {
     Io {
         /// The file.
         path: String,
-        /// Why.
+        /// The operating system's reason.
         source: std::io::Error,
     },
     /// The file is not one a configuration can be read from.
@@ -22,7 +22,7 @@ pub enum ConfigError {
     Unreadable {
         /// The file.
         path: String,
-        /// Why.
+        /// What is wrong, in words for the user.
         reason: String,
     },
     /// The file is not valid TOML.

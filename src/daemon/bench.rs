@@ -14,13 +14,13 @@ use crate::config::Config;
 /// cyclictest's latency distribution (µs).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Cyclic {
-    /// Median.
+    /// The median (µs).
     pub p50: f64,
     /// 99th percentile.
     pub p99: f64,
-    /// Maximum.
+    /// The largest (µs).
     pub max: f64,
-    /// Samples.
+    /// How many were measured.
     pub count: u64,
 }
 

@@ -35,7 +35,7 @@ use crate::mpc::threaded::{OptimizerExit, OptimizerSettings, OptimizerSide};
 use crate::rt::{self, RtPolicy};
 use crate::telemetry::Summary;
 use logger::{LoggerConfig, LoggerFlags, Stats};
-use signals::{Shared, SignalThread, STOP_NOW};
+use signals::{SignalThread, StopState, STOP_NOW};
 use start::{open_and_assemble, open_console, ConsoleFeeds};
 use supervisor::{Reconnector, Watchdog, Watched};
 use threads::{start_threads, Running};
@@ -127,7 +127,7 @@ pub fn run(cfg: &Config, opts: &RunOptions) -> Result<RunOutcome, DaemonError> {
 pub fn run_with(
     cfg: &Config,
     opts: &RunOptions,
-    shared: &Arc<Shared>,
+    shared: &Arc<StopState>,
 ) -> Result<RunOutcome, DaemonError> {
     let preempt_rt = rt::kernel_is_preempt_rt();
     if !preempt_rt {
@@ -219,7 +219,7 @@ fn open_outputs(
 fn wait_armed(
     cfg: &Config,
     run: &mut Running,
-    shared: &Arc<Shared>,
+    shared: &Arc<StopState>,
 ) -> Result<Option<i64>, DaemonError> {
     match run.armed.recv() {
         Ok(Ok(start)) => {
@@ -243,7 +243,7 @@ fn wait_armed(
 fn supervise(
     cfg: &Config,
     run: &mut Running,
-    shared: &Shared,
+    shared: &StopState,
     start_ns: Option<i64>,
 ) -> Option<&'static str> {
     let Running {
@@ -286,7 +286,7 @@ fn supervise(
 }
 
 /// Stops and joins every thread; returns the servo's stop reason and summary.
-fn shutdown(threads: &mut Threads, shared: &Shared, flags: &LoggerFlags) -> ServoResult {
+fn shutdown(threads: &mut Threads, shared: &StopState, flags: &LoggerFlags) -> ServoResult {
     let servo = match threads.servo.join() {
         Ok(()) => threads.servo.take(),
         Err(_) => None,
@@ -306,7 +306,7 @@ fn shutdown(threads: &mut Threads, shared: &Shared, flags: &LoggerFlags) -> Serv
     result
 }
 
-fn exit_code(reason: &StopReason, shared: &Shared) -> ExitCode {
+fn exit_code(reason: &StopReason, shared: &StopState) -> ExitCode {
     if shared.stop.load(Ordering::Relaxed) == STOP_NOW {
         return ExitCode::Interrupted;
     }

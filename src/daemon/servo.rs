@@ -12,7 +12,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use evompc_drivers::{Driver, DriverError};
 use rtrb::{Consumer, Producer};
 
-use super::signals::{Shared, RUN};
+use super::signals::{StopState, RUN};
 use crate::clock::{now_ns, sleep_until_ns};
 use crate::control::{Control, ControlLoop};
 use crate::events::{Event, RingSink, StopReason};
@@ -39,7 +39,7 @@ pub fn run(
     control: &mut ControlLoop<RingSink>,
     start_ns: i64,
     last_tick: u64,
-    shared: &Shared,
+    shared: &StopState,
     heartbeat: &AtomicU64,
     mut reconnect: Option<&mut ReconnectEnds>,
 ) -> StopReason {

@@ -20,7 +20,7 @@ pub const STOP_NOW: u8 = 2;
 
 /// What the daemon's threads share.
 #[derive(Debug, Default)]
-pub struct Shared {
+pub struct StopState {
     /// [`RUN`], [`STOP`] or [`STOP_NOW`].
     pub stop: AtomicU8,
     /// SIGHUP: reopen the deadline-miss log.
@@ -34,7 +34,7 @@ pub struct Shared {
     optimizer: OnceLock<(Arc<AtomicBool>, Arc<OnceLock<Thread>>)>,
 }
 
-impl Shared {
+impl StopState {
     /// Requests a safe stop (idempotent; a stronger request is never weakened).
     pub fn request_stop(&self) {
         let _ = self
@@ -117,7 +117,7 @@ fn signal_name(sig: i32) -> &'static str {
 /// The signal thread; [`SignalThread::close`] ends it.
 pub struct SignalThread {
     /// The state the signals act on.
-    pub shared: Arc<Shared>,
+    pub shared: Arc<StopState>,
     handle: signal_hook::iterator::Handle,
     thread: Option<JoinHandle<()>>,
 }
@@ -130,7 +130,7 @@ impl SignalThread {
             SIGTERM, SIGINT, SIGHUP, SIGQUIT, SIGUSR1, SIGUSR2,
         ])?;
         let handle = signals.handle();
-        let shared = Arc::new(Shared::default());
+        let shared = Arc::new(StopState::default());
         let s = shared.clone();
         let thread = std::thread::Builder::new()
             .name("evompc-signals".into())

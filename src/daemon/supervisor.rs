@@ -15,7 +15,7 @@ use evompc_drivers::{Driver, DriverError, DriverSpec};
 use rtrb::{Consumer, Producer, RingBuffer};
 
 use super::servo::{ReconnectEnds, Reopened};
-use super::signals::Shared;
+use super::signals::StopState;
 
 /// The supervisor's ends of the reconnect rings.
 pub struct Reconnector {
@@ -234,7 +234,7 @@ impl Watchdog {
 }
 
 /// Requests a safe stop for a dead thread; returns the reason to report.
-pub fn thread_died(shared: &Shared, why: &'static str) -> &'static str {
+pub fn thread_died(shared: &StopState, why: &'static str) -> &'static str {
     tracing::error!("{why}; stopping safely");
     shared.request_stop();
     why

@@ -21,7 +21,7 @@ pub(super) fn start_threads(
         logger::LogFiles,
         Option<ConsoleFeeds>,
     ),
-    shared: &Arc<Shared>,
+    shared: &Arc<StopState>,
     dropped: &Arc<AtomicU64>,
 ) -> Result<Running, DaemonError> {
     let (console, retuned) = match console {
@@ -90,7 +90,7 @@ pub(super) fn start_threads(
 pub(super) fn spawn_optimizer(
     cfg: &Config,
     side: OptimizerSide,
-    shared: &Shared,
+    shared: &StopState,
     rt_tx: crossbeam_channel::Sender<(&'static str, rt::RtReport)>,
 ) -> Result<std::thread::JoinHandle<OptimizerExit>, DaemonError> {
     shared.set_optimizer(side.cancel_flag(), side.thread_slot());
@@ -114,7 +114,7 @@ pub(super) fn spawn_servo(
     cfg: &Config,
     opts: &RunOptions,
     mut control: ControlLoop<RingSink>,
-    shared: Arc<Shared>,
+    shared: Arc<StopState>,
     heartbeat: Arc<AtomicU64>,
     mut reconnect: Option<servo::ReconnectEnds>,
     rt_tx: crossbeam_channel::Sender<(&'static str, rt::RtReport)>,

@@ -37,7 +37,7 @@ pub enum ExperimentError {
     Io {
         /// The file.
         path: PathBuf,
-        /// Why.
+        /// The underlying I/O error.
         #[source]
         source: std::io::Error,
     },
@@ -55,7 +55,7 @@ pub enum ExperimentError {
     /// an error): a defect of the experiment's definition, reported with its job.
     #[error("{experiment} job {job} ({cell}): {message}")]
     Run {
-        /// Experiment.
+        /// The experiment asked for.
         experiment: String,
         /// Job index.
         job: usize,
@@ -119,7 +119,7 @@ impl std::str::FromStr for Shard {
 
 /// What the user chose.
 #[derive(Debug, Clone)]
-pub struct Options {
+pub struct ExperimentOptions {
     /// Output directory (created if missing).
     pub out: PathBuf,
     /// Runs per cell instead of the spec's.
@@ -140,9 +140,9 @@ pub struct Options {
     pub resume: bool,
 }
 
-impl Default for Options {
+impl Default for ExperimentOptions {
     fn default() -> Self {
-        Options {
+        ExperimentOptions {
             out: PathBuf::from("results"),
             runs: None,
             seed: 1,
@@ -163,7 +163,7 @@ pub fn list() -> Vec<(&'static str, &'static str)> {
 /// The parameters a plan is built from; recorded in every partial file so that `merge`
 /// rebuilds the same plan.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct Params {
+pub struct PlanSettings {
     /// Runs per cell (None: the spec's).
     pub runs: Option<u32>,
     /// Seed of run 0.
@@ -183,7 +183,7 @@ pub struct Cell {
     pub config: String,
     /// Simulated seconds per run.
     pub duration: f64,
-    /// Runs.
+    /// How many runs, seeds seed … seed + runs − 1.
     pub runs: u32,
 }
 
@@ -308,7 +308,7 @@ pub struct Plan {
     /// Its name.
     pub name: &'static str,
     /// The parameters it was built from.
-    pub params: Params,
+    pub params: PlanSettings,
     /// The cells.
     pub cells: Vec<Cell>,
     /// The trace runs.
@@ -453,7 +453,7 @@ impl Results {
 }
 
 /// Builds the plan of experiment `name`.
-pub fn plan(name: &str, params: Params) -> Result<Plan, ExperimentError> {
+pub fn plan(name: &str, params: PlanSettings) -> Result<Plan, ExperimentError> {
     let def = plans::SUITE
         .iter()
         .find(|d| d.name == name)
@@ -464,7 +464,7 @@ pub fn plan(name: &str, params: Params) -> Result<Plan, ExperimentError> {
 /// Runs experiment `name` (or `all`), reporting progress to `progress`.
 pub fn run(
     name: &str,
-    opts: &Options,
+    opts: &ExperimentOptions,
     progress: &mut dyn Progress,
 ) -> Result<Vec<RunReport>, ExperimentError> {
     let names: Vec<&str> = if name == "all" {
@@ -472,7 +472,7 @@ pub fn run(
     } else {
         vec![name]
     };
-    let params = Params {
+    let params = PlanSettings {
         runs: opts.runs,
         seed: opts.seed,
         duration: opts.duration,

@@ -17,7 +17,10 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::report::{self, Written};
-use super::{plan, ExperimentError, Job, Options, Params, Plan, Results, RunRecord, Shard, Trace};
+use super::{
+    plan, ExperimentError, ExperimentOptions, Job, Plan, PlanSettings, Results, RunRecord, Shard,
+    Trace,
+};
 use crate::app::RunOptions;
 use crate::config::Config;
 use crate::sim::Simulation;
@@ -96,7 +99,7 @@ struct Header {
     fingerprint: String,
     jobs: usize,
     shard: Shard,
-    params: Params,
+    params: PlanSettings,
     version: String,
 }
 
@@ -212,7 +215,7 @@ fn refuse_existing(path: &Path) -> ExperimentError {
 /// Runs the jobs of `plan` that belong to `opts.shard`.
 pub fn execute(
     plan: &Plan,
-    opts: &Options,
+    opts: &ExperimentOptions,
     stop: &StopFlag,
     progress: &mut dyn Progress,
 ) -> Result<RunReport, ExperimentError> {
@@ -266,7 +269,7 @@ pub fn execute(
 /// is torn; nothing without `--resume`, where an existing partial file needs `--force`.
 fn kept_runs(
     plan: &Plan,
-    opts: &Options,
+    opts: &ExperimentOptions,
     part: &Path,
     jobs: usize,
 ) -> Result<(Vec<RunRecord>, bool), ExperimentError> {
@@ -289,7 +292,7 @@ fn kept_runs(
 /// The partial file, appended to when resuming, else created with its header.
 fn open_partial(
     plan: &Plan,
-    opts: &Options,
+    opts: &ExperimentOptions,
     part: &Path,
     jobs: usize,
     torn: bool,
@@ -334,7 +337,7 @@ fn run_jobs<'a>(
     plan: &Plan,
     jobs: &[Job],
     todo: &[usize],
-    opts: &Options,
+    opts: &ExperimentOptions,
     stop: &StopFlag,
     (file, part): (File, &Path),
     progress: &'a mut dyn Progress,

@@ -49,7 +49,7 @@ pub struct MpcSpec {
     pub optimizer: OptimizerSpec,
     /// Horizon reading.
     pub horizon: HorizonKind,
-    /// H.
+    /// H: the plan is renewed every T_c = H·T_s.
     pub interval: u32,
     /// K per T_c on the virtual clock.
     pub generations: u32,
@@ -67,7 +67,7 @@ pub struct MpcSpec {
     pub realign: Vec<RealignSource>,
     /// Decision blocks.
     pub blocks: Vec<InputBlock>,
-    /// Cost.
+    /// The terms J sums over the prediction.
     pub cost: Cost,
     /// The inner loop in the prediction, if any.
     pub inner: Option<InnerPrediction>,

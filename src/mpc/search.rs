@@ -4,8 +4,9 @@
 //! problem, a cache allocated once, `solve` under limits).
 //!
 //! Invariant: optimizers are anytime — after at least one rollout they hold a best
-//! sequence with a known cost — and read the limits before every rollout, so a deadline
-//! or a cancel is overrun by at most one rollout.
+//! sequence with a known cost — and read the limits ([`Limits::spent`]) before every
+//! evaluation unit (a rollout, a batch of lanes, an exact gradient), so a deadline or a
+//! cancel is overrun by at most one unit.
 
 use std::cell::Cell;
 use std::sync::atomic::{AtomicBool, Ordering};

@@ -51,7 +51,7 @@ pub struct Retune {
     pub revision: u32,
     /// The `[mpc]` with the new values.
     pub spec: Box<super::MpcSpec>,
-    /// `[daemon] max_generations` now.
+    /// `[daemon] max_generations` as retuned.
     pub max_generations: Option<u32>,
 }
 

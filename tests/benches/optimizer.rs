@@ -22,12 +22,12 @@ fn setup(name: &str) -> (Planner, Snapshot) {
             .join(name),
     )
     .expect("shipped config");
-    let ControllerSpec::Mpc(spec) = &cfg.controller else {
+    let ControllerSpec::Mpc(spec) = cfg.controller() else {
         panic!("{name} is not an MPC config")
     };
-    let planner = Planner::new(spec, cfg.timing.sample_period(), 1).expect("planner");
+    let planner = Planner::new(spec, cfg.timing().sample_period(), 1).expect("planner");
     let mut x = [0.0; 8];
-    x[..cfg.plant.initial.len()].copy_from_slice(&cfg.plant.initial);
+    x[..cfg.plant().initial.len()].copy_from_slice(&cfg.plant().initial);
     let mut snap = Snapshot::empty();
     snap.x = x;
     (planner, snap)

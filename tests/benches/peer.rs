@@ -1,4 +1,4 @@
-//! The peer benchmark of issue 12: evompc's optimizers against PANOC (OpEn's
+//! The peer benchmark: evompc's optimizers against PANOC (OpEn's
 //! `optimization_engine`) on the same problem, in the same run.
 //!
 //! 1. criterion: the time of one interval of mbpc case A (config/beam-mbpc.toml, H = 1,
@@ -15,7 +15,8 @@
 //!    ladder point reached within it: evompc on one thread, on two, and PANOC with the
 //!    exact gradient.
 //!
-//! Run: `cargo bench --bench peer` (about twenty minutes on two cores).
+//! Run: `cargo bench --bench peer` (about twenty minutes on two cores);
+//! `EVOMPC_PEER_CASES=arm` (or `beam`) sweeps one case alone.
 //! `cargo bench --bench peer -- --quick` shortens criterion's part only.
 
 // criterion_group! generates an undocumented public function.
@@ -49,7 +50,7 @@ fn config() -> Config {
 }
 
 fn spec(cfg: &Config) -> MpcSpec {
-    match &cfg.controller {
+    match cfg.controller() {
         ControllerSpec::Mpc(s) => (**s).clone(),
         _ => panic!("the peer benchmark's configs are MPC configs"),
     }
@@ -271,7 +272,7 @@ impl Optimizer for Timed {
 fn one_interval(c: &mut Criterion) {
     let cfg = config();
     let spec = spec(&cfg);
-    let ts = cfg.timing.sample_period();
+    let ts = cfg.timing().sample_period();
     let mut group = c.benchmark_group("one interval of mbpc case A");
     for run in RUNS {
         let mut spec = spec.clone();
@@ -280,7 +281,7 @@ fn one_interval(c: &mut Criterion) {
         let make: OptimizerFactory = Box::new(move |p: &Problem| build(m, &sp, ts, p, 1));
         let mut planner = Planner::with_optimizer(&spec, ts, make).expect("planner");
         let mut snap = Snapshot::empty();
-        snap.x[..cfg.plant.initial.len()].copy_from_slice(&cfg.plant.initial);
+        snap.x[..cfg.plant().initial.len()].copy_from_slice(&cfg.plant().initial);
         let mut out = Schedule::with_capacity(planner.plan_len(), spec.blocks.len());
         let limits = Limits::generations(32);
         group.bench_function(run.label(), |b| {
@@ -303,6 +304,8 @@ struct Point {
 
 /// One closed loop of the quality ladder: a shipped file, edited.
 struct Case {
+    /// Its name for `EVOMPC_PEER_CASES`.
+    name: &'static str,
     /// The stem of the CSV and the figure in `target/peer/`.
     stem: &'static str,
     title: &'static str,
@@ -312,29 +315,36 @@ struct Case {
     drop: &'static [&'static str],
     duration: f64,
     y_label: &'static str,
+    /// A log ē axis, where the methods that track differ by far less than those that
+    /// do not.
+    log_y: bool,
     runs: &'static [Run],
 }
 
 /// mbpc case A (`config/beam-mbpc.toml`, H = 1), every method on both paths.
 const BEAM: Case = Case {
+    name: "beam",
     stem: "quality-vs-time",
     title: "mbpc case A, H = 1: quality against the optimizer's time per interval (3 seeds)",
     file: "config/beam-mbpc.toml",
     drop: &[],
     duration: 10.0,
     y_label: "ē = mean |θ| over 10 s (rad)",
+    log_y: false,
     runs: &RUNS,
 };
 
 /// Robot Exp 2 (`config/robot-mpc.toml` without the joint-rate penalty): the arm has no
 /// lanes, so every method runs its scalar path.
 const ARM: Case = Case {
+    name: "arm",
     stem: "quality-vs-time-arm",
     title: "robot Exp 2: quality against the optimizer's time per interval (3 seeds)",
     file: "config/robot-mpc.toml",
     drop: &["penalty"],
     duration: 16.0,
-    y_label: "ē = mean tip error over 16 s (m)",
+    y_label: "ē = mean tip error over 16 s (m, log)",
+    log_y: true,
     runs: &ARM_RUNS,
 };
 
@@ -382,7 +392,7 @@ impl Case {
     fn closed_loop(&self, run: Run, budget: u32, seed: u64) -> (f64, f64) {
         let c = self.config(run, budget, seed);
         let (method, sp) = (run.method, spec(&c));
-        let ts = c.timing.sample_period();
+        let ts = c.timing().sample_period();
         let ns = Arc::new(AtomicU64::new(0));
         let theirs = ns.clone();
         let make: OptimizerFactory = Box::new(move |p: &Problem| {
@@ -494,6 +504,7 @@ fn quality_vs_time(case: &Case) {
                 case.y_label,
             );
             p.log_x = true;
+            p.log_y = case.log_y;
             p
         })
         .collect();
@@ -579,6 +590,11 @@ fn main() {
     let mut c = Criterion::default().configure_from_args();
     one_interval(&mut c);
     c.final_summary();
-    quality_vs_time(&ARM);
-    quality_vs_time(&BEAM);
+    // EVOMPC_PEER_CASES=arm (or beam) runs one case's sweep alone.
+    let cases = std::env::var("EVOMPC_PEER_CASES").unwrap_or_default();
+    for case in [&ARM, &BEAM] {
+        if cases.is_empty() || cases.split(',').any(|c| c == case.name) {
+            quality_vs_time(case);
+        }
+    }
 }

@@ -28,12 +28,12 @@ fn batched(name: &str) -> String {
 
 fn planner(text: &str) -> (Planner, Snapshot, Config) {
     let cfg = Config::parse(text, Path::new("t.toml")).unwrap();
-    let ControllerSpec::Mpc(spec) = &cfg.controller else {
+    let ControllerSpec::Mpc(spec) = cfg.controller() else {
         panic!("an MPC config")
     };
-    let p = Planner::new(spec, cfg.timing.sample_period(), 1).unwrap();
+    let p = Planner::new(spec, cfg.timing().sample_period(), 1).unwrap();
     let mut snap = Snapshot::empty();
-    snap.x[..cfg.plant.initial.len()].copy_from_slice(&cfg.plant.initial);
+    snap.x[..cfg.plant().initial.len()].copy_from_slice(&cfg.plant().initial);
     (p, snap, cfg)
 }
 

@@ -41,8 +41,8 @@ fn expect_error(text: &str, line: usize, key: &str, needle: &str) {
 #[test]
 fn good_config_parses() {
     let cfg = parse(GOOD).unwrap();
-    assert_eq!(cfg.timing.servo_per_sample, 40);
-    assert_eq!(cfg.plant.initial, vec![0.1, 0.0, 0.0, 0.0]);
+    assert_eq!(cfg.timing().servo_per_sample, 40);
+    assert_eq!(cfg.plant().initial, vec![0.1, 0.0, 0.0, 0.0]);
 }
 
 #[test]
@@ -160,9 +160,9 @@ fn a_real_time_optimizer_must_leave_a_tenth_of_t_c_idle() {
         "servo_priority = 80\noptimizer_priority = 0",
     );
     let cfg = parse(&ok).unwrap();
-    assert_eq!(cfg.daemon.optimizer_priority, None);
+    assert_eq!(cfg.daemon().optimizer_priority, None);
     let cfg = parse(&lab_job()).unwrap();
-    assert_eq!(cfg.daemon.optimizer_priority, Some(70));
+    assert_eq!(cfg.daemon().optimizer_priority, Some(70));
 }
 
 #[test]
@@ -194,7 +194,7 @@ fn plan_health_and_cpu_set_keys_are_checked() {
     let line = line_of(&both, "optimizer_cpus");
     expect_error(&both, line, "daemon.optimizer_cpus", "not both");
     let cfg = parse(&format!("{GOOD}\n[daemon]\noptimizer_cpus = [0, 1]\n")).unwrap();
-    assert_eq!(cfg.daemon.optimizer_cpus, vec![0, 1]);
+    assert_eq!(cfg.daemon().optimizer_cpus, vec![0, 1]);
 }
 
 #[test]

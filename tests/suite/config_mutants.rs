@@ -104,7 +104,7 @@ const WORDS: &[&str] = &[
     "",
 ];
 
-/// Keys a user might add, with the edge values that broke earlier versions.
+/// Keys a user might add, with the edge values that reach past a check's boundary.
 fn addition(i: usize) -> (&'static str, &'static str, Value) {
     let s = |v: &str| Value::String(v.to_string());
     let list: Vec<(&str, &str, Value)> = vec![
@@ -266,7 +266,7 @@ fn apply(root: &mut Value, e: &Edit) -> String {
 
 /// Rejected with a position, or a 1 s simulation that ends with finite telemetry.
 fn check(text: &str) -> Result<(), String> {
-    let mut cfg = match Config::parse(text, Path::new("mutant.toml")) {
+    let cfg = match Config::parse(text, Path::new("mutant.toml")) {
         Ok(c) => c,
         Err(e @ (ConfigError::Invalid { .. } | ConfigError::Syntax { .. })) => {
             let msg = e.to_string();
@@ -280,7 +280,7 @@ fn check(text: &str) -> Result<(), String> {
         }
         Err(e) => return Err(format!("unexpected error: {e}")),
     };
-    cfg.telemetry = None;
+    let cfg = cfg.detached();
     let (tx, rx) = mpsc::channel();
     std::thread::spawn(move || {
         let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(move || {
@@ -386,15 +386,11 @@ fn mutants_of_the_shipped_configs_are_rejected_with_a_position_or_run() {
 /// driver, half a second) and stops cleanly, never with a panic, a fault or a hang.
 fn check_on_the_daemon(text: &str) -> Result<(), String> {
     use evompc::daemon::{run, ExitCode};
-    let Ok(mut cfg) = Config::parse(text, Path::new("mutant.toml")) else {
+    let Ok(cfg) = Config::parse(text, Path::new("mutant.toml")) else {
         return Ok(()); // the positions of rejections are the other test's
     };
-    cfg.driver.board = evompc_drivers::Board::Sim;
-    cfg.driver.reconnect_attempts = 0;
-    cfg.telemetry = None;
-    cfg.daemon.deadline_log = None;
     // Several run one after another on a shared machine: no real-time optimizer.
-    cfg.daemon.optimizer_priority = None;
+    let cfg = cfg.detached();
     let (tx, rx) = mpsc::channel();
     std::thread::spawn(move || {
         let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(move || {

@@ -1,5 +1,5 @@
-//! Each way a structurally valid file used to panic, hang, exhaust memory or run
-//! uselessly is now rejected before anything runs, at the key's line, with the key.
+//! Each way a structurally valid file could panic, hang, exhaust memory or run uselessly
+//! is rejected before anything runs, at the key's line, with the key.
 
 use std::path::Path;
 

@@ -228,7 +228,7 @@ fn tuning_mid_run_is_validated_like_the_file_and_in_force_from_the_next_interval
             .arg(&saved),
     );
     let saved_cfg = evompc::config::Config::load(&saved).unwrap();
-    let evompc::config::ControllerSpec::Mpc(m) = &saved_cfg.controller else {
+    let evompc::config::ControllerSpec::Mpc(m) = saved_cfg.controller() else {
         panic!("an MPC configuration")
     };
     assert_eq!(m.cost.track[0].weight, 2.5);
@@ -300,7 +300,7 @@ fn twenty_readers_and_one_that_never_reads_cost_the_servo_nothing() {
         stats,
         child,
         ..
-    } = live_on_socket("many", "8");
+    } = live_on_socket("many", "10");
     // One client that subscribes and never reads a byte.
     let mut stalled = std::os::unix::net::UnixStream::connect(&sock).unwrap();
     write!(stalled, "GET /events HTTP/1.1\r\nHost: x\r\n\r\n").unwrap();
@@ -330,6 +330,15 @@ fn twenty_readers_and_one_that_never_reads_cost_the_servo_nothing() {
         assert!(t0.elapsed() < Duration::from_secs(4), "21 clients connect");
         std::thread::sleep(Duration::from_millis(50));
     }
+    // The servo thread under the tracer while twenty clients stream and one stalls: it
+    // never waits on a futex, so nothing of the console (its hub's lock, its queues, the
+    // server's thread) ever holds it up.
+    let servo_waits = common::available("strace", common::has_command("strace")).then(|| {
+        let tid = common::servo_tid(child.id()).expect("the servo thread is named evompc-servo");
+        let trace = scratch("many.trace");
+        common::strace_for(child.id(), "2.5", "futex", &trace);
+        common::futex_calls(&trace, tid).0
+    });
     finish(child);
     let seen: Vec<(usize, f64)> = readers.into_iter().map(|r| r.join().unwrap()).collect();
     let counts: Vec<usize> = seen.iter().map(|c| c.0).collect();
@@ -355,12 +364,9 @@ fn twenty_readers_and_one_that_never_reads_cost_the_servo_nothing() {
         s["console"]["clients"], 21,
         "the stalled client was kept, not waited for"
     );
-    // Every servo period of the 8 s was ticked or counted as skipped: the loop never
-    // waited on the console. (How many are skipped is the host's scheduling, which the
-    // benchmark compares with and without the console.)
-    let servo = &s["servo"];
-    let periods = servo["ticks"].as_u64().unwrap() + servo["missed_cycles"].as_u64().unwrap();
-    assert!(periods >= 7990, "{servo}");
+    if let Some(waits) = servo_waits {
+        assert!(waits.is_empty(), "the servo thread waited: {waits:?}");
+    }
     drop(stalled);
 }
 

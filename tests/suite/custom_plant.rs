@@ -81,7 +81,7 @@ fn a_users_plant_runs_in_the_closed_loop() {
     let cfg =
         Config::parse_with_plant(CONFIG, Path::new("cart.toml"), Some(Box::new(cart.clone())))
             .unwrap();
-    assert_eq!(cfg.plant.initial, vec![0.5, 0.0]);
+    assert_eq!(cfg.plant().initial, vec![0.5, 0.0]);
     let free = Simulation::new(&cfg)
         .with_outer(Box::new(evompc::outer::Free))
         .run(&RunOptions {
@@ -163,11 +163,11 @@ fn a_custom_plant_with_two_coordinates_must_name_the_regulated_one() {
     let cfg = parse(&named).unwrap();
     assert!(
         matches!(
-            cfg.task,
+            cfg.task(),
             evompc::task::TaskSpec::Regulate { channel: 1, .. }
         ),
         "{:?}",
-        cfg.task
+        cfg.task()
     );
 }
 
@@ -216,7 +216,7 @@ fn a_periodic_angle_is_measured_to_the_nearest_turn_in_the_summary_and_the_cost(
         Config::parse_with_plant(&text, Path::new("p.toml"), Some(Box::new(Pendulum))).unwrap();
     assert!(
         matches!(
-            cfg.task,
+            cfg.task(),
             evompc::task::TaskSpec::Regulate {
                 channel: 0,
                 wrap: true,
@@ -224,7 +224,7 @@ fn a_periodic_angle_is_measured_to_the_nearest_turn_in_the_summary_and_the_cost(
             }
         ),
         "{:?}",
-        cfg.task
+        cfg.task()
     );
     let out = Simulation::new(&cfg)
         .run(&RunOptions {
@@ -314,9 +314,9 @@ kind = "free"
 #[test]
 fn a_registered_plant_reads_its_parameters_from_the_file_defaults_filled_in() {
     let cfg = Config::parse_with(REGISTERED, Path::new("cart.toml"), &registry()).unwrap();
-    assert_eq!(cfg.plant.kind, "cart");
+    assert_eq!(cfg.plant().kind, "cart");
     assert_eq!(
-        cfg.plant.parameters,
+        cfg.plant().parameters,
         [
             ("mass".to_string(), 2.0),
             ("stiffness".to_string(), 10.0),
@@ -328,10 +328,10 @@ fn a_registered_plant_reads_its_parameters_from_the_file_defaults_filled_in() {
         "{REGISTERED}\n[model]\nkind = \"cart\"\nsubstep = 0.01\n\n[model.params]\nstiffness = 12.0\n"
     );
     let cfg = Config::parse_with(&text, Path::new("cart.toml"), &registry()).unwrap();
-    let model = cfg.model.as_ref().unwrap();
+    let model = cfg.model().unwrap();
     assert_eq!(model.parameters[0], ("mass".to_string(), 1.0));
     assert_eq!(model.parameters[1], ("stiffness".to_string(), 12.0));
-    assert_ne!(model, &cfg.plant);
+    assert_ne!(model, cfg.plant());
 }
 
 #[test]
@@ -377,8 +377,8 @@ fn the_built_in_plants_older_tables_equal_params_and_are_not_given_twice() {
     let a = Config::parse(&text("\n[plant.beam]\nm = 0.08\n"), Path::new("a.toml")).unwrap();
     let b = Config::parse(&text("\n[plant.params]\nm = 0.08\n"), Path::new("b.toml")).unwrap();
     let c = Config::parse(&text(""), Path::new("c.toml")).unwrap();
-    assert_eq!(a.plant, b.plant);
-    assert_ne!(a.plant, c.plant, "m = 0.08 is not the default 0.07");
+    assert_eq!(a.plant(), b.plant());
+    assert_ne!(a.plant(), c.plant(), "m = 0.08 is not the default 0.07");
     let both = text("\n[plant.beam]\nm = 0.08\n\n[plant.params]\nM = 0.7\n");
     let e = Config::parse(&both, Path::new("d.toml")).unwrap_err();
     assert_eq!(e.key(), Some("plant.beam"), "{e}");

@@ -13,20 +13,30 @@ use evompc::mpc::Limits;
 const OPTIMIZERS: [&str; 5] = ["ea", "grad", "memetic", "mppi", "cem"];
 
 fn planner_with(name: &str, optimizer: &str) -> (Planner, Snapshot) {
+    planner_on(name, optimizer, true)
+}
+
+/// [`planner_with`], on the scalar path when `!batched` (the beams run batched by
+/// default).
+fn planner_on(name: &str, optimizer: &str, batched: bool) -> (Planner, Snapshot) {
     let path = Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("config")
         .join(name);
-    let text = std::fs::read_to_string(&path).unwrap().replace(
+    let mut text = std::fs::read_to_string(&path).unwrap().replace(
         "optimizer = \"ea\"",
         &format!("optimizer = \"{optimizer}\""),
     );
+    if !batched {
+        text = text.replace("[mpc]\n", "[mpc]\nbatch = false\n");
+        assert!(text.contains("batch = false"), "{name} has an [mpc] table");
+    }
     let cfg = Config::parse(&text, &path).unwrap();
-    let ControllerSpec::Mpc(spec) = &cfg.controller else {
+    let ControllerSpec::Mpc(spec) = cfg.controller() else {
         panic!("not an MPC config")
     };
-    let planner = Planner::new(spec, cfg.timing.sample_period(), 1).unwrap();
+    let planner = Planner::new(spec, cfg.timing().sample_period(), 1).unwrap();
     let mut x = [0.0; 8];
-    x[..4].copy_from_slice(&cfg.plant.initial);
+    x[..4].copy_from_slice(&cfg.plant().initial);
     let mut snap = Snapshot::empty();
     snap.x = x;
     (planner, snap)
@@ -68,13 +78,23 @@ fn deadline_is_overrun_by_at_most_about_one_batch() {
     }
 }
 
-/// A rollout budget is a hard cap for every optimizer, and every optimizer spends it
-/// nearly all when the generations allow more.
+/// A rollout budget is a hard cap for every optimizer, on the batched and the scalar
+/// path, and every optimizer spends it nearly all when the generations allow more. The
+/// budget is read in the same call as the deadline and the cancel flag
+/// (`Limits::spent`), so this is the deterministic proof that every optimizer reads its
+/// limits before every evaluation unit.
 #[test]
 fn every_optimizer_honours_its_rollout_budget() {
-    for name in ["beam-mbpc.toml", "beam-shaper.toml", "robot-mpc.toml"] {
+    let paths = [
+        ("beam-mbpc.toml", true),
+        ("beam-mbpc.toml", false),
+        ("beam-shaper.toml", true),
+        ("beam-shaper.toml", false),
+        ("robot-mpc.toml", false),
+    ];
+    for (name, batched) in paths {
         for opt in OPTIMIZERS {
-            let (mut p, mut snap) = planner_with(name, opt);
+            let (mut p, mut snap) = planner_on(name, opt, batched);
             let mut out = Schedule::with_capacity(p.plan_len(), 4);
             for (k, budget) in [(0u64, 1u32), (1, 2), (2, 37), (3, 101), (4, 400)] {
                 snap.k = k;

@@ -87,13 +87,13 @@ fn shipped(name: &str) -> (Problem, Start) {
         .join("config")
         .join(name);
     let cfg = Config::load(&path).unwrap();
-    let ControllerSpec::Mpc(spec) = &cfg.controller else {
+    let ControllerSpec::Mpc(spec) = cfg.controller() else {
         panic!("{name} is an MPC configuration");
     };
-    let problem = spec.problem(cfg.timing.sample_period()).unwrap();
+    let problem = spec.problem(cfg.timing().sample_period()).unwrap();
     let model = problem.model();
     let n = model.state_dim();
-    let mut x: Vec<f64> = cfg.plant.initial.clone();
+    let mut x: Vec<f64> = cfg.plant().initial.clone();
     x.resize(n, 0.0);
     // A state away from rest, so that every term is alive.
     for (i, v) in x.iter_mut().enumerate() {

@@ -196,7 +196,7 @@ fn mismatch_case_b_still_damps() {
     );
     let cfg = Config::parse(&text, Path::new("b.toml")).unwrap();
     let m = cfg
-        .model
+        .model()
         .as_ref()
         .unwrap()
         .parameters
@@ -250,7 +250,7 @@ fn memetic_is_never_worse_than_its_ea_and_damps_the_beam() {
             &format!("optimizer = \"{optimizer}\""),
         );
         let cfg = Config::parse(&text, Path::new("m.toml")).unwrap();
-        let ControllerSpec::Mpc(spec) = &cfg.controller else {
+        let ControllerSpec::Mpc(spec) = cfg.controller() else {
             panic!()
         };
         let mut planner = Planner::new(spec, 0.04, k).unwrap();

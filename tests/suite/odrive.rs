@@ -32,10 +32,10 @@ fn scratch(name: &str) -> PathBuf {
 }
 
 /// The board watchdog of these tests is 250 ms, not a lab's 50-60 ms, and they tolerate
-/// 4 timeouts (the link may be silent (4 + 2) × 20 ms), not the shipped 1 (60 ms): this
-/// VM has held the emulator off for over 60 ms while the servo waited for a fence. On this VM a
-/// real-time thread is now and then held off for 10-50 ms (`evompc latency` alone shows
-/// wake-ups past 10 ms), which a board would rightly answer with its watchdog. A lab PC
+/// 4 timeouts (the link may be silent (4 + 2) × 20 ms), not the shipped 1 (60 ms): a
+/// shared CI machine can hold the emulator off for over 60 ms while the servo waits for a
+/// fence, and hold a real-time thread off for 10-50 ms (`evompc latency` alone shows
+/// wake-ups past 10 ms there), which a board would rightly answer with its watchdog. A lab PC
 /// must meet the shipped value (qualify it with `evompc latency`); these tests check
 /// the protocol and the fault handling.
 const DRIVER: &str = r#"
@@ -427,8 +427,7 @@ fn missing_device_at_start_names_the_port_and_never_falls_back_silently() {
     assert!(msg.contains("/dev/evompc-no-such-device"), "{msg}");
     assert_eq!(err.exit_code(), ExitCode::Setup);
     // With the fallback asked for (loudly logged), the simulated driver runs instead.
-    let mut cfg = pd_config("/dev/evompc-no-such-device");
-    cfg.driver.fallback_to_sim = true;
+    let cfg = pd_config_with("/dev/evompc-no-such-device", "fallback = \"sim\"\n");
     let out = run(
         &cfg,
         &RunOptions {
@@ -463,7 +462,7 @@ fn reconnects_and_rearms_with_backoff_when_configured() {
         &emu.path,
         &format!("on_fault = \"reconnect\"\nreconnect_attempts = 20\n{ANY_LINK}"),
     );
-    assert_eq!(cfg.driver.reconnect_attempts, 20);
+    assert_eq!(cfg.driver().reconnect_attempts, 20);
     let out = std::thread::scope(|s| {
         s.spawn(|| {
             std::thread::sleep(Duration::from_millis(1000));
@@ -529,9 +528,9 @@ fn the_shipped_odrive_config_drives_the_emulator() {
     )
     // The emulated board shares this host's CPUs; a real one does not.
     .replace("optimizer_priority = 70", "optimizer_priority = 0")
-    // See DRIVER: this VM's stalls would trip a 50 ms board watchdog, and two 1 ms round
-    // trips per 1 ms cycle over the pty leave no room for a stall between two queries
-    // (issue "Real boards": one round trip per cycle).
+    // See DRIVER: a shared machine's stalls would trip a 50 ms board watchdog, and two
+    // 1 ms round trips per 1 ms cycle over the pty leave no room for a stall between two
+    // queries.
     .replace("watchdog_timeout = 0.05 ", "watchdog_timeout = 0.25 ")
     .replace("tolerated_timeouts = 1 ", "tolerated_timeouts = 3 ");
     let cfg_path = scratch("beam-odrive.toml");
@@ -895,7 +894,7 @@ fn slow_down_runs_at_the_shortest_period_the_link_allows_that_divides_t_s() {
             "kind = \"odrive\"\nslow_link = \"slow-down\"",
         );
     let cfg = Config::parse(&text, Path::new("slow-down.toml")).unwrap();
-    assert_eq!(cfg.timing.servo_period, 0.001);
+    assert_eq!(cfg.timing().servo_period, 0.001);
     let tel = scratch("slow-down.csv");
     let out = run(
         &cfg,
@@ -934,7 +933,9 @@ fn slow_down_runs_at_the_shortest_period_the_link_allows_that_divides_t_s() {
 fn a_port_that_is_not_a_serial_device_says_so() {
     let text = pd_config_text("/dev/null", "");
     let cfg = Config::parse(&text, Path::new("null.toml")).unwrap();
-    let err = evompc::drivers::probe(&cfg.driver).unwrap_err().to_string();
+    let err = evompc::drivers::probe(cfg.driver())
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("/dev/null is not a serial port"), "{err}");
     assert!(!err.contains("typewriter"), "{err}");
 }

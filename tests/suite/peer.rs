@@ -71,10 +71,10 @@ fn panoc_damps_the_beam_in_evompcs_loop_and_repeats() {
 #[test]
 fn panoc_honours_the_rollout_budget_and_the_iteration_cap() {
     let cfg = Config::parse(&text(), Path::new("beam-mbpc.toml")).unwrap();
-    let ControllerSpec::Mpc(spec) = &cfg.controller else {
+    let ControllerSpec::Mpc(spec) = cfg.controller() else {
         panic!("an MPC config")
     };
-    let ts = cfg.timing.sample_period();
+    let ts = cfg.timing().sample_period();
     let mut planner = Planner::with_optimizer(spec, ts, panoc(4)).unwrap();
     let mut snap = Snapshot::empty();
     snap.x[0] = 0.1;
@@ -104,11 +104,11 @@ fn panoc_with_the_exact_gradient_damps_the_beam_and_charges_each_gradient() {
         a.summary.mean_error,
     );
     let cfg = Config::parse(&t, Path::new("beam-mbpc.toml")).unwrap();
-    let ControllerSpec::Mpc(spec) = &cfg.controller else {
+    let ControllerSpec::Mpc(spec) = cfg.controller() else {
         panic!("an MPC config")
     };
     let mut planner =
-        Planner::with_optimizer(spec, cfg.timing.sample_period(), panoc_exact(1)).unwrap();
+        Planner::with_optimizer(spec, cfg.timing().sample_period(), panoc_exact(1)).unwrap();
     let mut snap = Snapshot::empty();
     snap.x[0] = 0.1;
     let mut out = Schedule::with_capacity(planner.plan_len(), 1);

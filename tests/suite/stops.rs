@@ -240,15 +240,7 @@ fn the_servo_thread_never_waits_on_a_futex() {
     let tid = servo_tid(child.id()).expect("the servo thread is named evompc-servo");
     // Steady state: 2.5 s of hand-overs (about 30 plans) under the tracer.
     let trace = scratch("futex.trace");
-    let status = std::process::Command::new("timeout")
-        .args(["-s", "INT", "2.5", "strace", "--seccomp-bpf", "-f"])
-        .args(["-e", "trace=futex", "-o"])
-        .arg(&trace)
-        .args(["-p", &child.id().to_string()])
-        .stderr(Stdio::null())
-        .status()
-        .unwrap();
-    assert!(status.code().is_some());
+    common::strace_for(child.id(), "2.5", "futex", &trace);
     assert!(child.wait().unwrap().success());
     let (waits, wakes) = futex_calls(&trace, tid);
     assert!(waits.is_empty(), "the servo thread waited: {waits:?}");

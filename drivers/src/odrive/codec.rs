@@ -159,7 +159,7 @@ pub enum Reply<'a> {
     },
     /// An error reply.
     Error {
-        /// Which.
+        /// The board's error, as the spec names it.
         error: BoardError,
         /// Whether a valid checksum was present.
         checked: bool,

@@ -101,7 +101,7 @@ pub struct RawMpc {
     /// Increment terms.
     #[serde(default)]
     pub increment: Vec<Spanned<RawIncrement>>,
-    /// Penalties.
+    /// `[[mpc.penalty]]`: state-constraint penalties.
     #[serde(default)]
     pub penalty: Vec<Spanned<RawPenalty>>,
 }
@@ -110,11 +110,11 @@ pub struct RawMpc {
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RawEa {
-    /// N.
+    /// N: the population size.
     pub population: Option<u32>,
-    /// D.
+    /// D: the mating pool, the best D of which parents are drawn.
     pub mating_pool: Option<u32>,
-    /// S.
+    /// S: the elite kept unchanged into the next generation.
     pub elite: Option<u32>,
     /// S'.
     pub heirs: Option<u32>,
@@ -197,7 +197,7 @@ pub struct RawSampling {
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RawInput {
-    /// N_u.
+    /// N_u: the samples the block decides.
     pub horizon: u32,
     /// [ΔU⁻, ΔU⁺] per sample.
     pub du: [Finite; 2],
@@ -239,7 +239,7 @@ pub struct RawTrack {
     pub reference: Option<RawReference>,
     /// α_i (default 1).
     pub weight: Option<NonNegative>,
-    /// Norm.
+    /// `abs` (|e|, the chapter) or `square`.
     #[serde(default)]
     pub norm: NormKind,
 }
@@ -252,7 +252,7 @@ pub struct RawIncrement {
     pub input: RawInputRef,
     /// β_i.
     pub weight: NonNegative,
-    /// Norm.
+    /// `abs` (|Δu|) or `square`.
     #[serde(default)]
     pub norm: NormKind,
 }

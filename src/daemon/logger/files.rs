@@ -13,7 +13,7 @@ pub struct LogFiles {
     pub(super) log: Option<RecordFile>,
     pub(super) throttle: Throttle,
     pub(super) failure: Option<String>,
-    pub(super) shared: Arc<Shared>,
+    pub(super) shared: Arc<StopState>,
     /// The telemetry file's rows and last `t` as last seen on disk (none without one).
     pub(super) on_disk: Option<(u64, Option<f64>)>,
 }
@@ -24,7 +24,7 @@ impl LogFiles {
         telemetry: Option<RecordFile>,
         log: Option<RecordFile>,
         schema: &Schema,
-        shared: Arc<Shared>,
+        shared: Arc<StopState>,
     ) -> Self {
         let mut out = LogFiles {
             csv: None,

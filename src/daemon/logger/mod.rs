@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 use hdrhistogram::Histogram;
 use serde_json::{json, Value};
 
-use super::signals::Shared;
+use super::signals::StopState;
 use crate::events::{Event, StopReason, TickTimes};
 use crate::outer::{MissKind, Notice};
 use crate::outputs::{OutputError, RecordFile};
@@ -47,13 +47,13 @@ pub struct LoggerConfig {
     pub retuned: Option<crossbeam_channel::Receiver<crate::mpc::threaded::Retuned>>,
 }
 
-/// Shared flags.
+/// StopState flags.
 #[derive(Debug, Clone)]
 pub struct LoggerFlags {
     /// The servo loop has ended: drain and finish.
     pub done: Arc<AtomicBool>,
     /// Abort (second SIGINT) and reopen (SIGHUP) requests.
-    pub shared: Arc<Shared>,
+    pub shared: Arc<StopState>,
     /// Events dropped by a full ring.
     pub dropped: Arc<AtomicU64>,
 }

@@ -2,18 +2,18 @@
 
 use super::*;
 
-pub(super) fn free_pd(p: Params) -> Plan {
+pub(super) fn free_pd(p: PlanSettings) -> Plan {
     let mut cells = Vec::new();
     for (name, base) in [("free", BEAM_FREE), ("pd", BEAM_PD)] {
         for t in [10.0, 15.0] {
-            let d = secs(&p, t);
+            let d = duration_or(&p, t);
             cells.push(cell(
                 0,
                 &[("controller", name.into()), ("T", format!("{d}"))],
                 &Edit::of(base),
                 d,
                 // Neither run has a random choice: one run is the row.
-                runs(&p, 1),
+                runs_or(&p, 1),
             ));
         }
     }
@@ -25,12 +25,12 @@ pub(super) fn free_pd(p: Params) -> Plan {
             TraceJob {
                 id: "free",
                 config: Edit::of(BEAM_FREE).text(),
-                duration: secs(&p, 15.0),
+                duration: duration_or(&p, 15.0),
             },
             TraceJob {
                 id: "pd",
                 config: Edit::of(BEAM_PD).text(),
-                duration: secs(&p, 15.0),
+                duration: duration_or(&p, 15.0),
             },
         ],
         tables: vec![TableSpec {
@@ -53,9 +53,9 @@ pub(super) fn free_pd(p: Params) -> Plan {
 /// A row of the `free_pd` table from the runs of one cell.
 fn free_pd_row(c: &Cell, r: &[&RunRecord]) -> Vec<Field> {
     vec![
-        text(c.label("controller")),
+        text_label(c.label("controller")),
         Field::Num(c.label("T").parse().unwrap_or(0.0)),
-        Field::Num(mean(&e_of(r))),
+        Field::Num(mean(&mean_errors(r))),
         Field::Num(NCM * over(r, |x| x.mean_abs_u[0])),
         Field::Num(NCM * over(r, |x| x.max_u[0])),
         Field::Num(NCM * over(r, |x| x.min_u[0])),

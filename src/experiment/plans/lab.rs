@@ -28,7 +28,7 @@ pub(super) fn lab_cfg(h: u32, bounds: bool) -> Edit {
     }
 }
 
-pub(super) fn lab(p: Params) -> Plan {
+pub(super) fn lab(p: PlanSettings) -> Plan {
     let mut cells = Vec::new();
     for bounds in [true, false] {
         for h in LAB_HS {
@@ -40,12 +40,12 @@ pub(super) fn lab(p: Params) -> Plan {
                     ("pendulum_bounds", if bounds { "on" } else { "off" }.into()),
                 ],
                 &lab_cfg(h, bounds),
-                secs(&p, 10.0),
-                runs(&p, 10),
+                duration_or(&p, 10.0),
+                runs_or(&p, 10),
             ));
         }
     }
-    let d = secs(&p, 10.0);
+    let d = duration_or(&p, 10.0);
     Plan {
         name: "lab",
         params: p,
@@ -185,12 +185,12 @@ fn prediction_figure(plan: &Plan, h16: &Trace) -> Option<(String, Figure)> {
 /// A row of the `lab` table from the runs of one cell.
 fn lab_row(c: &Cell, r: &[&RunRecord]) -> Vec<Field> {
     vec![
-        int(c.label("H")),
-        int(c.label("K")),
+        int_label(c.label("H")),
+        int_label(c.label("K")),
         Field::Int(r.len() as i64),
-        Field::Num(mean(&e_of(r))),
-        Field::Num(std(&e_of(r))),
-        text(c.label("pendulum_bounds")),
+        Field::Num(mean(&mean_errors(r))),
+        Field::Num(std(&mean_errors(r))),
+        text_label(c.label("pendulum_bounds")),
         Field::Num(over(r, RunRecord::rollouts_per_tc)),
     ]
 }

@@ -21,7 +21,7 @@ pub(super) fn mbpc(case: &str, k: u32, h: u32) -> Edit {
     }
 }
 
-pub(super) fn mbpc_grid(p: Params) -> Plan {
+pub(super) fn mbpc_grid(p: PlanSettings) -> Plan {
     let mut cells = Vec::new();
     for case in ["A", "B"] {
         for k in KS {
@@ -34,13 +34,13 @@ pub(super) fn mbpc_grid(p: Params) -> Plan {
                         ("H", h.to_string()),
                     ],
                     &mbpc(case, k, h),
-                    secs(&p, 10.0),
-                    runs(&p, 20),
+                    duration_or(&p, 10.0),
+                    runs_or(&p, 20),
                 ));
             }
         }
     }
-    let d = secs(&p, 10.0);
+    let d = duration_or(&p, 10.0);
     // Table 2's K = 5, H = 1 for Figs. 4-7; without adaptation α = 1 (no σ).
     let fixed = mbpc("A", 5, 1)
         .remove("mpc.ea.sigma")
@@ -212,12 +212,12 @@ pub(super) fn realigned_prediction(
 /// A row of the `mbpc` table from the runs of one cell.
 fn mbpc_row(c: &Cell, r: &[&RunRecord]) -> Vec<Field> {
     vec![
-        text(c.label("case")),
-        int(c.label("K")),
-        int(c.label("H")),
+        text_label(c.label("case")),
+        int_label(c.label("K")),
+        int_label(c.label("H")),
         Field::Int(r.len() as i64),
-        Field::Num(mean(&e_of(r))),
-        Field::Num(std(&e_of(r))),
+        Field::Num(mean(&mean_errors(r))),
+        Field::Num(std(&mean_errors(r))),
         Field::Num(over(r, RunRecord::rollouts_per_tc)),
     ]
 }

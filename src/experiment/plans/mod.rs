@@ -19,7 +19,7 @@ use robot::robot_cfg;
 use toml::{Table, Value};
 
 use super::report::{mean, over, std, Field};
-use super::{Cell, Params, Plan, Results, RunRecord, TableSpec, Trace, TraceJob};
+use super::{Cell, Plan, PlanSettings, Results, RunRecord, TableSpec, Trace, TraceJob};
 use crate::config::Config;
 use crate::figure::{Figure, Panel, Series, Stroke};
 
@@ -30,7 +30,7 @@ pub struct Def {
     /// What it is.
     pub about: &'static str,
     /// Builds its plan.
-    pub build: fn(Params) -> Plan,
+    pub build: fn(PlanSettings) -> Plan,
 }
 
 /// Every experiment, in the order `all` runs them.
@@ -141,14 +141,17 @@ impl Edit {
     }
 }
 
-fn runs(p: &Params, spec: u32) -> u32 {
+/// The spec's run count per cell, unless `--runs` gives one.
+fn runs_or(p: &PlanSettings, spec: u32) -> u32 {
     p.runs.unwrap_or(spec)
 }
 
-fn secs(p: &Params, spec: f64) -> f64 {
+/// The spec's simulated time per run, capped by `--duration`.
+fn duration_or(p: &PlanSettings, spec: f64) -> f64 {
     p.duration.map_or(spec, |d| d.min(spec))
 }
 
+/// A cell of table `table` with its labels, the edited configuration and its runs.
 fn cell(
     table: usize,
     labels: &[(&'static str, String)],
@@ -165,15 +168,20 @@ fn cell(
     }
 }
 
-fn int(v: &str) -> Field {
-    Field::Int(v.parse().unwrap_or(0))
+/// A label that is a whole number (the plans write them), printed as one; any other
+/// text as it is.
+fn int_label(v: &str) -> Field {
+    v.parse()
+        .map_or_else(|_| Field::Text(v.to_string()), Field::Int)
 }
 
-fn text(v: &str) -> Field {
+/// A label printed as text.
+fn text_label(v: &str) -> Field {
     Field::Text(v.to_string())
 }
 
-fn e_of(runs: &[&RunRecord]) -> Vec<f64> {
+/// Each run's mean tracking error ē.
+fn mean_errors(runs: &[&RunRecord]) -> Vec<f64> {
     runs.iter().map(|r| r.mean_e).collect()
 }
 
@@ -187,7 +195,7 @@ mod tests {
 
     #[test]
     fn every_configuration_of_every_plan_is_valid() {
-        let p = Params {
+        let p = PlanSettings {
             runs: Some(1),
             seed: 1,
             duration: None,

@@ -15,19 +15,19 @@ pub(super) fn robot_cfg(exp: u32) -> Edit {
     }
 }
 
-pub(super) fn robot(p: Params) -> Plan {
+pub(super) fn robot(p: PlanSettings) -> Plan {
     let cells = (1..=3)
         .map(|x| {
             cell(
                 0,
                 &[("exp", x.to_string())],
                 &robot_cfg(x),
-                secs(&p, 16.0),
-                runs(&p, 20),
+                duration_or(&p, 16.0),
+                runs_or(&p, 20),
             )
         })
         .collect();
-    let d = secs(&p, 16.0);
+    let d = duration_or(&p, 16.0);
     Plan {
         name: "robot",
         params: p,
@@ -120,8 +120,8 @@ pub(super) fn robot_figures(plan: &Plan, res: &Results) -> Vec<(String, Figure)>
 fn robot_row(c: &Cell, r: &[&RunRecord]) -> Vec<Field> {
     let absmax = |x: &RunRecord, i: usize| x.max_u[i].abs().max(x.min_u[i].abs());
     vec![
-        int(c.label("exp")),
-        Field::Num(mean(&e_of(r))),
+        int_label(c.label("exp")),
+        Field::Num(mean(&mean_errors(r))),
         Field::Num(over(r, |x| x.max_e)),
         Field::Num(over(r, |x| absmax(x, 0))),
         Field::Num(over(r, |x| absmax(x, 1))),

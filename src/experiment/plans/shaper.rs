@@ -7,7 +7,7 @@ pub(super) fn shaper_cfg(h: u32) -> Edit {
     Edit::of(BEAM_SHAPER).set("mpc.interval", i64::from(h))
 }
 
-pub(super) fn shaper_beam(p: Params) -> Plan {
+pub(super) fn shaper_beam(p: PlanSettings) -> Plan {
     let cells = HS
         .iter()
         .map(|h| {
@@ -15,12 +15,12 @@ pub(super) fn shaper_beam(p: Params) -> Plan {
                 0,
                 &[("H", h.to_string())],
                 &shaper_cfg(*h),
-                secs(&p, 15.0),
-                runs(&p, 20),
+                duration_or(&p, 15.0),
+                runs_or(&p, 20),
             )
         })
         .collect();
-    let d = secs(&p, 15.0);
+    let d = duration_or(&p, 15.0);
     Plan {
         name: "shaper-beam",
         params: p,
@@ -61,9 +61,9 @@ pub(super) fn shaper_beam(p: Params) -> Plan {
 fn shaper_row(c: &Cell, r: &[&RunRecord]) -> Vec<Field> {
     let h: f64 = c.label("H").parse().unwrap_or(1.0);
     vec![
-        int(c.label("H")),
-        Field::Num(mean(&e_of(r))),
-        Field::Num(std(&e_of(r))),
+        int_label(c.label("H")),
+        Field::Num(mean(&mean_errors(r))),
+        Field::Num(std(&mean_errors(r))),
         Field::Num(NCM * over(r, |x| x.mean_abs_u[0])),
         Field::Num(NCM * over(r, |x| x.max_u[0])),
         Field::Num(NCM * over(r, |x| x.min_u[0])),

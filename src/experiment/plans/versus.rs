@@ -12,7 +12,7 @@ pub(super) const EA_ROLLOUTS: (u32, u32) = (20, 18);
 /// The comparison on `base`, whose interval is `per_tc` samples: cycles are counted per
 /// T_s as the chapter's Tables 6 and 13 do.
 pub(super) fn versus(
-    p: Params,
+    p: PlanSettings,
     name: &'static str,
     base: fn() -> Edit,
     per_tc: u32,
@@ -29,8 +29,8 @@ pub(super) fn versus(
                 0,
                 &[("method", method.into()), ("cycles", c.to_string())],
                 &e,
-                secs(&p, duration),
-                runs(&p, 20),
+                duration_or(&p, duration),
+                runs_or(&p, 20),
             ));
         }
     }
@@ -47,8 +47,8 @@ pub(super) fn versus(
                 1,
                 &[("method", method.into()), ("budget", budget.to_string())],
                 &e,
-                secs(&p, duration),
-                runs(&p, 20),
+                duration_or(&p, duration),
+                runs_or(&p, 20),
             ));
         }
     }
@@ -95,7 +95,7 @@ pub(super) fn versus_figure(
                 .iter()
                 .enumerate()
                 .filter(|(_, c)| c.table == table && c.label("method") == method)
-                .filter_map(|(i, c)| res.cell(i).map(|r| (x(c, &r), mean(&e_of(&r)))))
+                .filter_map(|(i, c)| res.cell(i).map(|r| (x(c, &r), mean(&mean_errors(&r)))))
                 .collect()
         };
     let cycles = |c: &Cell, _: &[&RunRecord]| c.label("cycles").parse().unwrap_or(1.0);
@@ -130,7 +130,7 @@ pub(super) fn versus_figure(
     )]
 }
 
-pub(super) fn ea_vs_grad_beam(p: Params) -> Plan {
+pub(super) fn ea_vs_grad_beam(p: PlanSettings) -> Plan {
     versus(
         p,
         "ea-vs-grad-beam",
@@ -141,7 +141,7 @@ pub(super) fn ea_vs_grad_beam(p: Params) -> Plan {
     )
 }
 
-pub(super) fn ea_vs_grad_robot(p: Params) -> Plan {
+pub(super) fn ea_vs_grad_robot(p: PlanSettings) -> Plan {
     versus(
         p,
         "ea-vs-grad-robot",
@@ -155,10 +155,10 @@ pub(super) fn ea_vs_grad_robot(p: Params) -> Plan {
 /// A row of the equal-cycles table.
 fn cycles_row(c: &Cell, r: &[&RunRecord]) -> Vec<Field> {
     vec![
-        text(c.label("method")),
-        int(c.label("cycles")),
-        Field::Num(mean(&e_of(r))),
-        Field::Num(std(&e_of(r))),
+        text_label(c.label("method")),
+        int_label(c.label("cycles")),
+        Field::Num(mean(&mean_errors(r))),
+        Field::Num(std(&mean_errors(r))),
         Field::Num(over(r, RunRecord::rollouts_per_tc)),
         Field::Num(over(r, |x| x.cpu_s / x.duration)),
     ]
@@ -167,10 +167,10 @@ fn cycles_row(c: &Cell, r: &[&RunRecord]) -> Vec<Field> {
 /// A row of the equal-budget table.
 fn budget_row(c: &Cell, r: &[&RunRecord]) -> Vec<Field> {
     vec![
-        text(c.label("method")),
-        int(c.label("budget")),
-        Field::Num(mean(&e_of(r))),
-        Field::Num(std(&e_of(r))),
+        text_label(c.label("method")),
+        int_label(c.label("budget")),
+        Field::Num(mean(&mean_errors(r))),
+        Field::Num(std(&mean_errors(r))),
         Field::Num(over(r, RunRecord::rollouts_per_tc)),
         Field::Num(over(r, RunRecord::generations_per_tc)),
         Field::Num(over(r, |x| x.cpu_s / x.duration)),

@@ -108,7 +108,7 @@ pub struct TrackTerm {
     pub reference: Reference,
     /// Weight α_i.
     pub weight: f64,
-    /// Norm.
+    /// How the error is weighed: |e| (the chapter) or e².
     pub norm: Norm,
     /// Whether the error is wrapped to (−π, π] (a periodic state of the model).
     pub wrap: bool,
@@ -121,7 +121,7 @@ pub struct IncrementTerm {
     pub input: usize,
     /// Weight β_i.
     pub weight: f64,
-    /// Norm.
+    /// How the increment is weighed: |Δu| or Δu².
     pub norm: Norm,
 }
 

@@ -133,6 +133,20 @@ pub fn available(what: &str, present: bool) -> bool {
     false
 }
 
+/// Traces process `pid`'s `calls` (e.g. `futex`) on every thread into `trace` for
+/// `seconds`, or until it exits.
+pub fn strace_for(pid: u32, seconds: &str, calls: &str, trace: &Path) {
+    let status = Command::new("timeout")
+        .args(["-s", "INT", seconds, "strace", "--seccomp-bpf", "-f"])
+        .args(["-e", &format!("trace={calls}"), "-o"])
+        .arg(trace)
+        .args(["-p", &pid.to_string()])
+        .stderr(std::process::Stdio::null())
+        .status()
+        .unwrap();
+    assert!(status.code().is_some(), "strace ended by a signal");
+}
+
 /// The lines of an `strace -f -o FILE` trace made by thread `tid`, and by the others.
 pub fn trace_lines(trace: &Path, tid: u32) -> (Vec<String>, Vec<String>) {
     let text = std::fs::read_to_string(trace).unwrap();
