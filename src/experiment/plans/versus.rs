@@ -9,6 +9,17 @@ pub(super) const CYCLES: [u32; 6] = [1, 2, 4, 8, 16, 32];
 /// inherited candidates.
 pub(super) const EA_ROLLOUTS: (u32, u32) = (20, 18);
 
+/// The spec's baseline for both tables: forward differences and a monotone backtracking
+/// step (`[mpc.grad]` otherwise defaults to exact derivatives and a nonmonotone
+/// acceptance, which `docs/performance.md` compares at equal time).
+fn spec_baseline(e: Edit, method: &str) -> Edit {
+    if method == "ea" {
+        return e;
+    }
+    e.set("mpc.grad.derivatives", "differences")
+        .set("mpc.grad.memory", 1)
+}
+
 /// The comparison on `base`, whose interval is `per_tc` samples: cycles are counted per
 /// T_s as the chapter's Tables 6 and 13 do.
 pub(super) fn versus(
@@ -22,7 +33,7 @@ pub(super) fn versus(
     let mut cells = Vec::new();
     for method in ["ea", "grad"] {
         for c in CYCLES {
-            let e = base()
+            let e = spec_baseline(base(), method)
                 .set("mpc.optimizer", method)
                 .set("mpc.generations", i64::from(c * per_tc));
             cells.push(cell(
@@ -39,7 +50,7 @@ pub(super) fn versus(
     for method in ["ea", "grad", "memetic"] {
         for c in CYCLES {
             let budget = EA_ROLLOUTS.0 + EA_ROLLOUTS.1 * c * per_tc;
-            let e = base()
+            let e = spec_baseline(base(), method)
                 .set("mpc.optimizer", method)
                 .set("mpc.generations", i64::from(budget))
                 .set("mpc.rollout_budget", i64::from(budget));
