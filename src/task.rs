@@ -4,7 +4,7 @@
 /// What the control error is measured against.
 #[derive(Debug, Clone, PartialEq)]
 pub enum TaskSpec {
-    /// |x[channel] − target|, wrapped to (−π, π] for a periodic state.
+    /// `|x[channel] − target|`, wrapped to (−π, π] for a periodic state.
     Regulate {
         /// State index.
         channel: usize,

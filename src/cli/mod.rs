@@ -1,5 +1,5 @@
 //! The command line: [`App`], which gives a program the whole command line over its set
-//! of plants, the clap definitions (`args`) and one module per subcommand, with [`run`]
+//! of plants, the clap definitions (`args`) and one module per subcommand, with `run`
 //! a plain dispatch. `main.rs` is `App::new().run()`; a user's binary registers its
 //! plants first.
 //!

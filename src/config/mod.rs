@@ -1,4 +1,4 @@
-//! Configuration: a TOML file parsed into [`raw::RawConfig`] (what the file says) and
+//! Configuration: a TOML file parsed into `raw::RawConfig` (what the file says) and
 //! validated into [`Config`] (what the program runs), in the manner of ripgrep's
 //! lowargs → hiargs.
 //!
