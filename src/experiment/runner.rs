@@ -231,14 +231,16 @@ pub fn execute(
             }
         }
     }
-    let (kept, torn) = kept_runs(plan, opts, &part, jobs.len())?;
+    // Decided once: the partial file is created below when not resuming.
+    let resuming = opts.resume && part.exists();
+    let (kept, torn) = kept_runs(plan, opts, &part, jobs.len(), resuming)?;
     let mut have = vec![false; jobs.len()];
     kept.iter().for_each(|r| have[r.job] = true);
     let todo: Vec<usize> = (0..jobs.len())
         .filter(|&j| opts.shard.owns(j) && !have[j])
         .collect();
     let shard_jobs = (0..jobs.len()).filter(|&j| opts.shard.owns(j)).count();
-    let file = open_partial(plan, opts, &part, jobs.len(), torn)?;
+    let file = open_partial(plan, opts, &part, jobs.len(), resuming, torn)?;
     progress.start(plan.name, todo.len(), jobs.len());
     let (records, progress) = run_jobs(plan, &jobs, &todo, opts, stop, (file, &part), progress)?;
     let ran = records.len();
@@ -272,8 +274,9 @@ fn kept_runs(
     opts: &ExperimentOptions,
     part: &Path,
     jobs: usize,
+    resuming: bool,
 ) -> Result<(Vec<RunRecord>, bool), ExperimentError> {
-    if opts.resume && part.exists() {
+    if resuming {
         let (h, records, torn) = read_partial(part)?;
         if h.fingerprint != plan.fingerprint() {
             return Err(ExperimentError::Invalid(format!(
@@ -295,10 +298,11 @@ fn open_partial(
     opts: &ExperimentOptions,
     part: &Path,
     jobs: usize,
+    resuming: bool,
     torn: bool,
 ) -> Result<File, ExperimentError> {
     let io = |e| ExperimentError::io(part, e);
-    let mut file = if opts.resume && part.exists() {
+    let mut file = if resuming {
         OpenOptions::new().append(true).open(part).map_err(io)?
     } else {
         let mut f = File::create(part).map_err(io)?;

@@ -333,7 +333,7 @@ fn twenty_readers_and_one_that_never_reads_cost_the_servo_nothing() {
     // The servo thread under the tracer while twenty clients stream and one stalls: it
     // never waits on a futex, so nothing of the console (its hub's lock, its queues, the
     // server's thread) ever holds it up.
-    let servo_waits = common::available("strace", common::has_command("strace")).then(|| {
+    let servo_waits = common::strace_available().then(|| {
         let tid = common::servo_tid(child.id()).expect("the servo thread is named evompc-servo");
         let trace = scratch("many.trace");
         common::strace_for(child.id(), "2.5", "futex", &trace);

@@ -85,7 +85,7 @@ pub(super) fn mpc_spec(
     let realign = realign(&c, servo)?;
     let optimizer = optimizer(&c)?;
     let threads = threads(&c, &optimizer)?;
-    let batch = batch(&c, m.as_ref(), &blocks, &cost)?;
+    let batch = batch(&c, &blocks, &cost)?;
     Ok(MpcSpec {
         model: m.clone(),
         model_substep,
@@ -134,14 +134,9 @@ fn threads(c: &Ctx<'_>, optimizer: &OptimizerSpec) -> Result<usize, ConfigError>
 
 /// `[mpc] batch`: the fast path wherever it exists (the built-in beams, one input,
 /// tracked states), unless the file asks for the scalar one.
-fn batch(
-    c: &Ctx<'_>,
-    m: &dyn Model,
-    blocks: &[InputBlock],
-    cost: &Cost,
-) -> Result<bool, ConfigError> {
+fn batch(c: &Ctx<'_>, blocks: &[InputBlock], cost: &Cost) -> Result<bool, ConfigError> {
     let lanes = matches!(
-        m.builtin(),
+        c.model.builtin(),
         Some(evompc_model::Builtin::Beam(_)) | Some(evompc_model::Builtin::BeamReduced(_))
     ) && blocks.len() == 1
         && cost
