@@ -5,7 +5,11 @@
 //! differences otherwise (one rollout per decision variable, the base rollout reused).
 //! The step length is Barzilai–Borwein's, accepted by a nonmonotone Armijo backtrack:
 //! the cost's |e| terms are kinked, and a monotone steepest descent zigzags to a halt on
-//! them where a spectral step with a few intervals of memory keeps going.
+//! them where a spectral step with a few intervals of memory keeps going. Each variable
+//! steps in proportion to its block's increment range (the metric diag(range), the
+//! EA's own coding of a gene): the arm's u1 range is ten times u2's, and an unscaled
+//! step drove u1 into its bound and the tip 0.4 m off the rectangle at one or two
+//! steps per interval.
 //!
 //! Invariant: every buffer is allocated in [`Grad::new`]; a "cycle" is one gradient step,
 //! the unit the chapter's Tables 6 and 13 compare against EA generations; the solution
@@ -295,20 +299,18 @@ impl Grad {
         Ok(())
     }
 
-    /// The step length along −∇J: Barzilai–Borwein's s·s / s·y after an accepted step
-    /// (`prev` holds them); otherwise `fallback` (the last step taken, carried over
-    /// intervals) or, at the very first, the length that moves the variable of the
-    /// steepest scaled slope by `initial_step` of its range. Never more than moves any
-    /// variable by its whole range.
+    /// The step length λ along −diag(range)·∇J: Barzilai–Borwein's s·diag(range)⁻¹·s / s·y
+    /// after an accepted step (`prev` holds them); otherwise `fallback` (the last step
+    /// taken, carried over intervals) or, at the very first, the length that moves the
+    /// variable of the steepest slope by `initial_step` of its range. Never more than
+    /// moves any variable by its whole range.
     fn step_length(&self, prev: Option<(f64, f64)>, fallback: Option<f64>) -> f64 {
-        let scaled = (0..self.z.len())
-            .map(|v| self.grad[v].abs() / self.range[v])
-            .fold(0.0f64, f64::max);
-        let most = 1.0 / scaled;
+        let steepest = self.grad.iter().fold(0.0f64, |m, g| m.max(g.abs()));
+        let most = 1.0 / steepest;
         let l = match (prev, fallback) {
             (Some((ss, sy)), _) if sy > 0.0 => ss / sy,
             (_, Some(l)) => l,
-            _ => self.s.initial_step / scaled,
+            _ => self.s.initial_step / steepest,
         };
         l.min(most)
     }
@@ -356,10 +358,12 @@ impl Grad {
     ) -> Result<(f64, f64, f64), Cut> {
         let g = self.z.len();
         for v in 0..g {
-            self.trial[v] = self.z[v] - lambda * self.grad[v];
+            let r = self.range[v];
+            self.trial[v] = self.z[v] - lambda * r * self.grad[v];
         }
         problem.project(&mut self.trial, &start.u_prev, self.pinned);
-        // The projected direction d = P(z − λ∇J) − z, kept in `lanes`' first row.
+        // The projected direction d = P(z − λ·diag(range)·∇J) − z, kept in `lanes`' first
+        // row.
         let (d, _) = self.lanes.split_at_mut(g);
         let mut slope = 0.0;
         for v in 0..g {
@@ -402,7 +406,7 @@ impl Grad {
                 }
                 for v in 0..g {
                     let s = self.z[v] - self.trial[v];
-                    ss += s * s;
+                    ss += s * s / self.range[v];
                     sy += s * (self.grad[v] - self.trial_grad[v]);
                 }
                 self.note_best();

@@ -183,12 +183,13 @@ const RUNS: [Run; 16] = [
 ];
 
 /// The optimizer of `method` for `problem`, the EA's settings from the shipped file.
+/// `smoothing`: what PANOC's exact gradient rounds |e| by ([`panoc::Panoc::with_smoothing`]).
 fn build(
     method: Method,
     spec: &MpcSpec,
     ts: f64,
     problem: &Problem,
-    seed: u64,
+    (seed, smoothing): (u64, f64),
 ) -> Box<dyn Optimizer> {
     let OptimizerSpec::Ea(ea) = spec.optimizer else {
         panic!("the peer benchmark's configs run the EA")
@@ -238,9 +239,11 @@ fn build(
             )
         }
         Method::Panoc(s) => Box::new(panoc::Panoc::new(problem, s, seed)),
-        Method::PanocExact(s) => {
-            Box::new(panoc::Panoc::new(problem, s, seed).with_exact_gradient(problem))
-        }
+        Method::PanocExact(s) => Box::new(
+            panoc::Panoc::new(problem, s, seed)
+                .with_exact_gradient(problem)
+                .with_smoothing(smoothing),
+        ),
     }
 }
 
@@ -278,7 +281,7 @@ fn one_interval(c: &mut Criterion) {
         let mut spec = spec.clone();
         spec.batch = run.batched;
         let (sp, m) = (spec.clone(), run.method);
-        let make: OptimizerFactory = Box::new(move |p: &Problem| build(m, &sp, ts, p, 1));
+        let make: OptimizerFactory = Box::new(move |p: &Problem| build(m, &sp, ts, p, (1, 0.0)));
         let mut planner = Planner::with_optimizer(&spec, ts, make).expect("planner");
         let mut snap = Snapshot::empty();
         snap.x[..cfg.plant().initial.len()].copy_from_slice(&cfg.plant().initial);
@@ -319,6 +322,10 @@ struct Case {
     /// do not.
     log_y: bool,
     runs: &'static [Run],
+    /// The rounding PANOC's exact gradient serves best with on this case: the plain
+    /// subgradient on the beam (rounded, PANOC does worse there), 0.5 Ē* on the arm, where
+    /// the plain one leaves PANOC 0.23–0.36 m off the rectangle at 8–32 iterations.
+    panoc_smoothing: f64,
 }
 
 /// mbpc case A (`config/beam-mbpc.toml`, H = 1), every method on both paths.
@@ -332,6 +339,7 @@ const BEAM: Case = Case {
     y_label: "ē = mean |θ| over 10 s (rad)",
     log_y: false,
     runs: &RUNS,
+    panoc_smoothing: 0.0,
 };
 
 /// Robot Exp 2 (`config/robot-mpc.toml` without the joint-rate penalty): the arm has no
@@ -346,6 +354,7 @@ const ARM: Case = Case {
     y_label: "ē = mean tip error over 16 s (m, log)",
     log_y: true,
     runs: &ARM_RUNS,
+    panoc_smoothing: 0.5,
 };
 
 const fn scalar(method: Method) -> Run {
@@ -391,13 +400,13 @@ impl Case {
     /// (ms of `solve` per interval, ē) of one closed loop on the virtual clock.
     fn closed_loop(&self, run: Run, budget: u32, seed: u64) -> (f64, f64) {
         let c = self.config(run, budget, seed);
-        let (method, sp) = (run.method, spec(&c));
+        let (method, sp, smoothing) = (run.method, spec(&c), self.panoc_smoothing);
         let ts = c.timing().sample_period();
         let ns = Arc::new(AtomicU64::new(0));
         let theirs = ns.clone();
         let make: OptimizerFactory = Box::new(move |p: &Problem| {
             Box::new(Timed {
-                inner: build(method, &sp, ts, p, seed),
+                inner: build(method, &sp, ts, p, (seed, smoothing)),
                 ns: theirs,
             }) as Box<dyn Optimizer>
         });

@@ -401,3 +401,27 @@ fn the_exact_gradient_buys_the_same_steps_for_fewer_rollouts() {
     }
     assert!(total(&exact) < 0.5 * total(&differenced));
 }
+
+/// The gradient at one and two steps per interval on robot Exp 2, exact and differenced:
+/// it tracks the rectangle inside every torque and rate bound. Each variable's step is
+/// scaled by its own increment range (u1's is ten times u2's); without that the first
+/// steps drove u1 into its bound and the tip 0.4 m off the rectangle.
+#[test]
+fn the_gradient_tracks_the_arm_with_one_or_two_steps_per_interval() {
+    let grad = robot_exp2().replace("optimizer = \"ea\"", "optimizer = \"grad\"");
+    for k in [1, 2] {
+        for derivatives in ["exact", "differences"] {
+            let mut text = grad.replace("generations = 10", &format!("generations = {k}"));
+            if derivatives == "differences" {
+                text.push_str("\n[mpc.grad]\nderivatives = \"differences\"\n");
+            }
+            let out = run_text(&text, 16.0, 1);
+            let (u1, u2) = (column(&out, "u1"), column(&out, "u2"));
+            let e = out.summary.mean_error;
+            eprintln!("grad ({derivatives}), {k} per T_c, on robot Exp 2: tip error {e:.4} m");
+            assert!(e < 0.03, "{derivatives}, {k} steps: tip error {e} m");
+            assert!(max_abs(&u1) <= 10.0 + 1e-9 && max_abs(&u2) <= 2.0 + 1e-9);
+            assert!(max_step(&u1) <= 3.0 + 1e-9 && max_step(&u2) <= 0.3 + 1e-9);
+        }
+    }
+}

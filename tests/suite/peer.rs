@@ -128,3 +128,37 @@ fn panoc_with_the_exact_gradient_damps_the_beam_and_charges_each_gradient() {
         s.rollouts
     );
 }
+
+/// PANOC on robot Exp 2 (the arm starts at rest on the rectangle's corner, every
+/// increment 0): with the scaled, offset variables its first step-size probe reads the
+/// slope instead of a kink, so it leaves the start and tracks the rectangle, on the warm
+/// start alone and with random starts that keep the committed samples.
+#[test]
+fn panoc_with_the_exact_gradient_tracks_the_arm() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/robot-mpc.toml");
+    let text = std::fs::read_to_string(&path).unwrap();
+    let cut = text.find("[[mpc.penalty]]").unwrap();
+    let tail = cut + text[cut..].find("[run]").unwrap();
+    for (starts, iterations) in [(1, 32), (4, 8)] {
+        let exp2 = format!("{}{}", &text[..cut], &text[tail..])
+            .replace("generations = 10", &format!("generations = {iterations}"));
+        let cfg = Config::parse(&exp2, &path).unwrap();
+        let make: OptimizerFactory = Box::new(move |p: &Problem| {
+            Box::new(
+                panoc::Panoc::new(p, starts, 1)
+                    .with_exact_gradient(p)
+                    .with_smoothing(0.5),
+            ) as Box<dyn Optimizer>
+        });
+        let out = Simulation::new(&cfg)
+            .with_optimizer(make)
+            .run(&RunOptions {
+                duration: Some(16.0),
+                ..RunOptions::default()
+            })
+            .unwrap();
+        let e = out.summary.mean_error;
+        eprintln!("PANOC, {starts} start(s) × {iterations}: tip error {e:.4} m");
+        assert!(e < 0.03, "{starts} start(s): tip error {e} m");
+    }
+}

@@ -6,7 +6,9 @@
 //! baseline's own kind), or with [`Panoc::with_exact_gradient`] the problem's exact one
 //! (`Problem::gradient`, reverse mode), charged [`GRADIENT_ROLLOUTS`] rollouts like any
 //! evompc optimizer would be. Starts: the previous solution shifted (warm start), then
-//! `starts - 1` uniform random points.
+//! `starts - 1` uniform random points (the committed samples kept). PANOC searches the
+//! increments scaled by their ranges and offset ([`OFF`]), the same problem in
+//! variables its first step-size probe can read.
 //!
 //! Invariant: the limits are honoured like evompc's optimizers do: `max_generations`
 //! is PANOC iterations per start, `max_rollouts` counts every cost evaluation, a deadline
@@ -30,6 +32,7 @@ pub const GRADIENT_ROLLOUTS: u32 = 4;
 pub struct Panoc {
     starts: usize,
     exact: bool,
+    smoothing: f64,
     z: Vec<f64>,
     u: Vec<f64>,
     best: Vec<f64>,
@@ -61,6 +64,7 @@ impl Panoc {
         Panoc {
             starts: starts.max(1),
             exact: false,
+            smoothing: 0.0,
             z: vec![0.0; g],
             u: vec![0.0; g],
             best: vec![0.0; g],
@@ -81,6 +85,14 @@ impl Panoc {
     /// The same solver given the problem's exact gradient, where the model has one.
     pub fn with_exact_gradient(mut self, problem: &Problem) -> Self {
         self.exact = problem.has_exact_gradient();
+        self
+    }
+
+    /// The exact gradient with the tracking terms' |e| rounded off within `smoothing` × Ē*
+    /// ([`Problem::gradient_smoothed`], evompc's gradient uses 0.5); 0, the plain
+    /// subgradient, is the default.
+    pub fn with_smoothing(mut self, smoothing: f64) -> Self {
+        self.smoothing = smoothing;
         self
     }
 
@@ -131,8 +143,13 @@ impl Optimizer for Panoc {
             if s == 0 {
                 self.z.copy_from_slice(&self.best);
             } else {
+                // Random everywhere but on the committed (pinned) samples.
                 for v in 0..self.z.len() {
-                    self.z[v] = self.lo[v] + self.uniform() * self.range[v];
+                    self.z[v] = if v % self.horizon < pinned {
+                        self.best[v]
+                    } else {
+                        self.lo[v] + self.uniform() * self.range[v]
+                    };
                 }
                 problem.project(&mut self.z, &start.u_prev, pinned);
             }
@@ -144,14 +161,21 @@ impl Optimizer for Panoc {
                     (lo[v], hi[v]) = (self.z[v], self.z[v]);
                 }
             }
+            // PANOC searches w = Δu / range, each variable on the scale of its own
+            // increment range, as evompc's gradient does: the arm's two torques' ranges
+            // differ tenfold.
+            for v in 0..lo.len() {
+                (lo[v], hi[v]) = (lo[v] / self.range[v] + OFF, hi[v] / self.range[v] + OFF);
+            }
             let problem_cell = RefCell::new(&mut *problem);
             let seen = RefCell::new((f64::INFINITY, 0.0, vec![0.0; self.z.len()]));
+            let range = &self.range;
             let eval = |z: &[f64]| -> Result<f64, SolverError> {
                 if rollouts.get() > 0 && limits.spent(rollouts.get()) {
                     return Err(SolverError::Cost("the interval's limits are spent"));
                 }
                 let mut t = self.trial.borrow_mut();
-                t.copy_from_slice(z);
+                unscale(z, range, &mut t);
                 let mut p = problem_cell.borrow_mut();
                 p.project(&mut t, &start.u_prev, pinned);
                 let ev = p.rollout_increments(&t, start, None);
@@ -164,22 +188,24 @@ impl Optimizer for Panoc {
                 }
                 Ok(ev.cost)
             };
-            let range = &self.range;
             let cost = |z: &[f64], c: &mut f64| -> Result<(), SolverError> {
                 *c = eval(z)?;
                 Ok(())
             };
             let exact = self.exact;
+            let smoothing = self.smoothing;
             let gradient = |z: &[f64], g: &mut [f64]| -> Result<(), SolverError> {
                 if exact {
                     if rollouts.get() > 0 && limits.spent(rollouts.get() + GRADIENT_ROLLOUTS - 1) {
                         return Err(SolverError::Cost("the interval's limits are spent"));
                     }
                     let mut t = self.trial.borrow_mut();
-                    t.copy_from_slice(z);
+                    unscale(z, range, &mut t);
                     let mut p = problem_cell.borrow_mut();
                     p.project(&mut t, &start.u_prev, pinned);
-                    let ev = p.gradient(&t, start, g).expect("an exact gradient");
+                    let ev = p
+                        .gradient_smoothed(&t, start, g, smoothing)
+                        .expect("an exact gradient");
                     rollouts.set(rollouts.get() + GRADIENT_ROLLOUTS);
                     let mut best = seen.borrow_mut();
                     if ev.cost < best.0 {
@@ -190,9 +216,10 @@ impl Optimizer for Panoc {
                     // The cost is J of the projection: where it clipped (and on the
                     // pinned samples) z has no effect.
                     for v in 0..z.len() {
-                        if v % self.horizon < pinned || t[v] != z[v] {
+                        if v % self.horizon < pinned || t[v] != (z[v] - OFF) * range[v] {
                             g[v] = 0.0;
                         }
+                        g[v] *= range[v];
                     }
                     return Ok(());
                 }
@@ -203,7 +230,7 @@ impl Optimizer for Panoc {
                     if v % self.horizon < pinned {
                         continue;
                     }
-                    let step = 1e-4 * range[v];
+                    let step = 1e-4;
                     zz[v] = z[v] + step;
                     g[v] = (eval(&zz)? - base) / step;
                     zz[v] = z[v];
@@ -217,7 +244,9 @@ impl Optimizer for Panoc {
                 solver = solver.with_max_duration(d.saturating_duration_since(Instant::now()));
             }
             let mut u = std::mem::take(&mut self.u);
-            u.copy_from_slice(&self.z);
+            for v in 0..u.len() {
+                u[v] = self.z[v] / self.range[v] + OFF;
+            }
             match solver.solve(&mut u) {
                 Ok(st) => iterations += st.iterations() as u32,
                 Err(_) => cut = true,
@@ -242,5 +271,20 @@ impl Optimizer for Panoc {
 
     fn best_increments(&self, _problem: &Problem, out: &mut [f64]) {
         out.copy_from_slice(&self.best);
+    }
+}
+
+/// Added to every scaled variable. OpEn estimates the first Lipschitz constant from a
+/// probe of max(1e-6 |w|, 1e-12) per variable; at w = 0 (a still plan, every interval of
+/// an arm at rest) that is 1e-12, where a subgradient jump at a kink of the cost (|e| = 0,
+/// a clipped amplitude) reads as L ≈ 1e10, so γ ≈ 1e-10 and the fixed-point residual is
+/// under tolerance at iteration 0: "converged" on the start it was given, interval after
+/// interval. Around 10 the probe is 1e-5, a step the cost's slope can be read from.
+const OFF: f64 = 10.0;
+
+/// The increments of the scaled point `w`.
+fn unscale(w: &[f64], range: &[f64], out: &mut [f64]) {
+    for v in 0..w.len() {
+        out[v] = (w[v] - OFF) * range[v];
     }
 }
