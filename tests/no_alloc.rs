@@ -363,10 +363,6 @@ fn the_optimizers_do_not_allocate_over_a_hundred_generations() {
             ("mppi", true),
             ("cem", true),
         ] {
-            // The arm has no lanes (`[mpc] batch` is refused for it).
-            if batch && name == "robot-mpc.toml" {
-                continue;
-            }
             let text = std::fs::read_to_string(
                 Path::new(env!("CARGO_MANIFEST_DIR"))
                     .join("config")

@@ -1,8 +1,10 @@
 //! Plant 2: the two-link planar arm of chapter eq. 27 / Table 10, with the typo fixes of
-//! `shared/spec/plants.md` (C2 = +β6 θ̇² sin φ, β5 with l1²).
+//! `shared/spec/plants.md` (C2 = +β6 θ̇² sin φ, β5 with l1²), scalar and on lanes (the
+//! optimizer's batched rollouts).
 
 use nalgebra::{Matrix2, Vector2};
 
+use crate::lanes::{sin_cos, LaneModel, Lanes, LANES};
 use crate::Model;
 
 /// Physical parameters of plant 2 (SI). Defaults are Table 10.
@@ -95,15 +97,21 @@ impl TwoLinkArm {
     /// vector–Jacobian product share.
     #[inline]
     fn dynamics(&self, x: &[f64], u: &[f64]) -> ArmDynamics {
+        let (s, c) = x[1].sin_cos();
+        self.dynamics_at(s, c, x[2], x[3], u[0], u[1])
+    }
+
+    /// [`TwoLinkArm::dynamics`] from sin φ and cos φ, the rates and the torques: the
+    /// arithmetic the scalar path and the lanes share.
+    #[inline(always)]
+    fn dynamics_at(&self, s: f64, c: f64, thd: f64, phd: f64, u1: f64, u2: f64) -> ArmDynamics {
         let (_, b5, b6, b7) = self.params.betas();
-        let (phi, thd, phd) = (x[1], x[2], x[3]);
-        let (s, c) = phi.sin_cos();
         let m11 = b5 + 2.0 * b6 * c + b7;
         let m12 = b6 * c + b7;
         let m22 = b7;
         let c1 = -b6 * phd * (2.0 * thd + phd) * s;
         let c2 = b6 * thd * thd * s;
-        let (r1, r2) = (u[0] - c1, u[1] - c2);
+        let (r1, r2) = (u1 - c1, u2 - c2);
         let det = m11 * m22 - m12 * m12;
         ArmDynamics {
             s,
@@ -111,6 +119,34 @@ impl TwoLinkArm {
             m: [m11, m12, m22],
             det,
             qdd: [(m22 * r1 - m12 * r2) / det, (m11 * r2 - m12 * r1) / det],
+        }
+    }
+}
+
+impl LaneModel for TwoLinkArm {
+    #[inline]
+    fn derivative_lanes(&self, x: &[Lanes; 4], u: &[Lanes], dx: &mut [Lanes; 4]) {
+        let (s, c) = sin_cos(&x[1]);
+        for i in 0..LANES {
+            let d = self.dynamics_at(s[i], c[i], x[2][i], x[3][i], u[0][i], u[1][i]);
+            dx[0][i] = x[2][i];
+            dx[1][i] = x[3][i];
+            dx[2][i] = d.qdd[0];
+            dx[3][i] = d.qdd[1];
+        }
+    }
+
+    #[inline]
+    fn outputs_lanes(&self, x: &[Lanes; 4], out: &mut [Lanes]) {
+        let (l1, l2) = (self.params.l1, self.params.l2);
+        let mut sum = [0.0; LANES];
+        for i in 0..LANES {
+            sum[i] = x[0][i] + x[1][i];
+        }
+        let ((s1, c1), (s12, c12)) = (sin_cos(&x[0]), sin_cos(&sum));
+        for i in 0..LANES {
+            out[0][i] = l1 * c1[i] + l2 * c12[i];
+            out[1][i] = l1 * s1[i] + l2 * s12[i];
         }
     }
 }

@@ -2,7 +2,8 @@
 //! per candidate (structure of arrays), so that the compiler turns every arithmetic step
 //! into vector instructions; a sin/cos that vectorises too ([`sin_cos`]), since libm's
 //! `sincos` is a call per value and took 40 % of a rollout; the built-in beams'
-//! derivatives on lanes ([`LaneModel`]); and the RK4 step over lanes ([`rk4_step_lanes`]).
+//! and the arm's derivatives and the arm's tip position on lanes ([`LaneModel`]); and the
+//! RK4 step over lanes ([`rk4_step_lanes`]).
 //!
 //! Invariant: lane `i` of every function here is the scalar function on lane `i`'s
 //! inputs, with the same arithmetic in the same order, except that [`sin_cos`] replaces
@@ -76,16 +77,27 @@ pub fn sin_cos(x: &Lanes) -> (Lanes, Lanes) {
     (s, c)
 }
 
-/// A model whose derivative can run on lanes of 4-state vectors (one input).
+/// Most inputs a model on lanes takes (the arm's two torques).
+pub const MAX_LANE_INPUTS: usize = 2;
+
+/// Most derived outputs a model on lanes gives (the arm's tip x, y).
+pub const MAX_LANE_OUTPUTS: usize = 2;
+
+/// A model whose derivative (and derived outputs) can run on lanes of 4-state vectors.
 pub trait LaneModel {
-    /// ẋ for every lane; `u` is the input of every lane.
-    fn derivative_lanes(&self, x: &[Lanes; 4], u: &Lanes, dx: &mut [Lanes; 4]);
+    /// ẋ for every lane; `u[i]` is input `i` of every lane.
+    fn derivative_lanes(&self, x: &[Lanes; 4], u: &[Lanes], dx: &mut [Lanes; 4]);
+    /// [`crate::Model::outputs`] of every lane, output `k` into `out[k]`; a model without
+    /// derived outputs leaves it at this default.
+    #[inline]
+    fn outputs_lanes(&self, _x: &[Lanes; 4], _out: &mut [Lanes]) {}
 }
 
 impl LaneModel for BeamReduced {
     #[inline]
-    fn derivative_lanes(&self, x: &[Lanes; 4], u: &Lanes, dx: &mut [Lanes; 4]) {
+    fn derivative_lanes(&self, x: &[Lanes; 4], u: &[Lanes], dx: &mut [Lanes; 4]) {
         let (s, c) = sin_cos(&x[1]);
+        let u = &u[0];
         for i in 0..LANES {
             dx[0][i] = x[2][i];
             dx[1][i] = x[3][i];
@@ -97,8 +109,9 @@ impl LaneModel for BeamReduced {
 
 impl LaneModel for BeamPendulum {
     #[inline]
-    fn derivative_lanes(&self, x: &[Lanes; 4], u: &Lanes, dx: &mut [Lanes; 4]) {
+    fn derivative_lanes(&self, x: &[Lanes; 4], u: &[Lanes], dx: &mut [Lanes; 4]) {
         let (s, c) = sin_cos(&x[1]);
+        let u = &u[0];
         for i in 0..LANES {
             let (a, b) = self.accelerations(x[0][i], s[i], c[i], x[2][i], x[3][i], u[i]);
             dx[0][i] = x[2][i];
@@ -111,7 +124,7 @@ impl LaneModel for BeamPendulum {
 
 /// One RK4 step of length `h` on every lane, input held: `rk4_step_fixed`'s arithmetic.
 #[inline]
-pub fn rk4_step_lanes<M: LaneModel>(m: &M, x: &mut [Lanes; 4], u: &Lanes, h: f64) {
+pub fn rk4_step_lanes<M: LaneModel>(m: &M, x: &mut [Lanes; 4], u: &[Lanes], h: f64) {
     let z = [[0.0; LANES]; 4];
     let (mut k1, mut k2, mut k3, mut k4, mut tmp) = (z, z, z, z, z);
     m.derivative_lanes(x, u, &mut k1);
@@ -183,14 +196,15 @@ mod tests {
         }
     }
 
-    fn lanes_match_scalar<M: LaneModel + crate::Model>(m: &M) {
+    /// 200 RK4 steps on lanes against the scalar ones, inputs `u[i]` per lane, and the
+    /// derived outputs at the end.
+    fn lanes_match_scalar<M: LaneModel + crate::Model>(m: &M, u: &[Lanes]) {
         let starts = [
             [0.1, 0.0, 0.0, 0.0],
             [-0.05, 0.7, 1.0, -2.0],
             [0.02, -2.9, -0.3, 4.0],
             [0.0, 10.0, 0.5, 0.5],
         ];
-        let u = [0.3, -4.0, 8.0, 0.0];
         let mut xl = [[0.0; LANES]; 4];
         for (i, s) in starts.iter().enumerate() {
             for k in 0..4 {
@@ -198,23 +212,40 @@ mod tests {
             }
         }
         let mut xs = starts;
+        let mut ui = vec![0.0; u.len()];
         for _ in 0..200 {
-            rk4_step_lanes(m, &mut xl, &u, 0.01);
+            rk4_step_lanes(m, &mut xl, u, 0.01);
             for (i, x) in xs.iter_mut().enumerate() {
-                rk4_step_fixed(m, x, &[u[i]], 0.01);
+                for (k, uk) in ui.iter_mut().enumerate() {
+                    *uk = u[k][i];
+                }
+                rk4_step_fixed(m, x, &ui, 0.01);
             }
         }
+        let outputs = m.output_names().len();
+        let mut yl = [[0.0; LANES]; MAX_LANE_OUTPUTS];
+        m.outputs_lanes(&xl, &mut yl[..outputs]);
+        let mut ys = vec![0.0; outputs];
         for (i, x) in xs.iter().enumerate() {
             for k in 0..4 {
                 let d = (xl[k][i] - x[k]).abs();
                 assert!(d <= 1e-12 * x[k].abs().max(1.0), "lane {i} state {k}: {d}");
             }
+            m.outputs(x, &mut ys);
+            for (k, y) in ys.iter().enumerate() {
+                let d = (yl[k][i] - y).abs();
+                assert!(d <= 1e-12 * y.abs().max(1.0), "lane {i} output {k}: {d}");
+            }
         }
     }
 
     #[test]
-    fn lanes_follow_the_scalar_beams_within_1e_12_over_200_steps() {
-        lanes_match_scalar(&BeamReduced::default());
-        lanes_match_scalar(&BeamPendulum::default());
+    fn lanes_follow_the_scalar_models_within_1e_12_over_200_steps() {
+        lanes_match_scalar(&BeamReduced::default(), &[[0.3, -4.0, 8.0, 0.0]]);
+        lanes_match_scalar(&BeamPendulum::default(), &[[0.3, -4.0, 8.0, 0.0]]);
+        lanes_match_scalar(
+            &crate::TwoLinkArm::default(),
+            &[[0.3, -4.0, 8.0, 0.0], [1.0, 0.2, -2.0, 0.0]],
+        );
     }
 }

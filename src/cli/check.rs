@@ -50,8 +50,7 @@ pub(super) fn check_config(file: &std::path::Path, cfg: &Config) -> anyhow::Resu
             match (problem.batched(), problem.batchable()) {
                 (true, _) => "batched (4 lanes, branch-free sin/cos)",
                 (false, true) => "scalar (batch = false in the file)",
-                (false, false) =>
-                    "scalar (batched rollouts exist for the built-in beam models only)",
+                (false, false) => "scalar (batched rollouts exist for the built-in models only)",
             }
         );
     }

@@ -9,7 +9,7 @@
 //! 2. quality against time: the closed loop on the virtual clock at a ladder of budgets
 //!    per method, 3 seeds each; ē against the measured wall time per interval of the
 //!    optimizer's `solve`, for mbpc case A (10 s, mean |θ|) and for robot Exp 2 (16 s,
-//!    mean tip error; the arm has no lanes, so scalar only). Written to
+//!    mean tip error, the batched path the file runs and the EA's scalar one). Written to
 //!    `target/peer/quality-vs-time{,-arm}.{csv,png}`, with ē at 2 ms per interval
 //!    interpolated on each curve and, for every budget from 0.25 to 8 ms, the best ē any
 //!    ladder point reached within it: evompc on one thread, on two, and PANOC with the
@@ -342,8 +342,8 @@ const BEAM: Case = Case {
     panoc_smoothing: 0.0,
 };
 
-/// Robot Exp 2 (`config/robot-mpc.toml` without the joint-rate penalty): the arm has no
-/// lanes, so every method runs its scalar path.
+/// Robot Exp 2 (`config/robot-mpc.toml` without the joint-rate penalty), every evompc
+/// method on the batched path the file runs by default.
 const ARM: Case = Case {
     name: "arm",
     stem: "quality-vs-time-arm",
@@ -364,14 +364,24 @@ const fn scalar(method: Method) -> Run {
     }
 }
 
-const ARM_RUNS: [Run; 10] = [
+const fn batched(method: Method) -> Run {
+    Run {
+        method,
+        batched: true,
+    }
+}
+
+/// The arm's default path is the batched one; the EA's scalar path beside it.
+const ARM_RUNS: [Run; 12] = [
     scalar(Method::Ea),
-    scalar(Method::Grad),
-    scalar(Method::GradDifferences),
-    scalar(Method::Memetic),
-    scalar(Method::Islands),
-    scalar(Method::Mppi),
-    scalar(Method::Cem),
+    batched(Method::Ea),
+    batched(Method::Grad),
+    batched(Method::GradDifferences),
+    batched(Method::Memetic),
+    batched(Method::MemeticIslands),
+    batched(Method::Mppi),
+    batched(Method::Cem),
+    batched(Method::MppiIslands),
     scalar(Method::Panoc(1)),
     scalar(Method::PanocExact(1)),
     scalar(Method::PanocExact(4)),

@@ -1,8 +1,8 @@
 //! Batched rollouts (`[mpc] batch = true`, `evompc_model::lanes`): four candidates per
 //! call, vectorised sin/cos. They equal the scalar rollouts within 1e-9 relative on every
-//! shipped beam configuration, keep the EA's budget accounting, repeat by seed, damp the
-//! beam as well as the scalar path (EA, gradient and memetic), and are refused with the file's position where the
-//! model has no lanes.
+//! shipped MPC configuration (the beams and the arm), keep the EA's budget accounting,
+//! repeat by seed, damp the beam and track the arm as well as the scalar path, and are
+//! refused with the file's position where the model has no lanes (a user's model).
 
 use std::path::Path;
 
@@ -39,25 +39,36 @@ fn planner(text: &str) -> (Planner, Snapshot, Config) {
 
 #[test]
 fn a_batch_equals_the_scalar_rollouts_within_1e_9() {
-    for name in ["beam-mbpc.toml", "beam-shaper.toml", "beam.toml"] {
+    for name in [
+        "beam-mbpc.toml",
+        "beam-shaper.toml",
+        "beam.toml",
+        "robot-mpc.toml",
+    ] {
         let (mut pl, snap, cfg) = planner(&batched(name));
-        let mut out = Schedule::with_capacity(pl.plan_len(), 1);
+        // Room for the arm's two inputs.
+        let mut out = Schedule::with_capacity(pl.plan_len(), 2);
         // One interval, so the start carries realistic u_prev, τ and committed samples.
         pl.plan(&snap, &Limits::generations(2), &mut out);
         let start = pl.last_start().clone();
         let p = pl.problem_mut();
         assert!(p.batched(), "{name}");
         let g = p.genes();
-        let levels = p.blocks()[0].levels as u64;
+        // Each gene within its own block's levels.
+        let levels: Vec<u64> = p
+            .blocks()
+            .iter()
+            .flat_map(|b| std::iter::repeat_n(b.levels as u64, b.horizon))
+            .collect();
         let mut lcg = 12345u64;
         let mut genes = vec![0i32; 4 * g];
         let mut worst: f64 = 0.0;
         for round in 0..50 {
-            for v in genes.iter_mut() {
+            for (i, v) in genes.iter_mut().enumerate() {
                 lcg = lcg
                     .wrapping_mul(6364136223846793005)
                     .wrapping_add(1442695040888963407);
-                *v = ((lcg >> 33) % (levels + 1)) as i32;
+                *v = ((lcg >> 33) % (levels[i % g] + 1)) as i32;
             }
             let count = 1 + round % 4;
             let mut evs = [Evaluation {
@@ -118,13 +129,81 @@ fn batched_runs_repeat_and_damp_like_the_scalar_path() {
     }
 }
 
+/// The arm's batched closed loop (the default now) against its scalar one, robot Exp 3:
+/// the same tracking within 5 %, inside the torque bounds, bit for bit by seed.
 #[test]
-fn batch_is_refused_for_the_arm_with_the_files_position() {
-    let e = Config::parse(&batched("robot-mpc.toml"), Path::new("robot.toml"))
-        .unwrap_err()
-        .to_string();
+fn the_arm_tracks_on_the_batched_path_like_the_scalar_one() {
+    let run = |t: &str| {
+        let cfg = Config::parse(t, Path::new("t.toml")).unwrap();
+        Simulation::new(&cfg)
+            .run(&RunOptions {
+                duration: Some(16.0),
+                keep_rows: true,
+                ..RunOptions::default()
+            })
+            .unwrap()
+    };
+    let (a, b) = (
+        run(&batched("robot-mpc.toml")),
+        run(&text("robot-mpc.toml")),
+    );
+    assert_eq!(a.rows, b.rows, "batch is the arm's default");
+    let s = run(&text("robot-mpc.toml").replace("[mpc]\n", "[mpc]\nbatch = false\n"));
+    let (eb, es) = (a.summary.mean_error, s.summary.mean_error);
+    assert!((eb - es).abs() <= 0.05 * es, "batched {eb} scalar {es}");
+    let u1 = a.schema.index("u1").unwrap();
+    assert!(a.rows.iter().all(|r| r.as_slice()[u1].abs() <= 10.0 + 1e-9));
+}
+
+/// A one-coordinate user's model (a mass pushed by a force): no lanes.
+#[derive(Debug, Clone)]
+struct Mass;
+
+impl evompc::model::Model for Mass {
+    fn name(&self) -> &str {
+        "mass"
+    }
+    fn state_names(&self) -> &[&'static str] {
+        &["p", "v"]
+    }
+    fn input_names(&self) -> &[&'static str] {
+        &["force"]
+    }
+    fn dof(&self) -> usize {
+        1
+    }
+    fn derivative(&self, x: &[f64], u: &[f64], dx: &mut [f64]) {
+        dx[0] = x[1];
+        dx[1] = u[0];
+    }
+    fn boxed_clone(&self) -> Box<dyn evompc::model::Model> {
+        Box::new(self.clone())
+    }
+}
+
+#[test]
+fn batch_is_refused_for_a_users_model_with_the_files_position() {
+    let text =
+        "[plant]\nkind = \"custom\"\ninitial = { p = 0.5 }\n\n[model]\nkind = \"custom\"\n\n\
+        [timing]\nservo_period = 0.01\nsample_period = 0.01\n\n\
+        [servo]\nlaw = \"none\"\n\n[servo.velocity]\nsource = \"measured\"\n\n\
+        [controller]\nkind = \"mpc\"\n\n[mpc]\nbatch = true\ngenerations = 2\n\n\
+        [[mpc.input]]\nhorizon = 10\ndu = [-1.0, 1.0]\n\n\
+        [[mpc.track]]\noutput = \"p\"\nreference = 0.0\n";
+    let parse = |t: &str| Config::parse_with_plant(t, Path::new("mass.toml"), Some(Box::new(Mass)));
+    let e = parse(text).unwrap_err().to_string();
+    let line = 1 + text.lines().position(|l| l == "batch = true").unwrap();
     assert!(
-        e.starts_with("robot.toml:") && e.contains("mpc.batch"),
+        e.starts_with(&format!("mass.toml:{line}:"))
+            && e.contains("mpc.batch")
+            && e.contains("built-in"),
         "{e}"
     );
+    // Left out, the same file runs the scalar path.
+    let cfg = parse(&text.replace("batch = true\n", "")).unwrap();
+    let ControllerSpec::Mpc(spec) = cfg.controller() else {
+        panic!("an MPC config")
+    };
+    let p = spec.problem(cfg.timing().sample_period()).unwrap();
+    assert!(!p.batchable() && !p.batched());
 }

@@ -158,8 +158,15 @@ fn bench_optimizer_prints_one_json_object_last_on_stdout() {
         v["gradient"], "exact",
         "the arm has vector-Jacobian products"
     );
-    // The arm has no lanes: no batched figures, said as null rather than left out.
-    assert!(v["batch_rollouts_per_s"].is_null(), "{last}");
+    // The arm has lanes too (two inputs, the tip on lanes), beside the scalar figures.
+    positive(
+        &v,
+        &last,
+        &[
+            "batch_rollouts_per_s",
+            "ea_batched_rollouts_per_s_per_thread",
+        ],
+    );
     // A beam has them, beside the scalar ones.
     let (text, last, b) = bench("config/beam-mbpc.toml", &[]);
     positive(
@@ -181,7 +188,7 @@ fn bench_optimizer_prints_one_json_object_last_on_stdout() {
         "{last}"
     );
     positive(&b, &last, &["ea_scalar_rollouts_per_s_per_thread"]);
-    assert_eq!(v["path"], "scalar", "the arm runs the scalar path");
+    assert_eq!(v["path"], "batched", "the arm runs the batched path");
     // Without an MPC there is nothing to measure, and the error says so.
     let free = evompc()
         .args(["bench", "optimizer", "--config", "config/beam-free.toml"])

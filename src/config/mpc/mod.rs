@@ -85,7 +85,7 @@ pub(super) fn mpc_spec(
     let realign = realign(&c, servo)?;
     let optimizer = optimizer(&c)?;
     let threads = threads(&c, &optimizer)?;
-    let batch = batch(&c, &blocks, &cost)?;
+    let batch = batch(&c, &blocks)?;
     Ok(MpcSpec {
         model: m.clone(),
         model_substep,
@@ -132,24 +132,17 @@ fn threads(c: &Ctx<'_>, optimizer: &OptimizerSpec) -> Result<usize, ConfigError>
     Ok(n)
 }
 
-/// `[mpc] batch`: the fast path wherever it exists (the built-in beams, one input,
-/// tracked states), unless the file asks for the scalar one.
-fn batch(c: &Ctx<'_>, blocks: &[InputBlock], cost: &Cost) -> Result<bool, ConfigError> {
-    let lanes = matches!(
-        c.model.builtin(),
-        Some(evompc_model::Builtin::Beam(_)) | Some(evompc_model::Builtin::BeamReduced(_))
-    ) && blocks.len() == 1
-        && cost
-            .track
-            .iter()
-            .all(|t| matches!(t.output, Output::State(_)));
+/// `[mpc] batch`: the fast path wherever it exists (every built-in model), unless the
+/// file asks for the scalar one.
+fn batch(c: &Ctx<'_>, blocks: &[InputBlock]) -> Result<bool, ConfigError> {
+    let lanes = crate::mpc::problem::lanes_exist(c.model, blocks.len());
     match &c.mpc.batch {
         None => Ok(lanes),
         Some(b) if *b.get_ref() && !lanes => Err(c.src.at(
             b,
             "mpc.batch",
-            "batched rollouts exist for the built-in beam models (one input, tracked \
-             states); this prediction model has none: leave batch out",
+            "batched rollouts exist for the built-in models (beam, beam-reduced, arm); \
+             this prediction model has none: leave batch out",
         )),
         Some(b) => Ok(*b.get_ref()),
     }

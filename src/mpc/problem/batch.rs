@@ -1,4 +1,5 @@
-//! Four candidates at once, one per lane, with the vectorised sin/cos.
+//! Four candidates at once, one per lane, with the vectorised sin/cos: every built-in
+//! model, one or two inputs, tracked states or derived outputs.
 
 use super::*;
 
@@ -16,12 +17,14 @@ impl Problem {
     ) {
         debug_assert!(self.batchable() && (1..=LANES).contains(&count));
         let g = self.genes();
-        let b = self.blocks[0];
         for l in 0..LANES {
             // Unused lanes repeat the first chromosome; their results are dropped.
             let src = if l < count { l } else { 0 };
-            for j in 0..g {
-                self.du_lanes[l * g + j] = b.decode(genes[src * g + j]);
+            for (i, b) in self.blocks.iter().enumerate() {
+                let off = self.offsets[i];
+                for j in off..off + b.horizon {
+                    self.du_lanes[l * g + j] = b.decode(genes[src * g + j]);
+                }
             }
         }
         self.batch_lanes(count, start, out);
@@ -60,41 +63,59 @@ impl Problem {
         ev[0]
     }
 
-    /// The rollouts of the sequences in `du_lanes`, results of the first `count` lanes.
+    /// The rollouts of the sequences in `du_lanes`, results of the first `count` lanes:
+    /// [`Problem::rollout_increments`]'s loop, every quantity one [`Lanes`] wide.
     pub(super) fn batch_lanes(&mut self, count: usize, start: &Start, out: &mut [Evaluation]) {
         let g = self.genes();
+        let (m, ny) = (self.blocks.len(), self.y.len());
         let mut x = [[0.0; LANES]; 4];
         for (s, xs) in x.iter_mut().enumerate() {
             *xs = [start.x[s]; LANES];
         }
-        let mut u = [start.u_prev[0]; LANES];
-        let mut tau = [start.tau_prev[0]; LANES];
+        let (mut u, mut tau) = (
+            [[0.0; LANES]; MAX_LANE_INPUTS],
+            [[0.0; LANES]; MAX_LANE_INPUTS],
+        );
+        for i in 0..m {
+            u[i] = [start.u_prev[i]; LANES];
+            tau[i] = [start.tau_prev[i]; LANES];
+        }
+        let mut y = [[0.0; LANES]; MAX_LANE_OUTPUTS];
         let z = [0.0; LANES];
         let (mut track, mut err_sum, mut penalty, mut increments) = (z, z, z, z);
         let mut err_count = 0usize;
-        for j in 0..=g {
+        for j in 0..=self.horizon() {
             if j > 0 {
-                for l in 0..LANES {
-                    let du = self.du_lanes[l * g + j - 1];
-                    u[l] += du;
-                    for t in &self.cost.increments {
-                        increments[l] += t.weight * t.norm.apply(du);
+                for i in 0..m {
+                    let at = self.offsets[i] + j - 1;
+                    for l in 0..LANES {
+                        let du = self.du_lanes[l * g + at];
+                        u[i][l] += du;
+                        for t in &self.cost.increments {
+                            if t.input == i {
+                                increments[l] += t.weight * t.norm.apply(du);
+                            }
+                        }
                     }
                 }
-                self.pred.advance_batch(&mut x, &u, &mut tau);
+                self.pred.advance_batch(&mut x, &u[..m], &mut tau[..m]);
             }
             if j < self.cost.from {
                 continue;
             }
+            if ny > 0 {
+                self.pred.outputs_batch(&x, &mut y[..ny]);
+            }
             let t = start.t + j as f64 * self.pred.ts;
             for (k, term) in self.cost.track.iter().enumerate() {
-                let Output::State(i) = term.output else {
-                    continue;
+                let v = match term.output {
+                    Output::State(i) => &x[i],
+                    Output::Derived(i) => &y[i],
                 };
                 let off = start.output_offset.get(k).copied().unwrap_or(0.0);
                 let r = term.reference.at(t);
                 for l in 0..LANES {
-                    let mut e = (x[i][l] + off) - r;
+                    let mut e = (v[l] + off) - r;
                     if term.wrap {
                         e = evompc_model::wrap_angle(e);
                     }

@@ -6,7 +6,9 @@
 //! [`Problem::new`]; [`Problem::rollout`] never allocates.
 
 use evompc_model::integrate::{rk4_step_fixed, substeps};
-use evompc_model::lanes::{rk4_step_lanes, LaneModel, Lanes, LANES};
+use evompc_model::lanes::{
+    rk4_step_lanes, LaneModel, Lanes, LANES, MAX_LANE_INPUTS, MAX_LANE_OUTPUTS,
+};
 use evompc_model::{Builtin, Model, Rk4, Rk4Vjp};
 
 use crate::servo::{saturate, PdSpec};
@@ -21,6 +23,17 @@ use cost::norm_slope;
 pub use cost::{Cost, IncrementTerm, InputBlock, Norm, Output, PenaltyTerm, Reference, TrackTerm};
 pub use predictor::InnerPrediction;
 use predictor::{Piece, Predictor};
+
+/// Whether a problem on `model` with `inputs` decision blocks has the batched path: a
+/// built-in model (they all have lanes) with at most [`MAX_LANE_INPUTS`] inputs and
+/// [`MAX_LANE_OUTPUTS`] derived outputs. A user's model runs the scalar path.
+pub fn lanes_exist(model: &dyn Model, inputs: usize) -> bool {
+    model.builtin().is_some()
+        && inputs <= MAX_LANE_INPUTS
+        && model.input_dim() <= MAX_LANE_INPUTS
+        && model.output_names().len() <= MAX_LANE_OUTPUTS
+        && model.state_dim() == 4
+}
 
 /// The result of one rollout.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -232,16 +245,10 @@ impl Problem {
         self.adjoint.is_some()
     }
 
-    /// Whether rollouts can be batched ([`Problem::rollout_batch`]): a built-in beam
-    /// model (one input) and tracked outputs that are model states.
+    /// Whether rollouts can be batched ([`Problem::rollout_batch`]): [`lanes_exist`] for
+    /// this problem's model and blocks.
     pub fn batchable(&self) -> bool {
-        self.pred.batchable()
-            && self.blocks.len() == 1
-            && self
-                .cost
-                .track
-                .iter()
-                .all(|t| matches!(t.output, Output::State(_)))
+        self.pred.batchable() && lanes_exist(self.pred.model.as_ref(), self.blocks.len())
     }
 
     /// Asks the EA to evaluate in batches of [`LANES`] (`[mpc] batch`); it does where

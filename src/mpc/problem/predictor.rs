@@ -47,7 +47,7 @@ pub(super) fn advance_fixed<M: Model>(m: &M, x: &mut [f64], u: &[f64], steps: us
 pub(super) fn advance_lanes<M: LaneModel>(
     m: &M,
     x: &mut [Lanes; 4],
-    u: &Lanes,
+    u: &[Lanes],
     steps: usize,
     h: f64,
 ) {
@@ -90,37 +90,52 @@ impl InnerPrediction {
 }
 
 impl Predictor {
-    /// Whether [`Predictor::advance_batch`] can run: a built-in beam (one input, four
-    /// states) with or without the inner loop.
+    /// Whether [`Predictor::advance_batch`] can run: a built-in model (four states, at
+    /// most [`MAX_LANE_INPUTS`] inputs), with or without the inner loop.
     pub(super) fn batchable(&self) -> bool {
-        matches!(
-            self.builtin,
-            Some(Builtin::BeamReduced(_)) | Some(Builtin::Beam(_))
-        )
+        self.builtin.is_some() && self.model_in.len() <= MAX_LANE_INPUTS
     }
 
-    /// [`Predictor::advance`] on [`LANES`] states at once (one input per lane).
-    pub(super) fn advance_batch(&self, x: &mut [Lanes; 4], sp: &Lanes, tau: &mut Lanes) {
-        let mut u = *sp;
+    /// [`Predictor::advance`] on [`LANES`] states at once: `sp[i]` and `tau[i]` are input
+    /// `i`'s setpoint and last torque on every lane.
+    pub(super) fn advance_batch(&self, x: &mut [Lanes; 4], sp: &[Lanes], tau: &mut [Lanes]) {
+        let inputs = sp.len();
+        let mut u = [[0.0; LANES]; MAX_LANE_INPUTS];
+        u[..inputs].copy_from_slice(sp);
         if let Some(inner) = &self.inner {
-            let (pd, dof) = (&inner.pd[0], self.model.dof());
-            for l in 0..LANES {
-                let raw = pd.kp * (sp[l] - x[pd.channel][l]) - pd.kd * x[dof + pd.channel][l];
-                let stepped = saturate(
-                    raw,
-                    tau[l] - inner.step_limit[0],
-                    tau[l] + inner.step_limit[0],
-                );
-                let t = saturate(stepped, -inner.torque_limit[0], inner.torque_limit[0]);
-                tau[l] = t;
-                u[l] = t;
+            let dof = self.model.dof();
+            for (i, pd) in inner.pd.iter().enumerate() {
+                for l in 0..LANES {
+                    let raw =
+                        pd.kp * (sp[i][l] - x[pd.channel][l]) - pd.kd * x[dof + pd.channel][l];
+                    let stepped = saturate(
+                        raw,
+                        tau[i][l] - inner.step_limit[i],
+                        tau[i][l] + inner.step_limit[i],
+                    );
+                    let t = saturate(stepped, -inner.torque_limit[i], inner.torque_limit[i]);
+                    tau[i][l] = t;
+                    u[i][l] = t;
+                }
             }
         }
+        let (u, steps, h) = (&u[..inputs], self.steps, self.h);
         match &self.builtin {
-            Some(Builtin::BeamReduced(m)) => advance_lanes(m, x, &u, self.steps, self.h),
-            Some(Builtin::Beam(m)) => advance_lanes(m, x, &u, self.steps, self.h),
+            Some(Builtin::BeamReduced(m)) => advance_lanes(m, x, u, steps, h),
+            Some(Builtin::Beam(m)) => advance_lanes(m, x, u, steps, h),
+            Some(Builtin::Arm(m)) => advance_lanes(m, x, u, steps, h),
             // Refused by `batchable`.
-            _ => {}
+            None => {}
+        }
+    }
+
+    /// The model's derived outputs on every lane, output `k` into `y[k]`.
+    pub(super) fn outputs_batch(&self, x: &[Lanes; 4], y: &mut [Lanes]) {
+        match &self.builtin {
+            Some(Builtin::BeamReduced(m)) => m.outputs_lanes(x, y),
+            Some(Builtin::Beam(m)) => m.outputs_lanes(x, y),
+            Some(Builtin::Arm(m)) => m.outputs_lanes(x, y),
+            None => {}
         }
     }
 
