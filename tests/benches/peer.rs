@@ -183,13 +183,13 @@ const RUNS: [Run; 16] = [
 ];
 
 /// The optimizer of `method` for `problem`, the EA's settings from the shipped file.
-/// `smoothing`: what PANOC's exact gradient rounds |e| by ([`panoc::Panoc::with_smoothing`]).
+/// `panoc`: how PANOC is set up for the case ([`PanocSetup`]).
 fn build(
     method: Method,
     spec: &MpcSpec,
     ts: f64,
     problem: &Problem,
-    (seed, smoothing): (u64, f64),
+    (seed, panoc): (u64, PanocSetup),
 ) -> Box<dyn Optimizer> {
     let OptimizerSpec::Ea(ea) = spec.optimizer else {
         panic!("the peer benchmark's configs run the EA")
@@ -238,11 +238,11 @@ fn build(
                     .expect("islands"),
             )
         }
-        Method::Panoc(s) => Box::new(panoc::Panoc::new(problem, s, seed)),
+        Method::Panoc(s) => Box::new(panoc.apply(panoc::Panoc::new(problem, s, seed))),
         Method::PanocExact(s) => Box::new(
-            panoc::Panoc::new(problem, s, seed)
-                .with_exact_gradient(problem)
-                .with_smoothing(smoothing),
+            panoc
+                .apply(panoc::Panoc::new(problem, s, seed).with_exact_gradient(problem))
+                .with_smoothing(panoc.smoothing),
         ),
     }
 }
@@ -281,7 +281,8 @@ fn one_interval(c: &mut Criterion) {
         let mut spec = spec.clone();
         spec.batch = run.batched;
         let (sp, m) = (spec.clone(), run.method);
-        let make: OptimizerFactory = Box::new(move |p: &Problem| build(m, &sp, ts, p, (1, 0.0)));
+        let make: OptimizerFactory =
+            Box::new(move |p: &Problem| build(m, &sp, ts, p, (1, BEAM.panoc)));
         let mut planner = Planner::with_optimizer(&spec, ts, make).expect("planner");
         let mut snap = Snapshot::empty();
         snap.x[..cfg.plant().initial.len()].copy_from_slice(&cfg.plant().initial);
@@ -322,10 +323,31 @@ struct Case {
     /// do not.
     log_y: bool,
     runs: &'static [Run],
-    /// The rounding PANOC's exact gradient serves best with on this case: the plain
-    /// subgradient on the beam (rounded, PANOC does worse there), 0.5 Ē* on the arm, where
-    /// the plain one leaves PANOC 0.23–0.36 m off the rectangle at 8–32 iterations.
-    panoc_smoothing: f64,
+    /// How PANOC is set up for the case: what serves it best there.
+    panoc: PanocSetup,
+}
+
+/// PANOC's variables and gradient for one case. The beam: the increments as they are
+/// and the plain subgradient (rounded |e| or scaled variables do worse there: 0.01475
+/// instead of 0.01433 at 4 starts × 16). The arm: scaled by range and offset by 10
+/// ([`panoc::Panoc::with_scaling`]), and |e| rounded within 0.5 Ē*
+/// ([`panoc::Panoc::with_smoothing`]): unscaled PANOC reports convergence at iteration
+/// 0 on the still arm, and with the plain subgradient it stays 0.23–0.36 m off the
+/// rectangle at 8–32 iterations.
+#[derive(Debug, Clone, Copy)]
+struct PanocSetup {
+    /// `Some(offset)`: scaled variables with that offset.
+    scaling: Option<f64>,
+    smoothing: f64,
+}
+
+impl PanocSetup {
+    fn apply(self, p: panoc::Panoc) -> panoc::Panoc {
+        match self.scaling {
+            Some(offset) => p.with_scaling(offset),
+            None => p,
+        }
+    }
 }
 
 /// mbpc case A (`config/beam-mbpc.toml`, H = 1), every method on both paths.
@@ -339,7 +361,10 @@ const BEAM: Case = Case {
     y_label: "ē = mean |θ| over 10 s (rad)",
     log_y: false,
     runs: &RUNS,
-    panoc_smoothing: 0.0,
+    panoc: PanocSetup {
+        scaling: None,
+        smoothing: 0.0,
+    },
 };
 
 /// Robot Exp 2 (`config/robot-mpc.toml` without the joint-rate penalty), every evompc
@@ -354,7 +379,10 @@ const ARM: Case = Case {
     y_label: "ē = mean tip error over 16 s (m, log)",
     log_y: true,
     runs: &ARM_RUNS,
-    panoc_smoothing: 0.5,
+    panoc: PanocSetup {
+        scaling: Some(10.0),
+        smoothing: 0.5,
+    },
 };
 
 const fn scalar(method: Method) -> Run {
@@ -410,13 +438,13 @@ impl Case {
     /// (ms of `solve` per interval, ē) of one closed loop on the virtual clock.
     fn closed_loop(&self, run: Run, budget: u32, seed: u64) -> (f64, f64) {
         let c = self.config(run, budget, seed);
-        let (method, sp, smoothing) = (run.method, spec(&c), self.panoc_smoothing);
+        let (method, sp, panoc) = (run.method, spec(&c), self.panoc);
         let ts = c.timing().sample_period();
         let ns = Arc::new(AtomicU64::new(0));
         let theirs = ns.clone();
         let make: OptimizerFactory = Box::new(move |p: &Problem| {
             Box::new(Timed {
-                inner: build(method, &sp, ts, p, (seed, smoothing)),
+                inner: build(method, &sp, ts, p, (seed, panoc)),
                 ns: theirs,
             }) as Box<dyn Optimizer>
         });

@@ -37,6 +37,18 @@ fn planner(text: &str) -> (Planner, Snapshot, Config) {
     (p, snap, cfg)
 }
 
+/// The closed loop of `text` for `duration` s on the virtual clock, rows kept.
+fn run(text: &str, duration: f64) -> evompc::sim::Outcome {
+    let cfg = Config::parse(text, Path::new("t.toml")).unwrap();
+    Simulation::new(&cfg)
+        .run(&RunOptions {
+            duration: Some(duration),
+            keep_rows: true,
+            ..RunOptions::default()
+        })
+        .unwrap()
+}
+
 #[test]
 fn a_batch_equals_the_scalar_rollouts_within_1e_9() {
     for name in [
@@ -106,16 +118,7 @@ fn a_batched_budget_of_n_plus_k_times_n_minus_s_is_k_generations() {
 
 #[test]
 fn batched_runs_repeat_and_damp_like_the_scalar_path() {
-    let run = |t: &str| {
-        let cfg = Config::parse(t, Path::new("t.toml")).unwrap();
-        Simulation::new(&cfg)
-            .run(&RunOptions {
-                duration: Some(10.0),
-                keep_rows: true,
-                ..RunOptions::default()
-            })
-            .unwrap()
-    };
+    let run = |t: &str| run(t, 10.0);
     for name in ["beam-mbpc.toml", "beam-shaper.toml"] {
         let a = run(&batched(name));
         let b = run(&batched(name));
@@ -133,16 +136,7 @@ fn batched_runs_repeat_and_damp_like_the_scalar_path() {
 /// the same tracking within 5 %, inside the torque bounds, bit for bit by seed.
 #[test]
 fn the_arm_tracks_on_the_batched_path_like_the_scalar_one() {
-    let run = |t: &str| {
-        let cfg = Config::parse(t, Path::new("t.toml")).unwrap();
-        Simulation::new(&cfg)
-            .run(&RunOptions {
-                duration: Some(16.0),
-                keep_rows: true,
-                ..RunOptions::default()
-            })
-            .unwrap()
-    };
+    let run = |t: &str| run(t, 16.0);
     let (a, b) = (
         run(&batched("robot-mpc.toml")),
         run(&text("robot-mpc.toml")),
@@ -155,32 +149,6 @@ fn the_arm_tracks_on_the_batched_path_like_the_scalar_one() {
     assert!(a.rows.iter().all(|r| r.as_slice()[u1].abs() <= 10.0 + 1e-9));
 }
 
-/// A one-coordinate user's model (a mass pushed by a force): no lanes.
-#[derive(Debug, Clone)]
-struct Mass;
-
-impl evompc::model::Model for Mass {
-    fn name(&self) -> &str {
-        "mass"
-    }
-    fn state_names(&self) -> &[&'static str] {
-        &["p", "v"]
-    }
-    fn input_names(&self) -> &[&'static str] {
-        &["force"]
-    }
-    fn dof(&self) -> usize {
-        1
-    }
-    fn derivative(&self, x: &[f64], u: &[f64], dx: &mut [f64]) {
-        dx[0] = x[1];
-        dx[1] = u[0];
-    }
-    fn boxed_clone(&self) -> Box<dyn evompc::model::Model> {
-        Box::new(self.clone())
-    }
-}
-
 #[test]
 fn batch_is_refused_for_a_users_model_with_the_files_position() {
     let text =
@@ -190,11 +158,18 @@ fn batch_is_refused_for_a_users_model_with_the_files_position() {
         [controller]\nkind = \"mpc\"\n\n[mpc]\nbatch = true\ngenerations = 2\n\n\
         [[mpc.input]]\nhorizon = 10\ndu = [-1.0, 1.0]\n\n\
         [[mpc.track]]\noutput = \"p\"\nreference = 0.0\n";
-    let parse = |t: &str| Config::parse_with_plant(t, Path::new("mass.toml"), Some(Box::new(Mass)));
+    // A user's model (the custom-plant tests' spring cart) has no lanes.
+    let cart = crate::custom_plant::SpringCart {
+        mass: 1.0,
+        stiffness: 10.0,
+        damping: 0.5,
+    };
+    let parse =
+        |t: &str| Config::parse_with_plant(t, Path::new("cart.toml"), Some(Box::new(cart.clone())));
     let e = parse(text).unwrap_err().to_string();
     let line = 1 + text.lines().position(|l| l == "batch = true").unwrap();
     assert!(
-        e.starts_with(&format!("mass.toml:{line}:"))
+        e.starts_with(&format!("cart.toml:{line}:"))
             && e.contains("mpc.batch")
             && e.contains("built-in"),
         "{e}"

@@ -13,10 +13,10 @@ use evompc::RunOptions;
 
 /// A cart on a spring: x = [p, v], input a force. Energy ½ k p² + ½ m v².
 #[derive(Debug, Clone)]
-struct SpringCart {
-    mass: f64,
-    stiffness: f64,
-    damping: f64,
+pub(crate) struct SpringCart {
+    pub(crate) mass: f64,
+    pub(crate) stiffness: f64,
+    pub(crate) damping: f64,
 }
 
 impl Model for SpringCart {

@@ -147,6 +147,7 @@ fn panoc_with_the_exact_gradient_tracks_the_arm() {
             Box::new(
                 panoc::Panoc::new(p, starts, 1)
                     .with_exact_gradient(p)
+                    .with_scaling(10.0)
                     .with_smoothing(0.5),
             ) as Box<dyn Optimizer>
         });

@@ -7,8 +7,8 @@
 //! (`Problem::gradient`, reverse mode), charged [`GRADIENT_ROLLOUTS`] rollouts like any
 //! evompc optimizer would be. Starts: the previous solution shifted (warm start), then
 //! `starts - 1` uniform random points (the committed samples kept). PANOC searches the
-//! increments scaled by their ranges and offset ([`OFF`]), the same problem in
-//! variables its first step-size probe can read.
+//! increments scaled by their ranges and, with [`Panoc::with_offset`], offset: the same
+//! problem in variables its first step-size probe can read.
 //!
 //! Invariant: the limits are honoured like evompc's optimizers do: `max_generations`
 //! is PANOC iterations per start, `max_rollouts` counts every cost evaluation, a deadline
@@ -33,6 +33,9 @@ pub struct Panoc {
     starts: usize,
     exact: bool,
     smoothing: f64,
+    offset: f64,
+    /// What each variable is divided by (1, or its range with [`Panoc::with_scaling`]).
+    scale: Vec<f64>,
     z: Vec<f64>,
     u: Vec<f64>,
     best: Vec<f64>,
@@ -65,6 +68,8 @@ impl Panoc {
             starts: starts.max(1),
             exact: false,
             smoothing: 0.0,
+            offset: 0.0,
+            scale: vec![1.0; g],
             z: vec![0.0; g],
             u: vec![0.0; g],
             best: vec![0.0; g],
@@ -93,6 +98,21 @@ impl Panoc {
     /// subgradient, is the default.
     pub fn with_smoothing(mut self, smoothing: f64) -> Self {
         self.smoothing = smoothing;
+        self
+    }
+
+    /// PANOC searches w = Δu / range + `offset` instead of Δu: each variable on the scale
+    /// of its own increment range, as evompc's gradient steps (the arm's two torques'
+    /// ranges differ tenfold), and away from 0. OpEn estimates the first
+    /// Lipschitz constant from a probe of max(1e-6 |w|, 1e-12) per variable; at w = 0 (a
+    /// still plan, every interval of an arm at rest) that is 1e-12, where a subgradient
+    /// jump at a kink of the cost (|e| = 0, a clipped amplitude) reads as L ≈ 1e10, so
+    /// γ ≈ 1e-10 and the fixed-point residual is under tolerance at iteration 0:
+    /// "converged" on the start it was given, interval after interval. Around 10 the
+    /// probe is 1e-5, a step the cost's slope can be read from.
+    pub fn with_scaling(mut self, offset: f64) -> Self {
+        self.scale.copy_from_slice(&self.range);
+        self.offset = offset;
         self
     }
 
@@ -161,11 +181,9 @@ impl Optimizer for Panoc {
                     (lo[v], hi[v]) = (self.z[v], self.z[v]);
                 }
             }
-            // PANOC searches w = Δu / range, each variable on the scale of its own
-            // increment range, as evompc's gradient does: the arm's two torques' ranges
-            // differ tenfold.
+            let (off, scale) = (self.offset, &self.scale);
             for v in 0..lo.len() {
-                (lo[v], hi[v]) = (lo[v] / self.range[v] + OFF, hi[v] / self.range[v] + OFF);
+                (lo[v], hi[v]) = (lo[v] / scale[v] + off, hi[v] / scale[v] + off);
             }
             let problem_cell = RefCell::new(&mut *problem);
             let seen = RefCell::new((f64::INFINITY, 0.0, vec![0.0; self.z.len()]));
@@ -175,7 +193,7 @@ impl Optimizer for Panoc {
                     return Err(SolverError::Cost("the interval's limits are spent"));
                 }
                 let mut t = self.trial.borrow_mut();
-                unscale(z, range, &mut t);
+                unscale(z, scale, off, &mut t);
                 let mut p = problem_cell.borrow_mut();
                 p.project(&mut t, &start.u_prev, pinned);
                 let ev = p.rollout_increments(&t, start, None);
@@ -200,7 +218,7 @@ impl Optimizer for Panoc {
                         return Err(SolverError::Cost("the interval's limits are spent"));
                     }
                     let mut t = self.trial.borrow_mut();
-                    unscale(z, range, &mut t);
+                    unscale(z, scale, off, &mut t);
                     let mut p = problem_cell.borrow_mut();
                     p.project(&mut t, &start.u_prev, pinned);
                     let ev = p
@@ -216,10 +234,10 @@ impl Optimizer for Panoc {
                     // The cost is J of the projection: where it clipped (and on the
                     // pinned samples) z has no effect.
                     for v in 0..z.len() {
-                        if v % self.horizon < pinned || t[v] != (z[v] - OFF) * range[v] {
+                        if v % self.horizon < pinned || t[v] != (z[v] - off) * scale[v] {
                             g[v] = 0.0;
                         }
-                        g[v] *= range[v];
+                        g[v] *= scale[v];
                     }
                     return Ok(());
                 }
@@ -230,7 +248,7 @@ impl Optimizer for Panoc {
                     if v % self.horizon < pinned {
                         continue;
                     }
-                    let step = 1e-4;
+                    let step = 1e-4 * range[v] / scale[v];
                     zz[v] = z[v] + step;
                     g[v] = (eval(&zz)? - base) / step;
                     zz[v] = z[v];
@@ -245,7 +263,7 @@ impl Optimizer for Panoc {
             }
             let mut u = std::mem::take(&mut self.u);
             for v in 0..u.len() {
-                u[v] = self.z[v] / self.range[v] + OFF;
+                u[v] = self.z[v] / self.scale[v] + off;
             }
             match solver.solve(&mut u) {
                 Ok(st) => iterations += st.iterations() as u32,
@@ -274,17 +292,9 @@ impl Optimizer for Panoc {
     }
 }
 
-/// Added to every scaled variable. OpEn estimates the first Lipschitz constant from a
-/// probe of max(1e-6 |w|, 1e-12) per variable; at w = 0 (a still plan, every interval of
-/// an arm at rest) that is 1e-12, where a subgradient jump at a kink of the cost (|e| = 0,
-/// a clipped amplitude) reads as L ≈ 1e10, so γ ≈ 1e-10 and the fixed-point residual is
-/// under tolerance at iteration 0: "converged" on the start it was given, interval after
-/// interval. Around 10 the probe is 1e-5, a step the cost's slope can be read from.
-const OFF: f64 = 10.0;
-
-/// The increments of the scaled point `w`.
-fn unscale(w: &[f64], range: &[f64], out: &mut [f64]) {
+/// The increments of the point `w` scaled by `scale` and offset by `off`.
+fn unscale(w: &[f64], scale: &[f64], off: f64, out: &mut [f64]) {
     for v in 0..w.len() {
-        out[v] = (w[v] - OFF) * range[v];
+        out[v] = (w[v] - off) * scale[v];
     }
 }
