@@ -10,8 +10,6 @@ use evompc::config::{Config, ControllerSpec};
 use evompc::mpc::planner::{Planner, Schedule, Snapshot};
 use evompc::mpc::problem::Evaluation;
 use evompc::mpc::Limits;
-use evompc::sim::Simulation;
-use evompc::RunOptions;
 
 fn text(name: &str) -> String {
     std::fs::read_to_string(
@@ -37,16 +35,9 @@ fn planner(text: &str) -> (Planner, Snapshot, Config) {
     (p, snap, cfg)
 }
 
-/// The closed loop of `text` for `duration` s on the virtual clock, rows kept.
+/// The shipped files' seed.
 fn run(text: &str, duration: f64) -> evompc::sim::Outcome {
-    let cfg = Config::parse(text, Path::new("t.toml")).unwrap();
-    Simulation::new(&cfg)
-        .run(&RunOptions {
-            duration: Some(duration),
-            keep_rows: true,
-            ..RunOptions::default()
-        })
-        .unwrap()
+    crate::common::simulate(text, duration, 1)
 }
 
 #[test]

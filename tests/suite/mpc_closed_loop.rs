@@ -6,8 +6,7 @@
 use std::path::Path;
 
 use evompc::config::Config;
-use evompc::sim::{Outcome, Simulation};
-use evompc::RunOptions;
+use evompc::sim::Outcome;
 
 fn config_text(name: &str) -> String {
     std::fs::read_to_string(
@@ -18,17 +17,7 @@ fn config_text(name: &str) -> String {
     .unwrap()
 }
 
-fn run_text(text: &str, duration: f64, seed: u64) -> Outcome {
-    let mut cfg = Config::parse(text, Path::new("test.toml")).unwrap();
-    cfg.set_seed(seed);
-    Simulation::new(&cfg)
-        .run(&RunOptions {
-            duration: Some(duration),
-            keep_rows: true,
-            ..RunOptions::default()
-        })
-        .unwrap()
-}
+use crate::common::simulate as run_text;
 
 fn column(out: &Outcome, name: &str) -> Vec<f64> {
     let i = out

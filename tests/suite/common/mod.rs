@@ -196,3 +196,17 @@ pub fn kill(child: &Child, sig: i32) {
     // SAFETY: kill(2) on our own child's pid.
     unsafe { libc::kill(child.id() as i32, sig) };
 }
+
+/// The closed loop of the config `text` with `seed`, for `duration` s on the virtual
+/// clock, every row kept.
+pub fn simulate(text: &str, duration: f64, seed: u64) -> evompc::sim::Outcome {
+    let mut cfg = evompc::config::Config::parse(text, Path::new("test.toml")).unwrap();
+    cfg.set_seed(seed);
+    evompc::sim::Simulation::new(&cfg)
+        .run(&evompc::RunOptions {
+            duration: Some(duration),
+            keep_rows: true,
+            ..evompc::RunOptions::default()
+        })
+        .unwrap()
+}
