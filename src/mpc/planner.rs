@@ -303,6 +303,36 @@ impl Planner {
         self.opt.retune(&spec.cost, sigma);
     }
 
+    /// Puts the committed samples back into the plan where the optimizer holds them
+    /// otherwise, and re-projects the rest. An optimizer on a grid (the EA's genes, also
+    /// inside the memetic optimizer) holds a committed increment off its grid rounded to
+    /// the nearest level, and repairs its free samples against that path: the published
+    /// inputs then crossed an amplitude bound by up to half a level (the arm's u1 at
+    /// −10.0005 N·m). On-grid commitments, the EA's own, come back within rounding and
+    /// are left alone, bit for bit.
+    fn restore_committed(&mut self, pinned: usize) {
+        let h = pinned;
+        let mut off_grid = false;
+        for i in 0..self.problem.inputs() {
+            let off = self.problem.offset(i);
+            for j in 0..h {
+                let (held, committed) = (self.du[off + j], self.committed_du[i * h + j]);
+                off_grid |= (held - committed).abs() > 1e-9 * committed.abs().max(1.0);
+            }
+        }
+        if !off_grid {
+            return;
+        }
+        for i in 0..self.problem.inputs() {
+            let off = self.problem.offset(i);
+            for j in 0..h {
+                self.du[off + j] = self.committed_du[i * h + j];
+            }
+        }
+        self.problem
+            .project(&mut self.du, &self.start.u_prev, pinned);
+    }
+
     /// The problem (for traces and tests).
     pub fn problem_mut(&mut self) -> &mut Problem {
         &mut self.problem
@@ -366,6 +396,9 @@ impl Planner {
         }
         let status = self.opt.solve(&mut self.problem, &self.start, limits);
         self.opt.best_increments(&self.problem, &mut self.du);
+        if pinned > 0 {
+            self.restore_committed(pinned);
+        }
         let nu = self.problem.horizon();
         for i in 0..m {
             let mut u = self.start.u_prev[i];

@@ -414,3 +414,28 @@ fn the_gradient_tracks_the_arm_with_one_or_two_steps_per_interval() {
         }
     }
 }
+
+/// The gradient (its defaults: exact derivatives) and the memetic optimizer on the arm:
+/// robot Exp 2 tracks inside every torque and rate bound, Exp 3 holds the joint-rate
+/// penalty's bound within 5 %.
+#[test]
+fn the_gradient_and_memetic_optimizers_keep_the_arms_bounds() {
+    for opt in ["grad", "memetic"] {
+        let with =
+            |text: String| text.replace("optimizer = \"ea\"", &format!("optimizer = \"{opt}\""));
+        let out = run_text(&with(robot_exp2()), 16.0, 1);
+        let (u1, u2) = (column(&out, "u1"), column(&out, "u2"));
+        let e = out.summary.mean_error;
+        eprintln!("{opt} on robot Exp 2: mean tip error {e:.4} m");
+        assert!(e < 0.03, "{opt}: tip error {e}");
+        assert!(max_abs(&u1) <= 10.0 + 1e-9 && max_abs(&u2) <= 2.0 + 1e-9);
+        assert!(max_step(&u1) <= 3.0 + 1e-9 && max_step(&u2) <= 0.3 + 1e-9);
+        let out = run_text(&with(config_text("robot-mpc.toml")), 16.0, 1);
+        let (th, ph) = (out.summary.max_abs_rate[0], out.summary.max_abs_rate[1]);
+        eprintln!("{opt} on robot Exp 3: max |θ̇| {th:.4}, max |φ̇| {ph:.4} rad/s");
+        assert!(
+            th <= 0.9 * 1.05 && ph <= 0.9 * 1.05,
+            "{opt}: rates {th}, {ph}"
+        );
+    }
+}
