@@ -203,3 +203,32 @@ fn reconnect_needs_a_board() {
     let line = line_of(&text, "on_fault");
     expect_error(&text, line, "driver.on_fault", "needs a board");
 }
+
+/// `[mpc.ea] adaptation`: the lab job keys α on the cost, the chapter's law is
+/// selectable, and a word that is neither is refused at its key.
+#[test]
+fn the_adaptation_law_is_a_checked_word() {
+    use evompc::config::ControllerSpec;
+    use evompc::mpc::ea::Adaptation;
+    use evompc::mpc::OptimizerSpec;
+    let adaptation = |text: &str| {
+        let ControllerSpec::Mpc(spec) = parse(text).unwrap().controller().clone() else {
+            panic!("the lab job is an MPC")
+        };
+        let OptimizerSpec::Ea(ea) = spec.optimizer else {
+            panic!("the lab job runs the EA")
+        };
+        ea.adaptation
+    };
+    let lab = lab_job();
+    assert_eq!(adaptation(&lab), Adaptation::Cost);
+    let chapter = lab.replace("adaptation = \"cost\"", "adaptation = \"error\"");
+    assert_eq!(adaptation(&chapter), Adaptation::Error);
+    let bad = lab.replace("adaptation = \"cost\"", "adaptation = \"sometimes\"");
+    expect_error(
+        &bad,
+        line_of(&bad, "adaptation"),
+        "mpc.ea.adaptation",
+        "unknown variant",
+    );
+}

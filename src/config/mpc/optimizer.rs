@@ -136,6 +136,7 @@ pub(super) fn ea_settings(c: &Ctx<'_>) -> Result<EaSettings, ConfigError> {
             RandomRegionKind::Adaptive => RandomRegion::Adaptive,
             RandomRegionKind::Full => RandomRegion::Full,
         };
+        s.adaptation = e.adaptation.into();
     }
     s.check_field().map_err(|(field, msg)| {
         // At the key at fault where the file gives it (a default that no longer fits,

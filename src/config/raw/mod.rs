@@ -72,6 +72,10 @@ spelled!(
     }
 );
 spelled!(
+    /// `[mpc.ea] adaptation`.
+    AdaptationKind => crate::mpc::ea::Adaptation { Error, Cost } default Error
+);
+spelled!(
     /// `[daemon] optimizer_policy`.
     RtPolicy => crate::rt::RtPolicy { Fifo, Rr } default Fifo
 );

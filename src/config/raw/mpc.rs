@@ -129,6 +129,9 @@ pub struct RawEa {
     /// Random chromosomes' region.
     #[serde(default)]
     pub random_region: RandomRegionKind,
+    /// What α follows.
+    #[serde(default)]
+    pub adaptation: super::AdaptationKind,
 }
 
 /// `[mpc.grad]`.

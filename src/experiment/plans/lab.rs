@@ -20,7 +20,9 @@ pub(super) fn lab_cfg(h: u32, bounds: bool) -> Edit {
         .set("mpc.interval", i64::from(h))
         .set("mpc.generations", i64::from(h / 2))
         // The daemon's T_c/10 rule (ignored on the virtual clock, but checked).
-        .set("mpc.deadline_margin", 0.1 * 0.04 * f64::from(h));
+        .set("mpc.deadline_margin", 0.1 * 0.04 * f64::from(h))
+        // The chapter's law (eq. 17); the daemon's job keys α on the whole cost.
+        .set("mpc.ea.adaptation", "error");
     if bounds {
         e
     } else {

@@ -23,7 +23,7 @@ mod settings;
 mod tests;
 
 use operators::{batch_size, evaluate};
-pub use settings::{EaSettings, RandomRegion};
+pub use settings::{Adaptation, EaSettings, RandomRegion};
 
 /// The EA and its cache.
 #[derive(Debug, Clone)]
@@ -52,6 +52,8 @@ pub struct Ea {
     /// Genes at the front of each block that are committed (pinned horizon).
     pinned: usize,
     alpha: f64,
+    /// W of [`Adaptation::Cost`]: [`Problem::tracking_weight`].
+    tracking_weight: f64,
     initialised: bool,
 }
 
@@ -84,6 +86,7 @@ impl Ea {
             has_immigrant: false,
             pinned: 0,
             alpha: 1.0,
+            tracking_weight: problem.tracking_weight(),
             initialised: false,
         })
     }

@@ -19,12 +19,16 @@ impl Ea {
         }
     }
 
-    /// α(k) = 1 − exp(−Ē*²/σ) of the current best (eq. 17).
+    /// α(k) = 1 − exp(−e²/σ) of the current best: e = Ē* (eq. 17) or, keyed on the
+    /// cost, J / W ([`Adaptation`]).
     pub(super) fn update_alpha(&mut self) {
         self.alpha = match self.s.sigma {
             None => 1.0,
             Some(sigma) => {
-                let e = self.err[0];
+                let e = match self.s.adaptation {
+                    Adaptation::Error => self.err[0],
+                    Adaptation::Cost => self.cost[0] / self.tracking_weight,
+                };
                 if self.cost[0].is_finite() {
                     1.0 - (-(e * e) / sigma).exp()
                 } else {

@@ -1,5 +1,5 @@
-//! The EA's settings: Table 2's N, D, S, S', p_m, p_c, Δx, σ, and the random region of
-//! the heirs' tails, with the checks a file's values go through.
+//! The EA's settings: Table 2's N, D, S, S', p_m, p_c, Δx, σ, the random region of the
+//! heirs' tails and what α adapts to, with the checks a file's values go through.
 
 /// Where the random chromosomes of each interval are drawn.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -8,6 +8,20 @@ pub enum RandomRegion {
     Adaptive,
     /// Uniformly in 0..=L (leaves the late chattering the chapter's Fig. 5 removes).
     Full,
+}
+
+/// What the mutation range α(k) = 1 − exp(−e²/σ) is keyed on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Adaptation {
+    /// e = Ē*, the best's mean predicted output error (eq. 17, the chapter's law; what
+    /// the reproduction runs). Near a still output α is near 0, also while a state
+    /// penalty dominates the cost.
+    Error,
+    /// e = J / W, the best's whole predicted cost per unit of tracking weight (W = the
+    /// tracking terms' weights times the cost's samples): Ē* where only |e| terms cost,
+    /// plus each penalty's and increment term's share, so that the search opens up again
+    /// while a bound is broken.
+    Cost,
 }
 
 /// The EA's parameters (Tables 2, 8, 11).
@@ -31,6 +45,8 @@ pub struct EaSettings {
     pub sigma: Option<f64>,
     /// Where random chromosomes come from.
     pub random_region: RandomRegion,
+    /// What α(k) follows.
+    pub adaptation: Adaptation,
 }
 
 impl EaSettings {
@@ -46,6 +62,7 @@ impl EaSettings {
             mutation_range: 1000,
             sigma,
             random_region: RandomRegion::Adaptive,
+            adaptation: Adaptation::Error,
         }
     }
 

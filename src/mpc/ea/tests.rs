@@ -269,3 +269,64 @@ fn a_rollout_budget_stops_mid_generation() {
     let by_budget = run(Limits::generations(100).with_max_rollouts(Some(20 + 3 * 18)));
     assert_eq!(by_budget, run(Limits::generations(3)));
 }
+
+/// Keyed on the cost, α opens up while a penalty is broken and the tracked output is
+/// still: the same start gives α ≈ 0 on Ē* (the chapter's law) and α ≈ 1 on J / W.
+#[test]
+fn alpha_keyed_on_the_cost_opens_up_while_a_penalty_is_broken() {
+    use crate::mpc::problem::{Cost, Norm, Output, PenaltyTerm, Reference, TrackTerm};
+    let cost = Cost {
+        track: vec![TrackTerm {
+            output: Output::State(0),
+            reference: Reference::Constant(0.0),
+            weight: 1.0,
+            norm: Norm::Abs,
+            wrap: false,
+        }],
+        // φ (state 1) far past its bound for the whole horizon.
+        penalties: vec![PenaltyTerm {
+            state: 1,
+            bound: 0.5,
+            weight: 1.0,
+        }],
+        ..Cost::default()
+    };
+    let mut p = Problem::new(
+        Box::new(evompc_model::BeamReduced::default()),
+        0.04,
+        0.04,
+        vec![block(None)],
+        cost,
+        None,
+    )
+    .unwrap();
+    let st = Start {
+        x: vec![0.0, 3.0, 0.0, 0.0],
+        ..start(0.0)
+    };
+    let law = |adaptation, p: &mut Problem| {
+        let s = EaSettings {
+            sigma: Some(0.001),
+            adaptation,
+            ..EaSettings::chapter(None)
+        };
+        evaluated(s, p, &st, 3)
+    };
+    let by_error = law(Adaptation::Error, &mut p);
+    let by_cost = law(Adaptation::Cost, &mut p);
+    let w = p.tracking_weight();
+    assert_eq!(w, 9.0, "one unit weight over samples 0..=8");
+    let best = by_cost.population()[..by_cost.genes()].to_vec();
+    let ev = p.rollout(&best, &st, None);
+    assert!(
+        ev.cost / w > 1.0,
+        "the penalty dominates: J/W = {}",
+        ev.cost / w
+    );
+    assert!(
+        by_error.alpha() < 0.5 && by_cost.alpha() > 0.99,
+        "α on Ē* {}, on J/W {}",
+        by_error.alpha(),
+        by_cost.alpha()
+    );
+}
