@@ -342,12 +342,9 @@ fn mppi_and_cem_damp_the_beam_and_keep_the_arms_bounds() {
             out.summary.mean_error
         );
 
-        let out = run_text(&with(config_text("robot-mpc.toml")), 16.0, 1);
-        let (th, ph) = (out.summary.max_abs_rate[0], out.summary.max_abs_rate[1]);
-        eprintln!("{opt} on robot Exp 3: max |θ̇| {th:.4}, max |φ̇| {ph:.4} rad/s");
-        assert!(
-            th <= 0.9 * 1.05 && ph <= 0.9 * 1.05,
-            "{opt}: rates {th}, {ph}"
+        assert_holds_exp3(
+            &run_text(&with(config_text("robot-mpc.toml")), 16.0, 1),
+            opt,
         );
 
         let mbpc = with(config_text("beam-mbpc.toml"));
@@ -391,6 +388,33 @@ fn the_exact_gradient_buys_the_same_steps_for_fewer_rollouts() {
     assert!(total(&exact) < 0.5 * total(&differenced));
 }
 
+/// Robot Exp 2 by `who`: the tip within 3 cm of the rectangle on average, every torque
+/// and torque-rate bound of eq. 29-30 held.
+fn assert_tracks_exp2(out: &Outcome, who: &str) {
+    let (u1, u2) = (column(out, "u1"), column(out, "u2"));
+    let e = out.summary.mean_error;
+    eprintln!("{who} on robot Exp 2: mean tip error {e:.4} m");
+    assert!(e < 0.03, "{who}: tip error {e} m");
+    assert!(
+        max_abs(&u1) <= 10.0 + 1e-9 && max_abs(&u2) <= 2.0 + 1e-9,
+        "{who}"
+    );
+    assert!(
+        max_step(&u1) <= 3.0 + 1e-9 && max_step(&u2) <= 0.3 + 1e-9,
+        "{who}"
+    );
+}
+
+/// Robot Exp 3 by `who`: both joint rates within 5 % of the penalty's bound, 0.9 rad/s.
+fn assert_holds_exp3(out: &Outcome, who: &str) {
+    let (th, ph) = (out.summary.max_abs_rate[0], out.summary.max_abs_rate[1]);
+    eprintln!("{who} on robot Exp 3: max |θ̇| {th:.4}, max |φ̇| {ph:.4} rad/s");
+    assert!(
+        th <= 0.9 * 1.05 && ph <= 0.9 * 1.05,
+        "{who}: rates {th}, {ph}"
+    );
+}
+
 /// The gradient at one and two steps per interval on robot Exp 2, exact and differenced:
 /// it tracks the rectangle inside every torque and rate bound. Each variable's step is
 /// scaled by its own increment range (u1's is ten times u2's); without that the first
@@ -405,12 +429,7 @@ fn the_gradient_tracks_the_arm_with_one_or_two_steps_per_interval() {
                 text.push_str("\n[mpc.grad]\nderivatives = \"differences\"\n");
             }
             let out = run_text(&text, 16.0, 1);
-            let (u1, u2) = (column(&out, "u1"), column(&out, "u2"));
-            let e = out.summary.mean_error;
-            eprintln!("grad ({derivatives}), {k} per T_c, on robot Exp 2: tip error {e:.4} m");
-            assert!(e < 0.03, "{derivatives}, {k} steps: tip error {e} m");
-            assert!(max_abs(&u1) <= 10.0 + 1e-9 && max_abs(&u2) <= 2.0 + 1e-9);
-            assert!(max_step(&u1) <= 3.0 + 1e-9 && max_step(&u2) <= 0.3 + 1e-9);
+            assert_tracks_exp2(&out, &format!("grad ({derivatives}), {k} per T_c"));
         }
     }
 }
@@ -424,18 +443,10 @@ fn the_gradient_and_memetic_optimizers_keep_the_arms_bounds() {
         let with =
             |text: String| text.replace("optimizer = \"ea\"", &format!("optimizer = \"{opt}\""));
         let out = run_text(&with(robot_exp2()), 16.0, 1);
-        let (u1, u2) = (column(&out, "u1"), column(&out, "u2"));
-        let e = out.summary.mean_error;
-        eprintln!("{opt} on robot Exp 2: mean tip error {e:.4} m");
-        assert!(e < 0.03, "{opt}: tip error {e}");
-        assert!(max_abs(&u1) <= 10.0 + 1e-9 && max_abs(&u2) <= 2.0 + 1e-9);
-        assert!(max_step(&u1) <= 3.0 + 1e-9 && max_step(&u2) <= 0.3 + 1e-9);
-        let out = run_text(&with(config_text("robot-mpc.toml")), 16.0, 1);
-        let (th, ph) = (out.summary.max_abs_rate[0], out.summary.max_abs_rate[1]);
-        eprintln!("{opt} on robot Exp 3: max |θ̇| {th:.4}, max |φ̇| {ph:.4} rad/s");
-        assert!(
-            th <= 0.9 * 1.05 && ph <= 0.9 * 1.05,
-            "{opt}: rates {th}, {ph}"
+        assert_tracks_exp2(&out, opt);
+        assert_holds_exp3(
+            &run_text(&with(config_text("robot-mpc.toml")), 16.0, 1),
+            opt,
         );
     }
 }

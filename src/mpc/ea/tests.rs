@@ -274,22 +274,15 @@ fn a_rollout_budget_stops_mid_generation() {
 /// still: the same start gives α ≈ 0 on Ē* (the chapter's law) and α ≈ 1 on J / W.
 #[test]
 fn alpha_keyed_on_the_cost_opens_up_while_a_penalty_is_broken() {
-    use crate::mpc::problem::{Cost, Norm, Output, PenaltyTerm, Reference, TrackTerm};
+    use crate::mpc::problem::{Cost, PenaltyTerm};
     let cost = Cost {
-        track: vec![TrackTerm {
-            output: Output::State(0),
-            reference: Reference::Constant(0.0),
-            weight: 1.0,
-            norm: Norm::Abs,
-            wrap: false,
-        }],
         // φ (state 1) far past its bound for the whole horizon.
         penalties: vec![PenaltyTerm {
             state: 1,
             bound: 0.5,
             weight: 1.0,
         }],
-        ..Cost::default()
+        ..fixture::theta_abs_cost()
     };
     let mut p = Problem::new(
         Box::new(evompc_model::BeamReduced::default()),

@@ -500,9 +500,9 @@ pub(crate) mod fixture {
         }
     }
 
-    /// The problem over `blocks`.
-    pub(crate) fn theta_abs(blocks: Vec<InputBlock>) -> Problem {
-        let cost = Cost {
+    /// J = Σ|θ|.
+    pub(crate) fn theta_abs_cost() -> Cost {
+        Cost {
             track: vec![TrackTerm {
                 output: Output::State(0),
                 reference: Reference::Constant(0.0),
@@ -511,7 +511,12 @@ pub(crate) mod fixture {
                 wrap: false,
             }],
             ..Cost::default()
-        };
+        }
+    }
+
+    /// The problem over `blocks`.
+    pub(crate) fn theta_abs(blocks: Vec<InputBlock>) -> Problem {
+        let cost = theta_abs_cost();
         Problem::new(
             Box::new(BeamReduced::default()),
             0.04,
