@@ -78,12 +78,14 @@ fn daemon_damps_the_beam_in_real_time() {
 fn slow_optimizer_misses_are_logged_counted_and_survived() {
     // Each interval is 80 ms; from t = 1 s on, an optimizer that sleeps 250 ms first is
     // always late. The servo then plays the last plan's 1.28 s tail, then the safe action.
+    // 5 s, not 4: under the whole suite's load the servo skips cycles and the late plans
+    // that still land stretch the tail; at 4 s it ran out once, or not at all.
     let (cfg, log) = beam_config(
         "slow",
         "optimizer_delay = 0.25\noptimizer_delay_after = 1.0",
     );
     let (tel, stats) = (scratch("slow.csv"), scratch("slow.json"));
-    let out = evompc_run(&cfg, "4")
+    let out = evompc_run(&cfg, "5")
         .args(["--telemetry"])
         .arg(&tel)
         .arg("--stats-json")
@@ -125,12 +127,12 @@ fn slow_optimizer_misses_are_logged_counted_and_survived() {
     // The servo never waited: every sample still has its row.
     let (_, rows) = read_rows(&tel);
     assert_rows_on_the_grid(&rows, 0.04, 0.001, &s);
-    assert!((rows.last().unwrap()[0] - 4.0).abs() < 1e-9, "both ends");
+    assert!((rows.last().unwrap()[0] - 5.0).abs() < 1e-9, "both ends");
     // Once the plan is exhausted the reference is held still ("hold"): the last second
     // of φ_d is constant.
     let (header, _) = read_rows(&tel);
     let r = header.iter().position(|h| h == "ref_phi").unwrap();
-    let tail: Vec<f64> = rows[76..].iter().map(|row| row[r]).collect();
+    let tail: Vec<f64> = rows[101..].iter().map(|row| row[r]).collect();
     assert!(
         tail.iter().all(|v| (v - tail[0]).abs() < 1e-12),
         "φ_d held: {tail:?}"
