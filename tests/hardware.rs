@@ -18,12 +18,7 @@ fn options() -> Option<OdriveOptions> {
         eprintln!("SKIPPED: set EVOMPC_TEST_PORT to the board's serial port");
         return None;
     };
-    let ch = |axis| ChannelMap {
-        axis,
-        sign: 1.0,
-        offset: 0.0,
-        gear: 1.0,
-    };
+    let ch = ChannelMap::direct;
     let coordinates = match std::env::var("EVOMPC_TEST_AXES").as_deref() {
         Ok("0") => vec![ch(0)],
         _ => vec![ch(1), ch(0)],

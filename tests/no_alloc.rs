@@ -293,12 +293,7 @@ impl InstantBoard {
 fn the_odrive_cycle_and_safe_stop_do_not_allocate_pipelined_or_across_a_late_reply() {
     use evompc::drivers::odrive::{ChannelMap, OdriveDriver, OdriveOptions};
     use evompc_drivers::{Command, Measurement};
-    let ch = |axis| ChannelMap {
-        axis,
-        sign: 1.0,
-        offset: 0.0,
-        gear: 1.0,
-    };
+    let ch = ChannelMap::direct;
     let opts = OdriveOptions {
         port: "memory".into(),
         baud: 115_200,

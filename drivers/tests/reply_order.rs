@@ -100,15 +100,6 @@ impl Link for Scripted {
     }
 }
 
-fn channel(axis: u8) -> ChannelMap {
-    ChannelMap {
-        axis,
-        sign: 1.0,
-        offset: 0.0,
-        gear: 1.0,
-    }
-}
-
 #[test]
 fn every_reading_is_the_answer_to_its_own_query_or_a_declared_hold() {
     let board = Arc::new(Mutex::new(Board::default()));
@@ -116,8 +107,8 @@ fn every_reading_is_the_answer_to_its_own_query_or_a_declared_hold() {
         port: "scripted".into(),
         baud: 115_200,
         timeout: Duration::from_millis(2),
-        coordinates: vec![channel(1), channel(0)],
-        motor: channel(0),
+        coordinates: vec![ChannelMap::direct(1), ChannelMap::direct(0)],
+        motor: ChannelMap::direct(0),
         watchdog_timeout: 0.1,
         error_poll_period: 0.05,
         tolerated_timeouts: 100,

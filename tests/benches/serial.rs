@@ -26,12 +26,7 @@ fn cycle_with_delay(c: &mut Criterion, name: &str, delay_us: u32) {
     emu.faults
         .reply_delay_us
         .store(delay_us, std::sync::atomic::Ordering::Relaxed);
-    let ch = |axis| ChannelMap {
-        axis,
-        sign: 1.0,
-        offset: 0.0,
-        gear: 1.0,
-    };
+    let ch = ChannelMap::direct;
     let mut d = odrive::open(OdriveOptions {
         port: emu.path.clone(),
         baud: 115_200,

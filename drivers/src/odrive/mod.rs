@@ -82,6 +82,15 @@ pub struct ChannelMap {
 }
 
 impl ChannelMap {
+    /// Board axis `axis` as the joint itself: sign +1, no offset, no gear.
+    pub fn direct(axis: u8) -> Self {
+        ChannelMap {
+            axis,
+            sign: 1.0,
+            offset: 0.0,
+            gear: 1.0,
+        }
+    }
     /// Board turns → joint radians.
     pub fn angle(&self, turns: f64) -> f64 {
         self.sign * TAU * turns / self.gear + self.offset
