@@ -85,7 +85,7 @@ pub(super) fn mpc_spec(
     let realign = realign(&c, servo)?;
     let optimizer = optimizer(&c)?;
     let threads = threads(&c, &optimizer)?;
-    let batch = batch(&c, &blocks)?;
+    let batch = batch(&c)?;
     Ok(MpcSpec {
         model: m.clone(),
         model_substep,
@@ -134,8 +134,8 @@ fn threads(c: &Ctx<'_>, optimizer: &OptimizerSpec) -> Result<usize, ConfigError>
 
 /// `[mpc] batch`: the fast path wherever it exists (every built-in model), unless the
 /// file asks for the scalar one.
-fn batch(c: &Ctx<'_>, blocks: &[InputBlock]) -> Result<bool, ConfigError> {
-    let lanes = crate::mpc::problem::lanes_exist(c.model, blocks.len());
+fn batch(c: &Ctx<'_>) -> Result<bool, ConfigError> {
+    let lanes = crate::mpc::problem::lanes_exist(c.model);
     match &c.mpc.batch {
         None => Ok(lanes),
         Some(b) if *b.get_ref() && !lanes => Err(c.src.at(

@@ -20,12 +20,12 @@ impl Problem {
         for l in 0..LANES {
             // Unused lanes repeat the first chromosome; their results are dropped.
             let src = if l < count { l } else { 0 };
-            for (i, b) in self.blocks.iter().enumerate() {
-                let off = self.offsets[i];
-                for j in off..off + b.horizon {
-                    self.du_lanes[l * g + j] = b.decode(genes[src * g + j]);
-                }
-            }
+            decode_increments(
+                &self.blocks,
+                &self.offsets,
+                &genes[src * g..(src + 1) * g],
+                &mut self.du_lanes[l * g..(l + 1) * g],
+            );
         }
         self.batch_lanes(count, start, out);
     }

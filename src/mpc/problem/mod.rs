@@ -24,15 +24,22 @@ pub use cost::{Cost, IncrementTerm, InputBlock, Norm, Output, PenaltyTerm, Refer
 pub use predictor::InnerPrediction;
 use predictor::{Piece, Predictor};
 
-/// Whether a problem on `model` with `inputs` decision blocks has the batched path: a
-/// built-in model (they all have lanes) with at most [`MAX_LANE_INPUTS`] inputs and
+/// Whether a problem on `model` has the batched path: a built-in model (they all have
+/// lanes, on four states) with at most [`MAX_LANE_INPUTS`] inputs and
 /// [`MAX_LANE_OUTPUTS`] derived outputs. A user's model runs the scalar path.
-pub fn lanes_exist(model: &dyn Model, inputs: usize) -> bool {
+pub fn lanes_exist(model: &dyn Model) -> bool {
     model.builtin().is_some()
-        && inputs <= MAX_LANE_INPUTS
         && model.input_dim() <= MAX_LANE_INPUTS
         && model.output_names().len() <= MAX_LANE_OUTPUTS
-        && model.state_dim() == 4
+}
+
+/// The increments Δu of the chromosome `genes`, block after block, into `du`.
+fn decode_increments(blocks: &[InputBlock], offsets: &[usize], genes: &[i32], du: &mut [f64]) {
+    for (b, &off) in blocks.iter().zip(offsets) {
+        for j in off..off + b.horizon {
+            du[j] = b.decode(genes[j]);
+        }
+    }
 }
 
 /// The result of one rollout.
@@ -259,9 +266,9 @@ impl Problem {
     }
 
     /// Whether rollouts can be batched ([`Problem::rollout_batch`]): [`lanes_exist`] for
-    /// this problem's model and blocks.
+    /// this problem's model (one block per input, checked by [`Problem::new`]).
     pub fn batchable(&self) -> bool {
-        self.pred.batchable() && lanes_exist(self.pred.model.as_ref(), self.blocks.len())
+        lanes_exist(self.pred.model.as_ref())
     }
 
     /// Asks the EA to evaluate in batches of [`LANES`] (`[mpc] batch`); it does where
@@ -404,12 +411,7 @@ impl Problem {
         trace: Option<&mut [f64]>,
     ) -> Evaluation {
         let mut du = std::mem::take(&mut self.du);
-        for (i, b) in self.blocks.iter().enumerate() {
-            let off = self.offsets[i];
-            for j in 0..b.horizon {
-                du[off + j] = b.decode(genes[off + j]);
-            }
-        }
+        decode_increments(&self.blocks, &self.offsets, genes, &mut du);
         let ev = self.rollout_increments(&du, start, trace);
         self.du = du;
         ev

@@ -70,8 +70,23 @@ impl InnerPrediction {
         tau_prev: f64,
         dof: usize,
     ) -> (f64, Piece) {
+        let ch = self.pd[i].channel;
+        self.torque_at(i, sp, x[ch], x[dof + ch], tau_prev)
+    }
+
+    /// [`InnerPrediction::torque`] from the PD channel's position `q` and rate `qd`: the
+    /// arithmetic the scalar path and the lanes share.
+    #[inline(always)]
+    pub(super) fn torque_at(
+        &self,
+        i: usize,
+        sp: f64,
+        q: f64,
+        qd: f64,
+        tau_prev: f64,
+    ) -> (f64, Piece) {
         let pd = &self.pd[i];
-        let raw = pd.kp * (sp - x[pd.channel]) - pd.kd * x[dof + pd.channel];
+        let raw = pd.kp * (sp - q) - pd.kd * qd;
         let stepped = saturate(
             raw,
             tau_prev - self.step_limit[i],
@@ -90,12 +105,6 @@ impl InnerPrediction {
 }
 
 impl Predictor {
-    /// Whether [`Predictor::advance_batch`] can run: a built-in model (four states, at
-    /// most [`MAX_LANE_INPUTS`] inputs), with or without the inner loop.
-    pub(super) fn batchable(&self) -> bool {
-        self.builtin.is_some() && self.model_in.len() <= MAX_LANE_INPUTS
-    }
-
     /// [`Predictor::advance`] on [`LANES`] states at once: `sp[i]` and `tau[i]` are input
     /// `i`'s setpoint and last torque on every lane.
     pub(super) fn advance_batch(&self, x: &mut [Lanes; 4], sp: &[Lanes], tau: &mut [Lanes]) {
@@ -105,15 +114,9 @@ impl Predictor {
         if let Some(inner) = &self.inner {
             let dof = self.model.dof();
             for (i, pd) in inner.pd.iter().enumerate() {
+                let (q, qd) = (&x[pd.channel], &x[dof + pd.channel]);
                 for l in 0..LANES {
-                    let raw =
-                        pd.kp * (sp[i][l] - x[pd.channel][l]) - pd.kd * x[dof + pd.channel][l];
-                    let stepped = saturate(
-                        raw,
-                        tau[i][l] - inner.step_limit[i],
-                        tau[i][l] + inner.step_limit[i],
-                    );
-                    let t = saturate(stepped, -inner.torque_limit[i], inner.torque_limit[i]);
+                    let (t, _) = inner.torque_at(i, sp[i][l], q[l], qd[l], tau[i][l]);
                     tau[i][l] = t;
                     u[i][l] = t;
                 }
@@ -124,7 +127,7 @@ impl Predictor {
             Some(Builtin::BeamReduced(m)) => advance_lanes(m, x, u, steps, h),
             Some(Builtin::Beam(m)) => advance_lanes(m, x, u, steps, h),
             Some(Builtin::Arm(m)) => advance_lanes(m, x, u, steps, h),
-            // Refused by `batchable`.
+            // Refused by `lanes_exist`.
             None => {}
         }
     }
