@@ -204,7 +204,9 @@ impl Ea {
 }
 
 impl Optimizer for Ea {
-    fn retune(&mut self, _cost: &Cost, sigma: Option<f64>) {
+    fn retune(&mut self, cost: &Cost, sigma: Option<f64>) {
+        // A retuned tracking weight moves W.
+        self.tracking_weight = cost.tracking_weight(self.horizon);
         // α(k) follows the new σ from the next generation on (eq. 14).
         self.s.sigma = sigma;
     }

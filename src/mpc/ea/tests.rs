@@ -323,3 +323,31 @@ fn alpha_keyed_on_the_cost_opens_up_while_a_penalty_is_broken() {
         by_cost.alpha()
     );
 }
+
+/// A retuned tracking weight (the console's `mpc.track[i].weight`) moves W, so α keyed
+/// on the cost follows the new J / W, not the file's.
+#[test]
+fn a_retuned_tracking_weight_moves_the_cost_keyed_alpha() {
+    let mut p = problem(vec![block(None)]);
+    let st = start(0.0);
+    let s = EaSettings {
+        sigma: Some(0.01),
+        adaptation: Adaptation::Cost,
+        ..EaSettings::chapter(None)
+    };
+    let mut ea = evaluated(s, &mut p, &st, 3);
+    let mut heavier = fixture::theta_abs_cost();
+    heavier.track[0].weight = 4.0;
+    p.set_cost(&heavier);
+    ea.retune(&heavier, s.sigma);
+    ea.start_interval(&p, &st, 1, 0);
+    ea.solve(&mut p, &st, &Limits::generations(0));
+    let best = ea.population()[..ea.genes()].to_vec();
+    let e = p.rollout(&best, &st, None).cost / p.tracking_weight();
+    let want = 1.0 - (-(e * e) / 0.01).exp();
+    assert!(
+        (ea.alpha() - want).abs() < 1e-12,
+        "α {} against {want} on J / W",
+        ea.alpha()
+    );
+}

@@ -149,3 +149,17 @@ pub struct Cost {
     /// the robot's Σ_{j=1}).
     pub from: usize,
 }
+
+impl Cost {
+    /// W over `horizon` samples: the tracking terms' weights summed over the samples the
+    /// cost counts (`from` to `horizon`); 1 if nothing is tracked.
+    pub fn tracking_weight(&self, horizon: usize) -> f64 {
+        let samples = (horizon + 1).saturating_sub(self.from) as f64;
+        let w: f64 = self.track.iter().map(|t| t.weight).sum::<f64>() * samples;
+        if w > 0.0 {
+            w
+        } else {
+            1.0
+        }
+    }
+}

@@ -250,13 +250,7 @@ impl Problem {
     /// (`cost_from` to N_u), so that J / W is Ē* for a cost of unit-weight |e| terms alone
     /// and grows by each penalty's and increment term's share; 1 if nothing is tracked.
     pub fn tracking_weight(&self) -> f64 {
-        let samples = (self.horizon() + 1).saturating_sub(self.cost.from) as f64;
-        let w: f64 = self.cost.track.iter().map(|t| t.weight).sum::<f64>() * samples;
-        if w > 0.0 {
-            w
-        } else {
-            1.0
-        }
+        self.cost.tracking_weight(self.horizon())
     }
 
     /// Whether [`Problem::gradient`] is exact (reverse mode through the model's
