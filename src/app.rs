@@ -18,7 +18,7 @@ use crate::mpc::planner::Planner;
 use crate::mpc::problem::ProblemError;
 use crate::mpc::receding::{InlineLink, MpcOuter, PlanLink};
 use crate::mpc::threaded::{self, OptimizerSettings, OptimizerSide};
-use crate::outer::{ConstantReference, Free, Outer};
+use crate::outer::{ConstantReference, Excitation, Free, Outer};
 use crate::servo::Servo;
 use crate::task::TaskSpec;
 use crate::telemetry::{Recorder, Schema, TooManyColumns};
@@ -135,6 +135,7 @@ pub fn assemble<E: EventSink>(
         (Some(o), _) => o,
         (None, ControllerSpec::Free) => Box::new(Free),
         (None, ControllerSpec::Pd { reference }) => Box::new(ConstantReference::new(reference)),
+        (None, ControllerSpec::Excitation(spec)) => Box::new(Excitation::new(spec)),
         (None, ControllerSpec::Mpc(spec)) => {
             interval = u64::from(spec.interval);
             let planner = match overrides.optimizer {
@@ -157,7 +158,7 @@ pub fn assemble<E: EventSink>(
             }
         }
     };
-    let recorder = Recorder::new(plant.as_ref(), &cfg.task, &cfg.servo.law, outer.as_ref())?;
+    let recorder = Recorder::new(plant.as_ref(), &cfg.task, &cfg.servo, outer.as_ref())?;
     // Only the wall clock is ever late.
     let recorder = match clock {
         Clock::Monotonic => recorder.with_late_column()?,

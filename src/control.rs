@@ -248,7 +248,9 @@ impl<E: EventSink> ControlLoop<E> {
         let dof = self.recorder.dof();
         for j in from..to {
             let tj = (j * self.ratio) as f64 * self.period;
-            let (row, err) = self.recorder.row(tj, t - tj, x, out, self.outer.as_ref());
+            let (row, err) =
+                self.recorder
+                    .row(tj, t - tj, x, out, &self.servo, self.outer.as_ref());
             self.summary
                 .add(err, &out.command.torque[..self.inputs], &x[dof..2 * dof]);
             self.events.push(Event::Row(row));
@@ -346,6 +348,13 @@ impl<E: EventSink> ControlLoop<E> {
             }
             None => self.servo.tick_after(&self.meas, steps),
         };
+        if let Some((fault, fallbacks)) = self.servo.take_estimator_alarm() {
+            self.events.push(Event::Estimator {
+                t,
+                fault,
+                fallbacks,
+            });
+        }
         if !out.command.torque[..self.inputs]
             .iter()
             .all(|v| v.is_finite())

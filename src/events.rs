@@ -12,6 +12,7 @@ use std::sync::Arc;
 use evompc_drivers::{Command, DriverError};
 
 use crate::outer::Notice;
+use crate::servo::estimator::EstimatorFault;
 use crate::telemetry::Row;
 
 /// Durations of one servo tick's phases (ns).
@@ -97,6 +98,16 @@ pub enum Event {
         attempts: u32,
         /// Seconds without control.
         outage: f64,
+    },
+    /// The state estimator diverged: it restarted from the measurement, and the filters
+    /// stand in for it during its hold-off.
+    Estimator {
+        /// Time of the tick that found it (s).
+        t: f64,
+        /// Why.
+        fault: EstimatorFault,
+        /// Divergences so far in the run.
+        fallbacks: u64,
     },
     /// A serial board's link counters, about once a second and at the end.
     Link(evompc_drivers::LinkCounters),

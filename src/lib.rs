@@ -57,6 +57,8 @@ pub mod events;
 pub mod experiment;
 #[doc(hidden)]
 pub mod figure;
+#[doc(hidden)]
+pub mod identify;
 pub(crate) mod logging;
 pub(crate) mod misses;
 #[doc(hidden)]

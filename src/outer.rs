@@ -1,8 +1,8 @@
 //! The outer controller: what the servo's setpoint is at each T_s sample.
 //!
 //! The servo runs the inner law every T_servo; at each T_s boundary the loop asks the
-//! [`Outer`] controller for the setpoint to hold until the next one. `free` and `pd` are
-//! here; the MPC (`mpc::receding::MpcOuter`) implements the same trait. What a
+//! [`Outer`] controller for the setpoint to hold until the next one. `free`, `pd` and
+//! `excitation` (a random binary signal for `evompc identify`) are here; the MPC (`mpc::receding::MpcOuter`) implements the same trait. What a
 //! controller wants logged it reports as a [`Notice`], which the loop forwards.
 
 use evompc_drivers::{Measurement, MAX_AXES};
@@ -170,6 +170,62 @@ impl ConstantReference {
 
 impl Outer for ConstantReference {
     fn sample(&mut self, _: u64, _: f64, _: &Measurement, _: &Servo) -> Setpoint {
+        Setpoint::Values(self.values)
+    }
+}
+
+/// `[controller] kind = "excitation"`: a pseudo-random binary signal on every input, for
+/// a run to identify a model from.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ExcitationSpec {
+    /// The level the signal steps around: torques, or the PD loops' references.
+    pub offset: Vec<f64>,
+    /// Its amplitude per input (the signal is offset ± amplitude).
+    pub amplitude: Vec<f64>,
+    /// Samples each level is held at least; every hold the sign is drawn afresh.
+    pub hold: u64,
+    /// Seed of the sign sequence (the run's seed).
+    pub seed: u64,
+}
+
+/// A random binary signal: each input's sign is drawn every `hold` samples, from a
+/// generator seeded by the run, so the run is repeatable.
+#[derive(Debug)]
+pub struct Excitation {
+    spec: ExcitationSpec,
+    state: u64,
+    values: [f64; MAX_AXES],
+}
+
+impl Excitation {
+    /// The signal `spec` describes, at its first sample.
+    pub fn new(spec: &ExcitationSpec) -> Self {
+        Excitation {
+            spec: spec.clone(),
+            state: spec.seed ^ 0x9E37_79B9_7F4A_7C15,
+            values: [0.0; MAX_AXES],
+        }
+    }
+
+    /// splitmix64: a new sign bit per input and hold, without allocation.
+    fn next(&mut self) -> u64 {
+        self.state = self.state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.state;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+}
+
+impl Outer for Excitation {
+    fn sample(&mut self, k: u64, _: f64, _: &Measurement, _: &Servo) -> Setpoint {
+        if k % self.spec.hold.max(1) == 0 {
+            for i in 0..self.spec.amplitude.len().min(MAX_AXES) {
+                let sign = if self.next() >> 63 == 1 { 1.0 } else { -1.0 };
+                let offset = self.spec.offset.get(i).copied().unwrap_or(0.0);
+                self.values[i] = offset + sign * self.spec.amplitude[i];
+            }
+        }
         Setpoint::Values(self.values)
     }
 }

@@ -10,7 +10,8 @@ use evompc_model::Model;
 
 use crate::outer::Outer;
 use crate::outputs::RecordFile;
-use crate::servo::{LawSpec, Servo, TickOutput, VelocitySource};
+use crate::servo::estimator::EstimatorSpec;
+use crate::servo::{LawSpec, Servo, ServoSpec, TickOutput, VelocitySource};
 use crate::task::TaskSpec;
 
 /// Most columns a row can carry.
@@ -161,18 +162,22 @@ pub struct Recorder {
     outputs: usize,
     dof: usize,
     pd_loops: usize,
+    estimated: usize,
     late_column: bool,
 }
 
 impl Recorder {
-    /// The recorder for `plant` under the task and inner law, with the outer controller's
-    /// extra columns.
+    /// The recorder for `plant` under the task and the servo's law, with the outer
+    /// controller's extra columns. With an extended Kalman filter the rows also carry its
+    /// estimate (`est_` and the state's name) and the velocity filters' rates (`filt_`),
+    /// so that one run compares both against the plant's true state.
     pub fn new(
         plant: &dyn Model,
         task: &TaskSpec,
-        law: &LawSpec,
+        servo: &ServoSpec,
         outer: &dyn Outer,
     ) -> Result<Self, TooManyColumns> {
+        let law = &servo.law;
         let inputs = plant.input_dim();
         let mut columns: Vec<String> = vec!["t".into()];
         columns.extend(plant.state_names().iter().map(|s| s.to_string()));
@@ -193,8 +198,23 @@ impl Recorder {
             }
             LawSpec::Direct => 0,
         };
+        let estimated = match &servo.estimator {
+            EstimatorSpec::Filters => 0,
+            EstimatorSpec::Ekf(e) => {
+                let m = &e.model.0;
+                columns.extend(m.state_names().iter().map(|n| format!("est_{n}")));
+                let dof = plant.dof();
+                columns.extend(
+                    plant.state_names()[dof..2 * dof]
+                        .iter()
+                        .map(|n| format!("filt_{n}")),
+                );
+                m.state_dim()
+            }
+        };
         columns.extend(outer.columns());
         Ok(Recorder {
+            estimated,
             schema: Schema::new(columns)?,
             outputs: plant.output_names().len().min(2 * MAX_AXES),
             dof: plant.dof(),
@@ -249,6 +269,7 @@ impl Recorder {
         late: f64,
         x: &[f64],
         tick: &TickOutput,
+        servo: &Servo,
         outer: &dyn Outer,
     ) -> (Row, f64) {
         let mut y = [0.0; 2 * MAX_AXES];
@@ -268,6 +289,13 @@ impl Recorder {
         tick.reference[..self.pd_loops]
             .iter()
             .for_each(|v| row.push(*v));
+        if let (Some(e), true) = (servo.ekf(), self.estimated > 0) {
+            e.estimate().iter().for_each(|v| row.push(*v));
+            let dof = self.dof.min(MAX_AXES);
+            servo.filtered_rates()[..dof]
+                .iter()
+                .for_each(|v| row.push(*v));
+        }
         outer.values(&mut |v| row.push(v));
         if self.late_column {
             row.push(late);

@@ -129,6 +129,18 @@ impl Clone for Box<dyn Model> {
     }
 }
 
+/// A model as a configuration holds it: a box with an equality. Models carry none of
+/// their own; two are equal when they are the same built-in model by value, or have the
+/// same name (a configuration compares the parameters beside it).
+#[derive(Debug, Clone)]
+pub struct BuiltModel(pub Box<dyn Model>);
+
+impl PartialEq for BuiltModel {
+    fn eq(&self, other: &Self) -> bool {
+        self.0.builtin() == other.0.builtin() && self.0.name() == other.0.name()
+    }
+}
+
 /// `e` wrapped to (−π, π]: the error on a periodic state ([`Model::is_periodic`]).
 #[inline]
 pub fn wrap_angle(e: f64) -> f64 {

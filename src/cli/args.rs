@@ -79,6 +79,53 @@ pub enum Command {
     },
     /// Draw a telemetry CSV (from `run` or `sim`) as a PNG: one panel per column against t.
     Plot(PlotArgs),
+    /// Fit parameters of the configuration's model to a logged run (Levenberg–Marquardt,
+    /// multiple shooting): each with its standard error, the residual before and after,
+    /// the fitted TOML snippet and a figure of logged against simulated outputs.
+    Identify(IdentifyArgs),
+}
+
+// The flags of `evompc identify` (its about is the variant's doc comment).
+#[derive(Debug, clap::Args)]
+pub struct IdentifyArgs {
+    /// Configuration file: its [model] (or [plant]) is the model fitted.
+    #[arg(long)]
+    pub config: PathBuf,
+    /// The logged run (a telemetry CSV of `run` or `sim`).
+    #[arg(long)]
+    pub telemetry: PathBuf,
+    /// Parameters to fit, comma-separated: K1 (in [model.params] where the file has a
+    /// [model], else [plant.params]) or plant.params.K1 / model.params.K1.
+    #[arg(long, value_delimiter = ',', required = true)]
+    pub fit: Vec<String>,
+    /// STATE=COLUMN: a model state or input logged under another name (repeatable),
+    /// e.g. phi_dd=setpoint for the reduced beam's input.
+    #[arg(long = "column", value_parser = mapping)]
+    pub columns: Vec<(String, String)>,
+    /// States compared, comma-separated (default: the model's logged coordinates).
+    #[arg(long, value_delimiter = ',')]
+    pub outputs: Vec<String>,
+    /// States fitted as free initial values of each window although logged, e.g. a
+    /// rig's estimated rates (comma-separated).
+    #[arg(long, value_delimiter = ',')]
+    pub free: Vec<String>,
+    /// Samples per shooting window: each starts from the logged state.
+    #[arg(long, default_value_t = 10)]
+    pub window: usize,
+    /// Write the fitted [TABLE.params] snippet here (default: the telemetry's name
+    /// with .fit.toml).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Draw logged against simulated outputs here (PNG).
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
+}
+
+fn mapping(s: &str) -> Result<(String, String), String> {
+    match s.split_once('=') {
+        Some((a, b)) if !a.is_empty() && !b.is_empty() => Ok((a.to_string(), b.to_string())),
+        _ => Err(format!("expected STATE=COLUMN, got \"{s}\"")),
+    }
 }
 
 // The flags of `evompc sim` (its about is the variant's doc comment).

@@ -103,5 +103,6 @@ fn run(cli: Cli, plants: &Registry) -> anyhow::Result<u8> {
         Command::Experiment(a) => experiment::command(a),
         Command::Merge { dirs, out } => experiment::merge(&dirs, out),
         Command::Plot(a) => records::plot(&a.telemetry, &a.out, &a.columns),
+        Command::Identify(a) => records::identify(a, plants),
     }
 }

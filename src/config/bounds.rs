@@ -61,6 +61,19 @@ pub(super) fn check(cfg: &Config, src: &Source<'_>) -> Result<(), ConfigError> {
     check_servo(cfg, src)?;
     match &cfg.controller {
         ControllerSpec::Free => {}
+        ControllerSpec::Excitation(e) => {
+            for (i, (o, a)) in e.offset.iter().zip(&e.amplitude).enumerate() {
+                let extreme = o.abs() + a;
+                if !within(extreme, MAX_MAGNITUDE) {
+                    return Err(src.key(
+                        &format!("controller.amplitude[{i}]"),
+                        format!(
+                            "the signal reaches {extreme}; it must stay within ±{MAX_MAGNITUDE:e}"
+                        ),
+                    ));
+                }
+            }
+        }
         ControllerSpec::Pd { reference } => {
             let plant = cfg.plant.build();
             let loops = match &cfg.servo.law {

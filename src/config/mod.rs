@@ -10,6 +10,7 @@ mod bounds;
 pub mod console;
 mod daemon;
 mod driver;
+mod estimator;
 mod mpc;
 mod params;
 mod plant;
@@ -27,6 +28,10 @@ pub use daemon::{
     STALL_STOP_DEFAULT,
 };
 use driver::driver_spec;
+pub use estimator::{
+    GATE_DEFAULT, GATE_TICKS_DEFAULT, HOLDOFF_DEFAULT, MAX_VARIANCE_DEFAULT,
+    MEASUREMENT_NOISE_DEFAULT, PROCESS_NOISE_DEFAULT,
+};
 pub use params::Params;
 use plant::plant_spec;
 use servo::servo_spec;
@@ -49,17 +54,7 @@ use crate::servo::{FilterSpec, LawSpec, PdSpec, ServoSpec, VelocitySource};
 use crate::task::TaskSpec;
 use evompc_drivers::{Board, DriverSpec, SimSpec};
 
-/// The model a [`PlantSpec`] built through the registry. Models carry no equality of their
-/// own: two are equal when they are the same built-in model by value, or have the same
-/// name (the parameters are compared beside it, in [`PlantSpec::parameters`]).
-#[derive(Debug, Clone)]
-pub struct BuiltModel(pub Box<dyn Model>);
-
-impl PartialEq for BuiltModel {
-    fn eq(&self, other: &Self) -> bool {
-        self.0.builtin() == other.0.builtin() && self.0.name() == other.0.name()
-    }
-}
+pub use evompc_model::BuiltModel;
 
 /// The prediction or simulated plant, fully specified.
 #[derive(Debug, Clone, PartialEq)]
@@ -116,6 +111,8 @@ pub enum ControllerSpec {
     },
     /// The evolutionary MPC.
     Mpc(Box<MpcSpec>),
+    /// A random binary signal on the inputs (runs to identify a model from).
+    Excitation(crate::outer::ExcitationSpec),
 }
 
 /// A validated configuration.
@@ -344,7 +341,15 @@ impl Config {
             .transpose()?;
         let plant_model = plant.build();
         let timing = timing_spec(&raw, src)?;
-        let servo = servo_spec(&raw, src, plant_model.as_ref(), timing.servo_period)?;
+        let mut servo = servo_spec(&raw, src, plant_model.as_ref(), timing.servo_period)?;
+        servo.estimator = estimator::estimator_spec(
+            &raw,
+            src,
+            &plant,
+            model.as_ref(),
+            &servo,
+            timing.servo_period,
+        )?;
         // Validated whatever the controller: a `[daemon]` key is wrong or right on its own.
         let health = plan_health(&raw, src, &servo)?;
         let controller =
@@ -494,6 +499,7 @@ fn controller_spec(
         ControllerKind::Pd => ControllerSpec::Pd {
             reference: pd_reference(raw, src, servo)?,
         },
+        ControllerKind::Excitation => excitation_spec(raw, src, plant, servo, timing)?,
         ControllerKind::Mpc => {
             let mut spec = mpc::mpc_spec(
                 raw,
@@ -509,6 +515,70 @@ fn controller_spec(
             ControllerSpec::Mpc(Box::new(spec))
         }
     })
+}
+
+/// `kind = "excitation"`: amplitudes per input, the level, the hold in samples.
+fn excitation_spec(
+    raw: &RawConfig,
+    src: &Source<'_>,
+    plant: &PlantSpec,
+    servo: &ServoSpec,
+    timing: &Timing,
+) -> Result<ControllerSpec, ConfigError> {
+    let c = &raw.controller;
+    let inputs = plant.build().input_dim();
+    let Some(amplitude) = &c.amplitude else {
+        return Err(src.at(
+            &c.kind,
+            "controller.amplitude",
+            format!("\"excitation\" needs amplitude = [...], one per input ({inputs})"),
+        ));
+    };
+    if amplitude.get_ref().len() != inputs {
+        return Err(src.at(
+            amplitude,
+            "controller.amplitude",
+            format!(
+                "needs {inputs} entries, one per input, got {}",
+                amplitude.get_ref().len()
+            ),
+        ));
+    }
+    let offset = match (&c.reference, &servo.law) {
+        (None, _) => vec![0.0; inputs],
+        (Some(r), _) if r.get_ref().len() == inputs => r.get_ref().iter().map(|v| v.0).collect(),
+        (Some(r), _) => {
+            return Err(src.at(
+                r,
+                "controller.reference",
+                format!(
+                    "needs {inputs} entries, one per input, got {}",
+                    r.get_ref().len()
+                ),
+            ))
+        }
+    };
+    let ts = timing.sample_period();
+    let hold = match &c.hold {
+        None => 5,
+        Some(h) => {
+            let n = h.get_ref().0 / ts;
+            if (n - n.round()).abs() > 1e-6 || n.round() < 1.0 {
+                return Err(src.at(
+                    h,
+                    "controller.hold",
+                    format!("must be a multiple of T_s = {ts} s, got {}", h.get_ref().0),
+                ));
+            }
+            n.round() as u64
+        }
+    };
+    Ok(ControllerSpec::Excitation(crate::outer::ExcitationSpec {
+        offset,
+        amplitude: amplitude.get_ref().iter().map(|a| a.0).collect(),
+        hold,
+        seed: raw.run.seed.unwrap_or(1),
+    }))
 }
 
 /// `[controller] reference` of `kind = "pd"`: one constant per PD loop.

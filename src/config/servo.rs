@@ -18,6 +18,7 @@ pub(super) fn servo_spec(
         velocity,
         torque_limit,
         rate_limit,
+        estimator: crate::servo::estimator::EstimatorSpec::Filters,
     })
 }
 

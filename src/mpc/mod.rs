@@ -135,6 +135,9 @@ pub enum RealignSource {
     Filter,
     /// The servo's commanded reference r or ṙ of the PD loop on that coordinate.
     Reference,
+    /// The state estimator's state of this index (the state of the same name): the
+    /// measured position or the filter's rate while it has no trusted estimate.
+    Estimator(usize),
 }
 
 /// What the servo does when no plan covers the current sample.

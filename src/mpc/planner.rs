@@ -108,6 +108,11 @@ pub fn realign(spec: &MpcSpec, meas: &Measurement, servo: &Servo, x: &mut [f64])
             (RealignSource::Measured, false) => meas.pos[coord],
             (RealignSource::Measured, true) => servo.rate(meas, coord, VelocitySource::Measured),
             (RealignSource::Filter, _) => servo.filtered_rates()[coord],
+            (RealignSource::Estimator(i), rate) => match (servo.estimate(*i), rate) {
+                (Some(v), _) => v,
+                (None, true) => servo.filtered_rates()[coord],
+                (None, false) => meas.pos[coord],
+            },
             (RealignSource::Reference, rate) => {
                 let (r, r_dot) = servo.reference_of_channel(coord);
                 if rate {

@@ -2,10 +2,17 @@
 //! the outer controller (zero-order hold per T_s), the inner law, then amplitude and rate
 //! saturation.
 //!
+//! Beside the filters, where `[estimator]` asks for one, an extended Kalman filter
+//! ([`estimator`]) estimates the state at the same rate.
+//!
 //! Invariant: after [`Servo::new`] a [`Servo::tick`] never allocates, blocks, or does I/O;
 //! it is the real-time hot path of the daemon and the same code the simulator runs.
 
+pub mod estimator;
+
 use evompc_drivers::{Command, Measurement, MAX_AXES};
+
+use estimator::{Ekf, EstimatorFault, EstimatorSpec};
 
 /// Where a loop's rate comes from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -14,6 +21,9 @@ pub enum VelocitySource {
     Measured,
     /// The dirty-derivative filter of eq. 26-27 on the measured position.
     Filter,
+    /// The state estimator (`[estimator]`): the extended Kalman filter's rate, the
+    /// filter's before it has one and while it recovers from a divergence.
+    Estimator,
 }
 
 /// One inner PD loop, on actuator `i` for the `i`-th entry.
@@ -75,6 +85,8 @@ pub struct ServoSpec {
     pub torque_limit: Vec<Option<f64>>,
     /// |du_i/dt| bounds (N·m/s), one per actuator.
     pub rate_limit: Vec<Option<f64>>,
+    /// The state estimator beside the filters.
+    pub estimator: EstimatorSpec,
 }
 
 /// The dirty-derivative filter v(k) = a·v(k−1) + b·(x(k) − x(k−1)) on every coordinate.
@@ -184,6 +196,7 @@ pub struct Servo {
     law: LawSpec,
     mode: ReferenceMode,
     filter: VelocityFilter,
+    ekf: Option<Ekf>,
     torque_limit: [f64; MAX_AXES],
     rate_limit: [f64; MAX_AXES],
     setpoint: Setpoint,
@@ -210,6 +223,10 @@ impl Servo {
             law: spec.law.clone(),
             mode,
             filter: VelocityFilter::new(spec.filter, period),
+            ekf: match &spec.estimator {
+                EstimatorSpec::Filters => None,
+                EstimatorSpec::Ekf(e) => Some(Ekf::new(e, e.model.0.dof())),
+            },
             torque_limit: lim(&spec.torque_limit),
             rate_limit: lim(&spec.rate_limit),
             setpoint: Setpoint::Off,
@@ -226,6 +243,9 @@ impl Servo {
     pub fn reset_filter(&mut self) {
         self.filter.primed = false;
         self.filter.v = [0.0; MAX_AXES];
+        if let Some(e) = self.ekf.as_mut() {
+            e.reset();
+        }
     }
 
     /// Sets the setpoint held from the next tick on (the zero-order hold of the outer loop).
@@ -275,11 +295,31 @@ impl Servo {
         self.period
     }
 
+    /// The extended Kalman filter, where `[estimator] kind = "ekf"`.
+    pub fn ekf(&self) -> Option<&Ekf> {
+        self.ekf.as_ref()
+    }
+
+    /// The estimator's state `i` where it has a trusted one (see [`Ekf::state`]).
+    pub fn estimate(&self, i: usize) -> Option<f64> {
+        self.ekf.as_ref().and_then(|e| e.state(i))
+    }
+
+    /// The estimator's divergence found since the last call, with the count so far.
+    pub fn take_estimator_alarm(&mut self) -> Option<(EstimatorFault, u64)> {
+        let e = self.ekf.as_mut()?;
+        e.take_alarm().map(|f| (f, e.fallbacks()))
+    }
+
     /// A coordinate's rate from the configured source; the filter stands in where the
     /// driver provides no rates of its own.
     pub fn rate(&self, meas: &Measurement, channel: usize, source: VelocitySource) -> f64 {
         match source {
             VelocitySource::Measured if meas.vel_valid => meas.vel[channel],
+            VelocitySource::Estimator => match self.ekf.as_ref().and_then(|e| e.rate(channel)) {
+                Some(v) => v,
+                None => self.filter.rates()[channel],
+            },
             _ => self.filter.rates()[channel],
         }
     }
@@ -298,6 +338,10 @@ impl Servo {
         let dof = meas.dof.min(MAX_AXES);
         self.filter.update_after(&meas.pos[..dof], steps);
         let n = self.inputs;
+        if let Some(e) = self.ekf.as_mut() {
+            // The command of the last tick is the one that was in force since it.
+            e.step(meas, &self.last_u[..n], self.filter.rates(), dt);
+        }
         if steps > 1 && self.mode == ReferenceMode::Acceleration {
             // The skipped periods ran under the previous acceleration (zero-order hold).
             let t = self.period * f64::from(steps - 1);
@@ -404,6 +448,16 @@ impl Servo {
         let dof = meas.dof.min(MAX_AXES);
         self.filter.update_after(&meas.pos[..dof], steps.max(1));
         let n = self.inputs;
+        if let Some(e) = self.ekf.as_mut() {
+            // Nothing is propagated across the gap: the estimate restarts from this reading.
+            e.reset();
+            e.step(
+                meas,
+                &[0.0; MAX_AXES][..n],
+                self.filter.rates(),
+                self.period,
+            );
+        }
         if let LawSpec::Pd(loops) = &self.law {
             for (i, pd) in loops.iter().enumerate().take(n) {
                 self.r[i] = meas.pos[pd.channel];

@@ -10,6 +10,7 @@ fn spec(law: LawSpec, torque: Option<f64>, rate: Option<f64>) -> ServoSpec {
         velocity: VelocitySource::Filter,
         torque_limit: vec![torque],
         rate_limit: vec![rate],
+        estimator: estimator::EstimatorSpec::Filters,
     }
 }
 

@@ -232,3 +232,30 @@ fn the_adaptation_law_is_a_checked_word() {
         "unknown variant",
     );
 }
+
+#[test]
+fn estimator_settings_need_the_ekf_and_name_real_states() {
+    let filters = format!("{GOOD}\n[estimator]\nkind = \"filters\"\ngate = 20.0\n");
+    expect_error(&filters, 23, "estimator.gate", "needs kind = \"ekf\"");
+    let unknown =
+        format!("{GOOD}\n[estimator]\nkind = \"ekf\"\nprocess_noise = {{ theta_ddot = 1.0 }}\n");
+    expect_error(
+        &unknown,
+        23,
+        "estimator.process_noise.theta_ddot",
+        "use one of theta, phi, theta_dot, phi_dot",
+    );
+    let rate =
+        format!("{GOOD}\n[estimator]\nkind = \"ekf\"\nmeasurement_noise = {{ phi_dot = 1e-6 }}\n");
+    expect_error(
+        &rate,
+        23,
+        "estimator.measurement_noise.phi_dot",
+        "use one of theta, phi",
+    );
+    let model = format!("{GOOD}\n[estimator]\nkind = \"ekf\"\nmodel = \"model\"\n");
+    expect_error(&model, 23, "estimator.model", "needs a [model] table");
+    let ok = format!("{GOOD}\n[estimator]\nkind = \"ekf\"\n")
+        .replace("kd = 0.6", "kd = 0.6\nvelocity = \"estimator\"");
+    parse(&ok).unwrap();
+}

@@ -34,6 +34,7 @@ const LAYERS: &[(&str, &[&str])] = &[
             "logging",
             "misses",
             "plot",
+            "identify",
         ],
     ),
     ("cli", &["cli", "App"]),

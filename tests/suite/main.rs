@@ -18,6 +18,7 @@ mod daemon;
 mod deadline;
 mod experiment;
 mod gradient;
+mod identify;
 mod layering;
 mod mpc_closed_loop;
 mod odrive;

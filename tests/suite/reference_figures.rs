@@ -102,7 +102,7 @@ fn mpc_figures_are_unchanged_to_the_printed_digit() {
             "0.03924",
             &["1.54033", "0.58867"],
         ),
-        ("config/beam.toml", 10.0, "0.04497", "0.10000", &["0.06412"]),
+        ("config/beam.toml", 10.0, "0.04281", "0.10000", &["0.07084"]),
     ];
     for (config, duration, mean, max, mean_u) in cases {
         let s = run(config, duration);

@@ -6,8 +6,8 @@ use evompc_model::Model;
 use toml::Spanned;
 
 use super::raw::{
-    DerivativesKind, HorizonKind, NormKind, OptimizerKind, RandomRegionKind, RawConfig, RawMpc,
-    RawReference, SetpointKind,
+    self, DerivativesKind, HorizonKind, NormKind, OptimizerKind, RandomRegionKind, RawConfig,
+    RawMpc, RawReference, SetpointKind,
 };
 use super::source::{ConfigError, Source};
 use crate::mpc::ea::{EaSettings, RandomRegion};
@@ -20,6 +20,7 @@ use crate::mpc::problem::{
 };
 use crate::mpc::sampling::{SamplingKind, SamplingSettings};
 use crate::mpc::{MpcSpec, OptimizerSpec, RealignSource};
+use crate::servo::estimator::EstimatorSpec;
 use crate::servo::{LawSpec, ServoSpec, VelocitySource};
 
 mod cost;
@@ -279,6 +280,18 @@ fn realign(c: &Ctx<'_>, servo: &ServoSpec) -> Result<Vec<RealignSource>, ConfigE
         LawSpec::Pd(l) => Some(l),
         LawSpec::Direct => None,
     };
+    // The estimator's state of the same name, where there is an estimator with states.
+    let estimated = |s: usize| -> Option<usize> {
+        match &servo.estimator {
+            EstimatorSpec::Filters => None,
+            EstimatorSpec::Ekf(e) => e.model.0.state_names().iter().position(|n| *n == names[s]),
+        }
+    };
+    let by_estimator = |s: usize| match estimated(s) {
+        Some(i) => RealignSource::Estimator(i),
+        None if s < dof => RealignSource::Measured,
+        None => RealignSource::Filter,
+    };
     let mut realign: Vec<RealignSource> = (0..names.len())
         .map(|s| {
             if s < dof {
@@ -287,13 +300,14 @@ fn realign(c: &Ctx<'_>, servo: &ServoSpec) -> Result<Vec<RealignSource>, ConfigE
                 match servo.velocity {
                     VelocitySource::Measured => RealignSource::Measured,
                     VelocitySource::Filter => RealignSource::Filter,
+                    VelocitySource::Estimator if s < 2 * dof => by_estimator(s),
+                    VelocitySource::Estimator => RealignSource::Filter,
                 }
             }
         })
         .collect();
     if let Some(map) = &mpc.realign {
         for (name, source) in map.get_ref() {
-            let source = RealignSource::from(*source);
             let key = format!("mpc.realign.{name}");
             let s = names.iter().position(|n| n == name).ok_or_else(|| {
                 src.at(
@@ -309,6 +323,25 @@ fn realign(c: &Ctx<'_>, servo: &ServoSpec) -> Result<Vec<RealignSource>, ConfigE
                     "only coordinates and their rates can be realigned",
                 ));
             }
+            let source = match source {
+                raw::RealignSource::Measured => RealignSource::Measured,
+                raw::RealignSource::Filter => RealignSource::Filter,
+                raw::RealignSource::Reference => RealignSource::Reference,
+                raw::RealignSource::Estimator => match (&servo.estimator, estimated(s)) {
+                    (EstimatorSpec::Ekf(e), None) => {
+                        return Err(src.at(
+                            map,
+                            &key,
+                            format!(
+                                "the estimator's model {} has no state \"{name}\"; it has {}",
+                                e.model.0.name(),
+                                e.model.0.state_names().join(", ")
+                            ),
+                        ))
+                    }
+                    _ => by_estimator(s),
+                },
+            };
             if source == RealignSource::Filter && s < dof {
                 return Err(src.at(
                     map,

@@ -51,10 +51,20 @@ spelled!(
     /// `[mpc] feedback`.
     FeedbackKind => crate::mpc::FeedbackKind { Realign, OutputCorrection } default Realign
 );
-spelled!(
-    /// A source in `[mpc] realign`.
-    RealignSource => crate::mpc::RealignSource { Measured, Filter, Reference }
-);
+/// A source in `[mpc] realign` (the estimator's needs the state's index there, so the
+/// conversion is `config::mpc`'s).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RealignSource {
+    /// The driver's position or rate.
+    Measured,
+    /// The velocity filter.
+    Filter,
+    /// The PD's commanded reference.
+    Reference,
+    /// The state estimator.
+    Estimator,
+}
 spelled!(
     /// `[daemon] on_plan_exhausted`.
     ExhaustedAction => crate::mpc::ExhaustedAction { Hold, ZeroTorque } default Hold
@@ -69,6 +79,7 @@ spelled!(
         #[serde(alias = "plant", alias = "board")]
         Measured,
         Filter,
+        Estimator,
     }
 );
 spelled!(
@@ -159,6 +170,57 @@ pub struct RawConfig {
     pub daemon: RawDaemon,
     /// The operator's console (off without the table).
     pub console: Option<Spanned<RawConsole>>,
+    /// The state estimator beside the velocity filters.
+    pub estimator: Option<Spanned<RawEstimator>>,
+}
+
+/// `[estimator] kind`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum EstimatorKind {
+    /// The velocity filters alone.
+    #[default]
+    Filters,
+    /// An extended Kalman filter.
+    Ekf,
+}
+
+/// `[estimator] model`: which of the file's models the filter predicts with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum EstimatorModel {
+    /// `[plant]`: the file's full model of the rig.
+    #[default]
+    Plant,
+    /// `[model]`: the MPC's prediction model.
+    Model,
+}
+
+/// `[estimator]`.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawEstimator {
+    /// Filters or an EKF.
+    #[serde(default)]
+    pub kind: EstimatorKind,
+    /// The model the EKF predicts with.
+    pub model: Option<Spanned<EstimatorModel>>,
+    /// Longest RK4 sub-step of its prediction (s).
+    pub substep: Option<Spanned<Positive>>,
+    /// Process noise spectral density per state name (unit²/s).
+    pub process_noise: Option<Spanned<BTreeMap<String, NonNegative>>>,
+    /// Measurement noise variance per coordinate name (unit²).
+    pub measurement_noise: Option<Spanned<BTreeMap<String, Positive>>>,
+    /// Initial variance per state name (unit²).
+    pub initial_variance: Option<Spanned<BTreeMap<String, Positive>>>,
+    /// Bound on the normalised innovation squared.
+    pub gate: Option<Spanned<Positive>>,
+    /// Consecutive ticks outside the gate that make a divergence.
+    pub gate_ticks: Option<Spanned<u32>>,
+    /// Bound on every variance.
+    pub max_variance: Option<Spanned<Positive>>,
+    /// Seconds the consumers read the filters after a divergence.
+    pub holdoff: Option<Spanned<NonNegative>>,
 }
 
 /// `[console]`: the daemon's live endpoint.
@@ -285,6 +347,8 @@ pub enum ControllerKind {
     Pd,
     /// The evolutionary MPC of `[mpc]`.
     Mpc,
+    /// A random binary signal on the inputs, to identify a model from the run.
+    Excitation,
 }
 
 /// `[controller]`.
@@ -293,8 +357,13 @@ pub enum ControllerKind {
 pub struct RawController {
     /// Which controller.
     pub kind: Spanned<ControllerKind>,
-    /// Constant references of the PD loops (rad), for `kind = "pd"`; default 0.
+    /// Constant references of the PD loops (rad), for `kind = "pd"`; default 0. For
+    /// `kind = "excitation"`, the level the signal steps around.
     pub reference: Option<Spanned<Vec<Finite>>>,
+    /// `kind = "excitation"`: the signal's amplitude per input.
+    pub amplitude: Option<Spanned<Vec<Positive>>>,
+    /// `kind = "excitation"`: the least time a level is held (s), a multiple of T_s.
+    pub hold: Option<Spanned<Positive>>,
 }
 
 /// The control task.

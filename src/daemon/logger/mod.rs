@@ -200,6 +200,19 @@ fn handle(cfg: &LoggerConfig, e: Event, stats: &mut Stats, out: &mut LogFiles) {
             out.record(&json!({"t": t, "kind": "stall", "gap_s": gap_s, "stopped": stopped}));
         }
         Event::Link(c) => stats.link(c),
+        Event::Estimator {
+            t,
+            fault,
+            fallbacks,
+        } => {
+            stats.estimator_fallbacks = fallbacks;
+            stats.estimator_first.get_or_insert(t);
+            tracing::warn!(
+                "state estimator diverged at t = {t:.3} s ({}; {fallbacks} so far): restarted from the measured state, the velocity filters stand in during its hold-off",
+                fault.describe()
+            );
+            out.record(&json!({"t": t, "kind": "estimator_fallback", "cause": fault.describe(), "count": fallbacks}));
+        }
         Event::Reconnected {
             t,
             attempts,

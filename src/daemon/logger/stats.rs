@@ -53,6 +53,9 @@ pub struct Stats {
     pub(super) stalls: u64,
     pub(super) longest_stall_s: f64,
     pub(super) fallback: Option<(f64, u32, &'static str)>,
+    /// Divergences of the state estimator, and the first one's time (s).
+    pub(super) estimator_fallbacks: u64,
+    pub(super) estimator_first: Option<f64>,
     pub(super) output_error: Option<String>,
     /// The current link's counters, and the sum over links replaced by a reconnect.
     pub(super) link: Option<LinkCounters>,
@@ -85,6 +88,8 @@ impl Stats {
             stalls: 0,
             longest_stall_s: 0.0,
             fallback: None,
+            estimator_fallbacks: 0,
+            estimator_first: None,
             output_error: None,
             link: None,
             link_before: LinkCounters::default(),
@@ -241,6 +246,10 @@ impl Stats {
             "stalls": {
                 "count": self.stalls,
                 "longest_s": (self.stalls > 0).then_some(self.longest_stall_s),
+            },
+            "estimator": {
+                "fallbacks": self.estimator_fallbacks,
+                "first_t": self.estimator_first,
             },
             "driver_faults": self.faults,
             "reconnects": self.reconnects,

@@ -1,0 +1,180 @@
+//! `[estimator]`: the velocity filters alone, or an extended Kalman filter on one of the
+//! file's models, validated into [`EstimatorSpec`] (noise keys resolved to state names,
+//! the model checked against the rig it estimates).
+
+use std::collections::BTreeMap;
+
+use super::raw::{EstimatorKind, EstimatorModel};
+use super::*;
+use crate::servo::estimator::{EkfSpec, EstimatorSpec};
+
+/// Process noise of a rate or an internal state when the file names none (unit²/s): a
+/// white acceleration of this density, what a model within a few per cent of its rig
+/// leaves unexplained.
+pub const PROCESS_NOISE_DEFAULT: f64 = 0.1;
+/// Measurement noise of a position when the file names none (unit²): about 0.3 mrad, an
+/// encoder of 8192 counts per turn with some noise.
+pub const MEASUREMENT_NOISE_DEFAULT: f64 = 1e-7;
+/// Default gate on the normalised innovation squared.
+pub const GATE_DEFAULT: f64 = 50.0;
+/// Default run of ticks outside the gate that is a divergence.
+pub const GATE_TICKS_DEFAULT: u32 = 50;
+/// Default bound on every variance.
+pub const MAX_VARIANCE_DEFAULT: f64 = 1e6;
+/// Default hold-off on the filters after a divergence (s).
+pub const HOLDOFF_DEFAULT: f64 = 0.5;
+
+pub(super) fn estimator_spec(
+    raw: &RawConfig,
+    src: &Source<'_>,
+    plant: &PlantSpec,
+    model: Option<&PlantSpec>,
+    servo: &ServoSpec,
+    servo_period: f64,
+) -> Result<EstimatorSpec, ConfigError> {
+    let Some(table) = &raw.estimator else {
+        return Ok(EstimatorSpec::Filters);
+    };
+    let e = table.get_ref();
+    if e.kind == EstimatorKind::Filters {
+        let ekf_only = [
+            ("model", e.model.is_some()),
+            ("substep", e.substep.is_some()),
+            ("process_noise", e.process_noise.is_some()),
+            ("measurement_noise", e.measurement_noise.is_some()),
+            ("initial_variance", e.initial_variance.is_some()),
+            ("gate", e.gate.is_some()),
+            ("gate_ticks", e.gate_ticks.is_some()),
+            ("max_variance", e.max_variance.is_some()),
+            ("holdoff", e.holdoff.is_some()),
+        ];
+        if let Some((key, _)) = ekf_only.iter().find(|(_, given)| *given) {
+            return Err(src.at(
+                table,
+                &format!("estimator.{key}"),
+                "is a setting of the extended Kalman filter; it needs kind = \"ekf\"",
+            ));
+        }
+        return Ok(EstimatorSpec::Filters);
+    }
+    let which = e.model.as_ref().map(|m| *m.get_ref()).unwrap_or_default();
+    let spec = match which {
+        EstimatorModel::Plant => plant,
+        EstimatorModel::Model => {
+            let Some(m) = model else {
+                return Err(src.at(table, "estimator.model", "\"model\" needs a [model] table"));
+            };
+            if !matches!(servo.law, LawSpec::Direct) {
+                return Err(src.at(
+                    table,
+                    "estimator.model",
+                    "the prediction model's inputs are the outer setpoints, not the commands the EKF is fed, under servo.law = \"pd\"; use model = \"plant\"",
+                ));
+            }
+            m
+        }
+    };
+    let m = spec.build();
+    let rig = plant.build();
+    if m.dof() != rig.dof() || m.input_dim() != rig.input_dim() {
+        return Err(src.at(
+            table,
+            "estimator.model",
+            format!(
+                "the model {} has {} coordinates and {} inputs, the rig {} and {}: the EKF is fed the rig's positions and commands",
+                m.name(),
+                m.dof(),
+                m.input_dim(),
+                rig.dof(),
+                rig.input_dim()
+            ),
+        ));
+    }
+    let names = m.state_names();
+    let dof = m.dof();
+    let per_state = |map: &Option<Spanned<BTreeMap<String, f64>>>,
+                     key: &str,
+                     allowed: &[&str],
+                     default: &dyn Fn(usize) -> f64|
+     -> Result<Vec<f64>, ConfigError> {
+        let mut out: Vec<f64> = (0..allowed.len()).map(default).collect();
+        if let Some(map) = map {
+            for (name, v) in map.get_ref() {
+                let i = allowed.iter().position(|n| n == name).ok_or_else(|| {
+                    src.at(
+                        map,
+                        &format!("estimator.{key}.{name}"),
+                        format!(
+                            "unknown state of {}; use one of {}",
+                            m.name(),
+                            allowed.join(", ")
+                        ),
+                    )
+                })?;
+                out[i] = *v;
+            }
+        }
+        Ok(out)
+    };
+    let unwrap = |m: &Option<Spanned<BTreeMap<String, raw::NonNegative>>>| {
+        m.as_ref().map(|s| {
+            Spanned::new(
+                s.span(),
+                s.get_ref().iter().map(|(k, v)| (k.clone(), v.0)).collect(),
+            )
+        })
+    };
+    let unwrap_pos = |m: &Option<Spanned<BTreeMap<String, raw::Positive>>>| {
+        m.as_ref().map(|s| {
+            Spanned::new(
+                s.span(),
+                s.get_ref().iter().map(|(k, v)| (k.clone(), v.0)).collect(),
+            )
+        })
+    };
+    let process_noise = per_state(&unwrap(&e.process_noise), "process_noise", names, &|i| {
+        if i < dof {
+            0.0
+        } else {
+            PROCESS_NOISE_DEFAULT
+        }
+    })?;
+    let measurement_noise = per_state(
+        &unwrap_pos(&e.measurement_noise),
+        "measurement_noise",
+        &names[..dof],
+        &|_| MEASUREMENT_NOISE_DEFAULT,
+    )?;
+    let initial_variance = per_state(
+        &unwrap_pos(&e.initial_variance),
+        "initial_variance",
+        names,
+        &|i| if i < dof { measurement_noise[i] } else { 1.0 },
+    )?;
+    let substep = match &e.substep {
+        Some(s) => s.get_ref().0,
+        None => spec.substep,
+    }
+    .min(servo_period);
+    let holdoff = e
+        .holdoff
+        .as_ref()
+        .map_or(HOLDOFF_DEFAULT, |h| h.get_ref().0);
+    Ok(EstimatorSpec::Ekf(EkfSpec {
+        model: BuiltModel(m),
+        substep,
+        process_noise,
+        measurement_noise,
+        initial_variance,
+        gate: e.gate.as_ref().map_or(GATE_DEFAULT, |g| g.get_ref().0),
+        gate_ticks: e
+            .gate_ticks
+            .as_ref()
+            .map_or(GATE_TICKS_DEFAULT, |g| *g.get_ref()),
+        max_variance: e
+            .max_variance
+            .as_ref()
+            .map_or(MAX_VARIANCE_DEFAULT, |g| g.get_ref().0),
+        holdoff_ticks: (holdoff / servo_period).round().min(f64::from(u32::MAX)) as u32,
+    }))
+}

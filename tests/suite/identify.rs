@@ -1,0 +1,188 @@
+//! `evompc identify` recovers known parameters from simulated runs of
+//! config/beam-identify.toml (10 s of a random binary torque): positions alone, exact
+//! and with an encoder's quantisation and noise; and a request that does not fit the
+//! model is refused by name.
+
+use std::path::Path;
+
+use evompc::config::Config;
+use evompc::identify::{identify, IdentifyRequest};
+use evompc::Registry;
+use rand::SeedableRng;
+use rand_distr::{Distribution, Normal};
+
+use crate::common::{evompc, output_ok, read_rows, scratch};
+
+const TRUE: [(&str, f64); 3] = [("K1", 25.3), ("C1d", 0.008), ("C2d", 0.05)];
+
+/// config/beam-identify.toml with other parameters.
+fn free_beam(params: &str) -> String {
+    std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/beam-identify.toml"))
+        .unwrap()
+        .replace(
+            "initial = { theta = 0.1 }",
+            &format!("initial = {{ theta = 0.1 }}\nparams = {{ {params} }}"),
+        )
+}
+
+/// 10 s of the true beam under the excitation, logged by `evompc sim`.
+fn logged_run(name: &str) -> std::path::PathBuf {
+    let cfg = scratch(&format!("{name}-true.toml"));
+    std::fs::write(&cfg, free_beam("K1 = 25.3, C1d = 0.008, C2d = 0.05")).unwrap();
+    let csv = scratch(&format!("{name}.csv"));
+    output_ok(
+        evompc()
+            .args(["sim", "--config"])
+            .arg(&cfg)
+            .args(["--duration", "10", "--telemetry"])
+            .arg(&csv),
+    );
+    csv
+}
+
+/// The fit from a configuration 20-40 % off, with every state of each window's start
+/// fitted (the logged values only a first guess): the positions are compared.
+fn fit(name: &str, csv: &Path, window: usize) -> Vec<(String, f64, f64)> {
+    let text = free_beam("K1 = 20.0, C1d = 0.011, C2d = 0.035");
+    let cfg = Config::parse(&text, Path::new(&format!("{name}.toml"))).unwrap();
+    let req = IdentifyRequest {
+        fit: TRUE.iter().map(|(k, _)| k.to_string()).collect(),
+        columns: vec![],
+        outputs: vec![],
+        free: ["theta", "phi", "theta_dot", "phi_dot"]
+            .map(String::from)
+            .to_vec(),
+        window,
+    };
+    let id = identify(&cfg, &Registry::builtin(), csv, &req).unwrap();
+    assert!(
+        id.rms_after.iter().zip(&id.rms_before).all(|(a, b)| a < b),
+        "the fit did not lower the residual: {:?} -> {:?}",
+        id.rms_before,
+        id.rms_after
+    );
+    for p in &id.parameters {
+        assert!(p.std_error.is_finite() && p.std_error > 0.0, "{p:?}");
+    }
+    id.parameters
+        .iter()
+        .map(|p| (p.name.clone(), p.value, p.std_error))
+        .collect()
+}
+
+/// Each parameter within `tolerance` of the truth, or (`sigmas`) within that many of its
+/// own standard errors where the run does not determine it that well.
+fn assert_within(got: &[(String, f64, f64)], tolerance: f64, sigmas: Option<f64>) {
+    for ((name, v, se), (k, truth)) in got.iter().zip(TRUE) {
+        assert_eq!(name, k);
+        let rel = (v - truth).abs() / truth;
+        let ok = rel <= tolerance || sigmas.is_some_and(|n| (v - truth).abs() <= n * se);
+        assert!(
+            ok,
+            "{name}: {v} ± {se} against {truth} ({:.2} %)",
+            100.0 * rel
+        );
+    }
+}
+
+#[test]
+fn identify_recovers_the_beams_stiffness_and_dampings_from_its_positions() {
+    let csv = logged_run("identify-exact");
+    assert_within(&fit("exact", &csv, 10), 0.02, None);
+}
+
+#[test]
+fn identify_recovers_them_within_five_percent_through_a_noisy_encoder() {
+    let csv = logged_run("identify-noisy");
+    // The positions as an encoder of 8192 counts per turn with 0.2 mrad of noise reads
+    // them; the rates are not trusted anyway.
+    let (header, rows) = read_rows(&csv);
+    let q = std::f64::consts::TAU / 8192.0;
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(7);
+    let noise = Normal::new(0.0, 2e-4).unwrap();
+    let noisy = scratch("identify-noisy-encoder.csv");
+    let mut w = csv::Writer::from_path(&noisy).unwrap();
+    w.write_record(&header).unwrap();
+    for r in rows {
+        let mut r = r;
+        for c in [1, 2] {
+            r[c] = ((r[c] + noise.sample(&mut rng)) / q).round() * q;
+        }
+        w.write_record(r.iter().map(|v| v.to_string())).unwrap();
+    }
+    w.flush().unwrap();
+    drop(w);
+    // The beam's damping decays its swing by a tenth in these 10 s: through this noise
+    // it is known to a few per cent only, and must then lie within three of its
+    // standard errors; the stiffness and the pendulum's damping within 5 %.
+    let got = fit("noisy", &noisy, 100);
+    assert_within(&got, 0.05, Some(3.0));
+    for (name, v, _) in &got {
+        if name != "C1d" {
+            let truth = TRUE.iter().find(|(k, _)| k == name).unwrap().1;
+            assert!((v - truth).abs() <= 0.05 * truth, "{name}: {v}");
+        }
+    }
+}
+
+#[test]
+fn identify_names_what_it_cannot_fit() {
+    let csv = logged_run("identify-refusals");
+    let cfg = Config::parse(&free_beam("K1 = 20.0"), Path::new("identify.toml")).unwrap();
+    let req = |fit: &str, column: Option<(&str, &str)>| IdentifyRequest {
+        fit: vec![fit.into()],
+        columns: column
+            .map(|(a, b)| vec![(a.into(), b.into())])
+            .unwrap_or_default(),
+        outputs: vec![],
+        free: vec![],
+        window: 10,
+    };
+    let err = |r: IdentifyRequest| {
+        identify(&cfg, &Registry::builtin(), &csv, &r)
+            .unwrap_err()
+            .to_string()
+    };
+    let e = err(req("K2", None));
+    assert!(e.contains("has no parameter K2") && e.contains("K1"), "{e}");
+    let e = err(req("model.params.K1", None));
+    assert!(e.contains("no [model]"), "{e}");
+    let e = err(req("K1", Some(("u", "torque"))));
+    assert!(e.contains("no column torque for the input u"), "{e}");
+}
+
+#[test]
+fn identify_writes_the_snippet_and_the_figure_from_the_command_line() {
+    let csv = logged_run("identify-cli");
+    let cfg = scratch("identify-cli-wrong.toml");
+    std::fs::write(&cfg, free_beam("K1 = 22.0")).unwrap();
+    let (out, png) = (
+        scratch("identify-cli.fit.toml"),
+        scratch("identify-cli.png"),
+    );
+    let o = output_ok(
+        evompc()
+            .args(["identify", "--config"])
+            .arg(&cfg)
+            .arg("--telemetry")
+            .arg(&csv)
+            .args(["--fit", "K1", "--out"])
+            .arg(&out)
+            .arg("--plot")
+            .arg(&png),
+    );
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(text.contains("residual RMS of theta"), "{text}");
+    let snippet = std::fs::read_to_string(&out).unwrap();
+    assert!(snippet.contains("[plant.params]"), "{snippet}");
+    let k1: f64 = snippet
+        .lines()
+        .find_map(|l| l.strip_prefix("K1 = "))
+        .and_then(|v| v.split_whitespace().next())
+        .and_then(|v| v.parse().ok())
+        .unwrap();
+    assert!((k1 - 25.3).abs() < 0.01 * 25.3, "{snippet}");
+    // The snippet is valid TOML a configuration can take.
+    toml::from_str::<toml::Table>(&snippet).unwrap();
+    assert!(std::fs::metadata(&png).unwrap().len() > 10_000);
+}
