@@ -59,6 +59,9 @@ pub struct Outcome {
     pub stopped: Option<StopReason>,
     /// What the optimizer spent (all zero without MPC).
     pub plans: PlanTally,
+    /// Divergences of the state estimator (`[estimator] kind = "ekf"`), each a hold-off
+    /// on the filters.
+    pub estimator_fallbacks: u64,
 }
 
 /// The optimizer's work over a run: the unit the chapter's Tables 6 and 13 compare.
@@ -89,10 +92,14 @@ struct InlineSink {
     rows: Option<Vec<Row>>,
     error: Option<TelemetryError>,
     plans: PlanTally,
+    estimator_fallbacks: u64,
 }
 
 impl EventSink for InlineSink {
     fn push(&mut self, e: Event) {
+        if let Event::Estimator { fallbacks, .. } = e {
+            self.estimator_fallbacks = fallbacks;
+        }
         if let Event::Notice(Notice::Plan {
             generations,
             rollouts,
@@ -180,6 +187,7 @@ impl Simulation {
             rows: opts.keep_rows.then(Vec::new),
             error: None,
             plans: PlanTally::default(),
+            estimator_fallbacks: 0,
         };
         let a = app::assemble(&cfg, driver, overrides, sink, Clock::Virtual, planning)?;
         let mut control = a.control;
@@ -204,6 +212,7 @@ impl Simulation {
         }
         let rows = sink.rows.take().unwrap_or_default();
         let plans = sink.plans;
+        let estimator_fallbacks = sink.estimator_fallbacks;
         drop(control);
         if let Some(t) = optimizer {
             // The link was dropped with the loop, which cancels the optimizer.
@@ -215,6 +224,7 @@ impl Simulation {
             rows,
             stopped,
             plans,
+            estimator_fallbacks,
         })
     }
 }

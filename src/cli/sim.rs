@@ -45,6 +45,12 @@ fn run(
         .run(&opts)
         .with_context(|| format!("simulating {}", config.display()))?;
     print_summary(&cfg, &outcome.summary)?;
+    if outcome.estimator_fallbacks > 0 {
+        outln!(
+            "estimator: diverged {} time(s); the velocity filters stood in for each hold-off",
+            outcome.estimator_fallbacks
+        );
+    }
     if let Some(p) = opts.telemetry.as_ref().or(cfg.telemetry.as_ref()) {
         outln!("telemetry: {}", p.display());
     }

@@ -16,6 +16,7 @@ mod console;
 mod custom_plant;
 mod daemon;
 mod deadline;
+mod estimator;
 mod experiment;
 mod gradient;
 mod identify;
