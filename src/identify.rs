@@ -291,59 +291,77 @@ impl Setup<'_> {
         spec.ok_or_else(|| IdentifyError::Invalid(format!("no [{}] table", self.table)))
     }
 
-    /// Simulated outputs at every sample of every window (the window's first sample is
-    /// its logged start), for parameters `p` and free initial values `free`.
+    /// Simulated outputs at every sample after the first, each window simulated from its
+    /// start, for parameters `p` and free initial values `free`.
     fn simulate(&self, spec: &PlantSpec, free: &[f64]) -> Vec<Vec<f64>> {
         let model = spec.build();
-        let n = model.state_dim();
-        let mut rk = Rk4::for_model(model.as_ref());
         let mut out = vec![vec![f64::NAN; self.log_t.len()]; self.outputs.len()];
-        let mut x = vec![0.0; n];
-        let mut u = vec![0.0; model.input_dim()];
-        for (w, &k0) in self.starts.iter().enumerate() {
-            for (s, col) in self.states.iter().enumerate() {
-                if let Some(c) = col {
-                    x[s] = c[k0];
-                }
-            }
-            for (j, &s) in self.free.iter().enumerate() {
-                x[s] = free[w * self.free.len() + j];
-            }
-            let end = (k0 + self.window).min(self.log_t.len() - 1);
-            for (o, &s) in self.outputs.iter().enumerate() {
-                out[o][k0] = x[s];
-            }
-            for k in k0..end {
-                for (i, c) in self.inputs.iter().enumerate() {
-                    u[i] = c[k];
-                }
-                let dt = self.log_t[k + 1] - self.log_t[k];
-                let steps = (dt / spec.substep).ceil().max(1.0);
-                for _ in 0..steps as usize {
-                    rk.step(model.as_ref(), &mut x, &u, dt / steps);
-                }
-                for (o, &s) in self.outputs.iter().enumerate() {
-                    out[o][k + 1] = x[s];
-                }
-            }
+        for w in 0..self.starts.len() {
+            self.run_window(model.as_ref(), spec.substep, free, w, &mut out);
         }
         out
     }
 
-    /// Scaled residuals of the simulated outputs, window starts left out.
+    /// The last sample of window `w` (inclusive).
+    fn window_end(&self, w: usize) -> usize {
+        (self.starts[w] + self.window).min(self.log_t.len() - 1)
+    }
+
+    /// Window `w` simulated from its start into `out` (its samples after the start).
+    fn run_window(
+        &self,
+        model: &dyn evompc_model::Model,
+        substep: f64,
+        free: &[f64],
+        w: usize,
+        out: &mut [Vec<f64>],
+    ) {
+        let mut rk = Rk4::for_model(model);
+        let mut x = vec![0.0; model.state_dim()];
+        let mut u = vec![0.0; model.input_dim()];
+        let k0 = self.starts[w];
+        for (s, col) in self.states.iter().enumerate() {
+            if let Some(c) = col {
+                x[s] = c[k0];
+            }
+        }
+        for (j, &s) in self.free.iter().enumerate() {
+            x[s] = free[w * self.free.len() + j];
+        }
+        // The start is not written: it is the previous window's last sample, whose
+        // simulated value is compared there.
+        for k in k0..self.window_end(w) {
+            for (i, c) in self.inputs.iter().enumerate() {
+                u[i] = c[k];
+            }
+            let dt = self.log_t[k + 1] - self.log_t[k];
+            let steps = (dt / substep).ceil().max(1.0);
+            for _ in 0..steps as usize {
+                rk.step(model, &mut x, &u, dt / steps);
+            }
+            for (o, &s) in self.outputs.iter().enumerate() {
+                out[o][k + 1] = x[s];
+            }
+        }
+    }
+
+    /// Scaled residuals of window `w`'s simulated outputs (its start left out).
+    fn window_residuals(&self, sim: &[Vec<f64>], w: usize, r: &mut Vec<f64>) {
+        for k in self.starts[w] + 1..=self.window_end(w) {
+            for (o, &s) in self.outputs.iter().enumerate() {
+                let logged = self.states[s].as_ref().map_or(f64::NAN, |c| c[k]);
+                let e = sim[o][k] - logged;
+                let e = if self.periodic[s] { wrap_angle(e) } else { e };
+                r.push(e / self.spread[o]);
+            }
+        }
+    }
+
+    /// Scaled residuals of every window, in window order.
     fn residuals(&self, sim: &[Vec<f64>]) -> Vec<f64> {
         let mut r = Vec::new();
-        for (w, &k0) in self.starts.iter().enumerate() {
-            let _ = w;
-            let end = (k0 + self.window).min(self.log_t.len() - 1);
-            for k in k0 + 1..=end {
-                for (o, &s) in self.outputs.iter().enumerate() {
-                    let logged = self.states[s].as_ref().map_or(f64::NAN, |c| c[k]);
-                    let e = sim[o][k] - logged;
-                    let e = if self.periodic[s] { wrap_angle(e) } else { e };
-                    r.push(e / self.spread[o]);
-                }
-            }
+        for w in 0..self.starts.len() {
+            self.window_residuals(sim, w, &mut r);
         }
         r
     }
@@ -433,11 +451,14 @@ impl LeastSquaresProblem<f64, Dyn, Dyn> for Problem<'_> {
     }
 }
 
-/// Forward differences of the residuals in every decision variable.
+/// Forward differences of the residuals in every decision variable. A window's free
+/// initial values move only that window's residuals, so their columns are differenced
+/// on that window alone (a long run has many windows).
 fn jacobian(setup: &Setup<'_>, z: &[f64], r0: &[f64]) -> Option<DMatrix<f64>> {
     let mut j = DMatrix::zeros(r0.len(), z.len());
     let mut zp = z.to_vec();
-    for c in 0..z.len() {
+    let np = setup.parameters();
+    for c in 0..np {
         let h = 1e-6 * z[c].abs().max(1e-3);
         zp[c] = z[c] + h;
         let r = setup.eval_or_bad(&zp, r0.len());
@@ -445,6 +466,32 @@ fn jacobian(setup: &Setup<'_>, z: &[f64], r0: &[f64]) -> Option<DMatrix<f64>> {
         for (i, (a, b)) in r.iter().zip(r0).enumerate() {
             j[(i, c)] = (a - b) / h;
         }
+    }
+    if setup.free.is_empty() {
+        return Some(j);
+    }
+    let (p, mut free) = setup.split(z);
+    let spec = setup.model(&p).ok()?;
+    let model = spec.build();
+    let mut sim = vec![vec![f64::NAN; setup.log_t.len()]; setup.outputs.len()];
+    let mut row = 0;
+    let mut r = Vec::new();
+    for w in 0..setup.starts.len() {
+        let rows = (setup.window_end(w) - setup.starts[w]) * setup.outputs.len();
+        for f in 0..setup.free.len() {
+            let c = w * setup.free.len() + f;
+            let h = 1e-6 * free[c].abs().max(1e-3);
+            let keep = free[c];
+            free[c] = keep + h;
+            setup.run_window(model.as_ref(), spec.substep, &free, w, &mut sim);
+            free[c] = keep;
+            r.clear();
+            setup.window_residuals(&sim, w, &mut r);
+            for (i, v) in r.iter().enumerate() {
+                j[(row + i, np + c)] = (v - r0[row + i]) / h;
+            }
+        }
+        row += rows;
     }
     Some(j)
 }

@@ -170,17 +170,22 @@ fn run_counted(
 
 #[test]
 fn servo_loop_does_not_allocate_with_the_mpc_across_a_fault_and_a_reconnect() {
-    // 3 s at 1 ms: 37 intervals, plans received, swapped in and played; the link is lost
-    // at 1.5 s and comes back.
-    let c = run_counted("beam.toml", 3.0, false, Some(1.5));
-    assert_eq!(c.reason, StopReason::Duration);
-    assert_eq!(c.allocations, 0, "allocations or frees on the servo thread");
-    assert!(
-        c.seen.plans_accepted > 10,
-        "the plan hand-over was exercised ({} plans)",
-        c.seen.plans_accepted
-    );
-    assert_eq!((c.seen.faults, c.seen.reconnects), (1, 1));
+    // 3 s at 1 ms: 37 or 75 intervals, plans received, swapped in and played; the link is
+    // lost at 1.5 s and comes back. The default job steps an EKF every tick.
+    for name in ["beam.toml", "beam-lab.toml"] {
+        let c = run_counted(name, 3.0, false, Some(1.5));
+        assert_eq!(c.reason, StopReason::Duration, "{name}");
+        assert_eq!(
+            c.allocations, 0,
+            "{name}: allocations or frees on the servo thread"
+        );
+        assert!(
+            c.seen.plans_accepted > 10,
+            "{name}: the plan hand-over was exercised ({} plans)",
+            c.seen.plans_accepted
+        );
+        assert_eq!((c.seen.faults, c.seen.reconnects), (1, 1), "{name}");
+    }
 }
 
 #[test]
@@ -345,6 +350,7 @@ fn the_optimizers_do_not_allocate_over_a_hundred_generations() {
         "beam-shaper.toml",
         "robot-mpc.toml",
         "beam.toml",
+        "beam-lab.toml",
     ] {
         for (optimizer, batch) in [
             ("ea", false),
@@ -417,6 +423,7 @@ fn the_exact_gradient_does_not_allocate() {
         "beam-shaper.toml",
         "robot-mpc.toml",
         "beam.toml",
+        "beam-lab.toml",
     ] {
         let path = Path::new(env!("CARGO_MANIFEST_DIR"))
             .join("config")

@@ -46,6 +46,7 @@ fn a_batch_equals_the_scalar_rollouts_within_1e_9() {
         "beam-mbpc.toml",
         "beam-shaper.toml",
         "beam.toml",
+        "beam-lab.toml",
         "robot-mpc.toml",
     ] {
         let (mut pl, snap, cfg) = planner(&batched(name));

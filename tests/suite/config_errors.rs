@@ -135,7 +135,8 @@ fn missing_file_names_the_path() {
 }
 
 fn lab_job() -> String {
-    std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/beam.toml")).unwrap()
+    std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/beam-lab.toml"))
+        .unwrap()
 }
 
 fn line_of(text: &str, needle: &str) -> usize {

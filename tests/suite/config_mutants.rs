@@ -19,6 +19,8 @@ use toml::{Table, Value};
 
 const SHIPPED: &[&str] = &[
     "beam.toml",
+    "beam-lab.toml",
+    "beam-identify.toml",
     "beam-free.toml",
     "beam-mbpc.toml",
     "beam-odrive.toml",

@@ -53,7 +53,11 @@ fn a_sub_step_beyond_the_fastest_pole_is_refused() {
         "substep = 1.5",
     );
     rejected(&text, "substep = 1.5", "model.substep", "fastest pole");
-    let text = replace(&shipped("beam.toml"), "substep = 0.001", "substep = 1e-12");
+    let text = replace(
+        &shipped("beam-lab.toml"),
+        "substep = 0.001",
+        "substep = 1e-12",
+    );
     rejected(
         &text,
         "substep = 1e-12",
@@ -64,7 +68,7 @@ fn a_sub_step_beyond_the_fastest_pole_is_refused() {
 
 #[test]
 fn a_search_with_no_time_or_no_generations_is_refused() {
-    let lab = shipped("beam.toml");
+    let lab = shipped("beam-lab.toml");
     let text = replace(&lab, "deadline_margin = 0.008", "deadline_margin = 0.08");
     rejected(
         &text,
@@ -85,7 +89,7 @@ fn a_search_with_no_time_or_no_generations_is_refused() {
 
 #[test]
 fn an_extended_horizon_must_cover_the_interval() {
-    let text = replace(&shipped("beam.toml"), "horizon = 32", "horizon = 1");
+    let text = replace(&shipped("beam-lab.toml"), "horizon = 32", "horizon = 1");
     rejected(
         &text,
         "horizon = 1",
@@ -96,7 +100,7 @@ fn an_extended_horizon_must_cover_the_interval() {
 
 #[test]
 fn references_and_periods_must_be_finite_and_in_range() {
-    let lab = shipped("beam.toml");
+    let lab = shipped("beam-lab.toml");
     let text = replace(&lab, "reference = 0.0", "reference = nan");
     rejected(&text, "reference = nan", "mpc.track[0].reference", "finite");
     let text = replace(&lab, "servo_period = 0.001", "servo_period = 1e-9");
@@ -119,7 +123,7 @@ fn references_and_periods_must_be_finite_and_in_range() {
 
 #[test]
 fn sizes_beyond_the_memory_budget_are_refused() {
-    let lab = shipped("beam.toml");
+    let lab = shipped("beam-lab.toml");
     let text = replace(&lab, "population = 20", "population = 10000000");
     rejected(&text, "population", "mpc.ea.population", "at most 100000");
     let text = replace(&lab, "population = 20", "population = 3000");
@@ -144,7 +148,7 @@ fn sizes_beyond_the_memory_budget_are_refused() {
 #[test]
 fn a_simulation_beyond_the_work_budget_is_refused() {
     let text = replace(
-        &shipped("beam.toml"),
+        &shipped("beam-lab.toml"),
         "generations = 1 ",
         "generations = 20000 ",
     );

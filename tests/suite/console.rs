@@ -16,7 +16,7 @@ use serde_json::Value;
 
 const TOKEN: &str = "test-token-0123456789abcdef";
 
-/// config/beam.toml with a console at `listen`, a token, and three tunable keys.
+/// config/beam-lab.toml with a console at `listen`, a token, and three tunable keys.
 fn console_config(name: &str, listen: &str) -> (PathBuf, PathBuf) {
     let (cfg, log) = beam_config(name, "");
     let token = scratch(&format!("{name}.token"));

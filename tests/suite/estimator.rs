@@ -1,4 +1,4 @@
-//! The state estimator as the loop runs it: on the lab job its rates beat the filters'
+//! The state estimator as the loop runs it: on the default job its rates beat the filters'
 //! through a noisy encoder, and a model that is not the rig is caught, handed to the
 //! filters and counted, in the simulator and in the daemon's stats and log.
 
@@ -20,7 +20,7 @@ fn rms(rows: &[Vec<f64>], a: usize, b: usize) -> f64 {
 }
 
 #[test]
-fn on_the_lab_job_the_ekf_rates_beat_the_filters_threefold_through_a_noisy_encoder() {
+fn on_the_default_job_the_ekf_rates_beat_the_filters_threefold_through_a_noisy_encoder() {
     let text = shipped("beam.toml").replace(
         "[daemon]",
         "[driver.sim]\ncounts_per_turn = 8192\nnoise = 0.0002\n\n[daemon]",

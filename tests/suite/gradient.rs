@@ -115,6 +115,7 @@ fn the_exact_gradient_equals_central_differences_on_every_shipped_mpc_configurat
     for name in [
         "beam-mbpc.toml",
         "beam.toml",
+        "beam-lab.toml",
         "beam-shaper.toml",
         "robot-mpc.toml",
     ] {

@@ -59,10 +59,10 @@ axis = 1
 axis = 0
 "#;
 
-/// config/beam.toml (the lab job) with the given driver section and daemon extras.
+/// config/beam-lab.toml (the lab job) with the given driver section and daemon extras.
 fn lab_config(driver: &str, extra_daemon: &str) -> Config {
     let text =
-        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/beam.toml"))
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/beam-lab.toml"))
             .unwrap();
     let text = text
         .replace(

@@ -54,6 +54,7 @@ fn mbpc_extend_horizon_through_the_optimizer_thread() {
 #[test]
 fn lab_job_through_the_optimizer_thread() {
     assert_threaded_equals_inline("beam.toml", 4.0);
+    assert_threaded_equals_inline("beam-lab.toml", 4.0);
 }
 
 #[test]

@@ -80,7 +80,7 @@ fn robot_free_stays_at_rest_on_the_first_corner() {
 #[test]
 fn mpc_figures_are_unchanged_to_the_printed_digit() {
     // (config, duration, mean |error|, max |error|, mean |u| per actuator in N·m)
-    let cases: [(&str, f64, &str, &str, &[&str]); 4] = [
+    let cases: [(&str, f64, &str, &str, &[&str]); 5] = [
         (
             "config/beam-mbpc.toml",
             10.0,
@@ -102,7 +102,14 @@ fn mpc_figures_are_unchanged_to_the_printed_digit() {
             "0.03924",
             &["1.54033", "0.58867"],
         ),
-        ("config/beam.toml", 10.0, "0.04281", "0.10000", &["0.07084"]),
+        ("config/beam.toml", 10.0, "0.01603", "0.10000", &["0.13041"]),
+        (
+            "config/beam-lab.toml",
+            10.0,
+            "0.04497",
+            "0.10000",
+            &["0.06412"],
+        ),
     ];
     for (config, duration, mean, max, mean_u) in cases {
         let s = run(config, duration);

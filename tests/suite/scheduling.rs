@@ -15,7 +15,7 @@ use common::{evompc, evompc_run, scratch, spawn_quiet};
 /// The shipped default job, real-time optimizer included, with its miss log in scratch.
 fn shipped_beam(name: &str, extra: &[(&str, &str)]) -> (PathBuf, PathBuf) {
     let mut text =
-        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/beam.toml"))
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/beam-lab.toml"))
             .unwrap();
     let log = scratch(&format!("{name}.jsonl"));
     text = text.replace(

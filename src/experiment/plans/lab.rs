@@ -22,13 +22,7 @@ pub(super) fn lab_cfg(h: u32, bounds: bool) -> Edit {
         // The daemon's T_c/10 rule (ignored on the virtual clock, but checked).
         .set("mpc.deadline_margin", 0.1 * 0.04 * f64::from(h))
         // The chapter's law (eq. 17); the daemon's job keys α on the whole cost.
-        .set("mpc.ea.adaptation", "error")
-        // The chapter's rates: the filters of eq. 26-27, where the daemon's job has an EKF.
-        .remove("estimator")
-        .set("mpc.realign.theta_dot", "filter")
-        .each("servo.pd", |_, pd| {
-            pd.insert("velocity".into(), "filter".into());
-        });
+        .set("mpc.ea.adaptation", "error");
     if bounds {
         e
     } else {

@@ -75,7 +75,7 @@ pub const SUITE: &[Def] = &[
 const BEAM_FREE: &str = include_str!("../../../config/beam-free.toml");
 const BEAM_PD: &str = include_str!("../../../config/beam-pd.toml");
 const BEAM_MBPC: &str = include_str!("../../../config/beam-mbpc.toml");
-const BEAM_LAB: &str = include_str!("../../../config/beam.toml");
+const BEAM_LAB: &str = include_str!("../../../config/beam-lab.toml");
 const BEAM_SHAPER: &str = include_str!("../../../config/beam-shaper.toml");
 const ROBOT: &str = include_str!("../../../config/robot-mpc.toml");
 

@@ -247,3 +247,81 @@ fn the_daemon_stops_safely_on_sigterm_and_keeps_its_telemetry() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// crane-free.toml driven by a random binary force, with `params` in [plant.params].
+fn excited(params: &str) -> String {
+    std::fs::read_to_string(Path::new(CRATE).join("crane-free.toml"))
+        .unwrap()
+        .replace("length = 0.6\n", &format!("length = 0.6\n{params}"))
+        .replace(
+            "kind = \"free\"",
+            "kind = \"excitation\"\namplitude = [2.0]\nhold = 0.1",
+        )
+}
+
+#[test]
+fn the_crane_binary_identifies_its_own_plant_and_estimates_it_without_a_jacobian() {
+    let dir = workdir("identify");
+    std::fs::write(dir.join("true.toml"), excited("cart_friction = 0.5\n")).unwrap();
+    let out = crane(
+        &dir,
+        &["sim", "--config", "true.toml", "--telemetry", "run.csv"],
+    );
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    // The friction is a guess 60 % too high, the length 25 % off.
+    let wrong = excited("cart_friction = 0.8\n").replace("length = 0.6\n", "length = 0.75\n");
+    std::fs::write(dir.join("wrong.toml"), wrong).unwrap();
+    let out = crane(
+        &dir,
+        &[
+            "identify",
+            "--config",
+            "wrong.toml",
+            "--telemetry",
+            "run.csv",
+            "--fit",
+            "length,cart_friction",
+            "--free",
+            "x_dot,phi_dot",
+            "--out",
+            "fit.toml",
+        ],
+    );
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let fit: toml::Table =
+        toml::from_str(&std::fs::read_to_string(dir.join("fit.toml")).unwrap()).unwrap();
+    let p = fit["plant"]["params"].as_table().unwrap();
+    for (key, truth) in [("length", 0.6), ("cart_friction", 0.5)] {
+        let v = p[key].as_float().unwrap();
+        assert!(
+            (v - truth).abs() <= 0.02 * truth,
+            "{key} = {v}\n{}",
+            text(&out.stdout)
+        );
+    }
+    // The crane has no vector–Jacobian product: its EKF differences the derivative.
+    let ekf = excited("").replace(
+        "[controller]",
+        "[estimator]\nkind = \"ekf\"\n\n[controller]",
+    );
+    std::fs::write(dir.join("ekf.toml"), ekf).unwrap();
+    let out = crane(
+        &dir,
+        &["sim", "--config", "ekf.toml", "--telemetry", "ekf.csv"],
+    );
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let mut r = csv::Reader::from_path(dir.join("ekf.csv")).unwrap();
+    let h: Vec<String> = r.headers().unwrap().iter().map(String::from).collect();
+    let col = |n: &str| h.iter().position(|c| c == n).unwrap();
+    let (truth, est, filt) = (col("phi_dot"), col("est_phi_dot"), col("filt_phi_dot"));
+    let (mut se, mut sf) = (0.0, 0.0);
+    for rec in r.records() {
+        let v: Vec<f64> = rec.unwrap().iter().map(|f| f.parse().unwrap()).collect();
+        se += (v[est] - v[truth]).powi(2);
+        sf += (v[filt] - v[truth]).powi(2);
+    }
+    assert!(
+        3.0 * se.sqrt() < sf.sqrt(),
+        "EKF {se} against the filters' {sf}"
+    );
+}

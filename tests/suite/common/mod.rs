@@ -15,10 +15,10 @@ pub fn scratch(name: &str) -> PathBuf {
     path
 }
 
-/// config/beam.toml with the deadline log moved to scratch and `[daemon]` extras.
+/// config/beam-lab.toml (the chapter's lab job) with the deadline log moved to scratch and `[daemon]` extras.
 pub fn beam_config(name: &str, daemon_extra: &str) -> (PathBuf, PathBuf) {
     let text =
-        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/beam.toml"))
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/beam-lab.toml"))
             .unwrap();
     let log = scratch(&format!("{name}.jsonl"));
     let _ = std::fs::remove_file(&log);
