@@ -11,17 +11,10 @@ use evompc::mpc::planner::{Planner, Schedule, Snapshot};
 use evompc::mpc::problem::Evaluation;
 use evompc::mpc::Limits;
 
-fn text(name: &str) -> String {
-    std::fs::read_to_string(
-        Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("config")
-            .join(name),
-    )
-    .unwrap()
-}
+use crate::common::shipped;
 
 fn batched(name: &str) -> String {
-    text(name).replace("[mpc]\n", "[mpc]\nbatch = true\n")
+    shipped(name).replace("[mpc]\n", "[mpc]\nbatch = true\n")
 }
 
 fn planner(text: &str) -> (Planner, Snapshot, Config) {
@@ -115,7 +108,7 @@ fn batched_runs_repeat_and_damp_like_the_scalar_path() {
         let a = run(&batched(name));
         let b = run(&batched(name));
         assert_eq!(a.rows, b.rows, "{name}: bit-for-bit by seed");
-        let s = run(&text(name));
+        let s = run(&shipped(name));
         let (eb, es) = (a.summary.mean_error, s.summary.mean_error);
         assert!(
             (eb - es).abs() <= 0.05 * es,
@@ -131,10 +124,10 @@ fn the_arm_tracks_on_the_batched_path_like_the_scalar_one() {
     let run = |t: &str| run(t, 16.0);
     let (a, b) = (
         run(&batched("robot-mpc.toml")),
-        run(&text("robot-mpc.toml")),
+        run(&shipped("robot-mpc.toml")),
     );
     assert_eq!(a.rows, b.rows, "batch is the arm's default");
-    let s = run(&text("robot-mpc.toml").replace("[mpc]\n", "[mpc]\nbatch = false\n"));
+    let s = run(&shipped("robot-mpc.toml").replace("[mpc]\n", "[mpc]\nbatch = false\n"));
     let (eb, es) = (a.summary.mean_error, s.summary.mean_error);
     assert!((eb - es).abs() <= 0.05 * es, "batched {eb} scalar {es}");
     let u1 = a.schema.index("u1").unwrap();

@@ -5,14 +5,7 @@ use std::path::Path;
 
 use evompc::config::Config;
 
-fn shipped(name: &str) -> String {
-    std::fs::read_to_string(
-        Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("config")
-            .join(name),
-    )
-    .unwrap()
-}
+use crate::common::shipped;
 
 /// `text` is rejected at the first line that starts with `at`, naming `key`.
 fn rejected(text: &str, at: &str, key: &str, needle: &str) {

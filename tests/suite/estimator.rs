@@ -2,18 +2,7 @@
 //! through a noisy encoder, and a model that is not the rig is caught, handed to the
 //! filters and counted, in the simulator and in the daemon's stats and log.
 
-use std::path::Path;
-
-use crate::common::{evompc, scratch, simulate};
-
-fn shipped(name: &str) -> String {
-    std::fs::read_to_string(
-        Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("config")
-            .join(name),
-    )
-    .unwrap()
-}
+use crate::common::{evompc, scratch, shipped, simulate};
 
 fn rms(rows: &[Vec<f64>], a: usize, b: usize) -> f64 {
     (rows.iter().map(|r| (r[a] - r[b]).powi(2)).sum::<f64>() / rows.len() as f64).sqrt()

@@ -8,15 +8,7 @@ use std::path::Path;
 use evompc::config::Config;
 use evompc::sim::Outcome;
 
-fn config_text(name: &str) -> String {
-    std::fs::read_to_string(
-        Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("config")
-            .join(name),
-    )
-    .unwrap()
-}
-
+use crate::common::shipped;
 use crate::common::simulate as run_text;
 
 fn column(out: &Outcome, name: &str) -> Vec<f64> {
@@ -40,7 +32,7 @@ const PD_15S: f64 = 0.02470;
 
 #[test]
 fn mbpc_case_a_damps_the_beam_and_alpha_falls() {
-    let out = run_text(&config_text("beam-mbpc.toml"), 10.0, 1);
+    let out = run_text(&shipped("beam-mbpc.toml"), 10.0, 1);
     let e = out.summary.mean_error;
     eprintln!(
         "MBPC case A, K = 8, H = 1: mean |θ| over 10 s = {e:.5} ({:.2}× free)",
@@ -58,7 +50,7 @@ fn mbpc_case_a_damps_the_beam_and_alpha_falls() {
 
 #[test]
 fn shaper_beats_the_inner_pd_alone() {
-    let out = run_text(&config_text("beam-shaper.toml"), 15.0, 1);
+    let out = run_text(&shipped("beam-shaper.toml"), 15.0, 1);
     let e = out.summary.mean_error;
     eprintln!("shaper H = 2: mean |θ| over 15 s = {e:.5} (PD alone {PD_15S})");
     assert!(e < PD_15S, "mean |θ| {e}");
@@ -71,7 +63,7 @@ fn shaper_beats_the_inner_pd_alone() {
 }
 
 fn robot_exp2() -> String {
-    let text = config_text("robot-mpc.toml");
+    let text = shipped("robot-mpc.toml");
     let cut = text
         .find("[[mpc.penalty]]")
         .expect("robot config has penalties");
@@ -104,7 +96,7 @@ fn robot_exp2_respects_torque_and_rate_bounds() {
 
 #[test]
 fn robot_exp3_keeps_joint_rates_near_the_penalty_bound() {
-    let out = run_text(&config_text("robot-mpc.toml"), 16.0, 1);
+    let out = run_text(&shipped("robot-mpc.toml"), 16.0, 1);
     let (th, ph) = (out.summary.max_abs_rate[0], out.summary.max_abs_rate[1]);
     eprintln!(
         "robot Exp 3: mean tip error {:.4} m, max |θ̇| {th:.4}, max |φ̇| {ph:.4} rad/s",
@@ -121,7 +113,7 @@ fn robot_exp3_keeps_joint_rates_near_the_penalty_bound() {
 
 #[test]
 fn robot_exp1_without_amplitude_bounds_tracks_closer() {
-    let text = config_text("robot-mpc.toml");
+    let text = shipped("robot-mpc.toml");
     let exp1 = robot_exp2()
         .replace("du = [-3.0, 3.0]\nu = [-10.0, 10.0]", "du = [-6.0, 6.0]")
         .replace("du = [-0.3, 0.3]\nu = [-2.0, 2.0]", "du = [-2.0, 2.0]");
@@ -141,7 +133,7 @@ fn robot_exp1_without_amplitude_bounds_tracks_closer() {
 
 #[test]
 fn same_seed_same_telemetry_other_seed_other_sequence() {
-    let text = config_text("beam-mbpc.toml");
+    let text = shipped("beam-mbpc.toml");
     let a = run_text(&text, 4.0, 42);
     let b = run_text(&text, 4.0, 42);
     assert_eq!(a.rows, b.rows, "bit-for-bit repeatable");
@@ -156,7 +148,7 @@ fn gradient_baseline_runs_on_the_same_configs() {
         ("beam-shaper.toml", 15.0),
         ("robot-mpc.toml", 16.0),
     ] {
-        let text = config_text(name).replace("optimizer = \"ea\"", "optimizer = \"grad\"");
+        let text = shipped(name).replace("optimizer = \"ea\"", "optimizer = \"grad\"");
         let out = run_text(&text, duration, 1);
         eprintln!("grad on {name}: mean error {:.5}", out.summary.mean_error);
         assert!(out.summary.mean_error.is_finite());
@@ -173,13 +165,13 @@ fn gradient_baseline_runs_on_the_same_configs() {
         assert!(stepped >= want, "{name}: gradient steps in {stepped} rows");
     }
     // On the MBPC it still damps the beam well below the free response.
-    let text = config_text("beam-mbpc.toml").replace("optimizer = \"ea\"", "optimizer = \"grad\"");
+    let text = shipped("beam-mbpc.toml").replace("optimizer = \"ea\"", "optimizer = \"grad\"");
     assert!(run_text(&text, 10.0, 1).summary.mean_error < 0.5 * FREE_10S);
 }
 
 #[test]
 fn mismatch_case_b_still_damps() {
-    let text = config_text("beam-mbpc.toml").replace(
+    let text = shipped("beam-mbpc.toml").replace(
         "substep = 0.04            # one RK4",
         "beam = { m = 0.091 }\nsubstep = 0.04            # one RK4",
     );
@@ -202,7 +194,7 @@ fn output_error_correction_instead_of_realignment() {
     // eq. 21: a parallel model, never realigned, corrected by the current output error.
     // Without mismatch (case A) the parallel model stays on the plant and still damps it;
     // with the mismatch of case B the correction keeps it usable.
-    let a = config_text("beam-mbpc.toml").replace(
+    let a = shipped("beam-mbpc.toml").replace(
         "cost_from = 0",
         "cost_from = 0\nfeedback = \"output-correction\"",
     );
@@ -232,7 +224,7 @@ fn memetic_is_never_worse_than_its_ea_and_damps_the_beam() {
     use evompc::config::ControllerSpec;
     use evompc::mpc::planner::{Planner, Schedule, Snapshot};
     use evompc::mpc::Limits;
-    let base = config_text("beam-mbpc.toml");
+    let base = shipped("beam-mbpc.toml");
     let plan = |optimizer: &str, k: u64| {
         let text = base.replace(
             "optimizer = \"ea\"",
@@ -275,7 +267,7 @@ fn memetic_is_never_worse_than_its_ea_and_damps_the_beam() {
 
 #[test]
 fn islands_repeat_by_seed_and_thread_count_and_one_island_is_the_ea() {
-    let base = config_text("beam-mbpc.toml");
+    let base = shipped("beam-mbpc.toml");
     let with = |t: u32| base.replace("[mpc]\n", &format!("[mpc]\nthreads = {t}\n"));
     assert_ne!(with(2), base, "the key went in");
     let plain = run_text(&base, 4.0, 3);
@@ -301,7 +293,7 @@ fn islands_repeat_by_seed_and_thread_count_and_one_island_is_the_ea() {
 
 #[test]
 fn islands_refuse_the_gradient_baseline() {
-    let text = config_text("beam-mbpc.toml")
+    let text = shipped("beam-mbpc.toml")
         .replace("optimizer = \"ea\"", "optimizer = \"grad\"")
         .replace("[mpc]\n", "[mpc]\nthreads = 2\n");
     let e = Config::parse(&text, Path::new("grad.toml"))
@@ -319,7 +311,7 @@ fn mppi_and_cem_damp_the_beam_and_keep_the_arms_bounds() {
     for opt in ["mppi", "cem"] {
         let with =
             |text: String| text.replace("optimizer = \"ea\"", &format!("optimizer = \"{opt}\""));
-        let shaper = with(config_text("beam-shaper.toml"));
+        let shaper = with(shipped("beam-shaper.toml"));
         let out = run_text(&shaper, 15.0, 1);
         let e = out.summary.mean_error;
         eprintln!("{opt} on the shaper: mean |θ| {e:.5} (PD alone {PD_15S})");
@@ -342,12 +334,9 @@ fn mppi_and_cem_damp_the_beam_and_keep_the_arms_bounds() {
             out.summary.mean_error
         );
 
-        assert_holds_exp3(
-            &run_text(&with(config_text("robot-mpc.toml")), 16.0, 1),
-            opt,
-        );
+        assert_holds_exp3(&run_text(&with(shipped("robot-mpc.toml")), 16.0, 1), opt);
 
-        let mbpc = with(config_text("beam-mbpc.toml"));
+        let mbpc = with(shipped("beam-mbpc.toml"));
         let (a, b, c) = (
             run_text(&mbpc, 4.0, 42),
             run_text(&mbpc, 4.0, 42),
@@ -367,7 +356,7 @@ fn mppi_and_cem_damp_the_beam_and_keep_the_arms_bounds() {
 /// exact one spends a fraction of the rollouts.
 #[test]
 fn the_exact_gradient_buys_the_same_steps_for_fewer_rollouts() {
-    let grad = config_text("beam-mbpc.toml").replace("optimizer = \"ea\"", "optimizer = \"grad\"");
+    let grad = shipped("beam-mbpc.toml").replace("optimizer = \"ea\"", "optimizer = \"grad\"");
     let exact = run_text(&grad, 10.0, 1);
     let differenced = run_text(
         &format!("{grad}\n[mpc.grad]\nderivatives = \"differences\"\n"),
@@ -444,9 +433,6 @@ fn the_gradient_and_memetic_optimizers_keep_the_arms_bounds() {
             |text: String| text.replace("optimizer = \"ea\"", &format!("optimizer = \"{opt}\""));
         let out = run_text(&with(robot_exp2()), 16.0, 1);
         assert_tracks_exp2(&out, opt);
-        assert_holds_exp3(
-            &run_text(&with(config_text("robot-mpc.toml")), 16.0, 1),
-            opt,
-        );
+        assert_holds_exp3(&run_text(&with(shipped("robot-mpc.toml")), 16.0, 1), opt);
     }
 }

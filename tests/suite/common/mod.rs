@@ -38,6 +38,16 @@ pub fn beam_config(name: &str, daemon_extra: &str) -> (PathBuf, PathBuf) {
     (path, log)
 }
 
+/// The text of a shipped configuration, `config/NAME`.
+pub fn shipped(name: &str) -> String {
+    std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("config")
+            .join(name),
+    )
+    .unwrap()
+}
+
 pub fn evompc() -> Command {
     let mut c = Command::new(env!("CARGO_BIN_EXE_evompc"));
     c.current_dir(env!("CARGO_MANIFEST_DIR"));
