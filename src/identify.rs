@@ -552,7 +552,7 @@ pub fn identify(
             .map(|(_, v)| *v)
             .ok_or_else(|| {
                 let known: Vec<&str> = spec.parameters.iter().map(|(k, _)| k.as_str()).collect();
-                invalid(format!(
+                let message = format!(
                     "--fit {n}: {} has no parameter {n}; it has {}",
                     spec.kind,
                     if known.is_empty() {
@@ -560,7 +560,17 @@ pub fn identify(
                     } else {
                         known.join(", ")
                     }
-                ))
+                );
+                // At the table the parameter would be in (its kind where it has none).
+                let name = cfg.path().display().to_string();
+                let src = crate::config::Source::new(&name, cfg.text());
+                let params = format!("{table}.params");
+                let at = if src.has(&params) {
+                    params
+                } else {
+                    format!("{table}.kind")
+                };
+                IdentifyError::Config(src.key(&at, message))
             })?;
         initial.push(v);
     }

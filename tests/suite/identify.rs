@@ -145,6 +145,13 @@ fn identify_names_what_it_cannot_fit() {
     };
     let e = err(req("K2", None));
     assert!(e.contains("has no parameter K2") && e.contains("K1"), "{e}");
+    // Where it would be: the file's [plant.params] (line 14 of the excitation job).
+    let line = free_beam("K1 = 20.0")
+        .lines()
+        .position(|l| l.starts_with("params = "))
+        .unwrap()
+        + 1;
+    assert!(e.starts_with(&format!("identify.toml:{line}:")), "{e}");
     let e = err(req("model.params.K1", None));
     assert!(e.contains("no [model]"), "{e}");
     let e = err(req("K1", Some(("u", "torque"))));
@@ -185,4 +192,50 @@ fn identify_writes_the_snippet_and_the_figure_from_the_command_line() {
     // The snippet is valid TOML a configuration can take.
     toml::from_str::<toml::Table>(&snippet).unwrap();
     assert!(std::fs::metadata(&png).unwrap().len() > 10_000);
+}
+
+#[test]
+fn identify_is_repeatable_and_says_which_parameter_the_outputs_do_not_depend_on() {
+    let csv = logged_run("identify-repeat");
+    let once = fit("repeat", &csv, 10);
+    assert_eq!(
+        once,
+        fit("repeat", &csv, 10),
+        "the same log gives the same fit"
+    );
+    // The reduced beam's θ does not depend on the pendulum's damping C2d: its Jacobian
+    // column is zero, and it gets no number.
+    let lab = scratch("identify-lab.csv");
+    let cfg_path = scratch("identify-lab.toml");
+    std::fs::write(&cfg_path, crate::common::shipped("beam-lab.toml")).unwrap();
+    output_ok(
+        evompc()
+            .args(["sim", "--config"])
+            .arg(&cfg_path)
+            .args(["--duration", "10", "--telemetry"])
+            .arg(&lab),
+    );
+    let cfg = Config::load(&cfg_path).unwrap();
+    let req = IdentifyRequest {
+        fit: vec!["K1".into(), "C2d".into()],
+        columns: vec![
+            ("phi_dd".into(), "setpoint".into()),
+            ("phi".into(), "ref_phi".into()),
+        ],
+        outputs: vec!["theta".into()],
+        free: vec!["phi_dot".into()],
+        window: 10,
+    };
+    let id = identify(&cfg, &Registry::builtin(), &lab, &req).unwrap();
+    let c2d = &id.parameters[1];
+    assert_eq!(c2d.name, "C2d");
+    assert!(c2d.std_error.is_infinite(), "{c2d:?}");
+    assert_eq!(c2d.value, c2d.initial, "{c2d:?}");
+    assert!(id.parameters[0].std_error.is_finite());
+    assert!(
+        id.snippet(&lab)
+            .contains("C2d = 5e-2   # as given: the compared outputs do not depend on it"),
+        "{}",
+        id.snippet(&lab)
+    );
 }

@@ -151,3 +151,69 @@ fn a_non_finite_reading_restarts_the_filter_instead_of_poisoning_it() {
     }
     assert!(ekf.state(2).is_some_and(f64::is_finite));
 }
+
+#[test]
+fn from_a_wrong_initial_state_the_estimate_converges_to_the_one_started_right() {
+    let plant = BeamPendulum::new(BeamParams::default());
+    let mut rk = Rk4::for_model(&plant);
+    let mut x = [0.1, 0.0, 0.0, 0.0];
+    let model = || BeamPendulum::new(BeamParams::default());
+    let (mut right, mut wrong) = (Ekf::new(&spec(model()), 2), Ekf::new(&spec(model()), 2));
+    let rates = [0.0; MAX_AXES];
+    right.step(&quantised(&x), &[0.0], &rates, T);
+    wrong.step(&quantised(&x), &[0.0], &rates, T);
+    // Started 20 mrad and 0.5 rad/s off on the beam, 1 rad/s off on the pendulum.
+    wrong.x[0] += 0.02;
+    wrong.x[2] += 0.5;
+    wrong.x[3] -= 1.0;
+    let apart = |a: &Ekf, b: &Ekf| (0..4).map(|i| (a.x[i] - b.x[i]).abs()).fold(0.0, f64::max);
+    let first = apart(&right, &wrong);
+    for _ in 0..2000 {
+        rk.step(&plant, &mut x, &[0.0], T);
+        let m = quantised(&x);
+        right.step(&m, &[0.0], &rates, T);
+        wrong.step(&m, &[0.0], &rates, T);
+    }
+    // Both see the same quantised readings: the wrong start is forgotten, and what is
+    // left is the encoder's error, the same for both.
+    let last = apart(&right, &wrong);
+    assert!(
+        last < 1e-4 * first,
+        "estimates {first} apart at start, {last} after 2 s"
+    );
+    let rate_error = (right.x[2] - x[2]).abs().max((right.x[3] - x[3]).abs());
+    assert!(
+        rate_error < 0.05,
+        "the estimate itself is off by {rate_error} rad/s"
+    );
+    assert_eq!(wrong.fallbacks(), 0, "converging is not diverging");
+}
+
+#[test]
+fn an_encoder_that_slips_trips_the_gate_and_hands_over_to_the_filters() {
+    let plant = BeamPendulum::new(BeamParams::default());
+    let mut rk = Rk4::for_model(&plant);
+    let mut x = [0.1, 0.0, 0.0, 0.0];
+    let mut ekf = Ekf::new(&spec(BeamPendulum::new(BeamParams::default())), 2);
+    let rates = [0.0; MAX_AXES];
+    let mut tripped = None;
+    for k in 0..2000 {
+        let mut m = quantised(&x);
+        if k >= 1000 {
+            // The beam's encoder jumps by 0.3 rad and keeps reading 0.3 rad off, and every
+            // fifth reading is a spike besides: the model cannot follow either.
+            m.pos[0] += 0.3 + if k % 5 == 0 { 0.5 } else { 0.0 };
+        }
+        ekf.step(&m, &[0.0], &rates, T);
+        if let Some(f) = ekf.take_alarm() {
+            tripped.get_or_insert((k, f));
+        }
+        if k < 1000 {
+            assert!(ekf.rate(0).is_some(), "trusted before the slip (tick {k})");
+        }
+        rk.step(&plant, &mut x, &[0.0], T);
+    }
+    let (k, fault) = tripped.expect("the corrupted encoder was never caught");
+    assert_eq!(fault, EstimatorFault::Innovation);
+    assert!((1000..1200).contains(&k), "caught at tick {k}");
+}

@@ -288,11 +288,15 @@ fn the_crane_binary_identifies_its_own_plant_and_estimates_it_without_a_jacobian
         ],
     );
     assert!(out.status.success(), "{}", text(&out.stderr));
-    let fit: toml::Table =
-        toml::from_str(&std::fs::read_to_string(dir.join("fit.toml")).unwrap()).unwrap();
-    let p = fit["plant"]["params"].as_table().unwrap();
+    let fit = std::fs::read_to_string(dir.join("fit.toml")).unwrap();
+    assert!(fit.contains("[plant.params]\n"), "{fit}");
     for (key, truth) in [("length", 0.6), ("cart_friction", 0.5)] {
-        let v = p[key].as_float().unwrap();
+        let v: f64 = fit
+            .lines()
+            .find_map(|l| l.strip_prefix(&format!("{key} = ")))
+            .and_then(|v| v.split_whitespace().next())
+            .and_then(|v| v.parse().ok())
+            .unwrap_or_else(|| panic!("no {key} in\n{fit}"));
         assert!(
             (v - truth).abs() <= 0.02 * truth,
             "{key} = {v}\n{}",
@@ -310,13 +314,14 @@ fn the_crane_binary_identifies_its_own_plant_and_estimates_it_without_a_jacobian
         &["sim", "--config", "ekf.toml", "--telemetry", "ekf.csv"],
     );
     assert!(out.status.success(), "{}", text(&out.stderr));
-    let mut r = csv::Reader::from_path(dir.join("ekf.csv")).unwrap();
-    let h: Vec<String> = r.headers().unwrap().iter().map(String::from).collect();
-    let col = |n: &str| h.iter().position(|c| c == n).unwrap();
+    let csv = std::fs::read_to_string(dir.join("ekf.csv")).unwrap();
+    let mut lines = csv.lines();
+    let h: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = |n: &str| h.iter().position(|c| *c == n).unwrap();
     let (truth, est, filt) = (col("phi_dot"), col("est_phi_dot"), col("filt_phi_dot"));
     let (mut se, mut sf) = (0.0, 0.0);
-    for rec in r.records() {
-        let v: Vec<f64> = rec.unwrap().iter().map(|f| f.parse().unwrap()).collect();
+    for line in lines {
+        let v: Vec<f64> = line.split(',').map(|f| f.parse().unwrap()).collect();
         se += (v[est] - v[truth]).powi(2);
         sf += (v[filt] - v[truth]).powi(2);
     }
