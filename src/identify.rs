@@ -696,10 +696,12 @@ pub fn identify(
     };
     let mut z0 = vec![0.0; names.len()];
     z0.extend_from_slice(&setup.free_guess);
+    // The configuration with the values as given must validate (its error is the
+    // user's to read) before any trial value is.
+    let before_spec = setup.model(&initial)?;
     let r0 = setup.eval(&z0).ok_or_else(|| {
         invalid("the model as given does not simulate the log to finite values".into())
     })?;
-    let before_spec = setup.model(&initial)?;
     let before = setup.simulate(&before_spec, &setup.free_guess);
     let problem = Problem {
         setup: &setup,
