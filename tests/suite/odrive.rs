@@ -939,3 +939,57 @@ fn a_port_that_is_not_a_serial_device_says_so() {
     assert!(err.contains("/dev/null is not a serial port"), "{err}");
     assert!(!err.contains("typewriter"), "{err}");
 }
+
+#[test]
+fn identify_recovers_the_beam_from_a_run_through_the_serial_path_and_a_noisy_encoder() {
+    use evompc::identify::{identify, IdentifyRequest};
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let emu = Emulator::start(0.1);
+    // 0.2 mrad of noise on both encoders, then 8192 counts per turn.
+    emu.faults.noise_urad.store(200, Ordering::Relaxed);
+    let tel = scratch("identify-odrive.csv");
+    let text = format!(
+        "{}\n{}",
+        common::shipped("beam-identify.toml"),
+        driver(&emu.path, ANY_LINK)
+    );
+    let cfg = Config::parse(&text, Path::new("identify-odrive.toml")).unwrap();
+    let out = run(
+        &cfg,
+        &RunOptions {
+            duration: Some(10.0),
+            telemetry: Some(tel.clone()),
+            ..RunOptions::default()
+        },
+    )
+    .unwrap();
+    assert_eq!(out.exit_code, ExitCode::Ok, "{:?}", out.reason);
+    // The logged positions are the board's; its rates are not trusted.
+    let wrong = text.replace(
+        "initial = { theta = 0.1 }",
+        "initial = { theta = 0.1 }\nparams = { K1 = 20.0, C1d = 0.011, C2d = 0.035 }",
+    );
+    let cfg = Config::parse(&wrong, Path::new("identify-odrive.toml")).unwrap();
+    let req = IdentifyRequest {
+        fit: ["K1", "C1d", "C2d"].map(String::from).to_vec(),
+        columns: vec![],
+        outputs: vec![],
+        free: ["theta", "phi", "theta_dot", "phi_dot"]
+            .map(String::from)
+            .to_vec(),
+        window: 100,
+    };
+    let id = identify(&cfg, &evompc::Registry::builtin(), &tel, &req).unwrap();
+    eprintln!("{}", id.snippet(&tel));
+    for (p, truth) in id.parameters.iter().zip([25.3, 0.008, 0.05]) {
+        let rel = (p.value - truth).abs() / truth;
+        // K1 and C2d within 5 %; the beam's damping, weakly excited in 10 s, within
+        // three of its own standard errors.
+        let ok = rel <= 0.05 || (p.name == "C1d" && (p.value - truth).abs() <= 3.0 * p.std_error);
+        assert!(
+            ok,
+            "{}: {} ± {} against {truth}",
+            p.name, p.value, p.std_error
+        );
+    }
+}

@@ -42,6 +42,9 @@ pub struct Faults {
     /// Hold the next feedback reply back this many ms (and, replies being in order,
     /// everything after it), then clear.
     pub late_once_ms: AtomicU32,
+    /// An encoder's noise on every reported position: this many µrad standard deviation
+    /// (seeded, so a run's noise repeats), then quantised to 8192 counts per turn.
+    pub noise_urad: AtomicU32,
 }
 
 /// The running emulator.
@@ -222,6 +225,7 @@ struct State {
     watchdog: bool,
     watchdog_timeout: f64,
     last_feed: Instant,
+    rng: u64,
 }
 
 impl State {
@@ -239,6 +243,7 @@ impl State {
             watchdog: false,
             watchdog_timeout: 0.0,
             last_feed: Instant::now(),
+            rng: 7,
         }
     }
 
@@ -269,6 +274,19 @@ impl State {
             self.closed_loop = false;
             self.torque = 0.0;
         }
+    }
+
+    /// A standard normal draw (the sum of twelve uniforms, less six) from a fixed seed.
+    fn gaussian(&mut self) -> f64 {
+        let mut sum = 0.0;
+        for _ in 0..12 {
+            self.rng = self
+                .rng
+                .wrapping_mul(6_364_136_223_846_793_005)
+                .wrapping_add(1_442_695_040_888_963_407);
+            sum += (self.rng >> 11) as f64 / (1u64 << 53) as f64;
+        }
+        sum - 6.0
     }
 
     fn respond(text: &str, checked: bool) -> Vec<u8> {
@@ -349,6 +367,13 @@ impl State {
                     (self.x[1], self.x[3])
                 } else {
                     (self.x[0], self.x[2])
+                };
+                let sd = f64::from(f.noise_urad.load(Ordering::Relaxed)) * 1e-6;
+                let pos = if sd > 0.0 {
+                    let q = TAU / 8192.0;
+                    ((pos + sd * self.gaussian()) / q).round() * q
+                } else {
+                    pos
                 };
                 reply(&format!("{:.6} {:.6}", pos / TAU, vel / TAU))
             }
