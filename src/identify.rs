@@ -334,11 +334,13 @@ impl Setup<'_> {
             for (i, c) in self.inputs.iter().enumerate() {
                 u[i] = c[k];
             }
-            let dt = self.log_t[k + 1] - self.log_t[k];
-            let steps = (dt / substep).ceil().max(1.0);
-            for _ in 0..steps as usize {
-                rk.step(model, &mut x, &u, dt / steps);
-            }
+            rk.advance(
+                model,
+                &mut x,
+                &u,
+                self.log_t[k + 1] - self.log_t[k],
+                substep,
+            );
             for (o, &s) in self.outputs.iter().enumerate() {
                 out[o][k + 1] = x[s];
             }

@@ -141,6 +141,16 @@ impl PartialEq for BuiltModel {
     }
 }
 
+/// Whether `model` gives vector–Jacobian products of its derivative
+/// ([`Model::derivative_vjp`]), probed once at a zero state and input. Allocates: for
+/// set-up, not for a hot loop.
+pub fn has_derivative_vjp(model: &dyn Model) -> bool {
+    let (n, m) = (model.state_dim(), model.input_dim());
+    let (zx, zu) = (vec![0.0; n], vec![0.0; m]);
+    let (mut gx, mut gu) = (vec![0.0; n], vec![0.0; m]);
+    model.derivative_vjp(&zx, &zu, &zx, &mut gx, &mut gu)
+}
+
 /// `e` wrapped to (−π, π]: the error on a periodic state ([`Model::is_periodic`]).
 #[inline]
 pub fn wrap_angle(e: f64) -> f64 {

@@ -14,7 +14,7 @@
 //! stays zero because its rows of the transition are the identity and carry no noise.
 
 use evompc_drivers::{Measurement, MAX_AXES};
-use evompc_model::{wrap_angle, BuiltModel, Model};
+use evompc_model::{has_derivative_vjp, wrap_angle, BuiltModel, Model, Rk4};
 use nalgebra::{SMatrix, SVector};
 
 /// Most states an estimated model may have (the configuration caps models at this).
@@ -85,6 +85,7 @@ impl EstimatorFault {
 #[derive(Debug, Clone)]
 pub struct Ekf {
     model: Box<dyn Model>,
+    rk: Rk4,
     n: usize,
     m: usize,
     substep: f64,
@@ -126,8 +127,9 @@ impl Ekf {
             r[i] = spec.measurement_noise.get(i).copied().unwrap_or(1e-6);
             periodic[i] = model.is_periodic(i);
         }
-        let exact = has_exact_jacobian(model.as_ref());
+        let exact = has_derivative_vjp(model.as_ref());
         Ekf {
+            rk: Rk4::for_model(model.as_ref()),
             model,
             n,
             m,
@@ -240,11 +242,10 @@ impl Ekf {
     fn predict(&mut self, u: &[f64], dt: f64) {
         let a = self.jacobian(u) * dt;
         let f = Mat::identity() + a + a * a * 0.5;
-        let steps = (dt / self.substep).ceil().max(1.0);
-        let h = dt / steps;
-        for _ in 0..steps as u32 {
-            self.rk4(u, h);
-        }
+        let ni = self.model.input_dim().min(MAX_AXES);
+        let x = &mut self.x.as_mut_slice()[..self.n];
+        self.rk
+            .advance(self.model.as_ref(), x, &u[..ni], dt, self.substep);
         self.p = f * self.p * f.transpose() + Mat::from_diagonal(&(self.q * dt));
     }
 
@@ -343,44 +344,6 @@ impl Ekf {
         }
         a
     }
-
-    fn rk4(&mut self, u: &[f64], h: f64) {
-        let n = self.n;
-        let ni = self.model.input_dim().min(MAX_AXES);
-        let u = &u[..ni];
-        let x0: [f64; MAX_STATES] = self.x.into();
-        let (mut k1, mut k2, mut k3, mut k4) = (
-            [0.0; MAX_STATES],
-            [0.0; MAX_STATES],
-            [0.0; MAX_STATES],
-            [0.0; MAX_STATES],
-        );
-        let mut xt = [0.0; MAX_STATES];
-        let m = &self.model;
-        m.derivative(&x0[..n], u, &mut k1[..n]);
-        (0..n).for_each(|i| xt[i] = x0[i] + 0.5 * h * k1[i]);
-        m.derivative(&xt[..n], u, &mut k2[..n]);
-        (0..n).for_each(|i| xt[i] = x0[i] + 0.5 * h * k2[i]);
-        m.derivative(&xt[..n], u, &mut k3[..n]);
-        (0..n).for_each(|i| xt[i] = x0[i] + h * k3[i]);
-        m.derivative(&xt[..n], u, &mut k4[..n]);
-        for i in 0..n {
-            self.x[i] = x0[i] + h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
-        }
-    }
-}
-
-/// Whether `model` answers vector–Jacobian products (tried once, at a zero state).
-fn has_exact_jacobian(model: &dyn Model) -> bool {
-    let n = model.state_dim().min(MAX_STATES);
-    let ni = model.input_dim().min(MAX_AXES);
-    let x = [0.0; MAX_STATES];
-    let u = [0.0; MAX_AXES];
-    let mut v = [0.0; MAX_STATES];
-    v[0] = 1.0;
-    let mut gx = [0.0; MAX_STATES];
-    let mut gu = [0.0; MAX_AXES];
-    model.derivative_vjp(&x[..n], &u[..ni], &v[..n], &mut gx[..n], &mut gu[..ni])
 }
 
 #[cfg(test)]

@@ -217,17 +217,15 @@ impl Problem {
     fn with_adjoint(mut self) -> Self {
         let model = self.pred.model.as_ref();
         let (n, m) = (model.state_dim(), model.input_dim());
-        let (zx, zu) = (vec![0.0; n], vec![0.0; m]);
-        let (mut gx, mut gu) = (vec![0.0; n], vec![0.0; m]);
-        let mut ok = model.derivative_vjp(&zx, &zu, &zx, &mut gx, &mut gu);
+        let mut ok = evompc_model::has_derivative_vjp(model);
         if self
             .cost
             .track
             .iter()
             .any(|t| matches!(t.output, Output::Derived(_)))
         {
-            let zy = vec![0.0; model.output_names().len()];
-            ok &= model.outputs_vjp(&zx, &zy, &mut gx);
+            let (zx, zy) = (vec![0.0; n], vec![0.0; model.output_names().len()]);
+            ok &= model.outputs_vjp(&zx, &zy, &mut vec![0.0; n]);
         }
         if ok {
             let (h, steps) = (self.horizon(), self.pred.steps.max(1));
