@@ -29,6 +29,9 @@ pub enum IdentifyError {
     #[error(transparent)]
     Config(#[from] ConfigError),
     /// The telemetry could not be read.
+    #[error(transparent)]
+    Read(#[from] crate::plot::PlotError),
+    /// The telemetry does not hold a run to fit.
     #[error("{path}: {message}")]
     Telemetry {
         /// The CSV.
@@ -186,10 +189,10 @@ impl Identification {
     }
 }
 
-/// The logged run: times, and each column by name.
+/// The logged run: its times, and the table `evompc plot` reads.
 struct Log {
     t: Vec<f64>,
-    columns: Vec<(String, Vec<f64>)>,
+    table: crate::plot::Table,
 }
 
 impl Log {
@@ -198,46 +201,16 @@ impl Log {
             path: path.display().to_string(),
             message,
         };
-        let mut r = csv::ReaderBuilder::new()
-            .comment(Some(b'#'))
-            .from_path(path)
-            .map_err(|e| bad(e.to_string()))?;
-        let names: Vec<String> = r
-            .headers()
-            .map_err(|e| bad(e.to_string()))?
-            .iter()
-            .map(str::to_string)
-            .collect();
-        let mut cols: Vec<Vec<f64>> = vec![Vec::new(); names.len()];
-        for (line, rec) in r.records().enumerate() {
-            let rec = rec.map_err(|e| bad(e.to_string()))?;
-            for (i, f) in rec.iter().enumerate().take(names.len()) {
-                let v = f.trim().parse::<f64>().unwrap_or(f64::NAN);
-                cols[i].push(v);
-            }
-            if rec.len() < names.len() {
-                return Err(bad(format!("row {} has {} fields", line + 2, rec.len())));
-            }
-        }
-        let ti = names
-            .iter()
-            .position(|n| n == "t")
-            .ok_or_else(|| bad("no column t".into()))?;
-        let t = cols[ti].clone();
+        let table = crate::plot::Table::read(path)?;
+        let t = table.column("t").ok_or_else(|| bad("no column t".into()))?;
         if t.len() < 3 {
             return Err(bad(format!("{} rows; a fit needs more", t.len())));
         }
-        Ok(Log {
-            t,
-            columns: names.into_iter().zip(cols).collect(),
-        })
+        Ok(Log { t, table })
     }
 
-    fn column(&self, name: &str) -> Option<&[f64]> {
-        self.columns
-            .iter()
-            .find(|(n, _)| n == name)
-            .map(|(_, v)| v.as_slice())
+    fn column(&self, name: &str) -> Option<Vec<f64>> {
+        self.table.column(name)
     }
 }
 
@@ -605,7 +578,7 @@ pub fn identify(
     let states: Vec<Option<Vec<f64>>> = model
         .state_names()
         .iter()
-        .map(|s| log.column(&mapped(s)).map(<[f64]>::to_vec))
+        .map(|s| log.column(&mapped(s)))
         .collect();
     let mut inputs = Vec::new();
     for i in model.input_names() {
@@ -617,7 +590,7 @@ pub fn identify(
                 model.name()
             ))
         })?;
-        inputs.push(col.to_vec());
+        inputs.push(col);
     }
     let dof = model.dof();
     let outputs: Vec<usize> = if req.outputs.is_empty() {
@@ -661,17 +634,11 @@ pub fn identify(
         })
         .collect();
     let mut base: toml::Table = toml::from_str(cfg.text()).map_err(|e| invalid(e.to_string()))?;
-    for legacy in ["beam", "arm"] {
-        if base
-            .get(&table)
-            .and_then(|t| t.as_table())
-            .is_some_and(|t| t.contains_key(legacy))
-        {
-            // The older table name: its values move to [TABLE.params].
-            if let Some(t) = base.get_mut(&table).and_then(|t| t.as_table_mut()) {
-                if let Some(v) = t.remove(legacy) {
-                    t.insert("params".into(), v);
-                }
+    // An older table name (`[plant.beam]`): its values move to [TABLE.params].
+    if let Some(t) = base.get_mut(&table).and_then(|t| t.as_table_mut()) {
+        for (legacy, _) in crate::config::LEGACY_PARAM_TABLES {
+            if let Some(v) = t.remove(legacy) {
+                t.insert("params".into(), v);
             }
         }
     }

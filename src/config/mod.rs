@@ -34,6 +34,7 @@ pub use estimator::{
 };
 pub use params::Params;
 use plant::plant_spec;
+pub(crate) use plant::LEGACY_PARAM_TABLES;
 use servo::servo_spec;
 pub use source::ConfigError;
 pub(crate) use source::Source;

@@ -42,6 +42,11 @@ pub(super) fn plant_spec(
     Ok(spec)
 }
 
+/// The built-in plants' older names for `[TABLE.params]`, each with the kinds that may
+/// use it (`evompc identify` writes its trial values where the file has them).
+pub(crate) const LEGACY_PARAM_TABLES: [(&str, &[&str]); 2] =
+    [("beam", &["beam", "beam-reduced"]), ("arm", &["arm"])];
+
 /// The table the parameters are in: `[TABLE.params]`, or one of the built-in plants'
 /// older names for it (`[plant.beam]`, `[plant.arm]`), given at most once.
 fn params_table<'r>(
@@ -51,10 +56,7 @@ fn params_table<'r>(
     kind: &str,
 ) -> Result<(&'static str, Option<&'r toml::Table>), ConfigError> {
     let mut given = vec![("params", raw.params.as_ref())];
-    for (legacy, owners) in [
-        ("beam", &["beam", "beam-reduced"][..]),
-        ("arm", &["arm"][..]),
-    ] {
+    for (legacy, owners) in LEGACY_PARAM_TABLES {
         let t = if legacy == "beam" {
             &raw.beam
         } else {
