@@ -162,7 +162,8 @@ pub struct Recorder {
     outputs: usize,
     dof: usize,
     pd_loops: usize,
-    estimated: usize,
+    /// Whether the rows carry the EKF's estimate and the filters' rates.
+    estimated: bool,
     late_column: bool,
 }
 
@@ -199,7 +200,7 @@ impl Recorder {
             LawSpec::Direct => 0,
         };
         let estimated = match &servo.estimator {
-            EstimatorSpec::Filters => 0,
+            EstimatorSpec::Filters => false,
             EstimatorSpec::Ekf(e) => {
                 let m = &e.model.0;
                 columns.extend(m.state_names().iter().map(|n| format!("est_{n}")));
@@ -209,7 +210,7 @@ impl Recorder {
                         .iter()
                         .map(|n| format!("filt_{n}")),
                 );
-                m.state_dim()
+                true
             }
         };
         columns.extend(outer.columns());
@@ -289,7 +290,7 @@ impl Recorder {
         tick.reference[..self.pd_loops]
             .iter()
             .for_each(|v| row.push(*v));
-        if let (Some(e), true) = (servo.ekf(), self.estimated > 0) {
+        if let (Some(e), true) = (servo.ekf(), self.estimated) {
             e.estimate().iter().for_each(|v| row.push(*v));
             let dof = self.dof.min(MAX_AXES);
             servo.filtered_rates()[..dof]

@@ -116,37 +116,26 @@ pub(super) fn estimator_spec(
         }
         Ok(out)
     };
-    let unwrap = |m: &Option<Spanned<BTreeMap<String, raw::NonNegative>>>| {
-        m.as_ref().map(|s| {
-            Spanned::new(
-                s.span(),
-                s.get_ref().iter().map(|(k, v)| (k.clone(), v.0)).collect(),
-            )
-        })
-    };
-    let unwrap_pos = |m: &Option<Spanned<BTreeMap<String, raw::Positive>>>| {
-        m.as_ref().map(|s| {
-            Spanned::new(
-                s.span(),
-                s.get_ref().iter().map(|(k, v)| (k.clone(), v.0)).collect(),
-            )
-        })
-    };
-    let process_noise = per_state(&unwrap(&e.process_noise), "process_noise", names, &|i| {
-        if i < dof {
-            0.0
-        } else {
-            PROCESS_NOISE_DEFAULT
-        }
-    })?;
+    let process_noise = per_state(
+        &plain(&e.process_noise, |v| v.0),
+        "process_noise",
+        names,
+        &|i| {
+            if i < dof {
+                0.0
+            } else {
+                PROCESS_NOISE_DEFAULT
+            }
+        },
+    )?;
     let measurement_noise = per_state(
-        &unwrap_pos(&e.measurement_noise),
+        &plain(&e.measurement_noise, |v| v.0),
         "measurement_noise",
         &names[..dof],
         &|_| MEASUREMENT_NOISE_DEFAULT,
     )?;
     let initial_variance = per_state(
-        &unwrap_pos(&e.initial_variance),
+        &plain(&e.initial_variance, |v| v.0),
         "initial_variance",
         names,
         &|i| if i < dof { measurement_noise[i] } else { 1.0 },
@@ -177,4 +166,20 @@ pub(super) fn estimator_spec(
             .map_or(MAX_VARIANCE_DEFAULT, |g| g.get_ref().0),
         holdoff_ticks: (holdoff / servo_period).round().min(f64::from(u32::MAX)) as u32,
     }))
+}
+
+/// A table of checked numbers as plain ones, keeping its span for errors.
+fn plain<V>(
+    m: &Option<Spanned<BTreeMap<String, V>>>,
+    value: fn(&V) -> f64,
+) -> Option<Spanned<BTreeMap<String, f64>>> {
+    m.as_ref().map(|s| {
+        Spanned::new(
+            s.span(),
+            s.get_ref()
+                .iter()
+                .map(|(k, v)| (k.clone(), value(v)))
+                .collect(),
+        )
+    })
 }

@@ -109,12 +109,13 @@ pub struct Ekf {
 }
 
 impl Ekf {
-    /// A filter for `spec` whose measurement has `dof` coordinates, not yet primed (the
-    /// first tick starts it from the measurement).
-    pub fn new(spec: &EkfSpec, dof: usize) -> Self {
+    /// A filter for `spec`, not yet primed (the first tick starts it from the
+    /// measurement). The model's coordinates are the measured ones (the configuration
+    /// checks that they are the rig's).
+    pub fn new(spec: &EkfSpec) -> Self {
         let model = spec.model.0.boxed_clone();
         let n = model.state_dim().min(MAX_STATES);
-        let m = dof.min(MAX_AXES).min(n);
+        let m = model.dof().min(MAX_AXES).min(n);
         let mut q = Vect::zeros();
         let mut p0 = Vect::zeros();
         for i in 0..n {
@@ -204,19 +205,9 @@ impl Ekf {
         &self.x.as_slice()[..self.n]
     }
 
-    /// The estimated model's state dimension.
-    pub fn states(&self) -> usize {
-        self.n
-    }
-
     /// Divergences so far.
     pub fn fallbacks(&self) -> u64 {
         self.fallbacks
-    }
-
-    /// The normalised innovation squared of the last correction.
-    pub fn nis(&self) -> f64 {
-        self.nis
     }
 
     /// The divergence found since the last call, if any.

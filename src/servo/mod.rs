@@ -225,7 +225,7 @@ impl Servo {
             filter: VelocityFilter::new(spec.filter, period),
             ekf: match &spec.estimator {
                 EstimatorSpec::Filters => None,
-                EstimatorSpec::Ekf(e) => Some(Ekf::new(e, e.model.0.dof())),
+                EstimatorSpec::Ekf(e) => Some(Ekf::new(e)),
             },
             torque_limit: lim(&spec.torque_limit),
             rate_limit: lim(&spec.rate_limit),

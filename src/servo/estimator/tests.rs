@@ -46,7 +46,7 @@ fn run(model: BeamPendulum, seconds: f64) -> Run {
     let plant = BeamPendulum::new(BeamParams::default());
     let mut rk = Rk4::for_model(&plant);
     let mut x = [0.1, 0.0, 0.0, 0.0];
-    let mut ekf = Ekf::new(&spec(model), 2);
+    let mut ekf = Ekf::new(&spec(model));
     let mut filter = VelocityFilter::new(FilterSpec::from_tau(0.1, T), T);
     let (mut se, mut sf, mut n) = ([0.0; 2], [0.0; 2], 0.0);
     let ticks = (seconds / T) as usize;
@@ -90,7 +90,7 @@ fn on_quantised_encoders_the_ekf_rates_are_several_times_closer_than_the_filters
 
 #[test]
 fn forward_differences_give_the_exact_jacobian() {
-    let mut ekf = Ekf::new(&spec(BeamPendulum::new(BeamParams::default())), 2);
+    let mut ekf = Ekf::new(&spec(BeamPendulum::new(BeamParams::default())));
     ekf.x = Vect::from_column_slice(&[0.05, 0.4, -0.3, 1.2, 0.0, 0.0, 0.0, 0.0]);
     let u = [0.07];
     let exact = ekf.jacobian(&u);
@@ -116,7 +116,7 @@ fn a_model_that_is_not_the_plant_falls_back_to_the_filters_with_an_alarm() {
     let plant = BeamPendulum::new(BeamParams::default());
     let mut rk = Rk4::for_model(&plant);
     let mut x = [0.1, 0.0, 0.0, 0.0];
-    let mut ekf = Ekf::new(&s, 2);
+    let mut ekf = Ekf::new(&s);
     let rates = [0.0; MAX_AXES];
     let mut first = None;
     for k in 0..3000 {
@@ -137,7 +137,7 @@ fn a_model_that_is_not_the_plant_falls_back_to_the_filters_with_an_alarm() {
 
 #[test]
 fn a_non_finite_reading_restarts_the_filter_instead_of_poisoning_it() {
-    let mut ekf = Ekf::new(&spec(BeamPendulum::new(BeamParams::default())), 2);
+    let mut ekf = Ekf::new(&spec(BeamPendulum::new(BeamParams::default())));
     let rates = [0.0; MAX_AXES];
     let mut m = quantised(&[0.1, 0.0]);
     ekf.step(&m, &[0.0], &rates, T);
@@ -158,7 +158,7 @@ fn from_a_wrong_initial_state_the_estimate_converges_to_the_one_started_right() 
     let mut rk = Rk4::for_model(&plant);
     let mut x = [0.1, 0.0, 0.0, 0.0];
     let model = || BeamPendulum::new(BeamParams::default());
-    let (mut right, mut wrong) = (Ekf::new(&spec(model()), 2), Ekf::new(&spec(model()), 2));
+    let (mut right, mut wrong) = (Ekf::new(&spec(model())), Ekf::new(&spec(model())));
     let rates = [0.0; MAX_AXES];
     right.step(&quantised(&x), &[0.0], &rates, T);
     wrong.step(&quantised(&x), &[0.0], &rates, T);
@@ -194,7 +194,7 @@ fn an_encoder_that_slips_trips_the_gate_and_hands_over_to_the_filters() {
     let plant = BeamPendulum::new(BeamParams::default());
     let mut rk = Rk4::for_model(&plant);
     let mut x = [0.1, 0.0, 0.0, 0.0];
-    let mut ekf = Ekf::new(&spec(BeamPendulum::new(BeamParams::default())), 2);
+    let mut ekf = Ekf::new(&spec(BeamPendulum::new(BeamParams::default())));
     let rates = [0.0; MAX_AXES];
     let mut tripped = None;
     for k in 0..2000 {
