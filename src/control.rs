@@ -13,7 +13,7 @@
 //! fault, a non-finite command, a plan-health stop, even a panic through `Drop`)
 //! commands the actuator safe within the tick it happens in.
 
-use evompc_drivers::{Command, Driver, DriverError, Measurement, MAX_AXES};
+use evompc_drivers::{Driver, DriverError, Measurement, MAX_AXES};
 
 use crate::clock::Clock;
 use crate::events::{Event, EventSink, StopReason, TickTimes};
@@ -92,7 +92,7 @@ impl<E: EventSink> ControlLoop<E> {
         servo_per_sample: u32,
     ) -> Self {
         let inputs = driver.inputs();
-        let summary = SummaryStats::new(inputs, recorder.dof());
+        let summary = SummaryStats::new(inputs, recorder.layout());
         ControlLoop {
             driver: Some(driver),
             servo,
@@ -170,7 +170,7 @@ impl<E: EventSink> ControlLoop<E> {
         &mut self.events
     }
 
-    /// Zero torque, then the driver's own safe stop. Idempotent; errors are ignored
+    /// The plant's safe command, then the driver's own safe stop. Idempotent; errors are ignored
     /// because there is nothing safer left to do.
     fn command_safe(&mut self, t: f64) {
         if self.safe {
@@ -178,9 +178,9 @@ impl<E: EventSink> ControlLoop<E> {
         }
         self.safe = true;
         if let Some(d) = self.driver.as_mut() {
-            // A zero command first (a board that ignores idle requests still stops
+            // The safe command first (a board that ignores idle requests still stops
             // pushing), then the driver's own safe stop.
-            let _ = d.write(t, &Command::zero(self.inputs));
+            let _ = d.write(t, &self.servo.safe_command());
             let _ = d.safe_stop(t);
         }
     }
@@ -200,7 +200,7 @@ impl<E: EventSink> ControlLoop<E> {
             .driver
             .as_ref()
             .map(|d| d.last_command())
-            .unwrap_or(Command::zero(self.inputs));
+            .unwrap_or(self.servo.safe_command());
         self.events.push(Event::Stopped {
             t,
             reason: reason.clone(),
@@ -240,19 +240,18 @@ impl<E: EventSink> ControlLoop<E> {
         let x: &[f64] = match driver.plant_state() {
             Some(x) => x,
             None => {
-                self.recorder
-                    .state_from_measurement(&self.meas, &self.servo, &mut self.state);
-                &self.state[..2 * self.meas.dof]
+                let n =
+                    self.recorder
+                        .state_from_measurement(&self.meas, &self.servo, &mut self.state);
+                &self.state[..n]
             }
         };
-        let dof = self.recorder.dof();
         for j in from..to {
             let tj = (j * self.ratio) as f64 * self.period;
             let (row, err) =
                 self.recorder
                     .row(tj, t - tj, x, out, &self.servo, self.outer.as_ref());
-            self.summary
-                .add(err, &out.command.torque[..self.inputs], &x[dof..2 * dof]);
+            self.summary.add(err, &out.command.torque[..self.inputs], x);
             self.events.push(Event::Row(row));
         }
     }

@@ -205,9 +205,10 @@ fn range(values: impl Iterator<Item = f64>, log: bool) -> (f64, f64) {
 /// coordinate types (linear or log on each), which is why it is a macro: plotters gives
 /// each combination its own chart type.
 macro_rules! panel_body {
-    ($chart:expr, $p:expr, $pts:expr, $label:expr, $legend:expr) => {{
+    ($chart:expr, $p:expr, $pts:expr, $label:expr, $legend:expr, $xr:expr, $yr:expr) => {{
         let (p, pts, label, legend): (&Panel, Vec<Vec<(f64, f64)>>, _, bool) =
             ($p, $pts, $label, $legend);
+        let ((x0, x1), (y0, y1)): ((f64, f64), (f64, f64)) = ($xr, $yr);
         let mut chart = $chart;
         // A log axis labels every minor tick by default, and they overlap: a log axis
         // gets fewer, plainly formatted labels; a linear one keeps plotters' own.
@@ -220,6 +221,10 @@ macro_rules! panel_body {
             }
         };
         let two = |v: &f64| two_digits(*v);
+        // A linear axis's labels get the decimals their spacing needs (a flow of 1e-4
+        // m³/s does not read 0.0001 on every tick), scientific where tiny or huge.
+        let x_ticks = crate::readable::tick_formatter(x0, x1, 6);
+        let y_ticks = crate::readable::tick_formatter(y0, y1, 6);
         let mut mesh = chart.configure_mesh();
         mesh.x_desc(&p.x_label)
             .y_desc(&p.y_label)
@@ -228,9 +233,13 @@ macro_rules! panel_body {
             .light_line_style(RGBColor(235, 235, 235));
         if p.log_x {
             mesh.x_labels(6).x_label_formatter(&decades);
+        } else {
+            mesh.x_labels(6).x_label_formatter(&x_ticks);
         }
         if p.log_y {
             mesh.y_labels(6).y_label_formatter(&two);
+        } else {
+            mesh.y_labels(6).y_label_formatter(&y_ticks);
         }
         mesh.draw().map_err(text)?;
         for (i, (s, pts)) in p.series.iter().zip(pts).enumerate() {
@@ -294,7 +303,9 @@ fn draw_panel(area: &DrawingArea<BitMapBackend<'_>, Shift>, p: &Panel) -> Result
             p,
             pts,
             label,
-            legend
+            legend,
+            (x0, x1),
+            (y0, y1)
         ),
         (true, false) => panel_body!(
             b.build_cartesian_2d((x0..x1).log_scale(), y0..y1)
@@ -302,7 +313,9 @@ fn draw_panel(area: &DrawingArea<BitMapBackend<'_>, Shift>, p: &Panel) -> Result
             p,
             pts,
             label,
-            legend
+            legend,
+            (x0, x1),
+            (y0, y1)
         ),
         (false, true) => panel_body!(
             b.build_cartesian_2d(x0..x1, (y0..y1).log_scale())
@@ -310,14 +323,18 @@ fn draw_panel(area: &DrawingArea<BitMapBackend<'_>, Shift>, p: &Panel) -> Result
             p,
             pts,
             label,
-            legend
+            legend,
+            (x0, x1),
+            (y0, y1)
         ),
         (false, false) => panel_body!(
             b.build_cartesian_2d(x0..x1, y0..y1).map_err(text)?,
             p,
             pts,
             label,
-            legend
+            legend,
+            (x0, x1),
+            (y0, y1)
         ),
     }
 }

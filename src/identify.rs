@@ -14,7 +14,7 @@
 
 use std::path::{Path, PathBuf};
 
-use evompc_model::{wrap_angle, Rk4};
+use evompc_model::{wrap_angle, Layout, Rk4};
 use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt};
 use lm_nalgebra::{storage::Owned, DMatrix, DVector, Dyn};
 
@@ -592,9 +592,15 @@ pub fn identify(
         })?;
         inputs.push(col);
     }
-    let dof = model.dof();
+    let layout =
+        Layout::of(model.as_ref()).map_err(|e| invalid(format!("{} {e}", model.name())))?;
     let outputs: Vec<usize> = if req.outputs.is_empty() {
-        (0..dof).filter(|&s| states[s].is_some()).collect()
+        layout
+            .measured()
+            .iter()
+            .copied()
+            .filter(|&s| states[s].is_some())
+            .collect()
     } else {
         req.outputs
             .iter()
@@ -623,7 +629,7 @@ pub fn identify(
         .filter(|&s| states[s].is_none() || req.free.iter().any(|f| f == names_of[s]))
         .collect();
     let starts: Vec<usize> = (0..log.t.len() - 1).step_by(req.window).collect();
-    let free_guess = free_guess(&log, &states, &free, &starts, dof);
+    let free_guess = free_guess(&log, &states, &free, &starts, &layout);
     let spread: Vec<f64> = outputs
         .iter()
         .map(|&s| {
@@ -773,15 +779,15 @@ fn free_guess(
     states: &[Option<Vec<f64>>],
     free: &[usize],
     starts: &[usize],
-    dof: usize,
+    layout: &Layout,
 ) -> Vec<f64> {
     let mut g = Vec::with_capacity(free.len() * starts.len());
     let n = log.t.len();
     for &k in starts {
         for &s in free {
-            let coordinate = (s >= dof && s < 2 * dof)
-                .then(|| states[s - dof].as_ref())
-                .flatten();
+            let coordinate = layout
+                .rate_channel(s)
+                .and_then(|c| states[layout.state(c)].as_ref());
             let v = match (&states[s], coordinate) {
                 (Some(c), _) => c[k],
                 (None, Some(q)) => {

@@ -69,6 +69,7 @@ pub mod outer;
 pub mod outputs;
 pub(crate) mod perf;
 pub(crate) mod plot;
+pub mod readable;
 #[doc(hidden)]
 pub mod rt;
 #[doc(hidden)]

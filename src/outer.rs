@@ -17,9 +17,9 @@ pub enum SafeLaw {
     Hold,
     /// The inner PD loops alone, regulating to a reference of zero (needs a PD law).
     Pd,
-    /// Zero torque.
+    /// The plant's safe command (zero torque on a motor; `"safe"` in a file).
     ZeroTorque,
-    /// Stop the run safely (zero torque, disarm) with its own exit code.
+    /// Stop the run safely (the safe command, disarm) with its own exit code.
     Stop,
 }
 

@@ -54,6 +54,8 @@ pub struct Table {
     pub columns: Vec<String>,
     /// The values, one row per sample.
     pub rows: Vec<Vec<f64>>,
+    /// Each column's unit from the run's `*.units.json` sidecar (empty without one).
+    pub units: Vec<String>,
 }
 
 impl Table {
@@ -85,7 +87,23 @@ impl Table {
             }
             rows.push(row);
         }
-        Ok(Table { columns, rows })
+        let units = read_units(path, &columns);
+        Ok(Table {
+            columns,
+            rows,
+            units,
+        })
+    }
+
+    /// The unit of `column`: the sidecar's, else the built-in plants' by name.
+    pub fn unit(&self, column: &str) -> String {
+        self.columns
+            .iter()
+            .position(|c| c == column)
+            .and_then(|i| self.units.get(i))
+            .filter(|u| !u.is_empty())
+            .cloned()
+            .unwrap_or_else(|| unit_of(column).to_string())
     }
 
     /// The values of a column, if it exists.
@@ -95,7 +113,42 @@ impl Table {
     }
 }
 
-/// The unit of a telemetry column, from its name (SI, as the telemetry writes it).
+/// The units the sidecar of telemetry `csv` gives its columns, in `columns` order; ""
+/// for a column it does not name, and for all without a readable sidecar (a log from
+/// before there were sidecars, or another program's CSV).
+fn read_units(csv: &Path, columns: &[String]) -> Vec<String> {
+    let sidecar = crate::telemetry::Schema::units_path(csv);
+    let named: Vec<(String, String)> = std::fs::read_to_string(sidecar)
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|v| {
+            let cols = v.get("columns")?.as_array()?.clone();
+            Some(
+                cols.iter()
+                    .filter_map(|c| {
+                        Some((
+                            c.get("name")?.as_str()?.to_string(),
+                            c.get("unit")?.as_str()?.to_string(),
+                        ))
+                    })
+                    .collect(),
+            )
+        })
+        .unwrap_or_default();
+    columns
+        .iter()
+        .map(|c| {
+            named
+                .iter()
+                .find(|(n, _)| n == c)
+                .map(|(_, u)| u.clone())
+                .unwrap_or_default()
+        })
+        .collect()
+}
+
+/// The unit of a built-in plant's telemetry column, from its name (SI, as the telemetry
+/// writes it): for logs without a units sidecar.
 pub fn unit_of(column: &str) -> &'static str {
     match column {
         "t" => "s",
@@ -108,9 +161,9 @@ pub fn unit_of(column: &str) -> &'static str {
     }
 }
 
-fn axis_label(names: &[&str]) -> String {
-    let unit = unit_of(names[0]);
-    let same = names.iter().all(|n| unit_of(n) == unit);
+fn axis_label(table: &Table, names: &[&str]) -> String {
+    let unit = table.unit(names[0]);
+    let same = names.iter().all(|n| table.unit(n) == unit);
     match (unit.is_empty() || !same, names.len()) {
         (true, _) => names.join(", "),
         (false, _) => format!("{} ({unit})", names.join(", ")),
@@ -142,7 +195,11 @@ pub fn plot(input: &Path, out: &Path, columns: &[String]) -> Result<(), PlotErro
     let mut panels = Vec::new();
     for spec in &specs {
         let names: Vec<&str> = spec.split('+').map(str::trim).collect();
-        let mut panel = Panel::new(spec.replace('+', ", "), x_label, &axis_label(&names));
+        let mut panel = Panel::new(
+            spec.replace('+', ", "),
+            x_label,
+            &axis_label(&table, &names),
+        );
         for n in &names {
             let v = table.column(n).ok_or_else(|| PlotError::Column {
                 path: input.to_path_buf(),

@@ -5,8 +5,10 @@
 //! thread through a preallocated ring without allocating; the [`Schema`] (column names)
 //! is built once at start-up.
 
+use std::path::{Path, PathBuf};
+
 use evompc_drivers::{Measurement, MAX_AXES};
-use evompc_model::Model;
+use evompc_model::{Layout, Model};
 
 use crate::outer::Outer;
 use crate::outputs::RecordFile;
@@ -55,6 +57,8 @@ impl Row {
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Schema {
     columns: Vec<String>,
+    /// Each column's unit ("" where it has none: a count, a cost).
+    units: Vec<String>,
 }
 
 /// The schema has more columns than a [`Row`] holds.
@@ -68,11 +72,36 @@ impl Schema {
         if columns.len() > MAX_COLUMNS {
             return Err(TooManyColumns(columns.len()));
         }
-        Ok(Schema { columns })
+        let units = vec![String::new(); columns.len()];
+        Ok(Schema { columns, units })
+    }
+    /// The same columns with their units, in column order.
+    pub fn with_units(mut self, units: Vec<String>) -> Self {
+        self.units = units;
+        self.units.resize(self.columns.len(), String::new());
+        self
     }
     /// Column names.
     pub fn columns(&self) -> &[String] {
         &self.columns
+    }
+    /// Column units, in column order ("" for none).
+    pub fn units(&self) -> &[String] {
+        &self.units
+    }
+    /// The units sidecar of telemetry file `csv`: `run.csv` → `run.units.json`.
+    pub fn units_path(csv: &Path) -> PathBuf {
+        csv.with_extension("units.json")
+    }
+    /// The sidecar's text: `{"columns": [{"name": "t", "unit": "s"}, …]}`.
+    pub fn units_json(&self) -> String {
+        let columns: Vec<serde_json::Value> = self
+            .columns
+            .iter()
+            .zip(&self.units)
+            .map(|(n, u)| serde_json::json!({ "name": n, "unit": u }))
+            .collect();
+        serde_json::json!({ "columns": columns }).to_string()
     }
     /// Index of a column by name.
     pub fn index(&self, name: &str) -> Option<usize> {
@@ -108,6 +137,14 @@ impl CsvSink {
                 message: format!("cannot format the header: {e}"),
             })?;
         out.record(&bytes)?;
+        // The units beside the file, for `plot`, the console and a reader's own tools: a
+        // CSV header has no place for them that every reader skips.
+        let sidecar = Schema::units_path(out.path());
+        std::fs::write(&sidecar, schema.units_json()).map_err(|e| crate::outputs::OutputError {
+            role: crate::outputs::Role::Telemetry,
+            path: sidecar.clone(),
+            message: format!("cannot write the units: {e}"),
+        })?;
         Ok(CsvSink {
             out,
             line: String::with_capacity(512),
@@ -160,7 +197,7 @@ pub struct Recorder {
     task: TaskSpec,
     inputs: usize,
     outputs: usize,
-    dof: usize,
+    layout: Layout,
     pd_loops: usize,
     /// Whether the rows carry the EKF's estimate and the filters' rates.
     estimated: bool,
@@ -180,6 +217,9 @@ impl Recorder {
     ) -> Result<Self, TooManyColumns> {
         let law = &servo.law;
         let inputs = plant.input_dim();
+        // The configuration checked the layout; a model that fails it here records as
+        // one without measured states.
+        let layout = Layout::of(plant).unwrap_or(Layout::second_order(0));
         let mut columns: Vec<String> = vec!["t".into()];
         columns.extend(plant.state_names().iter().map(|s| s.to_string()));
         // Inputs by the plant's own names: `u` for the beam's torque, `force` on a cart.
@@ -193,7 +233,10 @@ impl Recorder {
         let pd_loops = match law {
             LawSpec::Pd(loops) => {
                 for p in loops {
-                    columns.push(format!("ref_{}", plant.state_names()[p.channel]));
+                    columns.push(format!(
+                        "ref_{}",
+                        plant.state_names()[layout.state(p.channel)]
+                    ));
                 }
                 loops.len()
             }
@@ -204,21 +247,25 @@ impl Recorder {
             EstimatorSpec::Ekf(e) => {
                 let m = &e.model.0;
                 columns.extend(m.state_names().iter().map(|n| format!("est_{n}")));
-                let dof = plant.dof();
-                columns.extend(
-                    plant.state_names()[dof..2 * dof]
-                        .iter()
-                        .map(|n| format!("filt_{n}")),
-                );
+                // One filtered rate per measured state: its declared rate's name, or the
+                // state's own with `_rate` where the model declares none.
+                let names = plant.state_names();
+                columns.extend((0..layout.channels()).map(|c| match layout.rate(c) {
+                    Some(r) => format!("filt_{}", names[r]),
+                    None => format!("filt_{}_rate", names[layout.state(c)]),
+                }));
                 true
             }
         };
         columns.extend(outer.columns());
         Ok(Recorder {
             estimated,
-            schema: Schema::new(columns)?,
+            schema: {
+                let units = columns.iter().map(|c| column_unit(c, plant)).collect();
+                Schema::new(columns)?.with_units(units)
+            },
             outputs: plant.output_names().len().min(2 * MAX_AXES),
-            dof: plant.dof(),
+            layout,
             model: plant.boxed_clone(),
             task: task.clone(),
             inputs,
@@ -233,14 +280,16 @@ impl Recorder {
     pub fn with_late_column(mut self) -> Result<Self, TooManyColumns> {
         let mut columns = self.schema.columns.clone();
         columns.push("late".into());
-        self.schema = Schema::new(columns)?;
+        let mut units = self.schema.units.clone();
+        units.push("s".into());
+        self.schema = Schema::new(columns)?.with_units(units);
         self.late_column = true;
         Ok(self)
     }
 
-    /// Coordinates of the plant.
-    pub fn dof(&self) -> usize {
-        self.dof
+    /// The plant's state layout.
+    pub fn layout(&self) -> &Layout {
+        &self.layout
     }
 
     /// The column names.
@@ -248,18 +297,28 @@ impl Recorder {
         &self.schema
     }
 
-    /// The plant state to record when the driver has no simulated plant: the measured
-    /// positions and the servo's rates.
+    /// The plant state to record when the driver has no simulated plant (a board): the
+    /// measured states, their declared rates from the servo, and the estimator's value
+    /// for every other state (NaN without an estimator: nothing measures it). Returns the
+    /// state dimension.
     pub fn state_from_measurement(
         &self,
         meas: &Measurement,
         servo: &Servo,
         out: &mut [f64; 2 * MAX_AXES],
-    ) {
-        for c in 0..self.dof.min(MAX_AXES) {
-            out[c] = meas.pos[c];
-            out[self.dof + c] = servo.rate(meas, c, VelocitySource::Measured);
+    ) -> usize {
+        let n = self.model.state_dim().min(2 * MAX_AXES);
+        for (i, o) in out[..n].iter_mut().enumerate() {
+            *o = servo.estimate(i).unwrap_or(f64::NAN);
         }
+        let l = &self.layout;
+        for c in 0..l.channels().min(meas.channels) {
+            out[l.state(c)] = meas.pos[c];
+            if let Some(r) = l.rate(c) {
+                out[r] = servo.rate(meas, c, VelocitySource::Measured);
+            }
+        }
+        n
     }
 
     /// One row at time `t` for plant state `x`, read `late` seconds after `t`; also
@@ -292,8 +351,8 @@ impl Recorder {
             .for_each(|v| row.push(*v));
         if let (Some(e), true) = (servo.ekf(), self.estimated) {
             e.estimate().iter().for_each(|v| row.push(*v));
-            let dof = self.dof.min(MAX_AXES);
-            servo.filtered_rates()[..dof]
+            let channels = self.layout.channels().min(MAX_AXES);
+            servo.filtered_rates()[..channels]
                 .iter()
                 .for_each(|v| row.push(*v));
         }
@@ -324,8 +383,41 @@ pub struct Summary {
     pub min_u: Vec<f64>,
     /// Largest |u_i(k) − u_i(k−1)| between samples (N·m).
     pub max_du: Vec<f64>,
-    /// Largest |q̇_i| over the samples (rad/s).
+    /// Largest |rate| of each measured state with a declared rate, in channel order.
     pub max_abs_rate: Vec<f64>,
+}
+
+/// The unit of telemetry column `c` of a run on `plant`: the plant's own for its states,
+/// inputs and outputs, and for the references, estimates and filtered rates of a state.
+fn column_unit(c: &str, plant: &dyn Model) -> String {
+    let of = |names: &[&'static str], units: &[&'static str], n: &str| -> Option<String> {
+        let i = names.iter().position(|m| *m == n)?;
+        Some(units.get(i).copied().unwrap_or("").to_string())
+    };
+    let state = |n: &str| of(plant.state_names(), plant.state_units(), n);
+    let direct = state(c)
+        .or_else(|| of(plant.input_names(), plant.input_units(), c))
+        .or_else(|| of(plant.output_names(), plant.output_units(), c));
+    if let Some(u) = direct {
+        return u;
+    }
+    match c {
+        "t" | "late" => return "s".into(),
+        "x_ref" | "y_ref" => return "m".into(),
+        _ => {}
+    }
+    if let Some(n) = c
+        .strip_prefix("filt_")
+        .and_then(|n| n.strip_suffix("_rate"))
+    {
+        if let Some(u) = state(n) {
+            return if u.is_empty() { u } else { format!("{u}/s") };
+        }
+    }
+    ["ref_", "est_", "filt_"]
+        .iter()
+        .find_map(|p| c.strip_prefix(p).and_then(state))
+        .unwrap_or_default()
 }
 
 /// Accumulates a [`Summary`] sample by sample (buffers sized once).
@@ -341,11 +433,15 @@ pub struct SummaryStats {
     last_u: Vec<f64>,
     has_last_u: bool,
     max_rate: Vec<f64>,
+    rate_states: Vec<usize>,
 }
 
 impl SummaryStats {
-    /// Empty statistics for `inputs` actuators and `dof` coordinates.
-    pub fn new(inputs: usize, dof: usize) -> Self {
+    /// Empty statistics for `inputs` actuators and the declared rates of `layout`.
+    pub fn new(inputs: usize, layout: &Layout) -> Self {
+        let rate_states: Vec<usize> = (0..layout.channels())
+            .filter_map(|c| layout.rate(c))
+            .collect();
         SummaryStats {
             n: 0,
             sum_err: 0.0,
@@ -356,12 +452,13 @@ impl SummaryStats {
             max_du: vec![0.0; inputs],
             last_u: vec![0.0; inputs],
             has_last_u: false,
-            max_rate: vec![0.0; dof],
+            max_rate: vec![0.0; rate_states.len()],
+            rate_states,
         }
     }
 
-    /// Adds one sample. Never allocates.
-    pub fn add(&mut self, err: f64, u: &[f64], rates: &[f64]) {
+    /// Adds one sample of command `u` and state `x`. Never allocates.
+    pub fn add(&mut self, err: f64, u: &[f64], x: &[f64]) {
         self.n += 1;
         self.sum_err += err;
         self.max_err = self.max_err.max(err);
@@ -375,8 +472,10 @@ impl SummaryStats {
         }
         self.last_u.copy_from_slice(u);
         self.has_last_u = true;
-        for (m, r) in self.max_rate.iter_mut().zip(rates) {
-            *m = m.max(r.abs());
+        for (m, &r) in self.max_rate.iter_mut().zip(&self.rate_states) {
+            if let Some(v) = x.get(r).filter(|v| v.is_finite()) {
+                *m = m.max(v.abs());
+            }
         }
     }
 

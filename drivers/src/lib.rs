@@ -21,19 +21,20 @@ pub use evompc_model::Model;
 
 /// The most coordinates or actuators a driver exchanges per tick. Fixed so that
 /// measurements and commands are plain `Copy` values the servo tick never allocates for.
-pub const MAX_AXES: usize = 4;
+pub const MAX_AXES: usize = evompc_model::MAX_CHANNELS;
 
-/// One timestamped sample of the rig: positions of the generalised coordinates and, where
-/// the source provides them, their rates.
+/// One timestamped sample of the rig: the value of every measured state (the model's
+/// [`evompc_model::Layout`] channels, in state order) and, where the source provides
+/// them, their rates.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Measurement {
     /// Time of the sample on the caller's clock (s).
     pub t: f64,
-    /// Number of valid coordinates in `pos` / `vel`.
-    pub dof: usize,
-    /// Positions (rad).
+    /// Number of valid channels in `pos` / `vel`.
+    pub channels: usize,
+    /// The measured values (rad for an encoder, m for a level gauge…).
     pub pos: [f64; MAX_AXES],
-    /// Rates (rad/s), valid only where `vel_valid`.
+    /// Their rates, valid only where `vel_valid`.
     pub vel: [f64; MAX_AXES],
     /// Whether the source measured or estimated the rates itself (a board's estimate, or
     /// the simulated plant's true rates).
@@ -44,7 +45,7 @@ impl Default for Measurement {
     fn default() -> Self {
         Measurement {
             t: 0.0,
-            dof: 0,
+            channels: 0,
             pos: [0.0; MAX_AXES],
             vel: [0.0; MAX_AXES],
             vel_valid: false,
@@ -55,28 +56,37 @@ impl Default for Measurement {
 impl Measurement {
     /// True when every valid position (and rate, if valid) is a finite number.
     pub fn is_finite(&self) -> bool {
-        let n = self.dof.min(MAX_AXES);
+        let n = self.channels.min(MAX_AXES);
         self.pos[..n].iter().all(|v| v.is_finite())
             && (!self.vel_valid || self.vel[..n].iter().all(|v| v.is_finite()))
     }
 }
 
-/// A torque command for every actuator (N·m).
+/// A command for every actuator, in the input's unit (N·m for a motor).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Command {
     /// Number of valid actuators in `torque`.
     pub n: usize,
-    /// Torques (N·m).
+    /// The commanded values (named `torque` for the motors it began with).
     pub torque: [f64; MAX_AXES],
 }
 
 impl Command {
-    /// Zero torque on `n` actuators: the safe command.
+    /// Zero on `n` actuators (no torque, no flow: the safe command of most plants).
     pub fn zero(n: usize) -> Self {
         Command {
             n,
             torque: [0.0; MAX_AXES],
         }
+    }
+
+    /// `model`'s declared safe command ([`Model::safe_input`]) on each of its inputs.
+    pub fn safe(model: &dyn Model) -> Self {
+        let mut c = Command::zero(model.input_dim().min(MAX_AXES));
+        for (i, v) in c.torque[..c.n].iter_mut().enumerate() {
+            *v = model.safe_input(i);
+        }
+        c
     }
 }
 
@@ -137,8 +147,8 @@ impl DriverError {
 pub trait Driver: Send {
     /// Short name for logs ("sim", "odrive /dev/ttyACM0").
     fn name(&self) -> &str;
-    /// Number of generalised coordinates this driver measures.
-    fn dof(&self) -> usize;
+    /// Number of channels (measured states) this driver reads.
+    fn channels(&self) -> usize;
     /// Number of actuators this driver commands.
     fn inputs(&self) -> usize;
     /// Powers the actuators so that writes take effect.
@@ -147,7 +157,8 @@ pub trait Driver: Send {
     fn read(&mut self, now: f64, out: &mut Measurement) -> Result<(), DriverError>;
     /// Commands torques from `now` on (held until the next write).
     fn write(&mut self, now: f64, cmd: &Command) -> Result<(), DriverError>;
-    /// Zero torque, then idle. Must be safe to call in any state, repeatedly.
+    /// The safe command (zero torque on a motor board; the model's declared safe command
+    /// on the simulated plant), then idle. Must be safe to call in any state, repeatedly.
     fn safe_stop(&mut self, now: f64) -> Result<(), DriverError>;
     /// The simulated plant's true state, where there is one (telemetry of experiments).
     fn plant_state(&self) -> Option<&[f64]> {

@@ -10,7 +10,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
-use evompc_model::{Model, Rk4};
+use evompc_model::{Layout, Model, Rk4};
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 use rand_pcg::Pcg64Mcg;
@@ -71,6 +71,7 @@ pub struct SimOptions {
 #[derive(Debug)]
 pub struct SimDriver {
     model: Box<dyn Model>,
+    layout: Layout,
     rk: Rk4,
     x: Vec<f64>,
     t: f64,
@@ -101,13 +102,15 @@ impl SimDriver {
                 ),
             ));
         }
-        if model.dof() > MAX_AXES || model.input_dim() > MAX_AXES || 2 * model.dof() > n {
+        let layout = Layout::of(model.as_ref()).map_err(|e| {
+            DriverError::with_detail(ErrorKind::Setup, format!("model {} {e}", model.name()))
+        })?;
+        if model.input_dim() > MAX_AXES {
             return Err(DriverError::with_detail(
                 ErrorKind::Setup,
                 format!(
-                    "model {} has {} coordinates and {} inputs; at most {MAX_AXES} each",
+                    "model {} has {} inputs; at most {MAX_AXES}",
                     model.name(),
-                    model.dof(),
                     model.input_dim()
                 ),
             ));
@@ -123,10 +126,11 @@ impl SimDriver {
             rk: Rk4::for_model(model.as_ref()),
             x: opts.initial,
             t: 0.0,
-            u: vec![0.0; m],
             max_substep: opts.max_substep,
             armed: false,
-            last: Command::zero(m),
+            last: Command::safe(model.as_ref()),
+            u: Command::safe(model.as_ref()).torque[..m].to_vec(),
+            layout,
             model,
             rng: Pcg64Mcg::seed_from_u64(1),
             noise: None,
@@ -163,7 +167,7 @@ impl SimDriver {
 
     /// Quantisation, noise and the board-like velocity estimate, in place.
     fn degrade(&mut self, out: &mut Measurement) {
-        let dof = out.dof;
+        let dof = out.channels;
         if let Some(cpt) = self.realism.counts_per_turn {
             let step = TAU / f64::from(cpt.max(1));
             for p in &mut out.pos[..dof] {
@@ -221,8 +225,8 @@ impl Driver for SimDriver {
     fn name(&self) -> &str {
         "sim"
     }
-    fn dof(&self) -> usize {
-        self.model.dof()
+    fn channels(&self) -> usize {
+        self.layout.channels()
     }
     fn inputs(&self) -> usize {
         self.model.input_dim()
@@ -255,12 +259,22 @@ impl Driver for SimDriver {
             std::thread::sleep(Duration::from_secs_f64(self.realism.latency));
         }
         self.advance_to(now);
-        let dof = self.model.dof();
+        let l = self.layout;
         out.t = self.t;
-        out.dof = dof;
-        out.pos[..dof].copy_from_slice(&self.x[..dof]);
-        out.vel[..dof].copy_from_slice(&self.x[dof..2 * dof]);
+        out.channels = l.channels();
+        // A state without a declared rate has none to report: the consumers difference it
+        // (their filters), so the plant's true rate is given only where every channel has one.
         out.vel_valid = true;
+        for c in 0..l.channels() {
+            out.pos[c] = self.x[l.state(c)];
+            match l.rate(c) {
+                Some(r) => out.vel[c] = self.x[r],
+                None => {
+                    out.vel[c] = 0.0;
+                    out.vel_valid = false;
+                }
+            }
+        }
         self.degrade(out);
         if self.faults.nan.load(Ordering::Relaxed) {
             out.pos[0] = f64::NAN;
@@ -299,8 +313,10 @@ impl Driver for SimDriver {
     }
     fn safe_stop(&mut self, now: f64) -> Result<(), DriverError> {
         self.advance_to(now);
-        self.u.iter_mut().for_each(|v| *v = 0.0);
-        self.last = Command::zero(self.u.len());
+        let safe = Command::safe(self.model.as_ref());
+        let m = self.u.len();
+        self.u.copy_from_slice(&safe.torque[..m]);
+        self.last = safe;
         self.armed = false;
         Ok(())
     }

@@ -226,6 +226,9 @@ impl Model for TwoLinkArm {
     fn output_names(&self) -> &[&'static str] {
         &["x", "y"]
     }
+    fn output_units(&self) -> &[&'static str] {
+        &["m", "m"]
+    }
     fn outputs(&self, x: &[f64], out: &mut [f64]) {
         let (px, py) = self.params.forward_kinematics(x[0], x[1]);
         out[0] = px;

@@ -6,9 +6,11 @@
 //! instance (possibly with other parameters: that is how model mismatch is configured) as
 //! the prediction model.
 //!
-//! A model is a continuous-time ODE `ẋ = f(x, u)` whose state is laid out as
-//! `[q, q̇]`: the first [`Model::dof`] entries are the generalised coordinates (what an
-//! encoder measures), the next `dof` their rates. Any further entries are internal states.
+//! A model is a continuous-time ODE `ẋ = f(x, u)`. It declares per state whether a
+//! sensor measures it and which state is its rate ([`Model::is_measured`],
+//! [`Model::rate_of`]), so first-order (a tank's level), mixed and second-order plants are
+//! all laid out as they are; [`Layout`] is that declaration checked. The second-order
+//! shorthand `[q, q̇, internal…]` with [`Model::dof`] coordinates is the default.
 //! Users add their own plant by implementing [`Model`] in their own crate; see
 //! `docs/custom-plant.md`.
 
@@ -16,11 +18,13 @@ pub mod arm;
 pub mod beam;
 pub mod integrate;
 pub mod lanes;
+pub mod layout;
 pub mod linear;
 
 pub use arm::{ArmParams, TwoLinkArm};
 pub use beam::{BeamParams, BeamPendulum, BeamReduced};
 pub use integrate::{Rk4, Rk4Vjp};
+pub use layout::{Layout, LayoutError, MAX_CHANNELS};
 
 use std::fmt::Debug;
 
@@ -37,9 +41,29 @@ pub trait Model: Send + Sync + Debug {
     fn state_names(&self) -> &[&'static str];
     /// Names of the inputs, in order; its length is the input dimension.
     fn input_names(&self) -> &[&'static str];
-    /// Number of generalised coordinates: `x[..dof]` are positions and `x[dof..2*dof]` their
-    /// rates. Must satisfy `2 * dof <= state_dim`.
-    fn dof(&self) -> usize;
+    /// The second-order shorthand: `x[..dof]` are measured coordinates and
+    /// `x[dof..2*dof]` their rates (what [`Model::is_measured`] and [`Model::rate_of`]
+    /// default to). A model that declares those itself leaves it at 0.
+    fn dof(&self) -> usize {
+        0
+    }
+    /// Whether a sensor measures state `s` (a driver reads one channel per measured state,
+    /// in state order). Default: `s < dof()`.
+    fn is_measured(&self, s: usize) -> bool {
+        s < self.dof()
+    }
+    /// The state that is the rate of measured state `s`, if the model has one (the
+    /// velocity filters estimate it, a PD differentiates with it, realignment sets it).
+    /// Default: `dof() + s` for a coordinate, none otherwise.
+    fn rate_of(&self, s: usize) -> Option<usize> {
+        (s < self.dof()).then(|| self.dof() + s)
+    }
+    /// The command that is safe on input `i` when nothing controls the plant: faults,
+    /// stops and fallbacks hold it. 0 by default (no torque, no flow); a heater may hold
+    /// a warm value.
+    fn safe_input(&self, _i: usize) -> f64 {
+        0.0
+    }
     /// Writes `f(x, u)` into `dx`. Slices have exactly the state and input dimensions.
     /// Must not allocate: it runs inside the optimizer's rollouts.
     fn derivative(&self, x: &[f64], u: &[f64], dx: &mut [f64]);
@@ -77,6 +101,10 @@ pub trait Model: Send + Sync + Debug {
     }
     /// Units of the inputs, in order (`"N·m"`, `"N"`…); empty by default.
     fn input_units(&self) -> &[&'static str] {
+        &[]
+    }
+    /// Units of the derived outputs, in order (`"m"` for the arm's tip); empty by default.
+    fn output_units(&self) -> &[&'static str] {
         &[]
     }
     /// Whether state `i` is an angle that wraps (a pendulum that may turn over): an error

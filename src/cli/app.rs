@@ -2,7 +2,7 @@
 
 use std::process::ExitCode;
 
-use clap::Parser;
+use clap::{CommandFactory, FromArgMatches};
 
 use super::args::Cli;
 use super::{errln, report, reserve_standard_fds, run, StdoutError};
@@ -95,7 +95,11 @@ impl App {
         unsafe {
             libc::signal(libc::SIGXFSZ, libc::SIG_IGN);
         }
-        let cli = Cli::parse_from(args);
+        // Usage and errors under the binary's own name (a lab's `tanks`, not `evompc`).
+        let matches = Cli::command()
+            .bin_name(super::program())
+            .get_matches_from(args);
+        let cli = Cli::from_arg_matches(&matches).unwrap_or_else(|e| e.exit());
         init_logging();
         let result = run(cli, &self.registry).and_then(|code| {
             use std::io::Write;
@@ -105,11 +109,11 @@ impl App {
         let code = match result {
             Ok(code) => ExitCode::from(code),
             Err(e) if e.downcast_ref::<StdoutError>().is_some() => {
-                errln(&format!("evompc: error: {e}"));
+                errln(&format!("{}: error: {e}", super::program()));
                 ExitCode::from(crate::daemon::ExitCode::Output as u8)
             }
             Err(e) => {
-                errln(&format!("evompc: error: {}", report(&e)));
+                errln(&format!("{}: error: {}", super::program(), report(&e)));
                 ExitCode::from(2)
             }
         };

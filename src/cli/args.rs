@@ -64,8 +64,9 @@ pub enum Command {
     /// List the plants this program knows (`[plant] kind`), with their states, inputs,
     /// units and default parameters.
     Plants,
-    /// Run one of the chapter's experiments (shared/spec/experiments.md) on the simulator:
-    /// its table as CSV and Markdown, and its figures as PNG, in DIR.
+    /// Run one of the chapter's experiments (shared/spec/experiments.md) on the simulator,
+    /// or `grid` over any configuration: its table as CSV and Markdown, and its figures
+    /// as PNG, in DIR.
     Experiment(ExperimentArgs),
     /// Combine the partial files of `experiment --shard` runs into the tables and figures
     /// an unsharded run writes.
@@ -247,6 +248,17 @@ pub struct ExperimentArgs {
     /// Keep the finished runs of an interrupted run in DIR and do only the rest.
     #[arg(long)]
     pub resume: bool,
+    /// `grid`: the configuration to vary (any plant this program knows).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// `grid`: a key and its values, KEY=V1,V2,… (repeat for a cartesian product; the
+    /// first key is the figure's x axis), e.g. --set mpc.interval=1,2,4.
+    #[arg(long = "set", value_name = "KEY=V1,V2,…")]
+    pub set: Vec<String>,
+    /// `grid`: what the figure draws against the first key: mean_e, max_e, mean_abs_u,
+    /// rollouts_per_tc or cpu_s.
+    #[arg(long, default_value = "mean_e")]
+    pub metric: String,
 }
 
 // The flags of `evompc plot` (its about is the variant's doc comment).

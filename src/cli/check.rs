@@ -13,7 +13,11 @@ pub(super) fn probe(config: &std::path::Path, cfg: &Config) -> anyhow::Result<u8
         // The board, not the command line: the exit code `run` gives a driver it cannot
         // set up (2 is for usage and configuration errors).
         Err(e) => {
-            errln(&format!("evompc: error: {}: {e}", config.display()));
+            errln(&format!(
+                "{}: error: {}: {e}",
+                super::program(),
+                config.display()
+            ));
             return Ok(crate::daemon::ExitCode::Setup as u8);
         }
     }
@@ -22,6 +26,9 @@ pub(super) fn probe(config: &std::path::Path, cfg: &Config) -> anyhow::Result<u8
 
 /// `evompc check-config`.
 pub(super) fn check_config(file: &std::path::Path, cfg: &Config) -> anyhow::Result<u8> {
+    for w in cfg.warnings() {
+        errln(&format!("{}: warning: {w}", super::program()));
+    }
     outln!(
         "{}: ok (plant {}, T_servo {} s, T_s {} s)",
         file.display(),
@@ -99,17 +106,44 @@ fn describe_plants(plants: &Registry) -> String {
                         .join(", ")
                 };
                 let _ = writeln!(out, "  model:  {}", m.name());
-                let _ = writeln!(
-                    out,
-                    "  states: {}",
-                    with_units(m.state_names(), m.state_units())
-                );
+                // The layout beside each unit: what a sensor measures, which is whose rate.
+                let names = m.state_names();
+                let states: Vec<String> = (0..names.len())
+                    .map(|i| {
+                        let mut what: Vec<String> = Vec::new();
+                        if let Some(u) = m.state_units().get(i).filter(|u| !u.is_empty()) {
+                            what.push(u.to_string());
+                        }
+                        if m.is_measured(i) {
+                            what.push("measured".into());
+                        }
+                        if let Some(c) =
+                            (0..names.len()).find(|&c| m.is_measured(c) && m.rate_of(c) == Some(i))
+                        {
+                            what.push(format!("rate of {}", names[c]));
+                        }
+                        if m.is_periodic(i) {
+                            what.push("periodic".into());
+                        }
+                        match what.is_empty() {
+                            true => names[i].to_string(),
+                            false => format!("{} ({})", names[i], what.join(", ")),
+                        }
+                    })
+                    .collect();
+                let _ = writeln!(out, "  states: {}", states.join(", "));
                 let _ = writeln!(
                     out,
                     "  inputs: {}",
                     with_units(m.input_names(), m.input_units())
                 );
-                let p: Vec<String> = params.iter().map(|(n, v)| format!("{n} = {v}")).collect();
+                let p: Vec<String> = params
+                    .iter()
+                    .map(|(n, v)| match v.is_nan() {
+                        true => format!("{n} (required)"),
+                        false => format!("{n} = {v}"),
+                    })
+                    .collect();
                 let _ = writeln!(
                     out,
                     "  params: {}",
@@ -120,7 +154,7 @@ fn describe_plants(plants: &Registry) -> String {
                     }
                 );
             }
-            // A plant with a required parameter has no defaults to show.
+            // A constructor that refuses its own defaults.
             Some(Err(e)) => {
                 let _ = writeln!(out, "  params: {}", e);
             }

@@ -52,7 +52,8 @@ fn run(
     let code = match loaded {
         Err(e) => {
             errln(&format!(
-                "evompc: error: {}",
+                "{}: error: {}",
+                super::program(),
                 crate::config::ConfigError::clean_message(&e.to_string())
             ));
             ExitCode::Setup
@@ -69,7 +70,8 @@ fn run(
                 Ok(out) => out.exit_code,
                 Err(e) => {
                     errln(&format!(
-                        "evompc: error: {}",
+                        "{}: error: {}",
+                        super::program(),
                         crate::config::ConfigError::clean_message(&e.to_string())
                     ));
                     e.exit_code()

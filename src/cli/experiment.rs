@@ -1,11 +1,31 @@
-//! `evompc experiment` and `evompc merge`: the chapter's experiment plans.
+//! `evompc experiment` and `evompc merge`: the chapter's experiment plans, and `grid`
+//! over any configuration.
 
 use std::path::{Path, PathBuf};
 
 use super::args::ExperimentArgs;
+use crate::config::plants::Registry;
 
 /// `evompc experiment`.
-pub(super) fn command(a: ExperimentArgs) -> anyhow::Result<u8> {
+pub(super) fn command(a: ExperimentArgs, plants: &Registry) -> anyhow::Result<u8> {
+    let is_grid = a.name.as_deref() == Some(crate::experiment::GRID);
+    if !is_grid && (a.config.is_some() || !a.set.is_empty()) {
+        anyhow::bail!("--config and --set are for `experiment grid`");
+    }
+    let grid = match (is_grid, &a.config) {
+        (false, _) => None,
+        (true, None) => anyhow::bail!("experiment grid needs --config FILE"),
+        (true, Some(path)) => {
+            let text = std::fs::read_to_string(path)
+                .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+            Some(crate::experiment::GridDef::new(
+                &path.display().to_string(),
+                text,
+                &a.set,
+                &a.metric,
+            )?)
+        }
+    };
     run(
         a.name.as_deref(),
         a.list,
@@ -18,6 +38,8 @@ pub(super) fn command(a: ExperimentArgs) -> anyhow::Result<u8> {
             duration: a.duration,
             force: a.force,
             resume: a.resume,
+            plants: plants.clone(),
+            grid,
         },
     )
 }
@@ -34,15 +56,23 @@ fn run(
             outln!("{n:<18} {about}");
         }
         outln!("{:<18} every experiment above, in order", "all");
+        outln!(
+            "{:<18} any configuration over --set KEY=V1,V2,… (cartesian product) × --runs seeds",
+            crate::experiment::GRID
+        );
         return Ok(0);
     }
     experiment(name.unwrap_or("all"), &opts)
 }
 
 /// `evompc merge DIR… [--out DIR]`: shards into one result (the first directory by default).
-pub(super) fn merge(dirs: &[PathBuf], out: Option<PathBuf>) -> anyhow::Result<u8> {
+pub(super) fn merge(
+    dirs: &[PathBuf],
+    out: Option<PathBuf>,
+    plants: &Registry,
+) -> anyhow::Result<u8> {
     let out = out.unwrap_or_else(|| dirs[0].clone());
-    for n in crate::experiment::merge(dirs, &out)? {
+    for n in crate::experiment::merge(dirs, &out, plants)? {
         outln!("{n}: merged into {}", Path::new(&out).display());
     }
     Ok(0)

@@ -62,6 +62,19 @@ fn reserve_standard_fds() {
 pub struct StdoutError(#[source] pub std::io::Error);
 
 /// A line on stderr; a stderr that is gone is no reason to panic.
+/// The name this program was started as (`evompc`, or a lab's own binary such as
+/// `tanks`), for its messages.
+pub fn program() -> String {
+    std::env::args_os()
+        .next()
+        .as_deref()
+        .map(std::path::Path::new)
+        .and_then(|p| p.file_stem())
+        .map(|s| s.to_string_lossy().into_owned())
+        .filter(|s| !s.is_empty())
+        .unwrap_or_else(|| "evompc".into())
+}
+
 fn errln(line: &str) {
     use std::io::Write;
     let _ = writeln!(std::io::stderr(), "{line}");
@@ -100,8 +113,8 @@ fn run(cli: Cli, plants: &Registry) -> anyhow::Result<u8> {
         Command::Tune(a) => console::tune(a, plants),
         Command::Misses { file, plot } => records::misses(&file, plot.as_deref()),
         Command::Plants => check::plants(plants),
-        Command::Experiment(a) => experiment::command(a),
-        Command::Merge { dirs, out } => experiment::merge(&dirs, out),
+        Command::Experiment(a) => experiment::command(a, plants),
+        Command::Merge { dirs, out } => experiment::merge(&dirs, out, plants),
         Command::Plot(a) => records::plot(&a.telemetry, &a.out, &a.columns),
         Command::Identify(a) => records::identify(a, plants),
     }

@@ -30,6 +30,9 @@ fn run(
     telemetry: Option<PathBuf>,
     force: bool,
 ) -> anyhow::Result<u8> {
+    for w in cfg.warnings() {
+        super::errln(&format!("{}: warning: {w}", super::program()));
+    }
     let mut cfg = cfg.clone();
     let config = &cfg.path.clone();
     if let Some(s) = seed {
@@ -73,23 +76,28 @@ fn print_summary(cfg: &Config, s: &Summary) -> anyhow::Result<()> {
         cfg.timing.sample_period(),
         cfg.seed
     );
+    use crate::readable::sig;
+    // Four significant digits whatever the plant's scale: a pump's 1e-4 m³/s is not 0.
     outln!(
-        "mean |error| = {:.5} {unit}   max |error| = {:.5} {unit}",
-        s.mean_error,
-        s.max_error
+        "mean |error| = {} {unit}   max |error| = {} {unit}",
+        sig(s.mean_error, 4),
+        sig(s.max_error, 4)
     );
     for i in 0..s.mean_abs_u.len() {
         let name = plant.input_names().get(i).copied().unwrap_or("u");
         let u = input_units.get(i).copied().unwrap_or("");
         // The chapter prints torques in N·cm.
         let cm = if u == "N·m" {
-            format!(" ({:.3} N·cm)", 100.0 * s.mean_abs_u[i])
+            format!(" ({} N·cm)", sig(100.0 * s.mean_abs_u[i], 4))
         } else {
             String::new()
         };
         outln!(
-            "{name}: mean |u| = {:.5} {u}{cm}   max = {:.5}   min = {:.5}   max |Δu| per T_s = {:.5}",
-            s.mean_abs_u[i], s.max_u[i], s.min_u[i], s.max_du[i]
+            "{name}: mean |u| = {} {u}{cm}   max = {}   min = {}   max |Δu| per T_s = {}",
+            sig(s.mean_abs_u[i], 4),
+            sig(s.max_u[i], 4),
+            sig(s.min_u[i], 4),
+            sig(s.max_du[i], 4)
         );
     }
     Ok(())

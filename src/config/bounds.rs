@@ -173,7 +173,23 @@ fn check_plant(
     let h = effective_step(period, p.substep);
     let zero = vec![0.0; model.state_dim()];
     let u0 = vec![0.0; model.input_dim()];
-    for (x, at) in [(&p.initial, "the initial state"), (&zero, "rest")] {
+    // Name the point by its values: a √h outflow's pole at h = 0 is the one at rest,
+    // whether or not the file starts there.
+    let point = |x: &[f64]| -> String {
+        let values: Vec<String> = names
+            .iter()
+            .zip(x)
+            .map(|(n, v)| format!("{n} = {v}"))
+            .collect();
+        values.join(", ")
+    };
+    let at_rest = format!("rest ({})", point(&zero));
+    let at_initial = if p.initial == zero {
+        format!("rest, the initial state ({})", point(&zero))
+    } else {
+        format!("the initial state ({})", point(&p.initial))
+    };
+    for (x, at) in [(&p.initial, at_initial), (&zero, at_rest)] {
         let Some(pole) = fastest_pole(model.as_ref(), x, &u0) else {
             return Err(src.key(
                 &format!("{table}.initial"),
@@ -225,13 +241,8 @@ fn check_servo(cfg: &Config, src: &Source<'_>) -> Result<(), ConfigError> {
         "servo.velocity.b",
         s.filter.b * cfg.timing.servo_period,
     )?;
-    for (key, limits) in [
-        ("servo.limits.torque", &s.torque_limit),
-        ("servo.limits.rate", &s.rate_limit),
-    ] {
-        let given: Vec<f64> = limits.iter().map(|l| l.unwrap_or(0.0)).collect();
-        magnitudes(src, key, &given)?;
-    }
+    let given: Vec<f64> = s.rate_limit.iter().map(|l| l.unwrap_or(0.0)).collect();
+    magnitudes(src, "servo.limits.rate", &given)?;
     Ok(())
 }
 
@@ -250,38 +261,54 @@ fn check_pd_stability(
     };
     let t = cfg.timing.servo_period;
     for (i, l) in loops.iter().enumerate() {
-        if cfg.servo.torque_limit.get(i).copied().flatten().is_some() {
+        let bounded = cfg.servo.u_min.get(i).is_some_and(|v| v.is_finite())
+            && cfg.servo.u_max.get(i).is_some_and(|v| v.is_finite());
+        if bounded {
             continue;
         }
-        let gain = b[(model.dof() + l.channel, i)];
-        let (p, d) = (l.kp * gain * t * t / 2.0, l.kd * gain * t);
-        // [[1 − p, T(1 − d/2)], [−2p/T, 1 − d]]: trace and determinant of the loop.
-        let trace = 2.0 - p - d;
-        let det = (1.0 - p) * (1.0 - d) + p * (2.0 - d);
-        let disc = trace * trace - 4.0 * det;
-        let radius = if disc >= 0.0 {
-            (trace.abs() + disc.sqrt()) / 2.0
-        } else {
-            det.sqrt()
+        let Ok(layout) = evompc_model::Layout::of(model.as_ref()) else {
+            return Ok(());
+        };
+        let q = layout.state(l.channel);
+        let (gain, order) = match layout.rate(l.channel) {
+            Some(r) => (b[(r, i)], "s²"),
+            None => (b[(q, i)], "s"),
+        };
+        let radius = match layout.rate(l.channel) {
+            Some(_) => {
+                let (p, d) = (l.kp * gain * t * t / 2.0, l.kd * gain * t);
+                // [[1 − p, T(1 − d/2)], [−2p/T, 1 − d]]: trace and determinant of the loop.
+                let trace = 2.0 - p - d;
+                let det = (1.0 - p) * (1.0 - d) + p * (2.0 - d);
+                let disc = trace * trace - 4.0 * det;
+                if disc >= 0.0 {
+                    (trace.abs() + disc.sqrt()) / 2.0
+                } else {
+                    det.sqrt()
+                }
+            }
+            // A first-order channel ẏ = b u under a P law: y(k+1) = (1 − kp b T) y(k).
+            None => (1.0 - l.kp * gain * t).abs(),
         };
         if radius.is_nan() || radius > 1.0 + 1e-9 {
             // In the plant's own units: rad/(N·m·s²) for the beam, m/(N·s²) for a cart.
             let unit = |units: &[&'static str], k: usize| units.get(k).copied().unwrap_or("1");
             let authority = format!(
-                "{}/({}·s²)",
-                unit(model.state_units(), l.channel),
+                "{}/({}·{order})",
+                unit(model.state_units(), q),
                 unit(model.input_units(), i)
             );
             return Err(src.key(
                 &format!("servo.pd[{i}].kp"),
                 format!(
                     "kp = {}, kd = {} at T_servo = {t} s diverge on {} (authority {gain:.3} {authority} \
-                     of {} on its {}): lower the gains, shorten servo_period, or set servo.limits.torque",
+                     of {} on its {}): lower the gains, shorten servo_period, or limit the input \
+                     both ways in [servo.limits]",
                     l.kp,
                     l.kd,
                     model.name(),
                     model.input_names()[i],
-                    model.state_names()[l.channel]
+                    model.state_names()[q]
                 ),
             ));
         }

@@ -104,14 +104,18 @@ fn odrive_board(
 ) -> Result<evompc_drivers::odrive::OdriveOptions, ConfigError> {
     use std::time::Duration;
     let r = o.get_ref();
-    if r.coordinate.len() != plant.dof() {
+    let measured = Layout::of(plant).map(|l| l.channels()).unwrap_or(0);
+    if r.coordinate.len() != measured {
+        let names: Vec<&str> = (0..plant.state_dim())
+            .filter(|&s| plant.is_measured(s))
+            .map(|s| plant.state_names()[s])
+            .collect();
         return Err(src.at(
             o,
             "driver.odrive.coordinate",
             format!(
-                "needs one [[driver.odrive.coordinate]] per plant coordinate ({}: {})",
-                plant.dof(),
-                plant.state_names()[..plant.dof()].join(", ")
+                "needs one [[driver.odrive.coordinate]] per measured state of the plant ({measured}: {})",
+                names.join(", ")
             ),
         ));
     }

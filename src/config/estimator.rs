@@ -76,22 +76,25 @@ pub(super) fn estimator_spec(
     };
     let m = spec.build();
     let rig = plant.build();
-    if m.dof() != rig.dof() || m.input_dim() != rig.input_dim() {
+    let layout =
+        Layout::of(m.as_ref()).map_err(|e| src.at(table, "estimator.model", e.to_string()))?;
+    let rig_channels = Layout::of(rig.as_ref()).map(|l| l.channels()).unwrap_or(0);
+    if layout.channels() != rig_channels || m.input_dim() != rig.input_dim() {
         return Err(src.at(
             table,
             "estimator.model",
             format!(
-                "the model {} has {} coordinates and {} inputs, the rig {} and {}: the EKF is fed the rig's positions and commands",
+                "the model {} measures {} states and has {} inputs, the rig {} and {}: the EKF is fed the rig's measurements and commands",
                 m.name(),
-                m.dof(),
+                layout.channels(),
                 m.input_dim(),
-                rig.dof(),
+                rig_channels,
                 rig.input_dim()
             ),
         ));
     }
     let names = m.state_names();
-    let dof = m.dof();
+    let measured_names: Vec<&str> = layout.measured().iter().map(|&s| names[s]).collect();
     let per_state = |map: &Option<Spanned<BTreeMap<String, f64>>>,
                      key: &str,
                      allowed: &[&str],
@@ -120,25 +123,24 @@ pub(super) fn estimator_spec(
         &plain(&e.process_noise, |v| v.0),
         "process_noise",
         names,
-        &|i| {
-            if i < dof {
-                0.0
-            } else {
-                PROCESS_NOISE_DEFAULT
-            }
+        // A measured state whose rate is a state integrates it exactly; every other state
+        // (a rate, a tank's level, an internal lag) is where the model is uncertain.
+        &|i| match layout.channel_of(i) {
+            Some(c) if layout.rate(c).is_some() => 0.0,
+            _ => PROCESS_NOISE_DEFAULT,
         },
     )?;
     let measurement_noise = per_state(
         &plain(&e.measurement_noise, |v| v.0),
         "measurement_noise",
-        &names[..dof],
+        &measured_names,
         &|_| MEASUREMENT_NOISE_DEFAULT,
     )?;
     let initial_variance = per_state(
         &plain(&e.initial_variance, |v| v.0),
         "initial_variance",
         names,
-        &|i| if i < dof { measurement_noise[i] } else { 1.0 },
+        &|i| layout.channel_of(i).map_or(1.0, |c| measurement_noise[c]),
     )?;
     let substep = match &e.substep {
         Some(s) => s.get_ref().0,

@@ -42,7 +42,7 @@ use task::task_spec;
 
 use std::path::{Path, PathBuf};
 
-use evompc_model::Model;
+use evompc_model::{Layout, Model};
 use toml::Spanned;
 
 pub use crate::rt::RtPolicy;
@@ -151,12 +151,20 @@ pub struct Config {
     pub(crate) registry: Registry,
     /// The operator's console, if `[console]` is given.
     pub(crate) console: Option<console::ConsoleSpec>,
+    /// What validation found questionable, `file:line:col: key …: why` each.
+    pub(crate) warnings: Vec<String>,
 }
 
 impl Config {
     /// Where it was read from.
     pub fn path(&self) -> &Path {
         &self.path
+    }
+
+    /// What validation found questionable but valid (`file:line:col: key …: why`):
+    /// `check-config` prints them, `sim` and `run` log them at start.
+    pub fn warnings(&self) -> &[String] {
+        &self.warnings
     }
 
     /// The text it was read from.
@@ -385,6 +393,7 @@ impl Config {
             daemon_duration: raw.daemon.duration.map(|d| d.0),
             registry: registry.clone(),
             console: None,
+            warnings: Vec::new(),
         };
         bounds::check(&cfg, src)?;
         check_rt_optimizer(src, &cfg.daemon, &cfg.controller, &cfg.timing)?;
@@ -395,6 +404,7 @@ impl Config {
             .as_ref()
             .map(|c| console::spec(c, src))
             .transpose()?;
+        cfg.warnings = src.warnings();
         Ok(cfg)
     }
 }
@@ -612,8 +622,40 @@ fn pd_reference(
     }
 }
 
+/// toml's "duplicate key" with the key it means, dotted from the table it is in: the
+/// one at `at`, under the nearest table header above it.
+fn duplicate_key(text: &str, at: usize) -> String {
+    let at = at.min(text.len());
+    let key: String = text[at..]
+        .chars()
+        .take_while(|c| !matches!(c, '=' | '\n' | ']'))
+        .collect::<String>()
+        .trim()
+        .trim_start_matches('[')
+        .trim()
+        .to_string();
+    let table = text[..at]
+        .lines()
+        .rev()
+        .map(str::trim)
+        .find(|l| l.starts_with('['))
+        .map(|l| l.trim_matches(|c| c == '[' || c == ']').trim().to_string());
+    match table {
+        Some(t) if !key.starts_with(&t) => {
+            format!("duplicate key `{t}.{key}`: [{t}] gives it twice")
+        }
+        _ => format!("duplicate key `{key}`: the file gives it twice"),
+    }
+}
+
 fn parse_raw(src: &Source<'_>) -> Result<RawConfig, ConfigError> {
-    let de = toml::Deserializer::parse(src.text).map_err(|e| src.syntax(e.span(), e.message()))?;
+    let de = toml::Deserializer::parse(src.text).map_err(|e| {
+        let message = match (e.message(), e.span()) {
+            ("duplicate key", Some(span)) => duplicate_key(src.text, span.start),
+            (m, _) => m.to_string(),
+        };
+        src.syntax(e.span(), &message)
+    })?;
     serde_path_to_error::deserialize(de).map_err(|e| {
         // `Spanned` wraps values in a private field that would otherwise show in the path.
         let path = e

@@ -39,6 +39,9 @@ pub struct Params<'a> {
     read: RefCell<Vec<(String, f64)>>,
     /// Every name asked for, given or not: what an unknown key's error offers instead.
     asked: RefCell<Vec<String>>,
+    /// Building only to describe the plant (`plants`): a required parameter reads as
+    /// this placeholder and is recorded as NaN, so the plant still names its states.
+    describing: Option<f64>,
 }
 
 impl<'a> Params<'a> {
@@ -55,7 +58,15 @@ impl<'a> Params<'a> {
             table,
             read: RefCell::new(Vec::new()),
             asked: RefCell::new(Vec::new()),
+            describing: None,
         }
+    }
+
+    /// Parameters for describing a plant from its defaults: a required one reads as
+    /// `placeholder` and is listed with a NaN value (what `plants` shows as "required").
+    pub(crate) fn describing(mut self, placeholder: f64) -> Self {
+        self.describing = Some(placeholder);
+        self
     }
 
     /// The registered kind these parameters are for (`[plant] kind`).
@@ -143,6 +154,10 @@ impl<'a> Params<'a> {
         self.ask(name);
         let v = match (self.table.and_then(|t| t.get(name)), default) {
             (None, Some(d)) => d,
+            (None, None) if self.describing.is_some() => {
+                self.read.borrow_mut().push((name.to_string(), f64::NAN));
+                return Ok(self.describing.unwrap_or(1.0));
+            }
             (None, None) => {
                 return Err(self.error(
                     name,

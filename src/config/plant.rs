@@ -116,15 +116,19 @@ fn initial_state(
 /// What the rest of the program relies on a model to declare consistently: a user's
 /// constructor can get it wrong, and then the file that names it is what is refused.
 pub(super) fn check_model(m: &dyn Model, src: &Source<'_>, key: &str) -> Result<(), ConfigError> {
-    let (n, inputs, dof) = (m.state_dim(), m.input_dim(), m.dof());
+    let (n, inputs) = (m.state_dim(), m.input_dim());
     let problem = if n == 0 || inputs == 0 {
         Some(format!(
             "has {n} states and {inputs} inputs; it needs at least one of each"
         ))
-    } else if 2 * dof > n {
+    } else if 2 * m.dof() > n {
         Some(format!(
-            "has dof = {dof} but only {n} states; the state is [q, q̇, …]"
+            "has dof = {} but only {n} states: dof is the shorthand for [q, q̇, …]; a plant \
+             without rates declares is_measured instead (docs/custom-plant.md)",
+            m.dof()
         ))
+    } else if let Err(e) = Layout::of(m) {
+        Some(e.to_string())
     } else if !m.state_units().is_empty() && m.state_units().len() != n {
         Some(format!(
             "names {n} states but gives {} state units",

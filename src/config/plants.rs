@@ -24,7 +24,7 @@ pub type Parameters = Vec<(String, f64)>;
 pub struct Defaults {
     /// The model.
     pub model: Box<dyn Model>,
-    /// Its parameters, each at its default.
+    /// Its parameters, each at its default (NaN: required, no default).
     pub parameters: Parameters,
 }
 
@@ -92,18 +92,32 @@ impl Registry {
     }
 
     /// The model `name` builds from an empty parameter table, and the parameters it read
-    /// (each at its default): what `evompc plants` prints. An error for a plant with a
-    /// required parameter.
+    /// (each at its default; a required one, which has none, as NaN): what `plants`
+    /// prints. An error only where the constructor refuses its own defaults.
     pub fn defaults(&self, name: &str) -> Option<Result<Defaults, ConfigError>> {
         let ctor = self.get(name)?;
         let src = Source::new("(defaults)", "");
-        let params = Params::new(&src, "plant.params".into(), name, None);
-        Some(ctor(&params).and_then(|model| {
-            Ok(Defaults {
-                model,
-                parameters: params.finish()?,
-            })
-        }))
+        // A required parameter has no value to build with: placeholders of several
+        // scales, until one passes the constructor's own checks (an orifice below its
+        // tank's area); the first error is the answer if none does.
+        let mut first = None;
+        for placeholder in [1.0, 0.1, 1e-2, 1e-3, 1e-4, 1e-5, 1e-6, 10.0, 100.0] {
+            let params =
+                Params::new(&src, "plant.params".into(), name, None).describing(placeholder);
+            let built = ctor(&params).and_then(|model| {
+                Ok(Defaults {
+                    model,
+                    parameters: params.finish()?,
+                })
+            });
+            match built {
+                Ok(d) => return Some(Ok(d)),
+                Err(e) => {
+                    first.get_or_insert(e);
+                }
+            }
+        }
+        first.map(Err)
     }
 
     /// The constructor of `name`.

@@ -11,13 +11,33 @@ pub(super) fn servo_spec(
 ) -> Result<ServoSpec, ConfigError> {
     let (velocity, filter) = velocity_spec(raw, src, servo_period)?;
     let law = law_spec(raw, src, model, velocity)?;
-    let (torque_limit, rate_limit) = limits_spec(raw, src, model)?;
+    let limits = limits_spec(raw, src, model)?;
+    let safe: Vec<f64> = (0..model.input_dim())
+        .map(|i| model.safe_input(i))
+        .collect();
+    for (i, &v) in safe.iter().enumerate() {
+        if !(v.is_finite() && v >= limits.min[i] && v <= limits.max[i]) {
+            return Err(src.key(
+                &format!("servo.limits.{}", model.input_names()[i]),
+                format!(
+                    "the safe command of {} ({} = {v}, which faults and stops hold) must lie \
+                     within the limits [{}, {}]",
+                    model.name(),
+                    model.input_names()[i],
+                    limits.min[i],
+                    limits.max[i]
+                ),
+            ));
+        }
+    }
     Ok(ServoSpec {
         law,
         filter,
         velocity,
-        torque_limit,
-        rate_limit,
+        u_min: limits.min,
+        u_max: limits.max,
+        rate_limit: limits.rate,
+        safe,
         estimator: crate::servo::estimator::EstimatorSpec::Filters,
     })
 }
@@ -67,8 +87,9 @@ pub(super) fn law_spec(
     velocity: VelocitySource,
 ) -> Result<LawSpec, ConfigError> {
     let inputs = model.input_dim();
-    let dof = model.dof();
     let names = model.state_names();
+    let layout = Layout::of(model).map_err(|e| src.key("plant.kind", e.to_string()))?;
+    let measured: Vec<&str> = layout.measured().iter().map(|&s| names[s]).collect();
     let law = match raw.servo.law {
         LawKind::None => LawSpec::Direct,
         LawKind::Pd => {
@@ -86,26 +107,54 @@ pub(super) fn law_spec(
             let mut loops = Vec::with_capacity(inputs);
             for (i, pd) in raw.servo.pd.iter().enumerate() {
                 let p = pd.get_ref();
-                let channel = names[..dof]
+                let key = format!("servo.pd[{i}].channel");
+                let channel = measured
                     .iter()
-                    .position(|n| *n == p.channel)
+                    .position(|n| *n == p.channel.get_ref())
                     .ok_or_else(|| {
-                        src.at(
-                            pd,
-                            &format!("servo.pd[{i}].channel"),
+                        let why = if names.contains(&p.channel.get_ref().as_str()) {
+                            "is not measured"
+                        } else {
+                            "is not a state"
+                        };
+                        let candidates = if measured.is_empty() {
+                            "it measures none (a PD needs a measured state: the model's \
+                             is_measured)"
+                                .to_string()
+                        } else {
+                            format!("use one of {}", measured.join(", "))
+                        };
+                        src.error(
+                            Some(p.channel.span()),
+                            &key,
                             format!(
-                                "\"{}\" is not a coordinate of {}; use one of {}",
-                                p.channel,
+                                "\"{}\" {why} of {}; {candidates}",
+                                p.channel.get_ref(),
                                 model.name(),
-                                names[..dof].join(", ")
                             ),
                         )
                     })?;
+                let velocity = p.velocity.map_or(velocity, VelocitySource::from);
+                if layout.rate(channel).is_none()
+                    && velocity == VelocitySource::Measured
+                    && p.kd.0 != 0.0
+                {
+                    // Without a declared rate the driver reports none: the filter stands
+                    // in, which is what "measured" falls back to anyway; say it once here.
+                    src.warn(
+                        &key,
+                        format!(
+                            "{} declares no rate of \"{}\": its derivative is the velocity filter's",
+                            model.name(),
+                            p.channel.get_ref()
+                        ),
+                    );
+                }
                 loops.push(PdSpec {
                     channel,
                     kp: p.kp.0,
                     kd: p.kd.0,
-                    velocity: p.velocity.map_or(velocity, VelocitySource::from),
+                    velocity,
                 });
             }
             LawSpec::Pd(loops)
@@ -114,14 +163,24 @@ pub(super) fn law_spec(
     Ok(law)
 }
 
-/// `[servo.limits]`: amplitude and rate bounds, one per actuator, as arrays in actuator
-/// order or as one table per input named like the plant names it.
-#[allow(clippy::type_complexity)]
+/// The actuator limits of `[servo.limits]`, one entry per input.
+pub(super) struct Limits {
+    /// Lowest command (−∞ without a bound).
+    pub(super) min: Vec<f64>,
+    /// Highest command (+∞ without a bound).
+    pub(super) max: Vec<f64>,
+    /// |du/dt| bound.
+    pub(super) rate: Vec<Option<f64>>,
+}
+
+/// `[servo.limits]`: amplitude (symmetric) or min/max (one-sided, asymmetric) and rate
+/// bounds, one per actuator, as arrays in actuator order or as one table per input named
+/// like the plant names it.
 pub(super) fn limits_spec(
     raw: &RawConfig,
     src: &Source<'_>,
     model: &dyn Model,
-) -> Result<(Vec<Option<f64>>, Vec<Option<f64>>), ConfigError> {
+) -> Result<Limits, ConfigError> {
     let names = model.input_names();
     let n = names.len();
     let described: Vec<String> = (0..n)
@@ -149,11 +208,23 @@ pub(super) fn limits_spec(
             )),
         }
     };
-    let Some(l) = &raw.servo.limits else {
-        return Ok((vec![None; n], vec![None; n]));
+    let mut out = Limits {
+        min: vec![f64::NEG_INFINITY; n],
+        max: vec![f64::INFINITY; n],
+        rate: vec![None; n],
     };
-    let mut amplitude = per_input(&l.torque, "servo.limits.torque")?;
-    let mut rate = per_input(&l.rate, "servo.limits.rate")?;
+    let Some(l) = &raw.servo.limits else {
+        return Ok(out);
+    };
+    for (i, a) in per_input(&l.torque, "servo.limits.torque")?
+        .into_iter()
+        .enumerate()
+    {
+        if let Some(a) = a {
+            (out.min[i], out.max[i]) = (-a, a);
+        }
+    }
+    out.rate = per_input(&l.rate, "servo.limits.rate")?;
     for (name, value) in &l.by_input {
         let key = format!("servo.limits.{name}");
         let Some(i) = names.iter().position(|n| n == name) else {
@@ -175,22 +246,51 @@ pub(super) fn limits_spec(
         let Some(table) = value.as_table() else {
             return Err(src.key(
                 &key,
-                format!("must be a table like {name} = {{ amplitude = …, rate = … }}"),
+                format!(
+                    "must be a table like {name} = {{ amplitude = …, rate = … }} or \
+                     {name} = {{ min = …, max = …, rate = … }}"
+                ),
             ));
         };
         let p = Params::new(src, key.clone(), name, Some(table));
-        for (slot, field) in [(&mut amplitude[i], "amplitude"), (&mut rate[i], "rate")] {
-            *slot = p.optional(field)?;
-            if let Some(v) = *slot {
-                if !(v > 0.0 && v <= MAX_MAGNITUDE) {
+        let positive = |field: &str| -> Result<Option<f64>, ConfigError> {
+            let v = p.optional(field)?;
+            match v {
+                Some(v) if !(v > 0.0 && v <= MAX_MAGNITUDE) => Err(p.error(
+                    field,
+                    format!("must be > 0 and at most {MAX_MAGNITUDE:e}, got {v}"),
+                )),
+                v => Ok(v),
+            }
+        };
+        let amplitude = positive("amplitude")?;
+        out.rate[i] = positive("rate")?;
+        let (lo, hi) = (p.optional("min")?, p.optional("max")?);
+        for (field, v) in [("min", lo), ("max", hi)] {
+            if v.is_some_and(|v| v.abs() > MAX_MAGNITUDE) {
+                return Err(p.error(field, format!("must be within ±{MAX_MAGNITUDE:e}")));
+            }
+        }
+        match (amplitude, lo, hi) {
+            (Some(_), Some(_), _) | (Some(_), _, Some(_)) => {
+                return Err(p.error(
+                    "amplitude",
+                    "give either amplitude (|u| ≤ amplitude) or min/max, not both",
+                ))
+            }
+            (Some(a), None, None) => (out.min[i], out.max[i]) = (-a, a),
+            (None, lo, hi) => {
+                out.min[i] = lo.unwrap_or(f64::NEG_INFINITY);
+                out.max[i] = hi.unwrap_or(f64::INFINITY);
+                if out.min[i] >= out.max[i] {
                     return Err(p.error(
-                        field,
-                        format!("must be > 0 and at most {MAX_MAGNITUDE:e}, got {v}"),
+                        "max",
+                        format!("needs min < max, got [{}, {}]", out.min[i], out.max[i]),
                     ));
                 }
             }
         }
         p.finish()?;
     }
-    Ok((amplitude, rate))
+    Ok(out)
 }

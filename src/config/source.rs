@@ -122,6 +122,8 @@ pub(crate) struct Source<'a> {
     /// The document with every key's and value's span, to point a check that relates
     /// several keys at the one it names.
     doc: Option<Spanned<DeTable<'a>>>,
+    /// What validation found questionable but not wrong, each `file:line:col: key …`.
+    warnings: std::cell::RefCell<Vec<String>>,
 }
 
 impl<'a> Source<'a> {
@@ -131,6 +133,7 @@ impl<'a> Source<'a> {
             name,
             text,
             doc: DeTable::parse(text).ok(),
+            warnings: Default::default(),
         }
     }
 
@@ -173,6 +176,18 @@ impl<'a> Source<'a> {
             }
         }
         (best, false)
+    }
+
+    /// Records a warning at `key` (positioned like an error there): the configuration
+    /// is valid, and the program says so where it starts.
+    pub(crate) fn warn(&self, key: &str, message: impl Into<String>) {
+        let w = self.key(key, message).to_string();
+        self.warnings.borrow_mut().push(w);
+    }
+
+    /// The warnings recorded so far.
+    pub(crate) fn warnings(&self) -> Vec<String> {
+        self.warnings.borrow().clone()
     }
 
     /// An error at `key`, positioned by [`Self::span_of`].

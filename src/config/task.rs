@@ -11,7 +11,8 @@ pub(super) fn task_spec(
     // A built-in plant's task is the chapter's (θ for the beams, the rectangle for the
     // arm). A custom plant declares none: with more than one coordinate, which one is
     // regulated changes what every figure means, so it must be named.
-    let candidates = &names[..model.dof().min(names.len())];
+    let layout = Layout::of(model).map_err(|e| src.key("plant", e.to_string()))?;
+    let candidates: Vec<&str> = layout.measured().iter().map(|&s| names[s]).collect();
     let unnamed = |key: &str| {
         src.key(
             key,
@@ -31,18 +32,21 @@ pub(super) fn task_spec(
         }
         return Ok(match builtin {
             Some(evompc_model::Builtin::Arm(_)) => TaskSpec::Rectangle,
-            _ => TaskSpec::Regulate {
-                channel: 0,
-                target: 0.0,
-                wrap: model.is_periodic(0),
-            },
+            _ => {
+                let channel = layout.measured().first().copied().unwrap_or(0);
+                TaskSpec::Regulate {
+                    channel,
+                    target: 0.0,
+                    wrap: model.is_periodic(channel),
+                }
+            }
         });
     };
     match task.kind {
         TaskKind::Regulate => {
             let channel = match &task.channel {
                 None if custom && candidates.len() > 1 => return Err(unnamed("task.channel")),
-                None => 0,
+                None => layout.measured().first().copied().unwrap_or(0),
                 Some(c) => names.iter().position(|n| n == c.get_ref()).ok_or_else(|| {
                     src.at(
                         c,

@@ -129,6 +129,9 @@ pub fn run_with(
     opts: &RunOptions,
     shared: &Arc<StopState>,
 ) -> Result<RunOutcome, DaemonError> {
+    for w in cfg.warnings() {
+        tracing::warn!("{w}");
+    }
     let preempt_rt = rt::kernel_is_preempt_rt();
     if !preempt_rt {
         tracing::info!("kernel is not PREEMPT_RT: expect wake-up latencies of tens of µs and occasional ms outliers");

@@ -21,6 +21,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+pub use plans::grid::{GridDef, NAME as GRID};
 pub use runner::{Bar, Lines, Progress, RunReport};
 
 /// Why an experiment could not run or merge.
@@ -138,6 +139,10 @@ pub struct ExperimentOptions {
     /// Keep the finished runs of an interrupted run of the same experiment and do only
     /// the others.
     pub resume: bool,
+    /// The plants the configurations may name.
+    pub plants: crate::config::plants::Registry,
+    /// `experiment grid`: the configuration and the keys to vary.
+    pub grid: Option<GridDef>,
 }
 
 impl Default for ExperimentOptions {
@@ -151,6 +156,8 @@ impl Default for ExperimentOptions {
             duration: None,
             force: false,
             resume: false,
+            plants: crate::config::plants::Registry::builtin(),
+            grid: None,
         }
     }
 }
@@ -178,7 +185,7 @@ pub struct Cell {
     /// Which table of the plan its row goes to.
     pub table: usize,
     /// Its coordinates in the table, e.g. `[("K", "8"), ("H", "1")]`.
-    pub labels: Vec<(&'static str, String)>,
+    pub labels: Vec<(String, String)>,
     /// The configuration (TOML).
     pub config: String,
     /// Simulated seconds per run.
@@ -298,7 +305,7 @@ pub struct TableSpec {
     /// Heading in the Markdown file.
     pub title: String,
     /// Columns: the spec's, in order, then extra ones.
-    pub columns: Vec<&'static str>,
+    pub columns: Vec<String>,
     /// One row from a cell and its records (in run order).
     pub row: fn(&Cell, &[&RunRecord]) -> Vec<report::Field>,
 }
@@ -317,6 +324,10 @@ pub struct Plan {
     pub tables: Vec<TableSpec>,
     /// Draws the figures from the traces and the table records.
     pub figures: fn(&Plan, &Results) -> Vec<(String, crate::figure::Figure)>,
+    /// The plants its configurations may name (a lab's own binary registers its own).
+    pub plants: crate::config::plants::Registry,
+    /// What `experiment grid` was asked for (`None` for the chapter's plans).
+    pub grid: Option<GridDef>,
 }
 
 /// One unit of work: a cell's run or a trace.
@@ -452,8 +463,21 @@ impl Results {
     }
 }
 
-/// Builds the plan of experiment `name`.
-pub fn plan(name: &str, params: PlanSettings) -> Result<Plan, ExperimentError> {
+/// Builds the plan of experiment `name` (`grid` from its definition, with `plants`).
+pub fn plan(
+    name: &str,
+    params: PlanSettings,
+    grid: Option<&GridDef>,
+    plants: &crate::config::plants::Registry,
+) -> Result<Plan, ExperimentError> {
+    if name == plans::grid::NAME {
+        let def = grid.ok_or_else(|| {
+            ExperimentError::Invalid(
+                "experiment grid needs --config FILE and at least one --set KEY=V1,V2,…".into(),
+            )
+        })?;
+        return plans::grid::plan(def, params, plants);
+    }
     let def = plans::SUITE
         .iter()
         .find(|d| d.name == name)
@@ -495,7 +519,7 @@ pub fn run(
     // Every name is checked before anything runs.
     let plans = names
         .iter()
-        .map(|n| plan(n, params))
+        .map(|n| plan(n, params, opts.grid.as_ref(), &opts.plants))
         .collect::<Result<Vec<_>, _>>()?;
     std::fs::create_dir_all(&opts.out).map_err(|e| ExperimentError::io(&opts.out, e))?;
     let stop = runner::StopFlag::install();
@@ -512,7 +536,12 @@ pub fn run(
 }
 
 /// Combines the partial files of `dirs` into the experiment's CSV, MD and figures in
-/// `out`; the names of the experiments merged.
-pub fn merge(dirs: &[PathBuf], out: &Path) -> Result<Vec<String>, ExperimentError> {
-    runner::merge(dirs, out)
+/// `out`; the names of the experiments merged. A grid's configurations may name the
+/// plants of `plants`.
+pub fn merge(
+    dirs: &[PathBuf],
+    out: &Path,
+    plants: &crate::config::plants::Registry,
+) -> Result<Vec<String>, ExperimentError> {
+    runner::merge(dirs, out, plants)
 }

@@ -101,6 +101,9 @@ struct Header {
     shard: Shard,
     params: PlanSettings,
     version: String,
+    /// A grid's definition, to build its plan again (`merge`, `--resume`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    grid: Option<super::GridDef>,
 }
 
 fn partial_path(dir: &Path, name: &str, shard: Shard) -> PathBuf {
@@ -137,7 +140,8 @@ fn run_job(plan: &Plan, index: usize, job: Job) -> Result<RunRecord, ExperimentE
         message,
     };
     let name = format!("{}[{}].toml", plan.name, plan.describe(job));
-    let mut cfg = Config::parse(config, Path::new(&name)).map_err(|e| fail(e.to_string()))?;
+    let mut cfg = Config::parse_with(config, Path::new(&name), &plan.plants)
+        .map_err(|e| fail(e.to_string()))?;
     cfg.set_seed(seed);
     let trace = matches!(job, Job::Trace { .. });
     let cpu0 = thread_cpu();
@@ -313,6 +317,7 @@ fn open_partial(
             shard: opts.shard,
             params: plan.params,
             version: env!("CARGO_PKG_VERSION").to_string(),
+            grid: plan.grid.clone(),
         };
         let mut line = serde_json::to_vec(&header).expect("a header serialises");
         line.push(b'\n');
@@ -448,7 +453,11 @@ fn partial_files(dirs: &[PathBuf]) -> Result<Groups, ExperimentError> {
 }
 
 /// See [`super::merge`].
-pub fn merge(dirs: &[PathBuf], out: &Path) -> Result<Vec<String>, ExperimentError> {
+pub fn merge(
+    dirs: &[PathBuf],
+    out: &Path,
+    plants: &crate::config::plants::Registry,
+) -> Result<Vec<String>, ExperimentError> {
     let mut groups = partial_files(dirs)?;
     if groups.is_empty() {
         return Err(ExperimentError::Invalid(format!(
@@ -465,7 +474,7 @@ pub fn merge(dirs: &[PathBuf], out: &Path) -> Result<Vec<String>, ExperimentErro
     groups.sort_by_key(|(h, _)| order.iter().position(|n| *n == h.experiment));
     let mut names = Vec::new();
     for (h, files) in groups {
-        let p = plan(&h.experiment, h.params)?;
+        let p = plan(&h.experiment, h.params, h.grid.as_ref(), plants)?;
         if p.fingerprint() != h.fingerprint {
             return Err(ExperimentError::Partial {
                 path: files[0].0.clone(),

@@ -65,6 +65,8 @@ pub struct MpcSpec {
     pub feedback: FeedbackKind,
     /// Source of every model state at realignment.
     pub realign: Vec<RealignSource>,
+    /// The prediction model's state layout: which channel each realigned state reads.
+    pub layout: evompc_model::Layout,
     /// Decision blocks.
     pub blocks: Vec<InputBlock>,
     /// The terms J sums over the prediction.
@@ -136,8 +138,12 @@ pub enum RealignSource {
     /// The servo's commanded reference r or ṙ of the PD loop on that coordinate.
     Reference,
     /// The state estimator's state of this index (the state of the same name): the
-    /// measured position or the filter's rate while it has no trusted estimate.
+    /// measured value or the filter's rate while it has no trusted estimate (the model's
+    /// own prediction for a state that is neither).
     Estimator(usize),
+    /// Not realigned: a state nothing measures or estimates keeps the model's own
+    /// prediction from the interval before.
+    Predicted,
 }
 
 /// What the servo does when no plan covers the current sample.
@@ -146,7 +152,7 @@ pub enum ExhaustedAction {
     /// Hold the last setpoint (a PD reference stands still).
     #[default]
     Hold,
-    /// Command zero torque.
+    /// Command the plant's safe command (zero torque on a motor).
     ZeroTorque,
 }
 

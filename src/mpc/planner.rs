@@ -95,15 +95,27 @@ impl Snapshot {
 pub const MAX_COMMIT: usize = 64;
 
 /// Takes the realignment snapshot: the model state from the measurement, the servo's
-/// filters and commanded references, as `spec.realign` says.
+/// filters and commanded references, as `spec.realign` says. A state with no value
+/// this boundary (one that is predicted, or estimated while the estimator has no trusted
+/// value and nothing measures it) is NaN: the planner keeps its own prediction there.
 pub fn realign(spec: &MpcSpec, meas: &Measurement, servo: &Servo, x: &mut [f64]) {
-    let dof = meas.dof;
+    let l = &spec.layout;
     for (s, src) in spec.realign.iter().enumerate() {
-        if s >= 2 * dof {
-            break;
+        let (coord, is_rate) = match (l.channel_of(s), l.rate_channel(s)) {
+            (Some(c), _) => (c, false),
+            (None, Some(c)) => (c, true),
+            (None, None) => {
+                x[s] = match src {
+                    RealignSource::Estimator(i) => servo.estimate(*i).unwrap_or(f64::NAN),
+                    _ => f64::NAN,
+                };
+                continue;
+            }
+        };
+        if coord >= meas.channels {
+            x[s] = f64::NAN;
+            continue;
         }
-        let coord = s % dof;
-        let is_rate = s >= dof;
         x[s] = match (src, is_rate) {
             (RealignSource::Measured, false) => meas.pos[coord],
             (RealignSource::Measured, true) => servo.rate(meas, coord, VelocitySource::Measured),
@@ -121,6 +133,7 @@ pub fn realign(spec: &MpcSpec, meas: &Measurement, servo: &Servo, x: &mut [f64])
                     r
                 }
             }
+            (RealignSource::Predicted, _) => f64::NAN,
         };
     }
 }
@@ -366,7 +379,13 @@ impl Planner {
         self.start.t = snap.t;
         match self.spec.feedback {
             FeedbackKind::Realign => {
-                self.start.x.copy_from_slice(&snap.x[..n]);
+                // A state without a value this boundary keeps the prediction the last
+                // plan made for it (the committed samples carried it here).
+                for (x, &v) in self.start.x.iter_mut().zip(&snap.x[..n]) {
+                    if v.is_finite() {
+                        *x = v;
+                    }
+                }
                 self.start.output_offset.iter_mut().for_each(|e| *e = 0.0);
             }
             FeedbackKind::OutputCorrection => self.correct_outputs(snap),
@@ -426,7 +445,11 @@ impl Planner {
     fn correct_outputs(&mut self, snap: &Snapshot) {
         let n = self.parallel.x.len();
         if !self.parallel_started {
-            self.parallel.x.copy_from_slice(&snap.x[..n]);
+            for (x, &v) in self.parallel.x.iter_mut().zip(&snap.x[..n]) {
+                if v.is_finite() {
+                    *x = v;
+                }
+            }
             self.parallel_started = true;
         }
         self.start.x.copy_from_slice(&self.parallel.x);

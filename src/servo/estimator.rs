@@ -14,7 +14,7 @@
 //! stays zero because its rows of the transition are the identity and carry no noise.
 
 use evompc_drivers::{Measurement, MAX_AXES};
-use evompc_model::{has_derivative_vjp, wrap_angle, BuiltModel, Model, Rk4};
+use evompc_model::{has_derivative_vjp, wrap_angle, BuiltModel, Layout, Model, Rk4};
 use nalgebra::{SMatrix, SVector};
 
 /// Most states an estimated model may have (the configuration caps models at this).
@@ -98,6 +98,7 @@ pub struct Ekf {
     gate_ticks: u32,
     max_variance: f64,
     holdoff_ticks: u32,
+    layout: Layout,
     x: Vect,
     p: Mat,
     primed: bool,
@@ -115,7 +116,9 @@ impl Ekf {
     pub fn new(spec: &EkfSpec) -> Self {
         let model = spec.model.0.boxed_clone();
         let n = model.state_dim().min(MAX_STATES);
-        let m = model.dof().min(MAX_AXES).min(n);
+        // The configuration checked the layout; a model that fails it measures nothing.
+        let layout = Layout::of(model.as_ref()).unwrap_or(Layout::second_order(0));
+        let m = layout.channels().min(MAX_AXES);
         let mut q = Vect::zeros();
         let mut p0 = Vect::zeros();
         for i in 0..n {
@@ -126,10 +129,11 @@ impl Ekf {
         let mut periodic = [false; MAX_AXES];
         for i in 0..m {
             r[i] = spec.measurement_noise.get(i).copied().unwrap_or(1e-6);
-            periodic[i] = model.is_periodic(i);
+            periodic[i] = model.is_periodic(layout.state(i));
         }
         let exact = has_derivative_vjp(model.as_ref());
         Ekf {
+            layout,
             rk: Rk4::for_model(model.as_ref()),
             model,
             n,
@@ -195,9 +199,10 @@ impl Ekf {
         (self.primed && self.holdoff == 0 && i < self.n).then(|| self.x[i])
     }
 
-    /// The estimate of coordinate `c`'s rate (state `dof + c`), as [`Ekf::state`].
+    /// The estimate of channel `c`'s declared rate, as [`Ekf::state`]; `None` where the
+    /// model declares none.
     pub fn rate(&self, c: usize) -> Option<f64> {
-        self.state(self.m + c)
+        self.state(self.layout.rate(c)?)
     }
 
     /// The raw estimate (even in a hold-off), for telemetry.
@@ -217,10 +222,10 @@ impl Ekf {
 
     fn restart(&mut self, meas: &Measurement, rates: &[f64; MAX_AXES]) {
         self.x = Vect::zeros();
-        for c in 0..self.m {
-            self.x[c] = meas.pos[c];
-            if self.m + c < self.n {
-                self.x[self.m + c] = rates[c];
+        for c in 0..self.m.min(meas.channels) {
+            self.x[self.layout.state(c)] = meas.pos[c];
+            if let Some(r) = self.layout.rate(c) {
+                self.x[r] = rates[c];
             }
         }
         self.p = Mat::from_diagonal(&self.p0);
@@ -246,15 +251,16 @@ impl Ekf {
         let mut nu = SVector::<f64, MAX_AXES>::zeros();
         let mut s = Square::identity();
         let mut pht = Gain::zeros();
+        let l = self.layout;
         for c in 0..m {
-            let e = meas.pos[c] - self.x[c];
+            let e = meas.pos[c] - self.x[l.state(c)];
             nu[c] = if self.periodic[c] { wrap_angle(e) } else { e };
             for d in 0..m {
-                s[(c, d)] = self.p[(c, d)];
+                s[(c, d)] = self.p[(l.state(c), l.state(d))];
             }
             s[(c, c)] += self.r[c];
             for i in 0..n {
-                pht[(i, c)] = self.p[(i, c)];
+                pht[(i, c)] = self.p[(i, l.state(c))];
             }
         }
         let Some(s_inv) = s.try_inverse() else {
@@ -267,7 +273,7 @@ impl Ekf {
         let mut ikh = Mat::identity();
         for i in 0..n {
             for c in 0..m {
-                ikh[(i, c)] -= k[(i, c)];
+                ikh[(i, l.state(c))] -= k[(i, c)];
             }
         }
         let mut krk = Mat::zeros();

@@ -81,10 +81,15 @@ pub struct ServoSpec {
     pub filter: FilterSpec,
     /// Default velocity source.
     pub velocity: VelocitySource,
-    /// |u_i| bounds (N·m), one per actuator.
-    pub torque_limit: Vec<Option<f64>>,
-    /// |du_i/dt| bounds (N·m/s), one per actuator.
+    /// Lowest command per actuator, in the input's unit (−∞ without a bound).
+    pub u_min: Vec<f64>,
+    /// Highest command per actuator (+∞ without a bound).
+    pub u_max: Vec<f64>,
+    /// |du_i/dt| bounds (the input's unit per second), one per actuator.
     pub rate_limit: Vec<Option<f64>>,
+    /// The plant's safe command per actuator ([`evompc_model::Model::safe_input`]):
+    /// what a free servo, a recovery, a fault and a stop command.
+    pub safe: Vec<f64>,
     /// The state estimator beside the filters.
     pub estimator: EstimatorSpec,
 }
@@ -197,8 +202,10 @@ pub struct Servo {
     mode: ReferenceMode,
     filter: VelocityFilter,
     ekf: Option<Ekf>,
-    torque_limit: [f64; MAX_AXES],
+    u_min: [f64; MAX_AXES],
+    u_max: [f64; MAX_AXES],
     rate_limit: [f64; MAX_AXES],
+    safe: Command,
     setpoint: Setpoint,
     r: [f64; MAX_AXES],
     r_dot: [f64; MAX_AXES],
@@ -217,6 +224,16 @@ impl Servo {
             }
             out
         };
+        let bound = |v: &[f64], default: f64| {
+            let mut out = [default; MAX_AXES];
+            out.iter_mut().zip(v).for_each(|(o, l)| *o = *l);
+            out
+        };
+        let mut safe = Command::zero(inputs.min(MAX_AXES));
+        safe.torque
+            .iter_mut()
+            .zip(&spec.safe)
+            .for_each(|(o, v)| *o = *v);
         Servo {
             period,
             inputs,
@@ -227,15 +244,22 @@ impl Servo {
                 EstimatorSpec::Filters => None,
                 EstimatorSpec::Ekf(e) => Some(Ekf::new(e)),
             },
-            torque_limit: lim(&spec.torque_limit),
+            u_min: bound(&spec.u_min, f64::NEG_INFINITY),
+            u_max: bound(&spec.u_max, f64::INFINITY),
             rate_limit: lim(&spec.rate_limit),
+            safe,
             setpoint: Setpoint::Off,
             r: [0.0; MAX_AXES],
             r_dot: [0.0; MAX_AXES],
-            last_u: [0.0; MAX_AXES],
+            last_u: safe.torque,
             last_values: [0.0; MAX_AXES],
             accel: [0.0; MAX_AXES],
         }
+    }
+
+    /// The plant's safe command on every actuator (zero torque on a motor).
+    pub fn safe_command(&self) -> Command {
+        self.safe
     }
 
     /// Forgets the velocity filters' history (after a reconnect the next sample must not
@@ -335,8 +359,8 @@ impl Servo {
     pub fn tick_after(&mut self, meas: &Measurement, steps: u32) -> TickOutput {
         let steps = steps.max(1);
         let dt = self.period * f64::from(steps);
-        let dof = meas.dof.min(MAX_AXES);
-        self.filter.update_after(&meas.pos[..dof], steps);
+        let channels = meas.channels.min(MAX_AXES);
+        self.filter.update_after(&meas.pos[..channels], steps);
         let n = self.inputs;
         if let Some(e) = self.ekf.as_mut() {
             // The command of the last tick is the one that was in force since it.
@@ -354,16 +378,17 @@ impl Servo {
         let frozen = matches!(self.setpoint, Setpoint::Freeze | Setpoint::Regulate(_));
         let values = self.setpoint_values();
         let raw = self.law_output(meas, values, frozen);
-        let mut command = Command::zero(n);
+        let mut command = self.safe;
         for i in 0..n {
             let max_step = self.rate_limit[i] * dt;
             let stepped = saturate(raw[i], self.last_u[i] - max_step, self.last_u[i] + max_step);
-            let u = saturate(stepped, -self.torque_limit[i], self.torque_limit[i]);
+            let u = saturate(stepped, self.u_min[i], self.u_max[i]);
             command.torque[i] = u;
         }
-        // A free (Off) servo commands exact zeros: the rate limit must not delay a stop.
+        // A free (Off) servo commands the safe command at once: the rate limit must not
+        // delay a stop.
         if values.is_none() {
-            command = Command::zero(n);
+            command = self.safe;
         }
         self.last_u = command.torque;
         let out = TickOutput {
@@ -439,21 +464,22 @@ impl Servo {
         raw
     }
 
-    /// A tick while the loop recovers from a stall or a reconnect: the command is zero
-    /// (the safe command) and each PD reference is re-derived from the measured state, so
+    /// A tick while the loop recovers from a stall or a reconnect: the command is the
+    /// plant's safe command and each PD reference is re-derived from the measured state, so
     /// that nothing integrated across the gap survives and the law takes over from where
     /// the rig really is once the outer controller has a realigned plan. `steps` as for
     /// [`Servo::tick_after`] (only the filter uses it). Never allocates.
     pub fn tick_recovering(&mut self, meas: &Measurement, steps: u32) -> TickOutput {
-        let dof = meas.dof.min(MAX_AXES);
-        self.filter.update_after(&meas.pos[..dof], steps.max(1));
+        let channels = meas.channels.min(MAX_AXES);
+        self.filter
+            .update_after(&meas.pos[..channels], steps.max(1));
         let n = self.inputs;
         if let Some(e) = self.ekf.as_mut() {
             // Nothing is propagated across the gap: the estimate restarts from this reading.
             e.reset();
             e.step(
                 meas,
-                &[0.0; MAX_AXES][..n],
+                &self.safe.torque[..n],
                 self.filter.rates(),
                 self.period,
             );
@@ -465,9 +491,9 @@ impl Servo {
             }
         }
         self.accel = [0.0; MAX_AXES];
-        self.last_u = [0.0; MAX_AXES];
+        self.last_u = self.safe.torque;
         TickOutput {
-            command: Command::zero(n),
+            command: self.safe,
             reference: self.r,
             reference_rate: self.r_dot,
         }

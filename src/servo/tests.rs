@@ -8,15 +8,17 @@ fn spec(law: LawSpec, torque: Option<f64>, rate: Option<f64>) -> ServoSpec {
         law,
         filter: FilterSpec::from_tau(0.1, 0.001),
         velocity: VelocitySource::Filter,
-        torque_limit: vec![torque],
+        u_min: vec![torque.map_or(f64::NEG_INFINITY, |t| -t)],
+        u_max: vec![torque.unwrap_or(f64::INFINITY)],
         rate_limit: vec![rate],
+        safe: vec![0.0],
         estimator: estimator::EstimatorSpec::Filters,
     }
 }
 
 fn meas(pos: [f64; 2], vel: [f64; 2]) -> Measurement {
     let mut m = Measurement {
-        dof: 2,
+        channels: 2,
         vel_valid: true,
         ..Measurement::default()
     };

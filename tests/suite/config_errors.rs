@@ -87,9 +87,21 @@ fn unknown_state_name() {
 }
 
 #[test]
-fn pd_channel_must_be_a_coordinate() {
+fn pd_channel_must_be_a_measured_state() {
     let text = GOOD.replace("channel = \"phi\"", "channel = \"phi_dot\"");
-    expect_error(&text, 14, "servo.pd[0].channel", "not a coordinate");
+    // At the channel's value (line 14, column 11), not the [[servo.pd]] header above it.
+    expect_error(
+        &text,
+        14,
+        "servo.pd[0].channel",
+        "\"phi_dot\" is not measured of beam; use one of theta, phi",
+    );
+    let text = GOOD.replace("channel = \"phi\"", "channel = \"psi\"");
+    expect_error(&text, 14, "servo.pd[0].channel", "\"psi\" is not a state");
+    assert!(parse(&text)
+        .unwrap_err()
+        .to_string()
+        .starts_with("lab.toml:14:11: "));
 }
 
 #[test]

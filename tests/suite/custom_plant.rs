@@ -423,7 +423,7 @@ fn a_model_that_contradicts_itself_is_refused_at_the_kind_that_names_it() {
         .to_string();
     assert_eq!(
         e,
-        "o.toml:2:8: key `plant.kind`: the model inconsistent has dof = 2 but only 3 states; the state is [q, q̇, …]"
+        "o.toml:2:8: key `plant.kind`: the model inconsistent has dof = 2 but only 3 states: dof is the shorthand for [q, q̇, …]; a plant without rates declares is_measured instead (docs/custom-plant.md)"
     );
 }
 

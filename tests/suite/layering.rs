@@ -7,7 +7,10 @@ use std::path::{Path, PathBuf};
 
 /// The layers, lowest first. A module may use its own layer and the ones before it.
 const LAYERS: &[(&str, &[&str])] = &[
-    ("leaves", &["model", "drivers", "clock", "figure", "rt"]),
+    (
+        "leaves",
+        &["model", "drivers", "clock", "figure", "readable", "rt"],
+    ),
     (
         "domain",
         &[

@@ -18,6 +18,7 @@ mod daemon;
 mod deadline;
 mod estimator;
 mod experiment;
+mod first_order;
 mod gradient;
 mod identify;
 mod layering;

@@ -373,7 +373,7 @@ impl<L: Link> Driver for OdriveDriver<L> {
     fn name(&self) -> &str {
         &self.name
     }
-    fn dof(&self) -> usize {
+    fn channels(&self) -> usize {
         self.opts.coordinates.len()
     }
     fn inputs(&self) -> usize {
@@ -441,7 +441,7 @@ impl<L: Link> Driver for OdriveDriver<L> {
         self.outage_since = None;
         let mut m = Measurement {
             t: now,
-            dof: n,
+            channels: n,
             vel_valid: true,
             ..Measurement::default()
         };

@@ -2,7 +2,7 @@
 //! the three chapter variants (MBPC, reference shaper, direct torques) checked for the
 //! pieces they need.
 
-use evompc_model::Model;
+use evompc_model::{Layout, Model};
 use toml::Spanned;
 
 use super::raw::{
@@ -57,14 +57,16 @@ pub(super) fn mpc_spec(
             "\"mpc\" needs a [model] table (the prediction model)",
         ));
     };
-    let dof = m.dof();
-    if dof != plant.dof() {
+    let layout = Layout::of(m.as_ref()).map_err(|e| src.key("model", e.to_string()))?;
+    let plant_channels = Layout::of(plant).map(|l| l.channels()).unwrap_or(0);
+    if layout.channels() != plant_channels {
         return Err(src.at(
             mpc_s,
             "model.kind",
             format!(
-                "the prediction model has {dof} coordinates, the plant {}: realignment needs the same",
-                plant.dof()
+                "the prediction model measures {} states, the plant {plant_channels}: realignment \
+                 reads the model's from the plant's channels, one for one",
+                layout.channels()
             ),
         ));
     }
@@ -80,7 +82,7 @@ pub(super) fn mpc_spec(
         span: mpc_s,
         model: m.as_ref(),
     };
-    let blocks = blocks(&c, interval)?;
+    let blocks = blocks(&c, interval, servo)?;
     let cost = cost(&c, blocks.len(), blocks[0].horizon)?;
     let inner = inner(&c, servo, ts)?;
     let realign = realign(&c, servo)?;
@@ -100,6 +102,7 @@ pub(super) fn mpc_spec(
         setpoint: mpc.setpoint.into(),
         feedback: mpc.feedback.into(),
         realign,
+        layout,
         blocks,
         cost,
         inner,
@@ -150,7 +153,7 @@ fn batch(c: &Ctx<'_>) -> Result<bool, ConfigError> {
 }
 
 /// `[[mpc.input]]`: one decision block per model input.
-fn blocks(c: &Ctx<'_>, interval: u32) -> Result<Vec<InputBlock>, ConfigError> {
+fn blocks(c: &Ctx<'_>, interval: u32, servo: &ServoSpec) -> Result<Vec<InputBlock>, ConfigError> {
     let (src, mpc, mpc_s, m) = (c.src, c.mpc, c.span, c.model);
     if mpc.input.len() != m.input_dim() {
         return Err(src.at(
@@ -189,6 +192,25 @@ fn blocks(c: &Ctx<'_>, interval: u32) -> Result<Vec<InputBlock>, ConfigError> {
         let u_bounds = match &r.u {
             Some([lo, hi]) if lo.0 < hi.0 => Some((lo.0, hi.0)),
             Some(_) => return Err(src.at(inp, &format!("{key}.u"), "needs U⁻ < U⁺")),
+            // With the plan as the command itself, the servo's limits are the thresholds
+            // the plan must respect: a one-sided input (a pump) is never planned below 0.
+            None if matches!(servo.law, LawSpec::Direct) => {
+                let (lo, hi) = (servo.u_min[i], servo.u_max[i]);
+                (lo.is_finite() || hi.is_finite()).then(|| {
+                    (
+                        if lo.is_finite() {
+                            lo
+                        } else {
+                            -crate::config::MAX_MAGNITUDE
+                        },
+                        if hi.is_finite() {
+                            hi
+                        } else {
+                            crate::config::MAX_MAGNITUDE
+                        },
+                    )
+                })
+            }
             None => None,
         };
         let levels = r.levels.unwrap_or(4000);
@@ -252,13 +274,28 @@ fn inner(c: &Ctx<'_>, servo: &ServoSpec, ts: f64) -> Result<Option<InnerPredicti
                 "needs one PD loop per model input",
             ));
         }
+        let layout = Layout::of(m).map_err(|e| src.key("model", e.to_string()))?;
+        let mut states = Vec::with_capacity(loops.len());
+        for (i, pd) in loops.iter().enumerate() {
+            let (q, qd) = (layout.state(pd.channel), layout.rate(pd.channel));
+            if qd.is_none() && pd.kd != 0.0 {
+                return Err(src.key(
+                    &format!("servo.pd[{i}].kd"),
+                    format!(
+                        "predict_inner runs this loop on the model's own rates, and {} declares \
+                         none for \"{}\": set kd = 0 (a P loop) or declare its rate",
+                        m.name(),
+                        m.state_names()[q]
+                    ),
+                ));
+            }
+            states.push((q, qd));
+        }
         Some(InnerPrediction {
             pd: loops.clone(),
-            torque_limit: servo
-                .torque_limit
-                .iter()
-                .map(|l| l.unwrap_or(f64::INFINITY))
-                .collect(),
+            states,
+            u_min: servo.u_min.clone(),
+            u_max: servo.u_max.clone(),
             step_limit: servo
                 .rate_limit
                 .iter()
@@ -271,11 +308,14 @@ fn inner(c: &Ctx<'_>, servo: &ServoSpec, ts: f64) -> Result<Option<InnerPredicti
     Ok(inner)
 }
 
-/// `realign`: where each model state comes from at an interval boundary.
+/// `realign`: where each model state comes from at an interval boundary. A measured
+/// state comes from its channel, a declared rate from that channel's rate, any other
+/// state from the estimator's state of the same name or, without one, from the model's
+/// own prediction (the parallel model carried from interval to interval).
 fn realign(c: &Ctx<'_>, servo: &ServoSpec) -> Result<Vec<RealignSource>, ConfigError> {
     let (src, mpc, m) = (c.src, c.mpc, c.model);
     let names = m.state_names();
-    let dof = m.dof();
+    let layout = Layout::of(m).map_err(|e| src.key("model", e.to_string()))?;
     let pd_loops = match &servo.law {
         LawSpec::Pd(l) => Some(l),
         LawSpec::Direct => None,
@@ -287,21 +327,28 @@ fn realign(c: &Ctx<'_>, servo: &ServoSpec) -> Result<Vec<RealignSource>, ConfigE
             EstimatorSpec::Ekf(e) => e.model.0.state_names().iter().position(|n| *n == names[s]),
         }
     };
+    let measured = |s: usize| layout.channel_of(s).is_some();
+    let is_rate = |s: usize| layout.rate_channel(s).is_some();
     let by_estimator = |s: usize| match estimated(s) {
         Some(i) => RealignSource::Estimator(i),
-        None if s < dof => RealignSource::Measured,
-        None => RealignSource::Filter,
+        None if measured(s) => RealignSource::Measured,
+        None if is_rate(s) => RealignSource::Filter,
+        None => RealignSource::Predicted,
     };
     let mut realign: Vec<RealignSource> = (0..names.len())
         .map(|s| {
-            if s < dof {
+            if measured(s) {
                 RealignSource::Measured
-            } else {
+            } else if is_rate(s) {
                 match servo.velocity {
                     VelocitySource::Measured => RealignSource::Measured,
                     VelocitySource::Filter => RealignSource::Filter,
-                    VelocitySource::Estimator if s < 2 * dof => by_estimator(s),
-                    VelocitySource::Estimator => RealignSource::Filter,
+                    VelocitySource::Estimator => by_estimator(s),
+                }
+            } else {
+                match estimated(s) {
+                    Some(i) => RealignSource::Estimator(i),
+                    None => RealignSource::Predicted,
                 }
             }
         })
@@ -316,14 +363,27 @@ fn realign(c: &Ctx<'_>, servo: &ServoSpec) -> Result<Vec<RealignSource>, ConfigE
                     format!("unknown state; {} has {}", m.name(), names.join(", ")),
                 )
             })?;
-            if s >= 2 * dof {
-                return Err(src.at(
-                    map,
-                    &key,
-                    "only coordinates and their rates can be realigned",
-                ));
-            }
+            let internal = !measured(s) && !is_rate(s);
             let source = match source {
+                raw::RealignSource::Measured
+                | raw::RealignSource::Filter
+                | raw::RealignSource::Reference
+                    if internal =>
+                {
+                    let what = match estimated(s) {
+                        Some(_) => "use \"estimator\"",
+                        None => "it can only be estimated: [estimator] kind = \"ekf\" with it",
+                    };
+                    return Err(src.at(
+                        map,
+                        &key,
+                        format!(
+                            "{} neither measures \"{name}\" nor declares it a measured state's \
+                             rate; {what}",
+                            m.name()
+                        ),
+                    ));
+                }
                 raw::RealignSource::Measured => RealignSource::Measured,
                 raw::RealignSource::Filter => RealignSource::Filter,
                 raw::RealignSource::Reference => RealignSource::Reference,
@@ -339,29 +399,56 @@ fn realign(c: &Ctx<'_>, servo: &ServoSpec) -> Result<Vec<RealignSource>, ConfigE
                             ),
                         ))
                     }
+                    (EstimatorSpec::Filters, _) if internal => {
+                        return Err(src.at(
+                            map,
+                            &key,
+                            format!(
+                                "\"{name}\" is not measured: \"estimator\" needs [estimator] \
+                                 kind = \"ekf\""
+                            ),
+                        ))
+                    }
                     _ => by_estimator(s),
                 },
             };
-            if source == RealignSource::Filter && s < dof {
+            if source == RealignSource::Filter && measured(s) {
                 return Err(src.at(
                     map,
                     &key,
-                    "\"filter\" gives rates; positions are \"measured\" or \"reference\"",
+                    "\"filter\" gives rates; a measured state is \"measured\" or \"reference\"",
                 ));
             }
             if source == RealignSource::Reference {
-                let coord = s % dof;
-                let has = pd_loops.is_some_and(|l| l.iter().any(|p| p.channel == coord));
+                let coord = layout.channel_of(s).or(layout.rate_channel(s));
+                let has = pd_loops.is_some_and(|l| l.iter().any(|p| Some(p.channel) == coord));
                 if !has {
                     return Err(src.at(
                         map,
                         &key,
-                        "\"reference\" needs a [[servo.pd]] loop on this coordinate",
+                        "\"reference\" needs a [[servo.pd]] loop on this state",
                     ));
                 }
             }
             realign[s] = source;
         }
+    }
+    let realigns =
+        crate::mpc::FeedbackKind::from(mpc.feedback) == crate::mpc::FeedbackKind::Realign;
+    if realigns
+        && realign
+            .iter()
+            .all(|r| matches!(r, RealignSource::Predicted))
+    {
+        src.warn(
+            "model.kind",
+            format!(
+                "the prediction model {} measures no state and nothing estimates one: the MPC is \
+                 never realigned and runs open loop on its own prediction (declare is_measured, \
+                 or add [estimator] kind = \"ekf\")",
+                m.name()
+            ),
+        );
     }
     Ok(realign)
 }

@@ -67,11 +67,23 @@ pub enum RealignSource {
 }
 spelled!(
     /// `[daemon] on_plan_exhausted`.
-    ExhaustedAction => crate::mpc::ExhaustedAction { Hold, ZeroTorque } default Hold
+    ExhaustedAction => crate::mpc::ExhaustedAction {
+        Hold,
+        /// The plant's safe command (`"safe"`; the name is a motor's).
+        #[serde(alias = "safe")]
+        ZeroTorque
+    } default Hold
 );
 spelled!(
     /// `[daemon] fallback`.
-    SafeLaw => crate::outer::SafeLaw { Hold, Pd, ZeroTorque, Stop }
+    SafeLaw => crate::outer::SafeLaw {
+        Hold,
+        Pd,
+        /// The plant's safe command (`"safe"`; the name is a motor's).
+        #[serde(alias = "safe")]
+        ZeroTorque,
+        Stop
+    }
 );
 spelled!(
     /// `[servo.velocity] source`.
@@ -299,8 +311,8 @@ pub struct RawServo {
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RawPd {
-    /// The measured coordinate y, by state name ("theta", "phi").
-    pub channel: String,
+    /// The measured state y, by name ("theta", "phi", "h2").
+    pub channel: Spanned<String>,
     /// Proportional gain (N·m/rad).
     pub kp: Finite,
     /// Derivative gain (N·m·s/rad).

@@ -191,7 +191,7 @@ fn handle(cfg: &LoggerConfig, e: Event, stats: &mut Stats, out: &mut LogFiles) {
             let outcome = if stopped {
                 "past [daemon] stall_stop: stopping safely"
             } else {
-                "nothing integrated across it; zero torque until the plan is realigned"
+                "nothing integrated across it; the safe command until the plan is realigned"
             };
             tracing::error!(
                 "servo stall at t = {t:.3} s: the servo thread was held off for {:.1} ms; {outcome}",

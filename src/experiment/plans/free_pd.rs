@@ -18,6 +18,8 @@ pub(super) fn free_pd(p: PlanSettings) -> Plan {
         }
     }
     Plan {
+        plants: crate::config::plants::Registry::builtin(),
+        grid: None,
         name: "free-pd",
         params: p,
         cells,
@@ -36,14 +38,14 @@ pub(super) fn free_pd(p: PlanSettings) -> Plan {
         tables: vec![TableSpec {
             stem: "free-pd".into(),
             title: "Table 9, rows Free and PD (full beam, θ(0) = 0.1 rad)".into(),
-            columns: vec![
+            columns: cols(&[
                 "controller",
                 "T",
                 "mean_e",
                 "mean_abs_u_ncm",
                 "max_u_ncm",
                 "min_u_ncm",
-            ],
+            ]),
             row: free_pd_row,
         }],
         figures: free_pd_figures,

@@ -49,6 +49,8 @@ pub(super) fn lab(p: PlanSettings) -> Plan {
     }
     let d = duration_or(&p, 10.0);
     Plan {
+        plants: crate::config::plants::Registry::builtin(),
+        grid: None,
         name: "lab",
         params: p,
         cells,
@@ -69,7 +71,7 @@ pub(super) fn lab(p: PlanSettings) -> Plan {
         tables: vec![TableSpec {
             stem: "lab".into(),
             title: "Section 7 in simulation: ē by H (K = H/2), with the pendulum bounds |φ_d| ≤ 1.5 rad, |φ̇_d| ≤ 10 rad/s by penalty and without".into(),
-            columns: vec!["H", "K", "runs", "mean_e", "std_e", "pendulum_bounds", "rollouts_per_tc"],
+            columns: cols(&["H", "K", "runs", "mean_e", "std_e", "pendulum_bounds", "rollouts_per_tc"]),
             row: lab_row,
         }],
         figures: lab_figures,

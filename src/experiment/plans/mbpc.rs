@@ -50,6 +50,8 @@ pub(super) fn mbpc_grid(p: PlanSettings) -> Plan {
         .remove("model")
         .set("controller.kind", "free");
     Plan {
+        plants: crate::config::plants::Registry::builtin(),
+        grid: None,
         name: "mbpc-grid",
         params: p,
         cells,
@@ -80,7 +82,7 @@ pub(super) fn mbpc_grid(p: PlanSettings) -> Plan {
             title:
                 "Tables 3-5: ē (mean, std over runs) by K generations per T_c and H (T_c = H·T_s)"
                     .into(),
-            columns: vec![
+            columns: cols(&[
                 "case",
                 "K",
                 "H",
@@ -88,7 +90,7 @@ pub(super) fn mbpc_grid(p: PlanSettings) -> Plan {
                 "mean_e",
                 "std_e",
                 "rollouts_per_tc",
-            ],
+            ]),
             row: mbpc_row,
         }],
         figures: mbpc_figures,

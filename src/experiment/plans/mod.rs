@@ -7,6 +7,7 @@
 //! exactly the controller the configuration reference documents.
 
 mod free_pd;
+pub(super) mod grid;
 mod lab;
 mod mbpc;
 mod robot;
@@ -161,11 +162,19 @@ fn cell(
 ) -> Cell {
     Cell {
         table,
-        labels: labels.to_vec(),
+        labels: labels
+            .iter()
+            .map(|(n, v)| (n.to_string(), v.clone()))
+            .collect(),
         config: e.text(),
         duration,
         runs,
     }
+}
+
+/// A table's column names.
+fn cols(names: &[&str]) -> Vec<String> {
+    names.iter().map(|n| n.to_string()).collect()
 }
 
 /// A label that is a whole number (the plans write them), printed as one; any other

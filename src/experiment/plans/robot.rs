@@ -29,6 +29,8 @@ pub(super) fn robot(p: PlanSettings) -> Plan {
         .collect();
     let d = duration_or(&p, 16.0);
     Plan {
+        plants: crate::config::plants::Registry::builtin(),
+        grid: None,
         name: "robot",
         params: p,
         cells,
@@ -44,7 +46,7 @@ pub(super) fn robot(p: PlanSettings) -> Plan {
         tables: vec![TableSpec {
             stem: "robot".into(),
             title: "Table 12: the arm with T_c = 2·T_s, 10 generations per T_c (maxima of absolute values, mean over runs; e in m, u in N·m, rates in rad/s)".into(),
-            columns: vec![
+            columns: cols(&[
                 "exp",
                 "e_mean",
                 "e_max",
@@ -57,7 +59,7 @@ pub(super) fn robot(p: PlanSettings) -> Plan {
                 "ts_over_tr",
                 "gen_per_ts",
                 "rollouts_per_tc",
-            ],
+            ]),
             row: robot_row,
         }],
         figures: robot_figures,

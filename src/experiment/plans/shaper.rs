@@ -22,6 +22,8 @@ pub(super) fn shaper_beam(p: PlanSettings) -> Plan {
         .collect();
     let d = duration_or(&p, 15.0);
     Plan {
+        plants: crate::config::plants::Registry::builtin(),
+        grid: None,
         name: "shaper-beam",
         params: p,
         cells,
@@ -40,7 +42,7 @@ pub(super) fn shaper_beam(p: PlanSettings) -> Plan {
         tables: vec![TableSpec {
             stem: "shaper-beam".into(),
             title: "Table 9, rows PD+MPC: the reference shaper on the inner PD by H".into(),
-            columns: vec![
+            columns: cols(&[
                 "H",
                 "mean_e",
                 "std_e",
@@ -50,7 +52,7 @@ pub(super) fn shaper_beam(p: PlanSettings) -> Plan {
                 "ts_over_tr",
                 "gen_per_ts",
                 "rollouts_per_tc",
-            ],
+            ]),
             row: shaper_row,
         }],
         figures: shaper_figures,

@@ -64,6 +64,8 @@ pub(super) fn versus(
         }
     }
     Plan {
+        plants: crate::config::plants::Registry::builtin(),
+        grid: None,
         name,
         params: p,
         cells,
@@ -72,13 +74,13 @@ pub(super) fn versus(
             TableSpec {
                 stem: name.into(),
                 title: "At equal cycles (one EA generation or one gradient step) per T_s".into(),
-                columns: vec!["method", "cycles", "mean_e", "std_e", "sims_per_tc", "ts_over_tr"],
+                columns: cols(&["method", "cycles", "mean_e", "std_e", "sims_per_tc", "ts_over_tr"]),
                 row: cycles_row,
             },
             TableSpec {
                 stem: format!("{name}-budget"),
                 title: "At equal rollout budgets per T_c (the EA's budget at 1..32 cycles per T_s, given to each optimizer)".into(),
-                columns: vec!["method", "budget", "mean_e", "std_e", "sims_per_tc", "cycles_per_tc", "ts_over_tr"],
+                columns: cols(&["method", "budget", "mean_e", "std_e", "sims_per_tc", "cycles_per_tc", "ts_over_tr"]),
                 row: budget_row,
             },
         ],

@@ -55,7 +55,6 @@ impl Problem {
         }
         let (n, m) = (self.x.len(), self.blocks.len());
         let (horizon, steps, h) = (self.horizon(), self.pred.steps.max(1), self.pred.h);
-        let dof = self.pred.model.dof();
         adj.lx.iter_mut().for_each(|v| *v = 0.0);
         adj.ltau.iter_mut().for_each(|v| *v = 0.0);
         for j in (1..=horizon).rev() {
@@ -85,10 +84,13 @@ impl Problem {
                     // τ(j) back, whose adjoint `ltau` carries.
                     for (i, pd) in inner.pd.iter().enumerate() {
                         let lt = adj.lmin[i] + adj.ltau[i];
+                        let (q, qd) = inner.states[i];
                         let (lsp, lprev) = match adj.piece[(j - 1) * m + i] {
                             Piece::Law => {
-                                adj.lx[pd.channel] -= pd.kp * lt;
-                                adj.lx[dof + pd.channel] -= pd.kd * lt;
+                                adj.lx[q] -= pd.kp * lt;
+                                if let Some(r) = qd {
+                                    adj.lx[r] -= pd.kd * lt;
+                                }
                                 (pd.kp * lt, 0.0)
                             }
                             Piece::Rate => (0.0, lt),
@@ -148,9 +150,8 @@ impl Problem {
             match &self.pred.inner {
                 None => min.copy_from_slice(&self.u),
                 Some(inner) => {
-                    let dof = self.pred.model.dof();
                     for i in 0..inner.pd.len() {
-                        let (t, piece) = inner.torque(i, self.u[i], &self.x, self.tau[i], dof);
+                        let (t, piece) = inner.torque(i, self.u[i], &self.x, self.tau[i]);
                         adj.piece[(j - 1) * m + i] = piece;
                         self.tau[i] = t;
                         min[i] = t;

@@ -9,8 +9,13 @@ use super::*;
 pub struct InnerPrediction {
     /// One PD per model input.
     pub pd: Vec<PdSpec>,
-    /// |τ_i| bounds.
-    pub torque_limit: Vec<f64>,
+    /// Each loop's measured state and its declared rate in the model's state (none: the
+    /// loop has kd = 0, checked by the configuration).
+    pub states: Vec<(usize, Option<usize>)>,
+    /// Lowest τ_i.
+    pub u_min: Vec<f64>,
+    /// Highest τ_i.
+    pub u_max: Vec<f64>,
     /// |Δτ_i| bounds per T_s.
     pub step_limit: Vec<f64>,
 }
@@ -57,21 +62,13 @@ pub(super) fn advance_lanes<M: LaneModel>(
 }
 
 impl InnerPrediction {
-    /// Input `i`'s torque from setpoint `sp`, the model state `x` (positions then rates,
-    /// `dof` each) and the previous torque: the PD on the model's own rates (it has no
-    /// sensor noise), held within the rate and amplitude limits; and which piece of
-    /// that saturation is in force.
+    /// Input `i`'s torque from setpoint `sp`, the model state `x` and the previous
+    /// torque: the PD on the model's own rates (it has no sensor noise), held within the
+    /// rate and amplitude limits; and which piece of that saturation is in force.
     #[inline]
-    pub(super) fn torque(
-        &self,
-        i: usize,
-        sp: f64,
-        x: &[f64],
-        tau_prev: f64,
-        dof: usize,
-    ) -> (f64, Piece) {
-        let ch = self.pd[i].channel;
-        self.torque_at(i, sp, x[ch], x[dof + ch], tau_prev)
+    pub(super) fn torque(&self, i: usize, sp: f64, x: &[f64], tau_prev: f64) -> (f64, Piece) {
+        let (q, qd) = self.states[i];
+        self.torque_at(i, sp, x[q], qd.map_or(0.0, |r| x[r]), tau_prev)
     }
 
     /// [`InnerPrediction::torque`] from the PD channel's position `q` and rate `qd`: the
@@ -92,7 +89,7 @@ impl InnerPrediction {
             tau_prev - self.step_limit[i],
             tau_prev + self.step_limit[i],
         );
-        let t = saturate(stepped, -self.torque_limit[i], self.torque_limit[i]);
+        let t = saturate(stepped, self.u_min[i], self.u_max[i]);
         let piece = if t != stepped {
             Piece::Amplitude
         } else if stepped != raw {
@@ -112,9 +109,9 @@ impl Predictor {
         let mut u = [[0.0; LANES]; MAX_LANE_INPUTS];
         u[..inputs].copy_from_slice(sp);
         if let Some(inner) = &self.inner {
-            let dof = self.model.dof();
-            for (i, pd) in inner.pd.iter().enumerate() {
-                let (q, qd) = (&x[pd.channel], &x[dof + pd.channel]);
+            for (i, &(q, qd)) in inner.states.iter().enumerate() {
+                let zero = [0.0; LANES];
+                let (q, qd) = (&x[q], qd.map_or(&zero, |r| &x[r]));
                 for l in 0..LANES {
                     let (t, _) = inner.torque_at(i, sp[i][l], q[l], qd[l], tau[i][l]);
                     tau[i][l] = t;
@@ -148,9 +145,8 @@ impl Predictor {
         match &self.inner {
             None => self.model_in.copy_from_slice(sp),
             Some(inner) => {
-                let dof = self.model.dof();
                 for i in 0..inner.pd.len() {
-                    let (t, _) = inner.torque(i, sp[i], x, tau[i], dof);
+                    let (t, _) = inner.torque(i, sp[i], x, tau[i]);
                     tau[i] = t;
                     self.model_in[i] = t;
                 }

@@ -26,7 +26,7 @@ fn spec(model: BeamPendulum) -> EkfSpec {
 fn quantised(x: &[f64]) -> Measurement {
     let q = std::f64::consts::TAU / 8192.0;
     let mut m = Measurement {
-        dof: 2,
+        channels: 2,
         ..Measurement::default()
     };
     m.pos[0] = (x[0] / q).round() * q;

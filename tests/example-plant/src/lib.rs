@@ -2,6 +2,8 @@
 //! The state is [x, phi, x_dot, phi_dot]: the cart's position (m), the swing angle from
 //! the vertical (rad, positive towards +x) and their rates.
 
+pub mod tanks; // the second example of docs/custom-plant.md: a plant without rates
+
 use evompc::config::{ConfigError, Params};
 use evompc::model::Model;
 

@@ -8,6 +8,7 @@ use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
 const BIN: &str = env!("CARGO_BIN_EXE_crane");
+const TANKS: &str = env!("CARGO_BIN_EXE_tanks");
 const CRATE: &str = env!("CARGO_MANIFEST_DIR");
 
 /// A fresh directory with the crate's configuration files, as a user's checkout has them.
@@ -15,14 +16,19 @@ fn workdir(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("crane-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
-    for f in ["crane.toml", "crane-free.toml"] {
+    for f in ["crane.toml", "crane-free.toml", "tanks.toml"] {
         std::fs::copy(Path::new(CRATE).join(f), dir.join(f)).unwrap();
     }
     dir
 }
 
 fn crane(dir: &Path, args: &[&str]) -> Output {
-    Command::new(BIN)
+    run_bin(BIN, dir, args)
+}
+
+/// One of the crate's binaries in `dir`, stdin closed, stdout and stderr piped.
+fn run_bin(bin: &str, dir: &Path, args: &[&str]) -> Output {
+    Command::new(bin)
         .args(args)
         .current_dir(dir)
         .stdin(Stdio::null())
@@ -83,7 +89,11 @@ fn every_block_of_the_guide_is_this_crate_its_commands_and_their_output() {
             .and_then(|t| t.strip_suffix(" -->"))
         {
             let args: Vec<&str> = args.split_whitespace().collect();
-            let out = crane(&dir, &args);
+            // `tanks …` is the crate's second binary; anything else is the crane's.
+            let out = match args.split_first() {
+                Some((&"tanks", rest)) => run_bin(TANKS, &dir, rest),
+                _ => crane(&dir, &args),
+            };
             assert!(out.status.success(), "{args:?}: {}", text(&out.stderr));
             assert_eq!(text(&out.stdout), body, "the page's output of {args:?}");
             outputs += 1;
@@ -92,11 +102,16 @@ fn every_block_of_the_guide_is_this_crate_its_commands_and_their_output() {
                 if line.starts_with("cargo new") {
                     continue; // creating the crate, which this one already is
                 }
-                let args = line
-                    .strip_prefix("cargo run --release -- ")
-                    .unwrap_or_else(|| panic!("a command the test cannot run: {line}"));
+                let (bin, args) = match line.strip_prefix("cargo run --release --bin tanks -- ") {
+                    Some(args) => (TANKS, args),
+                    None => (
+                        BIN,
+                        line.strip_prefix("cargo run --release -- ")
+                            .unwrap_or_else(|| panic!("a command the test cannot run: {line}")),
+                    ),
+                };
                 let args: Vec<&str> = args.split_whitespace().collect();
-                let out = crane(&dir, &args);
+                let out = run_bin(bin, &dir, &args);
                 assert!(
                     out.status.success(),
                     "`{line}` failed ({}): {}",
@@ -109,8 +124,8 @@ fn every_block_of_the_guide_is_this_crate_its_commands_and_their_output() {
             panic!("a ```{lang} block that no test checks:\n{body}");
         }
     }
-    assert_eq!((files, outputs), (6, 3), "blocks of the page");
-    assert!(commands >= 5, "{commands} commands");
+    assert_eq!((files, outputs), (9, 5), "blocks of the page");
+    assert!(commands >= 10, "{commands} commands");
 
     // What the page's `run` left behind: a whole telemetry file in the plant's names,
     // and statistics with every plan on time.
@@ -329,4 +344,104 @@ fn the_crane_binary_identifies_its_own_plant_and_estimates_it_without_a_jacobian
         3.0 * se.sqrt() < sf.sqrt(),
         "EKF {se} against the filters' {sf}"
     );
+}
+
+/// `crane experiment grid …` in `dir` with `extra` flags; its stdout.
+fn grid(dir: &Path, out: &str, extra: &[&str]) -> String {
+    let mut args = vec![
+        "experiment",
+        "grid",
+        "--config",
+        "crane.toml",
+        "--set",
+        "mpc.interval=1,2",
+        "--set",
+        "mpc.generations=4,8",
+        "--runs",
+        "2",
+        "--duration",
+        "2",
+        "--threads",
+        "2",
+        "--out",
+        out,
+    ];
+    args.extend_from_slice(extra);
+    let o = crane(dir, &args);
+    assert!(o.status.success(), "{args:?}: {}", text(&o.stderr));
+    text(&o.stdout)
+}
+
+#[test]
+fn a_grid_over_the_crane_is_repeatable_by_seed_and_merges_from_shards_to_the_same_bytes() {
+    let dir = workdir("grid");
+    grid(&dir, "whole", &[]);
+    grid(&dir, "again", &[]);
+    let read = |d: &str, f: &str| std::fs::read(dir.join(d).join(f)).unwrap();
+    let csv = String::from_utf8(read("whole", "grid.csv")).unwrap();
+    let mut lines = csv.lines();
+    assert_eq!(
+        lines.next(),
+        Some("mpc.interval,mpc.generations,runs,mean_e,std_e,max_e,mean_abs_u,rollouts_per_tc")
+    );
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    assert_eq!(rows.len(), 4, "2 × 2 cells:\n{csv}");
+    let keys: Vec<(&str, &str)> = rows.iter().map(|r| (r[0], r[1])).collect();
+    assert_eq!(keys, [("1", "4"), ("1", "8"), ("2", "4"), ("2", "8")]);
+    // Same seeds, same bytes.
+    for f in ["grid.csv", "grid.md"] {
+        assert_eq!(read("whole", f), read("again", f), "{f}");
+    }
+    // More generations per interval search better: the cells differ.
+    assert_ne!(rows[0][3], rows[1][3], "{csv}");
+    // The figure of the metric against the first key.
+    let png = read("whole", "grid-mean_e.png");
+    assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+
+    // Three shards, merged: the records of an unsharded run, the same table.
+    for i in 1..=3 {
+        grid(&dir, "shards", &["--shard", &format!("{i}/3")]);
+    }
+    let o = crane(&dir, &["merge", "shards", "--out", "merged"]);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    for f in ["grid.csv", "grid.md"] {
+        assert_eq!(read("merged", f), read("whole", f), "{f}");
+    }
+    let records = |d: &str| -> Vec<String> {
+        let mut v: Vec<String> = Vec::new();
+        for e in std::fs::read_dir(dir.join(d)).unwrap() {
+            let p = e.unwrap().path();
+            if p.extension().is_some_and(|x| x == "jsonl") {
+                let t = std::fs::read_to_string(&p).unwrap();
+                v.extend(t.lines().skip(1).map(|l| {
+                    let mut r: serde_json::Value = serde_json::from_str(l).unwrap();
+                    r["cpu_s"] = serde_json::Value::Null;
+                    r.to_string()
+                }));
+            }
+        }
+        v.sort();
+        v
+    };
+    assert_eq!(records("shards"), records("whole"), "every run's record");
+
+    // A --set the file would refuse is refused before anything runs, with its words.
+    let o = crane(
+        &dir,
+        &[
+            "experiment",
+            "grid",
+            "--config",
+            "crane.toml",
+            "--set",
+            "mpc.interval=0",
+            "--out",
+            "bad",
+        ],
+    );
+    let err = text(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.starts_with("crane: error: mpc.interval=0: "), "{err}");
+    assert!(err.contains("H must be >= 1"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
 }
