@@ -30,6 +30,17 @@ pub fn sig(v: f64, digits: usize) -> String {
     }
 }
 
+/// `v` exactly (the shortest text that reads back as `v`), as a plain decimal from
+/// 0.0001 to a million and with an exponent outside: `1e-8`, not `0.00000001`.
+pub fn exact(v: f64) -> String {
+    let a = v.abs();
+    if v == 0.0 || !v.is_finite() || (1e-4..1e6).contains(&a) {
+        format!("{v}")
+    } else {
+        format!("{v:e}")
+    }
+}
+
 /// A tick formatter for an axis from `lo` to `hi` with about `ticks` labels: every label
 /// with the decimals the tick spacing needs (0.0001 apart: four), in scientific notation
 /// where the values are tiny or huge; never `-0`; signs as the minus sign U+2212 (the
@@ -89,6 +100,9 @@ mod tests {
         assert_eq!(sig(0.0, 4), "0");
         assert_eq!(sig(9.99996, 4), "10.00");
         assert_eq!(sig(2.5e7, 3), "2.50e7");
+        assert_eq!(exact(1e-8), "1e-8");
+        assert_eq!(exact(0.05), "0.05");
+        assert_eq!(exact(-2.5e-6), "-2.5e-6");
         for v in [1e-12, 3e-7, 1e-4, 0.5, 7.0, 1e9] {
             let s = sig(v, 3);
             assert!(s.parse::<f64>().unwrap() > 0.0, "{v}: {s}");

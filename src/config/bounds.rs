@@ -201,9 +201,10 @@ fn check_plant(
                 &key,
                 format!(
                     "RK4 steps of {h} s (the longest that divides {period_name} = {period} s) diverge: \
-                     {}'s fastest pole at {at} is {pole:.1} 1/s, so the sub-step must be at most {:.3e} s",
+                     {}'s fastest pole at {at} is {} 1/s, so the sub-step must be at most {} s",
                     model.name(),
-                    RK4_STABLE_STEP / pole
+                    crate::readable::sig(pole, 4),
+                    crate::readable::sig(RK4_STABLE_STEP / pole, 4)
                 ),
             ));
         }

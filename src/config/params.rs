@@ -121,7 +121,8 @@ impl<'a> Params<'a> {
         default: f64,
         range: RangeInclusive<f64>,
     ) -> Result<f64, ConfigError> {
-        let what = format!("in [{}, {}]", range.start(), range.end());
+        use crate::readable::exact;
+        let what = format!("in [{}, {}]", exact(*range.start()), exact(*range.end()));
         self.checked(name, Some(default), |v| range.contains(&v), &what)
     }
 
@@ -175,7 +176,10 @@ impl<'a> Params<'a> {
             }
         };
         if !(v.is_finite() && ok(v)) {
-            return Err(self.error(name, format!("must be {what}, got {v}")));
+            return Err(self.error(
+                name,
+                format!("must be {what}, got {}", crate::readable::exact(v)),
+            ));
         }
         self.read.borrow_mut().push((name.to_string(), v));
         Ok(v)

@@ -209,6 +209,8 @@ pub(super) fn open_console(
         "tracked_unit": unit,
         "inputs": plant.input_names(),
         "input_unit": plant.input_units().first().copied().unwrap_or(""),
+        // Each telemetry column's unit, in column order (the CSV's units sidecar).
+        "units": a.schema.units(),
     });
     let read_only = token.is_none() || !tunes;
     let server = server::start(
