@@ -34,11 +34,11 @@ pub struct Measurement {
     pub channels: usize,
     /// The measured values (rad for an encoder, m for a level gauge…).
     pub pos: [f64; MAX_AXES],
-    /// Their rates, valid only where `vel_valid`.
+    /// Their rates, valid only on the channels `vel_valid` marks.
     pub vel: [f64; MAX_AXES],
-    /// Whether the source measured or estimated the rates itself (a board's estimate, or
-    /// the simulated plant's true rates).
-    pub vel_valid: bool,
+    /// Per channel, whether the source measured or estimated its rate itself (a board's
+    /// estimate, the simulated plant's true rate); false for a state without a rate.
+    pub vel_valid: [bool; MAX_AXES],
 }
 
 impl Default for Measurement {
@@ -48,7 +48,7 @@ impl Default for Measurement {
             channels: 0,
             pos: [0.0; MAX_AXES],
             vel: [0.0; MAX_AXES],
-            vel_valid: false,
+            vel_valid: [false; MAX_AXES],
         }
     }
 }
@@ -58,7 +58,7 @@ impl Measurement {
     pub fn is_finite(&self) -> bool {
         let n = self.channels.min(MAX_AXES);
         self.pos[..n].iter().all(|v| v.is_finite())
-            && (!self.vel_valid || self.vel[..n].iter().all(|v| v.is_finite()))
+            && (0..n).all(|c| !self.vel_valid[c] || self.vel[c].is_finite())
     }
 }
 

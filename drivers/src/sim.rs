@@ -193,6 +193,8 @@ impl SimDriver {
             self.est_prev[..dof].copy_from_slice(&out.pos[..dof]);
             self.est_t = Some(out.t);
             out.vel[..dof].copy_from_slice(&self.est_vel[..dof]);
+            // The board estimates every channel's rate, a level's too.
+            out.vel_valid[..dof].iter_mut().for_each(|v| *v = true);
         }
     }
 
@@ -262,18 +264,15 @@ impl Driver for SimDriver {
         let l = self.layout;
         out.t = self.t;
         out.channels = l.channels();
-        // A state without a declared rate has none to report: the consumers difference it
-        // (their filters), so the plant's true rate is given only where every channel has one.
-        out.vel_valid = true;
+        // A state without a declared rate has none to report: its consumers difference
+        // it (their filters).
+        out.vel_valid = [false; MAX_AXES];
         for c in 0..l.channels() {
             out.pos[c] = self.x[l.state(c)];
-            match l.rate(c) {
-                Some(r) => out.vel[c] = self.x[r],
-                None => {
-                    out.vel[c] = 0.0;
-                    out.vel_valid = false;
-                }
-            }
+            (out.vel[c], out.vel_valid[c]) = match l.rate(c) {
+                Some(r) => (self.x[r], true),
+                None => (0.0, false),
+            };
         }
         self.degrade(out);
         if self.faults.nan.load(Ordering::Relaxed) {

@@ -339,7 +339,7 @@ impl Servo {
     /// driver provides no rates of its own.
     pub fn rate(&self, meas: &Measurement, channel: usize, source: VelocitySource) -> f64 {
         match source {
-            VelocitySource::Measured if meas.vel_valid => meas.vel[channel],
+            VelocitySource::Measured if meas.vel_valid[channel] => meas.vel[channel],
             VelocitySource::Estimator => match self.ekf.as_ref().and_then(|e| e.rate(channel)) {
                 Some(v) => v,
                 None => self.filter.rates()[channel],

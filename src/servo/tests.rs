@@ -19,7 +19,7 @@ fn spec(law: LawSpec, torque: Option<f64>, rate: Option<f64>) -> ServoSpec {
 fn meas(pos: [f64; 2], vel: [f64; 2]) -> Measurement {
     let mut m = Measurement {
         channels: 2,
-        vel_valid: true,
+        vel_valid: [true; MAX_AXES],
         ..Measurement::default()
     };
     m.pos[..2].copy_from_slice(&pos);

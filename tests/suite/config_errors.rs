@@ -272,3 +272,19 @@ fn estimator_settings_need_the_ekf_and_name_real_states() {
         .replace("kd = 0.6", "kd = 0.6\nvelocity = \"estimator\"");
     parse(&ok).unwrap();
 }
+
+#[test]
+fn a_duplicate_key_is_named_with_its_table() {
+    let text = GOOD.replace("kp = 5.0\n", "kp = 5.0\nkp = 6.0\n");
+    let e = parse(&text).unwrap_err().to_string();
+    assert!(
+        e.starts_with("lab.toml:16:1: TOML syntax: duplicate key `servo.pd.kp`"),
+        "{e}"
+    );
+    let text = GOOD.replace(
+        "[controller]",
+        "[timing]\nservo_period = 0.002\n\n[controller]",
+    );
+    let e = parse(&text).unwrap_err().to_string();
+    assert!(e.contains("duplicate key `timing`"), "{e}");
+}

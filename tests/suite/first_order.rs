@@ -191,3 +191,77 @@ fn a_prediction_model_that_measures_nothing_is_warned_about_where_the_file_names
         Config::parse_with_plant(text, Path::new("blind.toml"), Some(Box::new(seeing))).unwrap();
     assert!(cfg.warnings().is_empty(), "{:?}", cfg.warnings());
 }
+
+/// A motor whose winding heats: [theta, T, omega], theta measured with omega its rate,
+/// the temperature measured without one. Mixed order, in one model.
+#[derive(Debug, Clone)]
+struct WarmMotor;
+
+impl Model for WarmMotor {
+    fn name(&self) -> &str {
+        "warm-motor"
+    }
+    fn state_names(&self) -> &[&'static str] {
+        &["theta", "T", "omega"]
+    }
+    fn input_names(&self) -> &[&'static str] {
+        &["u"]
+    }
+    fn is_measured(&self, s: usize) -> bool {
+        s < 2
+    }
+    fn rate_of(&self, s: usize) -> Option<usize> {
+        (s == 0).then_some(2)
+    }
+    fn derivative(&self, x: &[f64], u: &[f64], dx: &mut [f64]) {
+        dx[0] = x[2];
+        dx[1] = 0.1 * u[0] * u[0] - 0.05 * (x[1] - 20.0);
+        dx[2] = u[0] - 0.5 * x[2];
+    }
+    fn boxed_clone(&self) -> Box<dyn Model> {
+        Box::new(self.clone())
+    }
+}
+
+#[test]
+fn a_mixed_order_plant_is_held_by_the_mpc_realigned_from_its_two_channels() {
+    let text = "[plant]\nkind = \"custom\"\ninitial = { T = 20.0 }\n\n\
+                [model]\nkind = \"custom\"\n\n\
+                [timing]\nservo_period = 0.005\nsample_period = 0.05\n\n\
+                [task]\nkind = \"regulate\"\nchannel = \"theta\"\ntarget = 1.0\n\n\
+                [servo]\nlaw = \"none\"\n\n[servo.velocity]\nsource = \"measured\"\n\n\
+                [servo.limits]\nu = { min = -2.0, max = 2.0 }\n\n\
+                [controller]\nkind = \"mpc\"\n\n\
+                [mpc]\noptimizer = \"ea\"\ninterval = 2\ngenerations = 8\n\n\
+                [[mpc.input]]\nname = \"u\"\nhorizon = 30\ndu = [-0.5, 0.5]\n\n\
+                [[mpc.track]]\noutput = \"theta\"\nreference = 1.0\n\n[run]\nduration = 8.0\n";
+    let cfg = Config::parse_with_plant(text, Path::new("warm.toml"), Some(Box::new(WarmMotor)))
+        .expect("valid");
+    assert!(cfg.warnings().is_empty(), "{:?}", cfg.warnings());
+    let out = evompc::sim::Simulation::new(&cfg)
+        .run(&RunOptions {
+            keep_rows: true,
+            ..RunOptions::default()
+        })
+        .expect("runs");
+    let col = |n: &str| {
+        let i = out.schema.index(n).unwrap();
+        out.rows
+            .iter()
+            .map(|r| r.as_slice()[i])
+            .collect::<Vec<f64>>()
+    };
+    let (theta, temp, u) = (col("theta"), col("T"), col("u"));
+    let tail = &theta[theta.len() * 3 / 4..];
+    let err = tail.iter().map(|t| (t - 1.0).abs()).sum::<f64>() / tail.len() as f64;
+    assert!(err < 0.02, "theta settles {err} rad from 1");
+    assert!(u.iter().all(|v| (-2.0..=2.0).contains(v)));
+    assert!(temp.iter().any(|t| *t > 20.0), "the winding never warmed");
+    // One declared rate: the summary's maximum rate is omega's alone.
+    assert_eq!(out.summary.max_abs_rate.len(), 1);
+    assert!(
+        out.summary.max_abs_rate[0] > 0.1,
+        "{:?}",
+        out.summary.max_abs_rate
+    );
+}

@@ -442,7 +442,7 @@ impl<L: Link> Driver for OdriveDriver<L> {
         let mut m = Measurement {
             t: now,
             channels: n,
-            vel_valid: true,
+            vel_valid: [true; MAX_AXES],
             ..Measurement::default()
         };
         for i in 0..n {
