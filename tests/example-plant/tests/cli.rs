@@ -5,7 +5,8 @@
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
-use std::time::{Duration, Instant};
+
+mod common;
 
 const BIN: &str = env!("CARGO_BIN_EXE_crane");
 const TANKS: &str = env!("CARGO_BIN_EXE_tanks");
@@ -220,34 +221,8 @@ fn a_bad_parameter_is_refused_at_its_line_and_column_with_the_key() {
 #[test]
 fn the_daemon_stops_safely_on_sigterm_and_keeps_its_telemetry() {
     let dir = workdir("term");
-    let child = Command::new(BIN)
-        .args([
-            "run",
-            "--config",
-            "crane.toml",
-            "--telemetry",
-            "t.csv",
-            "--stats-json",
-            "s.json",
-        ])
-        .current_dir(&dir)
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
     // Until the daemon has written rows for half a second of control.
-    let start = Instant::now();
-    while std::fs::read_to_string(dir.join("t.csv")).map_or(0, |s| s.lines().count()) < 25 {
-        assert!(start.elapsed() < Duration::from_secs(60), "no telemetry");
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    let kill = Command::new("kill")
-        .args(["-TERM", &child.id().to_string()])
-        .status()
-        .unwrap();
-    assert!(kill.success());
-    let out = child.wait_with_output().unwrap();
+    let out = common::run_until_sigterm(BIN, &dir, "crane.toml", 25);
     let err = text(&out.stderr);
     assert_eq!(out.status.code(), Some(0), "{err}");
     assert!(err.contains("actuator commanded safe"), "{err}");

@@ -2,13 +2,14 @@
 //! rates) with a one-sided input (a pump), from Rust and through its own binary.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+use std::process::Command;
 
 use evompc::config::Config;
 use evompc::plants::Registry;
 use evompc::sim::Simulation;
 use evompc::RunOptions;
+
+mod common;
 
 const TANKS: &str = env!("CARGO_BIN_EXE_tanks");
 const CRATE: &str = env!("CARGO_MANIFEST_DIR");
@@ -103,34 +104,8 @@ fn workdir(name: &str) -> PathBuf {
 #[test]
 fn sigterm_ends_on_the_safe_command_and_the_errors_carry_the_binary_name() {
     let dir = workdir("term");
-    let child = Command::new(TANKS)
-        .args([
-            "run",
-            "--config",
-            "tanks.toml",
-            "--telemetry",
-            "t.csv",
-            "--stats-json",
-            "s.json",
-        ])
-        .current_dir(&dir)
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let start = Instant::now();
     // Rows for a second and a half: the pump is running by then.
-    while std::fs::read_to_string(dir.join("t.csv")).map_or(0, |s| s.lines().count()) < 4 {
-        assert!(start.elapsed() < Duration::from_secs(60), "no telemetry");
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    let kill = Command::new("kill")
-        .args(["-TERM", &child.id().to_string()])
-        .status()
-        .unwrap();
-    assert!(kill.success());
-    let out = child.wait_with_output().unwrap();
+    let out = common::run_until_sigterm(TANKS, &dir, "tanks.toml", 4);
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(0), "{err}");
     let stats: serde_json::Value =
