@@ -53,12 +53,16 @@ pub struct Summary {
 /// alone took a good part of the period, else the wake-up itself (the thread ran late).
 fn overrun_phase(r: &Value, period_us: Option<f64>) -> &'static str {
     let f = |k: &str| r[k].as_f64().unwrap_or(0.0);
-    let (read, compute, write) = (f("read_us"), f("compute_us"), f("write_us"));
+    let threshold = period_us.map_or(f("lateness_us").max(1.0), |p| 0.5 * p);
+    phase_of(f("read_us"), f("compute_us"), f("write_us"), threshold)
+}
+
+/// The phase to blame for an overrun whose tick before took `read`, `compute` and
+/// `write` µs: the slowest if it alone took `threshold` µs (half the servo period), else
+/// the wake-up. The daemon's log and this reader use the one rule, so a 1 µs read is
+/// never called the cause.
+pub fn phase_of(read: f64, compute: f64, write: f64, threshold: f64) -> &'static str {
     let worst = read.max(compute).max(write);
-    let threshold = match period_us {
-        Some(p) => 0.5 * p,
-        None => f("lateness_us").max(1.0),
-    };
     if worst < threshold {
         "wake"
     } else if worst == read {

@@ -122,6 +122,22 @@ fn tune_with(
                 .to_string(),
             None => std::env::var("EVOMPC_CONSOLE_TOKEN").unwrap_or_default(),
         };
+        if token.is_empty() {
+            anyhow::bail!(
+                "no token: give --token-file FILE (the daemon's [console] token_file) or set \
+                 EVOMPC_CONSOLE_TOKEN; nothing was sent"
+            );
+        }
+        // A read-only console refuses every change: say so instead of its 401.
+        if let Ok(r) = request(&to, "GET", "/schema", None, "") {
+            let v: serde_json::Value = serde_json::from_str(&r.body).unwrap_or_default();
+            if r.status == 200 && v["tuning"].as_str().is_some_and(|t| t != "token") {
+                anyhow::bail!(
+                    "the console at {connect} is read-only (its configuration has no [console] \
+                     token_file); nothing was sent"
+                );
+            }
+        }
         let r = request(&to, "POST", "/tune", Some(&token), &changes.join("\n"))
             .map_err(anyhow::Error::msg)?;
         let v: serde_json::Value = serde_json::from_str(&r.body).unwrap_or_default();

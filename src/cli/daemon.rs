@@ -44,6 +44,7 @@ fn run(
                     token_file: None,
                     max_clients: 32,
                     tune: Vec::new(),
+                    linger: 1.0,
                 });
                 spec.listen = listen;
             }

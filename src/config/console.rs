@@ -50,6 +50,8 @@ pub struct ConsoleSpec {
     pub max_clients: usize,
     /// The keys that may be tuned.
     pub tune: Vec<TuneLimit>,
+    /// How long it stays up after the stop (s).
+    pub linger: f64,
 }
 
 /// The keys that can change while the daemon runs, as patterns (`N` an index): the
@@ -143,6 +145,11 @@ pub(crate) fn spec(
             ))
         }
     };
+    let linger = match &r.linger {
+        None => 1.0,
+        Some(l) if (0.0..=30.0).contains(l.get_ref()) => *l.get_ref(),
+        Some(l) => return Err(src.at(l, "console.linger", "must be in [0, 30] s")),
+    };
     let mut tune = Vec::new();
     for (key, limits) in r.tune.iter().flatten() {
         let at = format!("console.tune.\"{key}\"");
@@ -180,6 +187,7 @@ pub(crate) fn spec(
         token_file: r.token_file.as_ref().map(|t| PathBuf::from(t.get_ref())),
         max_clients,
         tune,
+        linger,
     })
 }
 

@@ -105,6 +105,12 @@ impl Tuner {
             let (Some(old), Some(span)) = (value_at(&src, key), src.span_of(key)) else {
                 return Err(Refused(format!("`{key}` is no longer in the file")));
             };
+            // A change to the value in force is no change: it must not make a revision.
+            if new == old {
+                return Err(Refused(format!(
+                    "`{key}` is already {old}: nothing to change"
+                )));
+            }
             // An integer key keeps integer syntax, so the file's own type check applies.
             let literal = if text[span.clone()].contains(['.', 'e', 'E']) || new.fract() != 0.0 {
                 format!("{new:?}")

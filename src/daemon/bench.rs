@@ -91,6 +91,7 @@ pub fn bench(
             token_file: None,
             max_clients: console_clients + 1,
             tune: Vec::new(),
+            linger: 0.0,
         });
         spec.max_clients = spec.max_clients.max(console_clients + 1);
         Some(readers(&spec.listen, console_clients))

@@ -181,11 +181,29 @@ pub fn run_with(
         stats["console"] = live["console"].clone();
         stats["tuning"] = live["tuning"].clone();
     }
-    drop(console);
-    if let Some(f) = files.stats.as_mut() {
-        let text = serde_json::to_string_pretty(&stats).unwrap_or_default();
-        f.write(&text)?;
+    let written = match files.stats.as_mut() {
+        Some(f) => f.write(&serde_json::to_string_pretty(&stats).unwrap_or_default()),
+        None => Ok(()),
+    };
+    if let Some(c) = &console {
+        // The stop is the stream's last event, and /stats serves the final figures while
+        // the console lingers: an open page shows why the run ended, not "disconnected".
+        c.hub.publish(&stats);
+        c.hub.event(
+            "stopped",
+            &json!({
+                "reason": stats["stop"]["reason"],
+                "exit_code": exit_code as u8,
+                "t": stats["last_row_t"],
+            })
+            .to_string(),
+        );
+        if let Some(spec) = &cfg.console {
+            std::thread::sleep(std::time::Duration::from_secs_f64(spec.linger));
+        }
     }
+    drop(console);
+    written?;
     Ok(RunOutcome {
         reason,
         exit_code,

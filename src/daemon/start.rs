@@ -202,7 +202,16 @@ pub(super) fn open_console(
         ),
         crate::task::TaskSpec::Rectangle => (vec!["x".into(), "y".into()], "m".into()),
     };
+    // A run's identity: a page that reconnects to another run starts afresh.
+    let run_id = format!(
+        "{}-{}",
+        std::process::id(),
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos())
+    );
     let about = json!({
+        "run": run_id,
         "config": cfg.path.display().to_string(),
         "plant": plant.name(),
         "tracked": tracked,

@@ -18,7 +18,12 @@ const TOKEN: &str = "test-token-0123456789abcdef";
 
 /// config/beam-lab.toml with a console at `listen`, a token, and three tunable keys.
 fn console_config(name: &str, listen: &str) -> (PathBuf, PathBuf) {
-    let (cfg, log) = beam_config(name, "");
+    console_config_with(name, listen, "")
+}
+
+/// [`console_config`] with `daemon_extra` lines in `[daemon]`.
+fn console_config_with(name: &str, listen: &str, daemon_extra: &str) -> (PathBuf, PathBuf) {
+    let (cfg, log) = beam_config(name, daemon_extra);
     let token = scratch(&format!("{name}.token"));
     std::fs::write(&token, TOKEN).unwrap();
     use std::os::unix::fs::PermissionsExt;
@@ -556,8 +561,8 @@ fn the_page_in_a_real_browser_plots_the_run_as_it_happens_and_tunes_it() {
         // The page's answer, or already the stream's word that it was applied, which
         // replaces it as soon as the next interval boundary passes.
         let said = said.as_str().unwrap_or_default();
-        if said == "accepted: revision 1"
-            || (said.starts_with("applied: ") && said.contains("\"revision\":1"))
+        if said.starts_with("accepted: revision 1 ")
+            || said.starts_with("applied revision 1 at t = ")
         {
             break;
         }
@@ -673,6 +678,196 @@ fn idle_sockets_cost_no_thread_and_oversized_requests_are_refused_whole() {
         "{}",
         s["console"]
     );
+    kill(&child, libc::SIGTERM);
+    finish(child);
+}
+
+/// Waits up to `secs` for `js` (an expression) to be true in the page; its last value.
+fn wait_for(browser: &Browser, js: &str, secs: u64, what: &str) {
+    let t0 = Instant::now();
+    loop {
+        if browser.script(&format!("return !!({js});")) == Value::Bool(true) {
+            return;
+        }
+        let state = browser.script("return document.getElementById('state').textContent;");
+        assert!(
+            t0.elapsed() < Duration::from_secs(secs),
+            "{what}: never true ({js}); state {state}"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+#[test]
+fn the_page_keeps_a_zoom_sends_only_edits_shows_the_stop_resets_on_a_restart_and_raises_alarms() {
+    let Some(browser) = Browser::open() else {
+        return;
+    };
+    let port = free_port();
+    let to = Listen::Tcp(format!("127.0.0.1:{port}").parse().unwrap());
+    let (cfg, _) = console_config("states", &format!("127.0.0.1:{port}"));
+    let (telemetry, stats) = (scratch("states.csv"), scratch("states.json"));
+    let mut child = start(&cfg, "12", &telemetry, &stats);
+    wait_live(&to, &mut child);
+    let url = serde_json::json!({ "url": format!("http://127.0.0.1:{port}/") }).to_string();
+    browser.call("POST", "/url", &url);
+    wait_for(
+        &browser,
+        "Number(document.body.dataset.points) > 25",
+        20,
+        "rows",
+    );
+
+    // A zoom made with the mouse survives five seconds of live updates.
+    let r = browser.script(
+        "const b = document.querySelector('.uplot .u-over').getBoundingClientRect();
+         return [b.left, b.top, b.width, b.height];",
+    );
+    let r: Vec<f64> = r
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    let (y, x0, x1) = (r[1] + r[3] / 2.0, r[0] + r[2] * 0.3, r[0] + r[2] * 0.6);
+    let drag = serde_json::json!({"actions": [{"type": "pointer", "id": "mouse",
+        "parameters": {"pointerType": "mouse"}, "actions": [
+            {"type": "pointerMove", "duration": 0, "x": x0 as i64, "y": y as i64},
+            {"type": "pointerDown", "button": 0},
+            {"type": "pointerMove", "duration": 200, "x": x1 as i64, "y": y as i64},
+            {"type": "pointerUp", "button": 0}]}]});
+    browser.call("POST", "/actions", &drag.to_string());
+    wait_for(
+        &browser,
+        "document.body.dataset.zoomed === 'true'",
+        5,
+        "the zoom",
+    );
+    let scale = "const s = plots[0].u.scales.x; return [s.min, s.max];";
+    let before = browser.script(scale);
+    let rows_before = browser.script("return Number(document.body.dataset.points);");
+    std::thread::sleep(Duration::from_secs(5));
+    assert_eq!(
+        browser.script(scale),
+        before,
+        "the zoom after 5 s of updates"
+    );
+    let rows_after = browser.script("return Number(document.body.dataset.points);");
+    assert!(
+        rows_after.as_u64() > rows_before.as_u64(),
+        "no updates came"
+    );
+    browser.script("document.getElementById('unzoom').click(); return 0;");
+
+    // Apply without an edit sends nothing; the server refuses a no-op change anyway.
+    browser.script(&format!(
+        "document.getElementById('token').value = '{TOKEN}';
+         document.getElementById('apply').click(); return 0;"
+    ));
+    let said = browser.script("return document.getElementById('tune-result').textContent;");
+    assert_eq!(said, "nothing changed: no request sent");
+    assert_eq!(
+        browser.script("return document.body.dataset.tunesSent;"),
+        "0"
+    );
+    let r = request(&to, "POST", "/tune", Some(TOKEN), "mpc.track[0].weight=1.0").unwrap();
+    assert_ne!(r.status, 200, "{}", r.body);
+    assert!(
+        r.body.contains("already 1: nothing to change"),
+        "{}",
+        r.body
+    );
+    assert_eq!(get_json(&to, "/stats")["tuning"]["applied_revision"], 0);
+
+    // An edit is sent alone, said in words, and shows in the Configuration panel.
+    browser.script(
+        "document.querySelector('#tune-table input[data-key=\"mpc.track[0].weight\"]').value = '4';
+         document.getElementById('apply').click(); return 0;",
+    );
+    wait_for(
+        &browser,
+        "/^(accepted: revision 1 \\(mpc.track\\[0\\].weight → 4\\)|applied revision 1 at t = )/.test(document.getElementById('tune-result').textContent)",
+        10,
+        "the tune's answer",
+    );
+    assert_eq!(
+        browser.script("return document.body.dataset.tunesSent;"),
+        "1"
+    );
+    wait_for(
+        &browser,
+        "/weight = 4\\b/.test(document.getElementById('config-text').textContent)",
+        10,
+        "the tuned configuration",
+    );
+
+    // The end of the run: its reason, not "disconnected".
+    wait_for(
+        &browser,
+        "document.getElementById('state').textContent.startsWith('stopped: ')",
+        30,
+        "the stopped state",
+    );
+    finish(child);
+    std::thread::sleep(Duration::from_millis(2500));
+    let state = browser.script("return document.getElementById('state').textContent;");
+    assert!(
+        state.as_str().unwrap().contains("duration"),
+        "after the console closed: {state}"
+    );
+    let stop_shot = browser.call("GET", "/screenshot", "");
+    let rows_of_first = browser.script("return Number(document.body.dataset.points);");
+
+    // A new run on the same address, one whose optimizer starves from t = 1 s: the page
+    // starts afresh and raises the plan-health alarm.
+    let (cfg, _) = console_config_with(
+        "states-b",
+        &format!("127.0.0.1:{port}"),
+        "optimizer_delay = 0.25\noptimizer_delay_after = 1.0\nmax_bad_intervals = 4\nfallback = \"pd\"",
+    );
+    let (telemetry, stats) = (scratch("states-b.csv"), scratch("states-b.json"));
+    let mut child = start(&cfg, "6", &telemetry, &stats);
+    wait_live(&to, &mut child);
+    wait_for(
+        &browser,
+        "document.getElementById('state').textContent === 'live'",
+        15,
+        "live again",
+    );
+    let rows_now = browser.script("return Number(document.body.dataset.points);");
+    assert!(
+        rows_now.as_u64() < rows_of_first.as_u64(),
+        "the rows of the first run are gone: {rows_now} against {rows_of_first}"
+    );
+    assert_eq!(
+        browser.script("return document.getElementById('history').children.length;"),
+        0
+    );
+    assert_eq!(
+        browser.script("return document.getElementById('revision').textContent;"),
+        "0"
+    );
+    wait_for(
+        &browser,
+        "document.getElementById('alarm').className === 'active' && /plan health/.test(document.getElementById('alarm-text').textContent)",
+        15,
+        "the plan-health alarm",
+    );
+    let alarm_shot = browser.call("GET", "/screenshot", "");
+    use base64::Engine;
+    for (name, shot) in [
+        ("console-stopped.png", &stop_shot),
+        ("console-alarm.png", &alarm_shot),
+    ] {
+        let png = base64::engine::general_purpose::STANDARD
+            .decode(shot["value"].as_str().unwrap())
+            .unwrap();
+        assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+        std::fs::write(scratch(name), &png).unwrap();
+        if let Some(dir) = std::env::var_os("EVOMPC_SCREENSHOT_DIR") {
+            std::fs::write(Path::new(&dir).join(name), &png).unwrap();
+        }
+    }
     kill(&child, libc::SIGTERM);
     finish(child);
 }

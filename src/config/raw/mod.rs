@@ -248,6 +248,9 @@ pub struct RawConsole {
     pub token_file: Option<Spanned<String>>,
     /// Most streaming clients at once.
     pub max_clients: Option<Spanned<u32>>,
+    /// How long the console stays up after the run stopped (s), so that open pages get
+    /// the stop and the final figures.
+    pub linger: Option<Spanned<f64>>,
     /// The keys that may be tuned, each with its limits `[min, max]`.
     pub tune: Option<BTreeMap<String, Spanned<[Finite; 2]>>>,
 }

@@ -259,7 +259,10 @@ fn overrun(
         "t": t, "kind": "overrun", "tick": tick, "sample": sample,
         "interval": sample / cfg.interval.max(1),
         "lateness_us": us(late_ns), "missed_cycles": missed,
-        "generations": null, "phase": slowest_phase(&times),
+        "generations": null,
+        "phase": crate::misses::phase_of(
+            us(times.read_ns), us(times.compute_ns), us(times.write_ns), 0.5 * cfg.servo_period * 1e6,
+        ),
         "read_us": us(times.read_ns), "compute_us": us(times.compute_ns), "write_us": us(times.write_ns),
     }));
     out.throttle.warn(|| {
@@ -269,17 +272,6 @@ fn overrun(
             cfg.servo_period * 1e6
         )
     });
-}
-
-/// The phase of the tick before an overrun that took longest: where to look first.
-fn slowest_phase(t: &TickTimes) -> &'static str {
-    if t.read_ns >= t.compute_ns && t.read_ns >= t.write_ns {
-        "read"
-    } else if t.compute_ns >= t.write_ns {
-        "compute"
-    } else {
-        "write"
-    }
 }
 
 /// An MPC deadline miss: counted, logged, warned about (throttled).
