@@ -30,6 +30,8 @@ pub enum Stroke {
     Dashed,
     /// A line with a circle at every point (few points: table curves).
     Marked,
+    /// Circles alone, no line: events (misses, faults) that are not a trace.
+    Points,
 }
 
 /// One curve.
@@ -37,7 +39,7 @@ pub enum Stroke {
 pub struct Series {
     /// Legend text.
     pub label: String,
-    /// Points; non-finite ones are left out.
+    /// Points; a non-finite one is a gap that breaks the line.
     pub points: Vec<(f64, f64)>,
     /// How the curve is drawn: solid, dashed or marked.
     pub stroke: Stroke,
@@ -206,7 +208,7 @@ fn range(values: impl Iterator<Item = f64>, log: bool) -> (f64, f64) {
 /// each combination its own chart type.
 macro_rules! panel_body {
     ($chart:expr, $p:expr, $pts:expr, $label:expr, $legend:expr, $xr:expr, $yr:expr) => {{
-        let (p, pts, label, legend): (&Panel, Vec<Vec<(f64, f64)>>, _, bool) =
+        let (p, pts, label, legend): (&Panel, Vec<Vec<Vec<(f64, f64)>>>, _, bool) =
             ($p, $pts, $label, $legend);
         let ((x0, x1), (y0, y1)): ((f64, f64), (f64, f64)) = ($xr, $yr);
         let mut chart = $chart;
@@ -242,54 +244,129 @@ macro_rules! panel_body {
             mesh.y_labels(6).y_label_formatter(&y_ticks);
         }
         mesh.draw().map_err(text)?;
-        for (i, (s, pts)) in p.series.iter().zip(pts).enumerate() {
-            let c = PALETTE[s.colour.unwrap_or(i) % PALETTE.len()];
+        let _ = legend;
+        for (i, (s, segments)) in p.series.iter().zip(pts).enumerate() {
+            let c = colour(s, i);
             let style = c.stroke_width(2);
-            let drawn = match s.stroke {
-                Stroke::Solid => chart.draw_series(LineSeries::new(pts, style)),
-                Stroke::Dashed => chart.draw_series(DashedLineSeries::new(pts, 8, 5, style)),
-                Stroke::Marked => {
-                    chart
-                        .draw_series(pts.iter().map(|&q| Circle::new(q, 3, c.filled())))
-                        .map_err(text)?;
-                    chart.draw_series(LineSeries::new(pts, style))
+            // Each run of finite points is its own line: a gap is never bridged.
+            for seg in segments {
+                match s.stroke {
+                    Stroke::Solid => chart.draw_series(LineSeries::new(seg, style)).map(|_| ()),
+                    Stroke::Dashed => chart
+                        .draw_series(DashedLineSeries::new(seg, 8, 5, style))
+                        .map(|_| ()),
+                    Stroke::Marked => chart
+                        .draw_series(seg.iter().map(|&q| Circle::new(q, 3, c.filled())))
+                        .map(|_| ())
+                        .and_then(|()| chart.draw_series(LineSeries::new(seg, style)).map(|_| ())),
+                    Stroke::Points => chart
+                        .draw_series(seg.iter().map(|&q| Circle::new(q, 3, c.filled())))
+                        .map(|_| ()),
                 }
-            }
-            .map_err(text)?;
-            if !s.label.is_empty() {
-                drawn.label(&s.label).legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2))
-                });
-            }
-        }
-        if legend {
-            chart
-                .configure_series_labels()
-                .position(SeriesLabelPosition::UpperRight)
-                .label_font(label.clone())
-                .background_style(WHITE.mix(0.85))
-                .border_style(RGBColor(150, 150, 150))
-                .draw()
                 .map_err(text)?;
+            }
         }
         Ok(())
     }};
 }
 
+fn colour(s: &Series, i: usize) -> RGBColor {
+    PALETTE[s.colour.unwrap_or(i) % PALETTE.len()]
+}
+
+/// The runs of finite points of `s` that an axis can show, split where a point is not:
+/// a NaN in a log (a dropout, a stall) is a gap, not a vertical stroke.
+fn segments(s: &Series, log_x: bool, log_y: bool) -> Vec<Vec<(f64, f64)>> {
+    let mut out = vec![Vec::new()];
+    for &(x, y) in &s.points {
+        let shown = x.is_finite() && y.is_finite() && (!log_x || x > 0.0) && (!log_y || y > 0.0);
+        if shown {
+            if let Some(v) = out.last_mut() {
+                v.push((x, y));
+            }
+        } else if out.last().is_some_and(|v| !v.is_empty()) {
+            out.push(Vec::new());
+        }
+    }
+    out.retain(|v| !v.is_empty());
+    out
+}
+
+/// Width of the legend column beside the axes (0 without labels): the legend never
+/// sits on the data.
+fn legend_width(p: &Panel, area_width: u32) -> u32 {
+    let longest = p
+        .series
+        .iter()
+        .map(|s| s.label.chars().count())
+        .max()
+        .unwrap_or(0);
+    if longest == 0 {
+        return 0;
+    }
+    ((longest as u32) * 7 + 44).min(area_width * 2 / 5)
+}
+
+/// The legend in its own column: a sample of each labelled series' stroke and its label.
+fn draw_legend(area: &DrawingArea<BitMapBackend<'_>, Shift>, p: &Panel) -> Result<(), String> {
+    let font = (FONT, 13).into_font();
+    let mut y = 40;
+    for (i, s) in p
+        .series
+        .iter()
+        .enumerate()
+        .filter(|(_, s)| !s.label.is_empty())
+    {
+        let c = colour(s, i);
+        let style = c.stroke_width(2);
+        match s.stroke {
+            Stroke::Solid => area.draw(&PathElement::new(vec![(4, y), (28, y)], style)),
+            Stroke::Dashed => area
+                .draw(&PathElement::new(vec![(4, y), (11, y)], style))
+                .and_then(|_| area.draw(&PathElement::new(vec![(16, y), (23, y)], style))),
+            Stroke::Marked => area
+                .draw(&PathElement::new(vec![(4, y), (28, y)], style))
+                .and_then(|_| area.draw(&Circle::new((16, y), 3, c.filled()))),
+            Stroke::Points => area.draw(&Circle::new((16, y), 3, c.filled())),
+        }
+        .map_err(text)?;
+        area.draw(&Text::new(s.label.clone(), (34, y - 8), font.clone()))
+            .map_err(text)?;
+        y += 20;
+    }
+    Ok(())
+}
+
+/// A log axis over less than a decade has no decade to label: such a range is drawn
+/// linear, so that every axis has tick labels.
+fn spans_decade(lo: f64, hi: f64) -> bool {
+    lo > 0.0 && hi / lo >= 10.0
+}
+
 fn draw_panel(area: &DrawingArea<BitMapBackend<'_>, Shift>, p: &Panel) -> Result<(), String> {
-    let finite = |s: &Series| {
-        s.points
+    let mut p = p.clone();
+    let all = |p: &Panel| -> Vec<Vec<Vec<(f64, f64)>>> {
+        p.series
             .iter()
-            .copied()
-            .filter(|(x, y)| {
-                x.is_finite() && y.is_finite() && (!p.log_x || *x > 0.0) && (!p.log_y || *y > 0.0)
-            })
-            .collect::<Vec<_>>()
+            .map(|s| segments(s, p.log_x, p.log_y))
+            .collect()
     };
-    let pts: Vec<Vec<(f64, f64)>> = p.series.iter().map(finite).collect();
-    let (x0, x1) = range(pts.iter().flatten().map(|q| q.0), p.log_x);
-    let (y0, y1) = range(pts.iter().flatten().map(|q| q.1), p.log_y);
-    let mut b = ChartBuilder::on(area);
+    let first = all(&p);
+    let (x0, x1) = range(first.iter().flatten().flatten().map(|q| q.0), p.log_x);
+    let (y0, y1) = range(first.iter().flatten().flatten().map(|q| q.1), p.log_y);
+    p.log_x = p.log_x && spans_decade(x0, x1);
+    p.log_y = p.log_y && spans_decade(y0, y1);
+    let pts = all(&p);
+    let (x0, x1) = range(pts.iter().flatten().flatten().map(|q| q.0), p.log_x);
+    let (y0, y1) = range(pts.iter().flatten().flatten().map(|q| q.1), p.log_y);
+    let (w, _) = area.dim_in_pixel();
+    let lw = legend_width(&p, w);
+    let (area, side) = area.split_horizontally(w - lw);
+    if lw > 0 {
+        draw_legend(&side, &p)?;
+    }
+    let p = &p;
+    let mut b = ChartBuilder::on(&area);
     b.caption(&p.title, (FONT, 16).into_font())
         .margin(10)
         .x_label_area_size(40)
@@ -352,4 +429,121 @@ fn two_digits(v: f64) -> String {
 /// plotters' errors carry the backend's lifetime; they are reported as text.
 fn text(e: impl std::fmt::Display) -> String {
     e.to_string()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The PNG at `path` as rows of RGB pixels.
+    fn pixels(path: &Path) -> (usize, usize, Vec<[u8; 3]>) {
+        let decoder = png::Decoder::new(std::fs::File::open(path).unwrap());
+        let mut reader = decoder.read_info().unwrap();
+        let mut buf = vec![0; reader.output_buffer_size()];
+        let info = reader.next_frame(&mut buf).unwrap();
+        let step = info.color_type.samples();
+        let px = buf[..info.buffer_size()]
+            .chunks(step)
+            .map(|c| [c[0], c[1], c[2]])
+            .collect();
+        (info.width as usize, info.height as usize, px)
+    }
+
+    #[test]
+    fn a_gap_breaks_the_line_strokes_stay_in_the_axes_and_the_legend_beside_them() {
+        // A trace with a dropout from t = 4 to 6 and an outlier-free range, one panel.
+        let trace: Vec<(f64, f64)> = (0..=200)
+            .map(|i| {
+                let t = i as f64 * 0.05;
+                (
+                    t,
+                    if (4.0..6.0).contains(&t) {
+                        f64::NAN
+                    } else {
+                        (3.0 * t).sin()
+                    },
+                )
+            })
+            .collect();
+        let fig = Figure::stacked(
+            "gap",
+            vec![Panel::new("a trace with a dropout", "t (s)", "y (rad)")
+                .with(Series::line("measured", trace))
+                .with(
+                    Series::line("bound", vec![(0.0, 0.9), (10.0, 0.9)]).stroked(Stroke::Dashed),
+                )],
+        );
+        let path = std::env::temp_dir().join(format!("evompc-figure-{}.png", std::process::id()));
+        fig.save(&path).unwrap();
+        let (w, h, px) = pixels(&path);
+        let at = |x: usize, y: usize| px[y * w + x];
+        let series = |c: [u8; 3]| {
+            let d = |a: [u8; 3], b: RGBColor| {
+                (a[0] as i32 - b.0 as i32).abs()
+                    + (a[1] as i32 - b.1 as i32).abs()
+                    + (a[2] as i32 - b.2 as i32).abs()
+            };
+            d(c, PALETTE[0]) < 60 || d(c, PALETTE[1]) < 60
+        };
+        // Nothing of a series above the panel's caption: no stroke escapes through titles.
+        for y in 0..60 {
+            for x in 0..w {
+                assert!(
+                    !series(at(x, y)),
+                    "a series pixel at ({x}, {y}) in the titles"
+                );
+            }
+        }
+        // The legend is a column of its own, right of the axes: its samples are there,
+        // and the axes end before it.
+        let lw = ((("measured".len() as u32) * 7 + 44).min(900 * 2 / 5)) as usize;
+        let legend_px = (h / 10..h / 2)
+            .flat_map(|y| (w - lw..w).map(move |x| (x, y)))
+            .filter(|&(x, y)| series(at(x, y)))
+            .count();
+        assert!(
+            legend_px > 20,
+            "no legend beside the axes ({legend_px} pixels)"
+        );
+        // The plotting area spans x from 70 + 10 (label area and margin) to w - lw - 10;
+        // the data's x range is padded by 5 % each side.
+        let (left, right) = (80.0, (w - lw - 10) as f64);
+        let (x0, x1) = (-0.5, 10.5);
+        let col = |v: f64| (left + (v - x0) / (x1 - x0) * (right - left)) as usize;
+        let in_gap = (col(4.6)..col(5.4))
+            .flat_map(|x| (60..h - 60).map(move |y| (x, y)))
+            .filter(|&(x, y)| at(x, y) == [PALETTE[0].0, PALETTE[0].1, PALETTE[0].2])
+            .count();
+        assert_eq!(in_gap, 0, "the dropout is bridged");
+        // Tick labels on both axes: dark text left of the axes and below them.
+        let dark = |(x, y): (usize, usize)| at(x, y).iter().all(|c| *c < 90);
+        let left_labels = (60..h - 60)
+            .flat_map(|y| (20..75).map(move |x| (x, y)))
+            .filter(|&p| dark(p))
+            .count();
+        let bottom_labels = (h - 60..h - 25)
+            .flat_map(|y| (90..w - lw).map(move |x| (x, y)))
+            .filter(|&p| dark(p))
+            .count();
+        assert!(left_labels > 30, "no y tick labels ({left_labels})");
+        assert!(bottom_labels > 30, "no x tick labels ({bottom_labels})");
+        if let Some(keep) = std::env::var_os("EVOMPC_KEEP_FIGURE") {
+            let _ = std::fs::copy(&path, keep);
+        }
+        let _ = std::fs::remove_file(&path);
+    }
+
+    #[test]
+    fn a_log_axis_inside_one_decade_is_drawn_linear_to_keep_its_labels() {
+        assert!(!spans_decade(0.02, 0.05));
+        assert!(spans_decade(0.01, 0.5));
+        let s = Series::line(
+            "",
+            vec![(1.0, 1.0), (2.0, f64::NAN), (3.0, 2.0), (4.0, 3.0)],
+        );
+        assert_eq!(
+            segments(&s, false, false),
+            vec![vec![(1.0, 1.0)], vec![(3.0, 2.0), (4.0, 3.0)]]
+        );
+    }
 }

@@ -332,9 +332,10 @@ impl Summary {
                 .filter(|m| m.phase == phase)
                 .filter_map(|m| m.lateness_us.map(|l| (m.t, l.abs())))
                 .collect();
+            // Each miss is an event of its own: points, never a line joining two.
             over_time = over_time.with(
                 Series::line(format!("{phase} ({n})"), pts)
-                    .stroked(Stroke::Marked)
+                    .stroked(Stroke::Points)
                     .coloured(i),
             );
             let h = self.histogram(phase);

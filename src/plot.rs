@@ -211,10 +211,20 @@ pub fn plot(input: &Path, out: &Path, columns: &[String]) -> Result<(), PlotErro
         }
         panels.push(panel);
     }
-    let title = input
+    // What the figure shows, not only where it came from: the run's span and length.
+    let name = input
         .file_name()
         .map(|f| f.to_string_lossy().into_owned())
         .unwrap_or_default();
+    let span = match (t.first(), t.last()) {
+        (Some(a), Some(b)) => format!(
+            ", t = {} to {} s",
+            crate::readable::exact(*a),
+            crate::readable::exact(*b)
+        ),
+        _ => String::new(),
+    };
+    let title = format!("Telemetry of {name}: {} samples{span}", table.rows.len());
     let cols = if panels.len() > 4 { 2 } else { 1 };
     Figure {
         title,
