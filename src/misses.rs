@@ -47,6 +47,9 @@ pub struct Summary {
     pub events: BTreeMap<String, u64>,
     /// Lines that were not records.
     pub unreadable: u64,
+    /// The real-time settings the run asked for (the start record's `settings`; null in
+    /// logs of older runs).
+    pub settings: Value,
 }
 
 /// The phase an overrun is charged to: the previous tick's slowest phase if that phase
@@ -86,6 +89,7 @@ pub fn summarise(text: &str) -> Summary {
         let phase = match kind.as_str() {
             "start" => {
                 s.servo_period_us = r["servo_period_us"].as_f64();
+                s.settings = r["settings"].clone();
                 continue;
             }
             "overrun" => overrun_phase(&r, s.servo_period_us),
@@ -174,13 +178,45 @@ impl Summary {
         let k = |name: &str| kinds.get(name).copied().unwrap_or(0);
         let mut out = Vec::new();
         if phases["wake"] > 0 {
+            // Only what the run did not already ask for; what it did ask for, it may not
+            // have been granted (the stats JSON's `rt` says).
+            let set = &self.settings;
+            let mut todo = Vec::new();
+            let mut done = Vec::new();
+            match set["servo_priority"].as_u64() {
+                Some(p) if p > 0 => done.push(format!("servo_priority = {p}")),
+                _ => todo
+                    .push("give it [daemon] servo_priority (SCHED_FIFO, CAP_SYS_NICE)".to_string()),
+            }
+            match set["servo_cpu"].as_u64() {
+                Some(c) => done.push(format!("servo_cpu = {c}")),
+                None => todo.push(
+                    "pin it with servo_cpu to a CPU the optimizer does not use (optimizer_cpus)"
+                        .to_string(),
+                ),
+            }
+            match set["lock_memory"].as_bool() {
+                Some(true) => done.push("lock_memory = true".to_string()),
+                _ => todo.push("set lock_memory = true".to_string()),
+            }
+            todo.push(
+                "on a busy machine use a PREEMPT_RT kernel or a longer [timing] servo_period"
+                    .to_string(),
+            );
+            let already = if done.is_empty() {
+                String::new()
+            } else {
+                format!(
+                    " The run already asked for {}: check that it was granted (the stats \
+                     JSON's rt).",
+                    done.join(", ")
+                )
+            };
             out.push(format!(
                 "{} overrun(s) woke late with a short tick: the servo thread was not scheduled \
-                 on time. Give it [daemon] servo_priority (SCHED_FIFO, CAP_SYS_NICE), pin it with \
-                 servo_cpu to a CPU the optimizer does not use (optimizer_cpus), keep \
-                 lock_memory = true, and on a busy machine use a PREEMPT_RT kernel or a longer \
-                 [timing] servo_period.",
-                phases["wake"]
+                 on time.{already} Then: {}.",
+                phases["wake"],
+                todo.join("; ")
             ));
         }
         if phases["read"] + phases["write"] > 0 {
@@ -446,6 +482,29 @@ mod tests {
             text.starts_with("m.jsonl: 5 misses, T_servo = 1000 µs"),
             "{text}"
         );
+    }
+
+    #[test]
+    fn advice_on_a_late_wake_names_only_what_the_run_did_not_ask_for() {
+        let log = LOG.replacen(
+            "\"interval_samples\":2}",
+            "\"interval_samples\":2,\"settings\":{\"servo_priority\":80,\"servo_cpu\":1,\"optimizer_cpus\":[0],\"lock_memory\":true}}",
+            1,
+        );
+        let s = summarise(&log);
+        let wake = s
+            .advice()
+            .into_iter()
+            .find(|a| a.contains("woke late"))
+            .unwrap();
+        assert!(
+            wake.contains(
+                "already asked for servo_priority = 80, servo_cpu = 1, lock_memory = true"
+            ),
+            "{wake}"
+        );
+        assert!(!wake.contains("give it [daemon] servo_priority"), "{wake}");
+        assert!(wake.contains("PREEMPT_RT"), "{wake}");
     }
 
     #[test]

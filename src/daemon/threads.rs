@@ -41,6 +41,12 @@ pub(super) fn start_threads(
         sample_period: cfg.timing.sample_period(),
         console,
         retuned,
+        settings: serde_json::json!({
+            "servo_priority": cfg.daemon.servo_priority,
+            "servo_cpu": cfg.daemon.servo_cpu,
+            "optimizer_cpus": cfg.daemon.optimizer_cpus,
+            "lock_memory": cfg.daemon.lock_memory,
+        }),
     };
     let logger_flags = flags.clone();
     let logger = std::thread::Builder::new()

@@ -45,6 +45,9 @@ pub struct LoggerConfig {
     pub console: Option<Arc<crate::console::hub::Hub>>,
     /// Retunings the optimizer took, to log and to show.
     pub retuned: Option<crossbeam_channel::Receiver<crate::mpc::threaded::Retuned>>,
+    /// The real-time settings the run asked for, for the log's start record (advice on
+    /// misses must not recommend what is already set).
+    pub settings: Value,
 }
 
 /// StopState flags.
@@ -103,6 +106,7 @@ pub fn logger_loop(
     out.record(&json!({
         "t": 0.0, "kind": "start", "servo_period_us": cfg.servo_period * 1e6,
         "sample_period_us": cfg.sample_period * 1e6, "interval_samples": cfg.interval,
+        "settings": cfg.settings,
     }));
     while !flags.shared.abort.load(Ordering::Relaxed) {
         if flags.shared.reopen.swap(false, Ordering::Relaxed) {

@@ -124,11 +124,16 @@ pub(super) fn mbpc_figures(plan: &Plan, res: &Results) -> Vec<(String, Figure)> 
                         "t (s)",
                         "Δ(d²φ_d/dt²) (rad/s² per sample)",
                     )
-                    .with(Series::line(
-                        "α = 1 (no adaptation)",
-                        increments(f, "phi_dd"),
-                    ))
-                    .with(Series::line("adaptive α(k)", increments(a, "phi_dd"))),
+                    // One increment per sample: points, so that two series that both
+                    // bang between ±ΔU do not become one block of strokes.
+                    .with(
+                        Series::line("α = 1 (no adaptation)", increments(f, "phi_dd"))
+                            .stroked(Stroke::Points),
+                    )
+                    .with(
+                        Series::line("adaptive α(k)", increments(a, "phi_dd"))
+                            .stroked(Stroke::Points),
+                    ),
                     Panel::new("Control signal (Fig. 6)", "t (s)", "d²φ_d/dt² (rad/s²)")
                         .with(Series::line("α = 1 (no adaptation)", f.series("phi_dd")))
                         .with(Series::line("adaptive α(k)", a.series("phi_dd"))),

@@ -162,9 +162,15 @@ fn tracking_figure(tr: &Trace, n: u32, desc: &str, fig: u32) -> (String, Figure)
             title: format!("Arm, experiment {n}: {desc} (chapter Fig. {fig})"),
             columns: 2,
             panels: vec![
+                // The reference last, dashed: drawn over the tip, it stays visible where
+                // the tip follows it.
                 Panel::new("Tip path", "x (m)", "y (m)")
-                    .with(Series::line("reference", path("x_ref", "y_ref")).stroked(Stroke::Dashed))
-                    .with(Series::line("tip", path("x", "y"))),
+                    .with(Series::line("tip", path("x", "y")).coloured(0))
+                    .with(
+                        Series::line("reference", path("x_ref", "y_ref"))
+                            .stroked(Stroke::Dashed)
+                            .coloured(6),
+                    ),
                 Panel::new("Tracking error", "t (s)", "|e(k)| (m)").with(Series::line("", err)),
             ],
         },
