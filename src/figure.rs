@@ -354,11 +354,20 @@ fn draw_panel(area: &DrawingArea<BitMapBackend<'_>, Shift>, p: &Panel) -> Result
     let first = all(&p);
     let (x0, x1) = range(first.iter().flatten().flatten().map(|q| q.0), p.log_x);
     let (y0, y1) = range(first.iter().flatten().flatten().map(|q| q.1), p.log_y);
-    p.log_x = p.log_x && spans_decade(x0, x1);
-    p.log_y = p.log_y && spans_decade(y0, y1);
-    let pts = all(&p);
-    let (x0, x1) = range(pts.iter().flatten().flatten().map(|q| q.0), p.log_x);
-    let (y0, y1) = range(pts.iter().flatten().flatten().map(|q| q.1), p.log_y);
+    let (log_x, log_y) = (
+        p.log_x && spans_decade(x0, x1),
+        p.log_y && spans_decade(y0, y1),
+    );
+    // Only an axis that turned linear changes which points show and the range.
+    let (pts, (x0, x1), (y0, y1)) = if (log_x, log_y) == (p.log_x, p.log_y) {
+        (first, (x0, x1), (y0, y1))
+    } else {
+        (p.log_x, p.log_y) = (log_x, log_y);
+        let pts = all(&p);
+        let xr = range(pts.iter().flatten().flatten().map(|q| q.0), p.log_x);
+        let yr = range(pts.iter().flatten().flatten().map(|q| q.1), p.log_y);
+        (pts, xr, yr)
+    };
     let (w, _) = area.dim_in_pixel();
     let lw = legend_width(&p, w);
     let (area, side) = area.split_horizontally(w - lw);
@@ -465,14 +474,12 @@ mod tests {
                 )
             })
             .collect();
-        let fig = Figure::stacked(
-            "gap",
-            vec![Panel::new("a trace with a dropout", "t (s)", "y (rad)")
-                .with(Series::line("measured", trace))
-                .with(
-                    Series::line("bound", vec![(0.0, 0.9), (10.0, 0.9)]).stroked(Stroke::Dashed),
-                )],
-        );
+        let panel = Panel::new("a trace with a dropout", "t (s)", "y (rad)")
+            .with(Series::line("measured", trace))
+            .with(Series::line("bound", vec![(0.0, 0.9), (10.0, 0.9)]).stroked(Stroke::Dashed));
+        // The width the renderer gives the legend column.
+        let lw = legend_width(&panel, 900) as usize;
+        let fig = Figure::stacked("gap", vec![panel]);
         let path = std::env::temp_dir().join(format!("evompc-figure-{}.png", std::process::id()));
         fig.save(&path).unwrap();
         let (w, h, px) = pixels(&path);
@@ -496,7 +503,6 @@ mod tests {
         }
         // The legend is a column of its own, right of the axes: its samples are there,
         // and the axes end before it.
-        let lw = ((("measured".len() as u32) * 7 + 44).min(900 * 2 / 5)) as usize;
         let legend_px = (h / 10..h / 2)
             .flat_map(|y| (w - lw..w).map(move |x| (x, y)))
             .filter(|&(x, y)| series(at(x, y)))

@@ -122,14 +122,15 @@ impl SimDriver {
             ));
         }
         let m = model.input_dim();
+        let safe = Command::safe(model.as_ref());
         Ok(SimDriver {
             rk: Rk4::for_model(model.as_ref()),
             x: opts.initial,
             t: 0.0,
             max_substep: opts.max_substep,
             armed: false,
-            last: Command::safe(model.as_ref()),
-            u: Command::safe(model.as_ref()).torque[..m].to_vec(),
+            last: safe,
+            u: safe.torque[..m].to_vec(),
             layout,
             model,
             rng: Pcg64Mcg::seed_from_u64(1),

@@ -35,6 +35,8 @@ struct Ctx<'a> {
     mpc: &'a RawMpc,
     span: &'a Spanned<RawMpc>,
     model: &'a dyn Model,
+    /// The prediction model's layout, checked once for every part that reads it.
+    layout: Layout,
 }
 
 pub(super) fn mpc_spec(
@@ -81,6 +83,7 @@ pub(super) fn mpc_spec(
         mpc,
         span: mpc_s,
         model: m.as_ref(),
+        layout,
     };
     let blocks = blocks(&c, interval, servo)?;
     let cost = cost(&c, blocks.len(), blocks[0].horizon)?;
@@ -274,7 +277,7 @@ fn inner(c: &Ctx<'_>, servo: &ServoSpec, ts: f64) -> Result<Option<InnerPredicti
                 "needs one PD loop per model input",
             ));
         }
-        let layout = Layout::of(m).map_err(|e| src.key("model", e.to_string()))?;
+        let layout = c.layout;
         let mut states = Vec::with_capacity(loops.len());
         for (i, pd) in loops.iter().enumerate() {
             let (q, qd) = (layout.state(pd.channel), layout.rate(pd.channel));
@@ -315,7 +318,7 @@ fn inner(c: &Ctx<'_>, servo: &ServoSpec, ts: f64) -> Result<Option<InnerPredicti
 fn realign(c: &Ctx<'_>, servo: &ServoSpec) -> Result<Vec<RealignSource>, ConfigError> {
     let (src, mpc, m) = (c.src, c.mpc, c.model);
     let names = m.state_names();
-    let layout = Layout::of(m).map_err(|e| src.key("model", e.to_string()))?;
+    let layout = c.layout;
     let pd_loops = match &servo.law {
         LawSpec::Pd(l) => Some(l),
         LawSpec::Direct => None,
