@@ -250,7 +250,21 @@ macro_rules! panel_body {
             let style = c.stroke_width(2);
             // Each run of finite points is its own line: a gap is never bridged.
             for seg in segments {
+                let pixels: Vec<(i32, i32)> = seg.iter().map(|q| chart.backend_coord(q)).collect();
                 match s.stroke {
+                    Stroke::Solid if is_dense(&pixels) => {
+                        // Many samples per pixel column: a line zigzags through each
+                        // column and leaves a hatched outline; the band it covers is
+                        // what the trace shows, so each column is filled min to max.
+                        let (bx, by) = chart.plotting_area().get_base_pixel();
+                        let area = chart.plotting_area().strip_coord_spec();
+                        envelope(&pixels).into_iter().try_for_each(|(x, lo, hi)| {
+                            area.draw(&Rectangle::new(
+                                [(x - bx, lo - by - 1), (x - bx + 1, hi - by + 1)],
+                                c.filled(),
+                            ))
+                        })
+                    }
                     Stroke::Solid => chart.draw_series(LineSeries::new(seg, style)).map(|_| ()),
                     Stroke::Dashed => chart
                         .draw_series(DashedLineSeries::new(seg, 8, 5, style))
@@ -268,6 +282,36 @@ macro_rules! panel_body {
         }
         Ok(())
     }};
+}
+
+/// More than two samples per pixel column on average: a trace too dense for a line.
+fn is_dense(pixels: &[(i32, i32)]) -> bool {
+    let (lo, hi) = pixels.iter().fold((i32::MAX, i32::MIN), |(lo, hi), p| {
+        (lo.min(p.0), hi.max(p.0))
+    });
+    pixels.len() > 2 * (hi.saturating_sub(lo).max(0) as usize + 1)
+}
+
+/// Per pixel column (in the order the trace visits them), the lowest and highest pixel
+/// row the trace reaches there, counting the step from the column before, so that the
+/// band stays joined where the trace jumps.
+fn envelope(pixels: &[(i32, i32)]) -> Vec<(i32, i32, i32)> {
+    let mut out: Vec<(i32, i32, i32)> = Vec::new();
+    let mut last_y: Option<i32> = None;
+    for &(x, y) in pixels {
+        match out.last_mut() {
+            Some(col) if col.0 == x => {
+                col.1 = col.1.min(y);
+                col.2 = col.2.max(y);
+            }
+            _ => {
+                let from = last_y.unwrap_or(y);
+                out.push((x, y.min(from), y.max(from)));
+            }
+        }
+        last_y = Some(y);
+    }
+    out
 }
 
 fn colour(s: &Series, i: usize) -> RGBColor {
@@ -537,6 +581,39 @@ mod tests {
             let _ = std::fs::copy(&path, keep);
         }
         let _ = std::fs::remove_file(&path);
+    }
+
+    #[test]
+    fn a_dense_trace_is_drawn_as_a_filled_band_not_a_hatched_outline() {
+        // 40 000 samples flipping between -1 and 1: about 50 per pixel column.
+        let trace: Vec<(f64, f64)> = (0..40_000)
+            .map(|i| (i as f64 * 0.00025, if i % 2 == 0 { 1.0 } else { -1.0 }))
+            .collect();
+        let fig = Figure::stacked(
+            "dense",
+            vec![Panel::new("noise", "t (s)", "y").with(Series::line("", trace))],
+        );
+        let path = std::env::temp_dir().join(format!("evompc-dense-{}.png", std::process::id()));
+        fig.save(&path).unwrap();
+        let (w, h, px) = pixels(&path);
+        let _ = std::fs::remove_file(&path);
+        let blue = [PALETTE[0].0, PALETTE[0].1, PALETTE[0].2];
+        // No legend: the plotting area spans x from 80 to w - 10, the data 0 to 10 padded
+        // by 5 %. Every column between t = 1 and 9 is one unbroken run of the series'
+        // colour over most of the height.
+        let col = |v: f64| (80.0 + (v + 0.5) / 11.0 * (w as f64 - 90.0)) as usize;
+        for x in col(1.0)..col(9.0) {
+            let rows: Vec<usize> = (0..h).filter(|&y| px[y * w + x] == blue).collect();
+            let (first, last) = (rows[0], rows[rows.len() - 1]);
+            assert_eq!(
+                rows.len(),
+                last - first + 1,
+                "column {x} is broken ({} of {} rows)",
+                rows.len(),
+                last - first + 1
+            );
+            assert!(rows.len() > h / 2, "column {x} covers {} rows", rows.len());
+        }
     }
 
     #[test]
