@@ -284,12 +284,14 @@ macro_rules! panel_body {
     }};
 }
 
-/// More than two samples per pixel column on average: a trace too dense for a line.
+/// A trace against time (x never decreasing) with more than two samples per pixel
+/// column on average: too dense for a line. A path (the arm's tip in x, y) is not one.
 fn is_dense(pixels: &[(i32, i32)]) -> bool {
-    let (lo, hi) = pixels.iter().fold((i32::MAX, i32::MIN), |(lo, hi), p| {
-        (lo.min(p.0), hi.max(p.0))
-    });
-    pixels.len() > 2 * (hi.saturating_sub(lo).max(0) as usize + 1)
+    let (Some(first), Some(last)) = (pixels.first(), pixels.last()) else {
+        return false;
+    };
+    pixels.windows(2).all(|w| w[0].0 <= w[1].0)
+        && pixels.len() > 2 * (last.0.saturating_sub(first.0).max(0) as usize + 1)
 }
 
 /// Per pixel column (in the order the trace visits them), the lowest and highest pixel
