@@ -17,6 +17,8 @@
 //!
 //! Run: `cargo bench --bench peer` (about twenty minutes on two cores);
 //! `EVOMPC_PEER_CASES=arm` (or `beam`) sweeps one case alone.
+//! `EVOMPC_PEER_FROM=docs/performance` measures nothing: it reads the sweeps' CSVs there
+//! and redraws their figures and summaries (after a change to how figures are drawn).
 //! `cargo bench --bench peer -- --quick` shortens criterion's part only.
 
 // criterion_group! generates an undocumented public function.
@@ -496,10 +498,65 @@ fn best_within(points: &[Point], ms: f64, keep: impl Fn(Run) -> bool) -> Option<
 /// Per-interval budgets of the issue-21 target: 0.25 to 8 ms.
 const BUDGETS_MS: [f64; 6] = [0.25, 0.5, 1.0, 2.0, 4.0, 8.0];
 
+/// The case's sweep: measured, or read back from `EVOMPC_PEER_FROM`'s CSV.
 fn quality_vs_time(case: &Case) {
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("target/peer");
     std::fs::create_dir_all(&dir).expect("target/peer");
     println!("\n{}", case.title);
+    let points = match std::env::var_os("EVOMPC_PEER_FROM") {
+        Some(from) => read_points(case, &Path::new(&from).join(format!("{}.csv", case.stem))),
+        None => measure(case),
+    };
+    let mut csv = String::from("method,budget,ms_per_interval,mean_e,std_e\n");
+    for p in &points {
+        csv += &format!(
+            "{},{},{:.6},{:.6},{:.6}\n",
+            p.run.label(),
+            p.budget,
+            p.ms_per_interval,
+            p.mean_e,
+            p.std_e
+        );
+    }
+    std::fs::write(dir.join(format!("{}.csv", case.stem)), csv).expect("csv");
+    report(case, &points, &dir);
+}
+
+/// A sweep written before (`docs/performance/`), so that its figure and summary can be
+/// redrawn without measuring again: the figure of a measurement, not a new one.
+fn read_points(case: &Case, path: &Path) -> Vec<Point> {
+    let text = std::fs::read_to_string(path)
+        .unwrap_or_else(|e| panic!("EVOMPC_PEER_FROM: {}: {e}", path.display()));
+    println!("(read back from {}, not measured)", path.display());
+    text.lines()
+        .skip(1)
+        .map(|line| {
+            // The label holds commas; the four numbers are the last fields.
+            let f: Vec<&str> = line.rsplitn(5, ',').collect();
+            let num = |i: usize| -> f64 {
+                f[i].parse()
+                    .unwrap_or_else(|e| panic!("{}: {line:?}: {e}", path.display()))
+            };
+            let run = *case
+                .runs
+                .iter()
+                .find(|r| r.label() == f[4])
+                .unwrap_or_else(|| {
+                    panic!("{}: no run of {} is {:?}", path.display(), case.name, f[4])
+                });
+            Point {
+                run,
+                budget: num(3) as u32,
+                ms_per_interval: num(2),
+                mean_e: num(1),
+                std_e: num(0),
+            }
+        })
+        .collect()
+}
+
+/// The closed loop of every run of the case at every rung of its ladder, 3 seeds each.
+fn measure(case: &Case) -> Vec<Point> {
     let seeds = [1u64, 2, 3];
     let mut points = Vec::new();
     for &r in case.runs {
@@ -523,18 +580,11 @@ fn quality_vs_time(case: &Case) {
             });
         }
     }
-    let mut csv = String::from("method,budget,ms_per_interval,mean_e,std_e\n");
-    for p in &points {
-        csv += &format!(
-            "{},{},{:.6},{:.6},{:.6}\n",
-            p.run.label(),
-            p.budget,
-            p.ms_per_interval,
-            p.mean_e,
-            p.std_e
-        );
-    }
-    std::fs::write(dir.join(format!("{}.csv", case.stem)), csv).expect("csv");
+    points
+}
+
+/// ē at 2 ms, the best within each budget, and the figure.
+fn report(case: &Case, points: &[Point], dir: &Path) {
     let any_batched = case.runs.iter().any(|r| r.batched);
     // The scalar path and, where there is one, the batched path; PANOC on each.
     let mut panels: Vec<Panel> = [false, true]
@@ -616,9 +666,9 @@ fn quality_vs_time(case: &Case) {
     );
     let show = |b: Option<(f64, String)>| b.map_or("—".into(), |(e, w)| format!("{e:.5} ({w})"));
     for ms in BUDGETS_MS {
-        let one = best_within(&points, ms, |r| !peer(r) && !two_threads(r));
-        let two = best_within(&points, ms, |r| !peer(r));
-        let them = best_within(&points, ms, panoc_exact);
+        let one = best_within(points, ms, |r| !peer(r) && !two_threads(r));
+        let two = best_within(points, ms, |r| !peer(r));
+        let them = best_within(points, ms, panoc_exact);
         println!(
             "  {ms:>6}  {:<44} {:<44} {}",
             show(one),
@@ -634,9 +684,12 @@ fn quality_vs_time(case: &Case) {
 }
 
 fn main() {
-    let mut c = Criterion::default().configure_from_args();
-    one_interval(&mut c);
-    c.final_summary();
+    // Redrawing from CSVs measures nothing, so criterion's part is skipped too.
+    if std::env::var_os("EVOMPC_PEER_FROM").is_none() {
+        let mut c = Criterion::default().configure_from_args();
+        one_interval(&mut c);
+        c.final_summary();
+    }
     // EVOMPC_PEER_CASES=arm (or beam) runs one case's sweep alone.
     let cases = std::env::var("EVOMPC_PEER_CASES").unwrap_or_default();
     for case in [&ARM, &BEAM] {
