@@ -868,6 +868,78 @@ fn the_page_keeps_a_zoom_sends_only_edits_shows_the_stop_resets_on_a_restart_and
             std::fs::write(Path::new(&dir).join(name), &png).unwrap();
         }
     }
+
+    // At 800 px the page is one column, scrolls only down, and each plot fills its panel.
+    let rect = serde_json::json!({"width": 800, "height": 1000}).to_string();
+    browser.call("POST", "/window/rect", &rect);
+    wait_for(
+        &browser,
+        "window.innerWidth <= 800 && Math.abs(plots[0].u.width - document.querySelector('#plots .panel').clientWidth) < 30",
+        5,
+        "the plots resized to the narrow window",
+    );
+    let layout = browser.script(
+        "const d = document.documentElement;
+         const lefts = new Set([...document.querySelectorAll('#plots .panel')].map((p) => Math.round(p.getBoundingClientRect().left)));
+         const plots = document.getElementById('plots').getBoundingClientRect();
+         const aside = document.querySelector('aside').getBoundingClientRect();
+         return [d.scrollWidth - d.clientWidth, lefts.size, aside.top >= plots.bottom, aside.right <= d.clientWidth];",
+    );
+    assert_eq!(
+        layout,
+        serde_json::json!([0, 1, true, true]),
+        "at 800 px: [sideways overflow, columns of plots, statistics below the plots, statistics inside the page]"
+    );
+
+    // The daemon gone: an Apply says so in words; a non-JSON answer (a proxy's 503) too.
     kill(&child, libc::SIGTERM);
     finish(child);
+    wait_for(
+        &browser,
+        "document.getElementById('state').textContent.startsWith('stopped: ')",
+        15,
+        "the second run's stop",
+    );
+    std::thread::sleep(Duration::from_millis(2000));
+    let apply =
+        "document.querySelector('#tune-table input[data-key=\"mpc.track[0].weight\"]').value = '5';
+         document.getElementById('apply').click(); return 0;";
+    browser.script(apply);
+    wait_for(
+        &browser,
+        "/^not sent: the daemon did not answer \\(.+\\); is it running\\?$/.test(document.getElementById('tune-result').textContent)",
+        10,
+        "the network error in words",
+    );
+    let proxy = std::net::TcpListener::bind(("127.0.0.1", port)).unwrap();
+    proxy.set_nonblocking(true).unwrap();
+    let answered = std::thread::spawn(move || {
+        let t0 = Instant::now();
+        let mut n = 0;
+        while t0.elapsed() < Duration::from_secs(10) {
+            match proxy.accept() {
+                Ok((mut s, _)) => {
+                    use std::io::{Read, Write};
+                    s.set_nonblocking(false).unwrap();
+                    s.set_read_timeout(Some(Duration::from_secs(2))).unwrap();
+                    let mut buf = [0u8; 4096];
+                    let _ = s.read(&mut buf);
+                    let _ = s.write_all(
+                        b"HTTP/1.1 503 Service Unavailable\r\nContent-Type: text/plain\r\nContent-Length: 4\r\nConnection: close\r\n\r\nbusy",
+                    );
+                    n += 1;
+                }
+                Err(_) => std::thread::sleep(Duration::from_millis(20)),
+            }
+        }
+        n
+    });
+    browser.script(apply);
+    wait_for(
+        &browser,
+        "document.getElementById('tune-result').textContent === 'refused: HTTP 503 Service Unavailable: busy'",
+        8,
+        "a proxy's 503 in words",
+    );
+    assert!(answered.join().unwrap() > 0);
 }
