@@ -32,6 +32,9 @@ pub enum Stroke {
     Marked,
     /// Circles alone, no line: events (misses, faults) that are not a trace.
     Points,
+    /// A filled bar from zero to each point (a histogram's counts); several bar series
+    /// in one panel stand side by side.
+    Bars,
 }
 
 /// One curve.
@@ -245,9 +248,16 @@ macro_rules! panel_body {
         }
         mesh.draw().map_err(text)?;
         let _ = legend;
+        let bar_series: Vec<usize> = (0..p.series.len())
+            .filter(|&i| p.series[i].stroke == Stroke::Bars)
+            .collect();
+        let bar_width = bar_width(&p.series, &bar_series, &|q: &(f64, f64)| {
+            chart.backend_coord(q).0
+        });
         for (i, (s, segments)) in p.series.iter().zip(pts).enumerate() {
             let c = colour(s, i);
             let style = c.stroke_width(2);
+            let bar_slot = bar_series.iter().position(|&j| j == i).unwrap_or(0) as i32;
             // Each run of finite points is its own line: a gap is never bridged.
             for seg in segments {
                 let pixels: Vec<(i32, i32)> = seg.iter().map(|q| chart.backend_coord(q)).collect();
@@ -276,12 +286,45 @@ macro_rules! panel_body {
                     Stroke::Points => chart
                         .draw_series(seg.iter().map(|&q| Circle::new(q, 3, c.filled())))
                         .map(|_| ()),
+                    Stroke::Bars => {
+                        let (bx, by) = chart.plotting_area().get_base_pixel();
+                        let area = chart.plotting_area().strip_coord_spec();
+                        // From zero, or from the axis's foot where zero is not on it (log).
+                        let foot = chart.backend_coord(&(x0, y0.max(0.0))).1;
+                        let n = bar_series.len() as i32;
+                        pixels.iter().try_for_each(|&(x, y)| {
+                            let left = x - n * bar_width / 2 + bar_slot * bar_width;
+                            area.draw(&Rectangle::new(
+                                [
+                                    (left - bx, y.min(foot) - by),
+                                    (left + bar_width - 1 - bx, y.max(foot) - by),
+                                ],
+                                c.filled(),
+                            ))
+                        })
+                    }
                 }
                 .map_err(text)?;
             }
         }
         Ok(())
     }};
+}
+
+/// The pixel width of one bar: the bar series of a panel share 70 % of the narrowest
+/// gap between neighbouring x values (at most 40 px for the group, at least 1 each).
+fn bar_width(series: &[Series], bars: &[usize], column: &dyn Fn(&(f64, f64)) -> i32) -> i32 {
+    let mut xs: Vec<i32> = bars
+        .iter()
+        .flat_map(|&i| series[i].points.iter())
+        .filter(|q| q.0.is_finite() && q.1.is_finite())
+        .map(column)
+        .collect();
+    xs.sort_unstable();
+    xs.dedup();
+    let gap = xs.windows(2).map(|w| w[1] - w[0]).min().unwrap_or(40);
+    let group = (gap * 7 / 10).clamp(1, 40);
+    (group / bars.len().max(1) as i32).max(1)
 }
 
 /// A trace against time (x never decreasing) with more than two samples per pixel
@@ -374,6 +417,7 @@ fn draw_legend(area: &DrawingArea<BitMapBackend<'_>, Shift>, p: &Panel) -> Resul
                 .draw(&PathElement::new(vec![(4, y), (28, y)], style))
                 .and_then(|_| area.draw(&Circle::new((16, y), 3, c.filled()))),
             Stroke::Points => area.draw(&Circle::new((16, y), 3, c.filled())),
+            Stroke::Bars => area.draw(&Rectangle::new([(10, y - 5), (22, y + 5)], c.filled())),
         }
         .map_err(text)?;
         area.draw(&Text::new(s.label.clone(), (34, y - 8), font.clone()))
@@ -413,6 +457,37 @@ fn draw_panel(area: &DrawingArea<BitMapBackend<'_>, Shift>, p: &Panel) -> Result
         let xr = range(pts.iter().flatten().flatten().map(|q| q.0), p.log_x);
         let yr = range(pts.iter().flatten().flatten().map(|q| q.1), p.log_y);
         (pts, xr, yr)
+    };
+    let has_bars = p.series.iter().any(|s| s.stroke == Stroke::Bars);
+    // A bar's length is its count: a linear axis under bars starts at zero.
+    let y0 = if has_bars && !p.log_y && y0 > 0.0 {
+        0.0
+    } else {
+        y0
+    };
+    // Bars are centred on their x: the outermost need half a gap more room each side.
+    let (x0, x1) = if has_bars {
+        if p.log_x {
+            (x0 / 1.5, x1 * 1.5)
+        } else {
+            let mut xs: Vec<f64> = p
+                .series
+                .iter()
+                .filter(|s| s.stroke == Stroke::Bars)
+                .flat_map(|s| s.points.iter().map(|q| q.0))
+                .filter(|x| x.is_finite())
+                .collect();
+            xs.sort_by(f64::total_cmp);
+            let gap = xs
+                .windows(2)
+                .map(|w| w[1] - w[0])
+                .filter(|g| *g > 0.0)
+                .fold(f64::INFINITY, f64::min);
+            let half = if gap.is_finite() { gap / 2.0 } else { 0.5 };
+            (x0 - half, x1 + half)
+        }
+    } else {
+        (x0, x1)
     };
     let (w, _) = area.dim_in_pixel();
     let lw = legend_width(&p, w);
@@ -616,6 +691,37 @@ mod tests {
             );
             assert!(rows.len() > h / 2, "column {x} covers {} rows", rows.len());
         }
+    }
+
+    #[test]
+    fn bars_rise_from_zero_in_proportion_and_stay_inside_the_axes() {
+        let counts = vec![(1.0, 10.0), (2.0, 20.0), (3.0, 40.0)];
+        let fig = Figure::stacked(
+            "bars",
+            vec![Panel::new("histogram", "bucket", "count")
+                .with(Series::line("", counts).stroked(Stroke::Bars))],
+        );
+        let path = std::env::temp_dir().join(format!("evompc-bars-{}.png", std::process::id()));
+        fig.save(&path).unwrap();
+        let (w, h, px) = pixels(&path);
+        let _ = std::fs::remove_file(&path);
+        let blue = [PALETTE[0].0, PALETTE[0].1, PALETTE[0].2];
+        let column = |x: usize| (0..h).filter(|&y| px[y * w + x] == blue).count();
+        // Bars at 1, 2, 3 on a range widened by half a gap and padded by 5 %: 0.4 to 3.6.
+        let col = |v: f64| (80.0 + (v - 0.4) / 3.2 * (w as f64 - 90.0)) as usize;
+        let heights: Vec<usize> = [1.0, 2.0, 3.0].iter().map(|&v| column(col(v))).collect();
+        assert!(heights[0] > 10, "no bar at 1: {heights:?}");
+        for (k, ratio) in [(1, 2.0), (2, 4.0)] {
+            let r = heights[k] as f64 / heights[0] as f64;
+            assert!((r - ratio).abs() < 0.1 * ratio, "bar heights {heights:?}");
+        }
+        // Nothing of a bar left of the y axis or between the bars.
+        assert_eq!(
+            (0..78).map(column).sum::<usize>(),
+            0,
+            "a bar left of the axes"
+        );
+        assert_eq!(column((col(1.0) + col(2.0)) / 2), 0, "bars touch");
     }
 
     #[test]

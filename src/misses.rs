@@ -382,7 +382,8 @@ impl Summary {
                 .zip(&h)
                 .map(|(b, c)| (*b, *c as f64))
                 .collect();
-            hist = hist.with(Series::line(phase, pts).stroked(Stroke::Marked).coloured(i));
+            // Counts per bucket: bars, not a line joining buckets.
+            hist = hist.with(Series::line(phase, pts).stroked(Stroke::Bars).coloured(i));
         }
         Figure {
             title: "Deadline misses".into(),
