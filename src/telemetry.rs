@@ -261,7 +261,13 @@ impl Recorder {
         Ok(Recorder {
             estimated,
             schema: {
-                let units = columns.iter().map(|c| column_unit(c, plant)).collect();
+                let units = columns
+                    .iter()
+                    .map(|c| {
+                        setpoint_unit(c, plant, law, &layout)
+                            .unwrap_or_else(|| column_unit(c, plant))
+                    })
+                    .collect();
                 Schema::new(columns)?.with_units(units)
             },
             outputs: plant.output_names().len().min(2 * MAX_AXES),
@@ -389,6 +395,22 @@ pub struct Summary {
 
 /// The unit of telemetry column `c` of a run on `plant`: the plant's own for its states,
 /// inputs and outputs, and for the references, estimates and filtered rates of a state.
+/// The unit of an MPC's `setpoint` (or `setpointN`) column: the planned value is the
+/// reference of PD loop N, in its coordinate's unit, or, with no inner law, input N.
+fn setpoint_unit(c: &str, plant: &dyn Model, law: &LawSpec, layout: &Layout) -> Option<String> {
+    let n = c.strip_prefix("setpoint")?;
+    let i = if n.is_empty() {
+        0
+    } else {
+        n.parse::<usize>().ok()?.checked_sub(1)?
+    };
+    let unit = match law {
+        LawSpec::Pd(loops) => plant.state_units().get(layout.state(loops.get(i)?.channel)),
+        LawSpec::Direct => plant.input_units().get(i),
+    };
+    Some(unit.copied().unwrap_or("").to_string())
+}
+
 fn column_unit(c: &str, plant: &dyn Model) -> String {
     let of = |names: &[&'static str], units: &[&'static str], n: &str| -> Option<String> {
         let i = names.iter().position(|m| *m == n)?;

@@ -329,3 +329,39 @@ fn a_value_that_fails_its_check_inside_a_table_is_reported_at_its_key() {
         "line {line} expected: {err}"
     );
 }
+
+#[test]
+fn the_units_beside_the_telemetry_give_each_setpoint_its_planned_coordinates_unit() {
+    // Under an inner PD the plan is the PD's reference (rad); with no inner law, the
+    // input itself (the arm's torques, N·m).
+    for (config, expected) in [
+        ("config/beam-shaper.toml", vec![("setpoint", "rad")]),
+        (
+            "config/robot-mpc.toml",
+            vec![("setpoint1", "N·m"), ("setpoint2", "N·m")],
+        ),
+    ] {
+        let name = Path::new(config).file_stem().unwrap().to_str().unwrap();
+        let out = scratch(&format!("{name}-units.csv"));
+        let status = evompc()
+            .args(["sim", "--config", config, "--duration", "0.1", "--force"])
+            .arg("--telemetry")
+            .arg(&out)
+            .status()
+            .unwrap();
+        assert!(status.success(), "{config}");
+        let units: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(out.with_extension("units.json")).unwrap(),
+        )
+        .unwrap();
+        for (column, unit) in expected {
+            let found = units["columns"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .find(|c| c["name"] == column)
+                .unwrap_or_else(|| panic!("{config}: no column {column}: {units}"));
+            assert_eq!(found["unit"], unit, "{config}: {column}");
+        }
+    }
+}
