@@ -13,7 +13,7 @@ use evompc_model::{Layout, Model};
 use crate::outer::Outer;
 use crate::outputs::RecordFile;
 use crate::servo::estimator::EstimatorSpec;
-use crate::servo::{LawSpec, Servo, ServoSpec, TickOutput, VelocitySource};
+use crate::servo::{LawSpec, ReferenceMode, Servo, ServoSpec, TickOutput, VelocitySource};
 use crate::task::TaskSpec;
 
 /// Most columns a row can carry.
@@ -264,7 +264,7 @@ impl Recorder {
                 let units = columns
                     .iter()
                     .map(|c| {
-                        setpoint_unit(c, plant, law, &layout)
+                        setpoint_unit(c, plant, law, outer.reference_mode(), &layout)
                             .unwrap_or_else(|| column_unit(c, plant))
                     })
                     .collect();
@@ -396,8 +396,15 @@ pub struct Summary {
 /// The unit of telemetry column `c` of a run on `plant`: the plant's own for its states,
 /// inputs and outputs, and for the references, estimates and filtered rates of a state.
 /// The unit of an MPC's `setpoint` (or `setpointN`) column: the planned value is the
-/// reference of PD loop N, in its coordinate's unit, or, with no inner law, input N.
-fn setpoint_unit(c: &str, plant: &dyn Model, law: &LawSpec, layout: &Layout) -> Option<String> {
+/// reference of PD loop N in its coordinate's unit, or that reference's acceleration
+/// where the servo integrates it (the MBPC's φ̈_d), or, with no inner law, input N.
+fn setpoint_unit(
+    c: &str,
+    plant: &dyn Model,
+    law: &LawSpec,
+    mode: ReferenceMode,
+    layout: &Layout,
+) -> Option<String> {
     let n = c.strip_prefix("setpoint")?;
     let i = if n.is_empty() {
         0
@@ -408,7 +415,11 @@ fn setpoint_unit(c: &str, plant: &dyn Model, law: &LawSpec, layout: &Layout) -> 
         LawSpec::Pd(loops) => plant.state_units().get(layout.state(loops.get(i)?.channel)),
         LawSpec::Direct => plant.input_units().get(i),
     };
-    Some(unit.copied().unwrap_or("").to_string())
+    let unit = unit.copied().unwrap_or("");
+    Some(match (law, mode) {
+        (LawSpec::Pd(_), ReferenceMode::Acceleration) if !unit.is_empty() => format!("{unit}/s²"),
+        _ => unit.to_string(),
+    })
 }
 
 fn column_unit(c: &str, plant: &dyn Model) -> String {

@@ -332,10 +332,12 @@ fn a_value_that_fails_its_check_inside_a_table_is_reported_at_its_key() {
 
 #[test]
 fn the_units_beside_the_telemetry_give_each_setpoint_its_planned_coordinates_unit() {
-    // Under an inner PD the plan is the PD's reference (rad); with no inner law, the
-    // input itself (the arm's torques, N·m).
+    // Under an inner PD the plan is the PD's reference (rad), or its acceleration where
+    // the servo integrates it (the lab job's φ̈_d); with no inner law, the input itself
+    // (the arm's torques, N·m).
     for (config, expected) in [
         ("config/beam-shaper.toml", vec![("setpoint", "rad")]),
+        ("config/beam-lab.toml", vec![("setpoint", "rad/s²")]),
         (
             "config/robot-mpc.toml",
             vec![("setpoint1", "N·m"), ("setpoint2", "N·m")],
