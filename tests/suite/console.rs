@@ -539,6 +539,20 @@ fn the_page_in_a_real_browser_plots_the_run_as_it_happens_and_tunes_it() {
     assert_eq!(charts.as_u64(), Some(10), "every panel drew a chart");
     let state = browser.script("return document.getElementById('state').textContent;");
     assert_eq!(state, "live");
+    // With no cursor on a plot its legend reads the newest values, not "--".
+    let legend = browser.script(
+        "return [...document.querySelectorAll('.uplot')[0].querySelectorAll('.u-legend .u-series .u-value')].map((v) => v.textContent);",
+    );
+    let legend: Vec<&str> = legend
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_str().unwrap())
+        .collect();
+    assert!(
+        legend.len() == 2 && legend.iter().all(|v| v.parse::<f64>().is_ok()),
+        "the tracked output's legend: {legend:?}"
+    );
     use base64::Engine;
     let png = base64::engine::general_purpose::STANDARD
         .decode(shot["value"].as_str().unwrap())
@@ -546,8 +560,9 @@ fn the_page_in_a_real_browser_plots_the_run_as_it_happens_and_tunes_it() {
     assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
     let out = scratch("console-page.png");
     std::fs::write(&out, &png).unwrap();
-    if let Some(to) = std::env::var_os("EVOMPC_SCREENSHOT") {
-        std::fs::write(to, &png).unwrap();
+    // EVOMPC_SCREENSHOT_DIR=docs/console retakes the documentation's screenshots.
+    if let Some(dir) = std::env::var_os("EVOMPC_SCREENSHOT_DIR") {
+        std::fs::write(Path::new(&dir).join("page.png"), &png).unwrap();
     }
     // The page's own tuning controls: a weight, the token, Apply.
     browser.script(&format!(
@@ -801,6 +816,24 @@ fn the_page_keeps_a_zoom_sends_only_edits_shows_the_stop_resets_on_a_restart_and
         "the tuned configuration",
     );
 
+    // The mouse still rests on the first plot while rows arrive and the axes move under
+    // it: every panel's cursor stays at one time, the one the header reads.
+    std::thread::sleep(Duration::from_millis(1500));
+    let cursors = browser.script(
+        "const ts = plots.filter((p) => p.u.cursor.left >= 0).map((p) => p.u.posToVal(p.u.cursor.left, 'x'));
+         const head = parseFloat(document.getElementById('cursor').textContent.replace('cursor t = ', ''));
+         return [plots.length, ts.length, Math.max(...ts) - Math.min(...ts), Math.abs(head - ts[0])];",
+    );
+    let c: Vec<f64> = cursors
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap_or(f64::NAN))
+        .collect();
+    assert_eq!(c[0], c[1], "a panel without the cursor: {cursors}");
+    assert!(c[2] < 0.1, "the panels' cursors disagree by {} s", c[2]);
+    assert!(c[3] < 0.1, "the header's cursor time is off by {} s", c[3]);
+
     // The end of the run: its reason, not "disconnected".
     wait_for(
         &browser,
@@ -865,7 +898,8 @@ fn the_page_keeps_a_zoom_sends_only_edits_shows_the_stop_resets_on_a_restart_and
         assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
         std::fs::write(scratch(name), &png).unwrap();
         if let Some(dir) = std::env::var_os("EVOMPC_SCREENSHOT_DIR") {
-            std::fs::write(Path::new(&dir).join(name), &png).unwrap();
+            let doc_name = name.strip_prefix("console-").unwrap_or(name);
+            std::fs::write(Path::new(&dir).join(doc_name), &png).unwrap();
         }
     }
 
