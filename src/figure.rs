@@ -8,6 +8,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::Once;
 
+use plotters::coord::combinators::{LogCoord, WithKeyPoints};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
@@ -215,9 +216,9 @@ macro_rules! panel_body {
             ($p, $pts, $label, $legend);
         let ((x0, x1), (y0, y1)): ((f64, f64), (f64, f64)) = ($xr, $yr);
         let mut chart = $chart;
-        // A log axis labels every minor tick by default, and they overlap: a log axis
-        // gets fewer, plainly formatted labels; a linear one keeps plotters' own.
-        // Whole numbers (cycles, rollouts) as such; below 1 (milliseconds) two digits.
+        // A log axis's ticks are its own key points (`log_axis`), every one labelled,
+        // plainly: whole numbers (cycles, rollouts) as such; below 1 (milliseconds) two
+        // digits. A linear axis keeps plotters' ticks.
         let decades = |v: &f64| {
             if *v >= 1.0 {
                 format!("{v:.0}")
@@ -237,12 +238,12 @@ macro_rules! panel_body {
             .axis_desc_style(label.clone())
             .light_line_style(RGBColor(235, 235, 235));
         if p.log_x {
-            mesh.x_labels(6).x_label_formatter(&decades);
+            mesh.x_labels(64).x_label_formatter(&decades);
         } else {
             mesh.x_labels(6).x_label_formatter(&x_ticks);
         }
         if p.log_y {
-            mesh.y_labels(6).y_label_formatter(&two);
+            mesh.y_labels(64).y_label_formatter(&two);
         } else {
             mesh.y_labels(6).y_label_formatter(&y_ticks);
         }
@@ -505,7 +506,7 @@ fn draw_panel(area: &DrawingArea<BitMapBackend<'_>, Shift>, p: &Panel) -> Result
     let legend = !p.series.iter().all(|s| s.label.is_empty());
     match (p.log_x, p.log_y) {
         (true, true) => panel_body!(
-            b.build_cartesian_2d((x0..x1).log_scale(), (y0..y1).log_scale())
+            b.build_cartesian_2d(log_axis(x0, x1), log_axis(y0, y1))
                 .map_err(text)?,
             p,
             pts,
@@ -515,7 +516,7 @@ fn draw_panel(area: &DrawingArea<BitMapBackend<'_>, Shift>, p: &Panel) -> Result
             (y0, y1)
         ),
         (true, false) => panel_body!(
-            b.build_cartesian_2d((x0..x1).log_scale(), y0..y1)
+            b.build_cartesian_2d(log_axis(x0, x1), y0..y1)
                 .map_err(text)?,
             p,
             pts,
@@ -525,7 +526,7 @@ fn draw_panel(area: &DrawingArea<BitMapBackend<'_>, Shift>, p: &Panel) -> Result
             (y0, y1)
         ),
         (false, true) => panel_body!(
-            b.build_cartesian_2d(x0..x1, (y0..y1).log_scale())
+            b.build_cartesian_2d(x0..x1, log_axis(y0, y1))
                 .map_err(text)?,
             p,
             pts,
@@ -544,6 +545,47 @@ fn draw_panel(area: &DrawingArea<BitMapBackend<'_>, Shift>, p: &Panel) -> Result
             (y0, y1)
         ),
     }
+}
+
+/// A log axis over `lo..hi` with its own ticks. plotters' log axis ticks only from the
+/// first whole decade up (an axis from 0.15 to 15 got two labels) and, asked for more,
+/// labels every 1…9 multiple. Here: over three decades or fewer, a labelled grid line at
+/// 1, 2 and 5 of each decade and light lines at the other multiples; over more, the
+/// decades labelled and the multiples light.
+fn log_axis(lo: f64, hi: f64) -> WithKeyPoints<LogCoord<f64>> {
+    let (bold, light) = log_ticks(lo, hi);
+    (lo..hi)
+        .log_scale()
+        .with_key_points(bold)
+        .with_light_points(light)
+}
+
+/// The labelled and the light ticks of [`log_axis`], in `lo..=hi`.
+fn log_ticks(lo: f64, hi: f64) -> (Vec<f64>, Vec<f64>) {
+    let labelled: &[f64] = if (hi / lo).log10() <= 3.0 {
+        &[1.0, 2.0, 5.0]
+    } else {
+        &[1.0]
+    };
+    let (mut bold, mut light) = (Vec::new(), Vec::new());
+    if !(lo > 0.0 && hi > lo && hi.is_finite()) {
+        return (bold, light);
+    }
+    for k in lo.log10().floor() as i32..=hi.log10().ceil() as i32 {
+        let decade = 10f64.powi(k);
+        for m in 1..=9 {
+            let v = f64::from(m) * decade;
+            if v < lo || v > hi {
+                continue;
+            }
+            if labelled.contains(&f64::from(m)) {
+                bold.push(v);
+            } else {
+                light.push(v);
+            }
+        }
+    }
+    (bold, light)
 }
 
 /// `v` to two significant digits, as a plain decimal (a log axis's tick labels).
@@ -722,6 +764,20 @@ mod tests {
             "a bar left of the axes"
         );
         assert_eq!(column((col(1.0) + col(2.0)) / 2), 0, "bars touch");
+    }
+
+    #[test]
+    fn a_log_axis_labels_1_2_5_over_few_decades_and_the_partial_decade_at_its_foot() {
+        let (bold, light) = log_ticks(0.15, 15.0);
+        let near = |a: &[f64], b: &[f64]| {
+            a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-9 * y)
+        };
+        assert!(near(&bold, &[0.2, 0.5, 1.0, 2.0, 5.0, 10.0]), "{bold:?}");
+        assert_eq!(light.len(), 6 + 6, "{light:?}");
+        let (bold, light) = log_ticks(0.002, 50.0);
+        assert!(near(&bold, &[0.01, 0.1, 1.0, 10.0]), "{bold:?}");
+        assert!(light.iter().all(|v| !bold.contains(v)));
+        assert_eq!(log_ticks(f64::NAN, 1.0), (vec![], vec![]));
     }
 
     #[test]
