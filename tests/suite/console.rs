@@ -734,16 +734,19 @@ fn the_page_keeps_a_zoom_sends_only_edits_shows_the_stop_resets_on_a_restart_and
     );
 
     // A zoom made with the mouse survives five seconds of live updates.
-    let r = browser.script(
-        "const b = document.querySelector('.uplot .u-over').getBoundingClientRect();
-         return [b.left, b.top, b.width, b.height];",
-    );
-    let r: Vec<f64> = r
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|v| v.as_f64().unwrap())
-        .collect();
+    let first_plot = || -> Vec<f64> {
+        let r = browser.script(
+            "const b = document.querySelector('.uplot .u-over').getBoundingClientRect();
+             return [b.left, b.top, b.width, b.height];",
+        );
+        r.as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect()
+    };
+    let plot_at = first_plot();
+    let r = &plot_at;
     let (y, x0, x1) = (r[1] + r[3] / 2.0, r[0] + r[2] * 0.3, r[0] + r[2] * 0.6);
     let drag = serde_json::json!({"actions": [{"type": "pointer", "id": "mouse",
         "parameters": {"pointerType": "mouse"}, "actions": [
@@ -817,8 +820,14 @@ fn the_page_keeps_a_zoom_sends_only_edits_shows_the_stop_resets_on_a_restart_and
     );
 
     // The mouse still rests on the first plot while rows arrive and the axes move under
-    // it: every panel's cursor stays at one time, the one the header reads.
+    // it: every panel's cursor stays at one time, the one the header reads. Nothing the
+    // run did (a tune, misses raising alarms on a loaded machine) moved the plot.
     std::thread::sleep(Duration::from_millis(1500));
+    assert_eq!(
+        first_plot()[1],
+        plot_at[1],
+        "the first plot moved down under the mouse"
+    );
     let cursors = browser.script(
         "const ts = plots.filter((p) => p.u.cursor.left >= 0).map((p) => p.u.posToVal(p.u.cursor.left, 'x'));
          const head = parseFloat(document.getElementById('cursor').textContent.replace('cursor t = ', ''));
@@ -885,6 +894,11 @@ fn the_page_keeps_a_zoom_sends_only_edits_shows_the_stop_resets_on_a_restart_and
         "document.getElementById('alarm').className === 'active' && /plan health/.test(document.getElementById('alarm-text').textContent)",
         15,
         "the plan-health alarm",
+    );
+    assert_eq!(
+        first_plot()[1],
+        plot_at[1],
+        "the alarm moved the plots down"
     );
     let alarm_shot = browser.call("GET", "/screenshot", "");
     use base64::Engine;
