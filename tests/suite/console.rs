@@ -857,18 +857,30 @@ fn the_page_keeps_a_zoom_sends_only_edits_shows_the_stop_resets_on_a_restart_and
         state.as_str().unwrap().contains("duration"),
         "after the console closed: {state}"
     );
+    // The statistics are the run's final figures, the ones the stats file holds.
+    let final_stats: Value =
+        serde_json::from_str(&std::fs::read_to_string(&stats).unwrap()).unwrap();
+    let shown = browser.script(
+        "const r = [...document.querySelectorAll('#stats tr')].find((r) => r.cells[0].textContent === 'servo ticks');
+         return Number(r.cells[1].textContent);",
+    );
+    assert_eq!(
+        shown, final_stats["servo"]["ticks"],
+        "the stopped page's servo ticks"
+    );
     let stop_shot = browser.call("GET", "/screenshot", "");
     let rows_of_first = browser.script("return Number(document.body.dataset.points);");
 
     // A new run on the same address, one whose optimizer starves from t = 1 s: the page
-    // starts afresh and raises the plan-health alarm.
+    // starts afresh and raises the plan-health alarm. It runs until the SIGTERM below, so
+    // the page can still be opened on it under a loaded machine.
     let (cfg, _) = console_config_with(
         "states-b",
         &format!("127.0.0.1:{port}"),
         "optimizer_delay = 0.25\noptimizer_delay_after = 1.0\nmax_bad_intervals = 4\nfallback = \"pd\"",
     );
     let (telemetry, stats) = (scratch("states-b.csv"), scratch("states-b.json"));
-    let mut child = start(&cfg, "6", &telemetry, &stats);
+    let mut child = start(&cfg, "30", &telemetry, &stats);
     wait_live(&to, &mut child);
     wait_for(
         &browser,
@@ -916,6 +928,15 @@ fn the_page_keeps_a_zoom_sends_only_edits_shows_the_stop_resets_on_a_restart_and
             std::fs::write(Path::new(&dir).join(doc_name), &png).unwrap();
         }
     }
+
+    // A page opened on a run that already missed deadlines raises the alarm at once.
+    browser.call("POST", "/url", &url);
+    wait_for(
+        &browser,
+        "/deadline miss\\(es\\) before this page opened/.test(document.getElementById('alarm-list').textContent)",
+        10,
+        "the alarm for misses before the page opened",
+    );
 
     // At 800 px the page is one column, scrolls only down, and each plot fills its panel.
     let rect = serde_json::json!({"width": 800, "height": 1000}).to_string();
