@@ -929,11 +929,12 @@ fn the_page_keeps_a_zoom_sends_only_edits_shows_the_stop_resets_on_a_restart_and
         }
     }
 
-    // A page opened on a run that already missed deadlines raises the alarm at once.
+    // A page opened on a run that already missed deadlines raises the alarm at once, by
+    // the run's time (not at t = 0, where nothing happened).
     browser.call("POST", "/url", &url);
     wait_for(
         &browser,
-        "/deadline miss\\(es\\) before this page opened/.test(document.getElementById('alarm-list').textContent)",
+        "/by t = [1-9][0-9]*\\.[0-9]{2} s: [0-9]+ deadline miss\\(es\\) before this page opened/.test(document.getElementById('alarm-list').textContent)",
         10,
         "the alarm for misses before the page opened",
     );
@@ -958,6 +959,26 @@ fn the_page_keeps_a_zoom_sends_only_edits_shows_the_stop_resets_on_a_restart_and
         layout,
         serde_json::json!([0, 1, true, true]),
         "at 800 px: [sideways overflow, columns of plots, statistics below the plots, statistics inside the page]"
+    );
+    // The cursor readout appearing does not rewrap the scope bar and move the plots.
+    browser.script("window.scrollTo(0, 0); return 0;");
+    let narrow = first_plot();
+    let hover = serde_json::json!({"actions": [{"type": "pointer", "id": "mouse",
+        "parameters": {"pointerType": "mouse"}, "actions": [
+            {"type": "pointerMove", "duration": 0, "x": 5, "y": 5},
+            {"type": "pointerMove", "duration": 100,
+             "x": (narrow[0] + narrow[2] / 2.0) as i64, "y": (narrow[1] + narrow[3] / 2.0) as i64}]}]});
+    browser.call("POST", "/actions", &hover.to_string());
+    wait_for(
+        &browser,
+        "document.getElementById('cursor').textContent.startsWith('cursor t = ')",
+        5,
+        "the cursor readout at 800 px",
+    );
+    assert_eq!(
+        first_plot()[1],
+        narrow[1],
+        "the cursor readout moved the plots at 800 px"
     );
 
     // The daemon gone: an Apply says so in words; a non-JSON answer (a proxy's 503) too.
