@@ -145,6 +145,11 @@ impl<E: EventSink> ControlLoop<E> {
         self.period
     }
 
+    /// Servo periods per sample.
+    pub fn ratio(&self) -> u64 {
+        self.ratio
+    }
+
     /// The driver, if the loop has one (tests inspect its last command).
     pub fn driver(&self) -> Option<&dyn Driver> {
         self.driver.as_deref()
@@ -265,6 +270,7 @@ impl<E: EventSink> ControlLoop<E> {
             return None;
         }
         let stalled = gap as f64 * self.period;
+        let board_s = (self.last_times.read_ns + self.last_times.write_ns) as f64 * 1e-9;
         if self.stall.stop_ticks.is_some_and(|s| gap > s) {
             self.command_safe(t);
             let out = self.servo.tick_recovering(&self.meas, 1);
@@ -276,6 +282,7 @@ impl<E: EventSink> ControlLoop<E> {
                 t,
                 gap_s: stalled,
                 stopped: true,
+                board_s,
             });
             return Some(Control::Stop(StopReason::Stall(stalled)));
         }
@@ -283,6 +290,7 @@ impl<E: EventSink> ControlLoop<E> {
             t,
             gap_s: stalled,
             stopped: false,
+            board_s,
         });
         self.recovering = true;
         self.outer.resync(k);

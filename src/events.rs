@@ -47,6 +47,14 @@ pub enum StopReason {
     Output,
     /// The servo thread was held off for this long (s), past `[daemon] stall_stop`.
     Stall(f64),
+    /// The board no longer answers within the servo period (`[driver] slow_link`
+    /// refuses it, or no longer period fits).
+    SlowLink {
+        /// Its mean time per tick over the last window (s).
+        board_s: f64,
+        /// The servo period then in force (s).
+        period_s: f64,
+    },
 }
 
 /// One event from the real-time side.
@@ -77,6 +85,19 @@ pub enum Event {
         gap_s: f64,
         /// Whether it was past the stop bound.
         stopped: bool,
+        /// How long the tick before the gap waited on the board (its read and write, s):
+        /// most of the gap when a slow board, not the scheduler, made it.
+        board_s: f64,
+    },
+    /// The board's time no longer fit the servo period: from the next sample boundary the
+    /// servo runs at `period_s` (`[driver] slow_link = "slow-down"`).
+    Slowed {
+        /// Time of the tick that decided it (s).
+        t: f64,
+        /// The board's mean time per tick over the last window (s).
+        board_s: f64,
+        /// The new servo period (s).
+        period_s: f64,
     },
     /// A telemetry row.
     Row(Row),

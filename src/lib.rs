@@ -56,6 +56,8 @@ pub mod events;
 #[doc(hidden)]
 pub mod experiment;
 #[doc(hidden)]
+pub mod fault;
+#[doc(hidden)]
 pub mod figure;
 #[doc(hidden)]
 pub mod identify;

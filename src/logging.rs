@@ -19,8 +19,8 @@ pub fn init_logging() {
         .lossy(true)
         .buffered_lines_limit(LOG_QUEUE_LINES)
         .thread_name("evompc-stderr")
-        .finish(std::io::stderr());
-    let dropped = writer.error_counter();
+        .finish(Delivered(std::io::stderr()));
+    let writer = Submitted(writer);
     let installed = if std::env::var_os("JOURNAL_STREAM").is_some() {
         tracing_subscriber::registry()
             .with(filter)
@@ -49,7 +49,7 @@ pub fn init_logging() {
     }
     .is_ok();
     if installed {
-        let _ = LOG_WRITER.set(std::sync::Mutex::new(Some((guard, dropped))));
+        let _ = LOG_WRITER.set(std::sync::Mutex::new(Some(guard)));
     }
 }
 
@@ -82,24 +82,78 @@ where
     }
 }
 
+/// Lines handed to the stderr queue and lines stderr took: the difference is every line
+/// not delivered (dropped at a full queue, failed, or still queued), whatever the cause.
+static SUBMITTED: AtomicU64 = AtomicU64::new(0);
+static DELIVERED: AtomicU64 = AtomicU64::new(0);
+
+fn lines(buf: &[u8]) -> u64 {
+    buf.iter().filter(|&&b| b == b'\n').count() as u64
+}
+
+/// The queue's side: counts the lines handed to it.
+#[derive(Clone)]
+struct Submitted(tracing_appender::non_blocking::NonBlocking);
+
+impl std::io::Write for Submitted {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        // The queue takes a whole formatted event or drops it whole (and says it took it).
+        let n = self.0.write(buf)?;
+        SUBMITTED.fetch_add(lines(&buf[..n]), Ordering::Relaxed);
+        Ok(n)
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.0.flush()
+    }
+}
+
+impl<'a> tracing_subscriber::fmt::MakeWriter<'a> for Submitted {
+    type Writer = Submitted;
+    fn make_writer(&'a self) -> Self::Writer {
+        self.clone()
+    }
+}
+
+/// The writer thread's side: counts the lines stderr took.
+struct Delivered(std::io::Stderr);
+
+impl std::io::Write for Delivered {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let n = self.0.write(buf)?;
+        DELIVERED.fetch_add(lines(&buf[..n]), Ordering::Relaxed);
+        Ok(n)
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.0.flush()
+    }
+}
+
 /// Lines the stderr writer holds before it drops new ones.
 const LOG_QUEUE_LINES: usize = 4096;
 
-type LogWriter = (
-    tracing_appender::non_blocking::WorkerGuard,
-    tracing_appender::non_blocking::ErrorCounter,
-);
+type LogWriter = tracing_appender::non_blocking::WorkerGuard;
 
 static LOG_WRITER: std::sync::OnceLock<std::sync::Mutex<Option<LogWriter>>> =
     std::sync::OnceLock::new();
 
-/// Log lines dropped so far because stderr did not take them.
-pub fn log_lines_dropped() -> usize {
-    LOG_WRITER
-        .get()
-        .and_then(|m| m.lock().ok()?.as_ref().map(|(_, c)| c.dropped_lines()))
-        .unwrap_or(0)
+/// Log lines written so far, and those of them not delivered to stderr: dropped at a full
+/// queue, failed, or still waiting in the queue after up to `within` for the writer to
+/// catch up (a stderr that nobody reads never takes them).
+pub fn log_lines_dropped(within: std::time::Duration) -> (u64, u64) {
+    let until = std::time::Instant::now() + within;
+    loop {
+        let (s, d) = (
+            SUBMITTED.load(Ordering::Relaxed),
+            DELIVERED.load(Ordering::Relaxed),
+        );
+        if d >= s || std::time::Instant::now() >= until {
+            return (s, s.saturating_sub(d));
+        }
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
 }
+
+use std::sync::atomic::{AtomicU64, Ordering};
 
 /// Lets the stderr writer finish the queued lines for at most `within`: an exit never
 /// waits longer on a pipe that nobody reads.

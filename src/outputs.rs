@@ -191,6 +191,12 @@ impl Identity {
     }
 }
 
+/// Whether `a` and `b` name the same file: one path, a symlink to the other, or a hard
+/// link (or, where neither exists yet, the same name in the same directory).
+pub fn same_file(a: &Path, b: &Path) -> bool {
+    identity(a).same(&identity(b))
+}
+
 fn identity(path: &Path) -> Identity {
     let inode = std::fs::metadata(path).ok().map(|m| (m.dev(), m.ino()));
     let canonical = std::fs::canonicalize(path).ok().or_else(|| {
@@ -246,6 +252,8 @@ pub struct RecordFile {
 
 /// Bytes gathered before a write.
 const CHUNK: usize = 64 * 1024;
+/// Largest probe write of [`RecordFile::ensure_room`]: a few rows.
+const PROBE: usize = 4096;
 
 impl RecordFile {
     fn create(role: Role, path: &Path, force: bool) -> Result<Self, OutputError> {
@@ -307,6 +315,39 @@ impl RecordFile {
     /// The path.
     pub fn path(&self) -> &Path {
         &self.path
+    }
+
+    /// Refuses a file whose file system cannot take `need` more bytes (`what` says what
+    /// they are for): its free space by `statvfs`, then a probe write of the first rows'
+    /// worth of them, taken back at once. A run is refused before arming, not stopped after it.
+    pub fn ensure_room(&mut self, need: u64, what: &str) -> Result<(), OutputError> {
+        use std::os::fd::AsRawFd;
+        use std::os::unix::fs::FileExt;
+        if !self.regular {
+            return Ok(());
+        }
+        let err = |message: String| OutputError {
+            role: self.role,
+            path: self.path.clone(),
+            message,
+        };
+        // SAFETY: fstatvfs on a descriptor this File owns, into a struct on our stack.
+        let avail = unsafe {
+            let mut s: libc::statvfs = std::mem::zeroed();
+            (libc::fstatvfs(self.file.as_raw_fd(), &mut s) == 0)
+                .then(|| s.f_bavail as u64 * s.f_frsize as u64)
+        };
+        if let Some(avail) = avail.filter(|&a| a < need) {
+            return Err(err(format!(
+                "its file system has {} KiB free; {what} need about {} KiB",
+                avail / 1024,
+                need.div_ceil(1024)
+            )));
+        }
+        let probe = vec![b'\n'; need.clamp(1, PROBE as u64) as usize];
+        let wrote = self.file.write_all_at(&probe, self.committed);
+        let _ = self.file.set_len(self.committed);
+        wrote.map_err(|e| err(format!("cannot take a row: {e}")))
     }
 
     /// Complete records on disk (those still queued not counted).

@@ -139,6 +139,13 @@ fn run_counted(
     let shared = StopState::default();
     let heartbeat = AtomicU64::new(0);
     let last_tick = (seconds / cfg.timing().servo_period).round() as u64;
+    // The board's time watched as on a real board (the simulated driver's always fits).
+    let mut watch = evompc::daemon::link_watch::LinkWatch::new(
+        evompc::drivers::SlowLink::SlowDown,
+        cfg.timing().servo_period,
+        u64::from(cfg.timing().servo_per_sample),
+        10,
+    );
     COUNT.with(|n| n.set(0));
     COUNTING.with(|c| c.set(true));
     let reason = servo::run(
@@ -148,6 +155,7 @@ fn run_counted(
         &shared,
         &heartbeat,
         Some(&mut ends),
+        &mut watch,
     );
     COUNTING.with(|c| c.set(false));
     let allocations = COUNT.with(|n| n.get());

@@ -88,6 +88,9 @@ impl App {
         I: IntoIterator<Item = T>,
         T: Into<std::ffi::OsString> + Clone,
     {
+        // First of all: a stop signal from here on waits for the daemon's signal thread
+        // instead of killing a process that may be about to arm a rig.
+        let blocked = crate::daemon::signals::block_stop_signals();
         reserve_standard_fds();
         // A file-size limit (RLIMIT_FSIZE) must fail the write (EFBIG), which the outputs
         // handle, not kill the process with the actuator driving.
@@ -100,6 +103,16 @@ impl App {
             .bin_name(super::program())
             .get_matches_from(args);
         let cli = Cli::from_arg_matches(&matches).unwrap_or_else(|e| e.exit());
+        // Only the daemon handles them; every other subcommand ends on them as it always did.
+        // The daemon's stay blocked to the end: one that comes after the signal thread has
+        // gone must not kill a process that is returning its exit code.
+        let _daemon_keeps_them_blocked = match cli.command {
+            super::args::Command::Run(_) => Some(blocked),
+            _ => {
+                blocked.restore();
+                None
+            }
+        };
         init_logging();
         let result = run(cli, &self.registry).and_then(|code| {
             use std::io::Write;

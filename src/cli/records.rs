@@ -18,6 +18,26 @@ pub(super) fn misses(file: &Path, plot: Option<&Path>) -> anyhow::Result<u8> {
 /// `evompc identify`.
 pub(super) fn identify(a: super::args::IdentifyArgs, plants: &Registry) -> anyhow::Result<u8> {
     use crate::identify::{default_out, identify, IdentifyRequest};
+    let out = a.out.clone().unwrap_or_else(|| default_out(&a.telemetry));
+    // Before anything is read: an output onto an input would destroy it.
+    for (flag, path) in std::iter::once(("--out", &out)).chain(a.plot.iter().map(|p| ("--plot", p)))
+    {
+        for (what, input) in [("configuration", &a.config), ("telemetry", &a.telemetry)] {
+            if crate::outputs::same_file(path, input) {
+                anyhow::bail!(
+                    "{flag} {} is the {what} {}; it would be overwritten: write it elsewhere",
+                    path.display(),
+                    input.display()
+                );
+            }
+        }
+    }
+    if a.plot
+        .as_ref()
+        .is_some_and(|p| crate::outputs::same_file(p, &out))
+    {
+        anyhow::bail!("--plot and --out name the same file; give each its own");
+    }
     let cfg = Config::load_with(&a.config, plants)?;
     let req = IdentifyRequest {
         fit: a.fit,
@@ -67,7 +87,6 @@ pub(super) fn identify(a: super::args::IdentifyArgs, plants: &Registry) -> anyho
         );
     }
     outln!("  {}", fit.termination);
-    let out = a.out.unwrap_or_else(|| default_out(&a.telemetry));
     std::fs::write(&out, fit.snippet(&a.telemetry))
         .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", out.display()))?;
     outln!("wrote {}", out.display());

@@ -142,11 +142,7 @@ pub(super) fn estimator_spec(
         names,
         &|i| layout.channel_of(i).map_or(1.0, |c| measurement_noise[c]),
     )?;
-    let substep = match &e.substep {
-        Some(s) => s.get_ref().0,
-        None => spec.substep,
-    }
-    .min(servo_period);
+    let substep = substep(e, src, spec.substep, servo_period)?;
     let holdoff = e
         .holdoff
         .as_ref()
@@ -184,4 +180,31 @@ fn plain<V>(
                 .collect(),
         )
     })
+}
+
+/// `[estimator] substep`: the model's own by default, never longer than T_servo, and at
+/// most [`super::bounds::MAX_SUBSTEPS`] sub-steps per T_servo (a tiny one would never end).
+fn substep(
+    e: &raw::RawEstimator,
+    src: &Source<'_>,
+    model_substep: f64,
+    servo_period: f64,
+) -> Result<f64, ConfigError> {
+    let most = super::bounds::MAX_SUBSTEPS;
+    let step = match &e.substep {
+        Some(s) if s.get_ref().0 < servo_period / most => {
+            return Err(src.at(
+                s,
+                "estimator.substep",
+                format!(
+                    "{} s would take more than {most} RK4 sub-steps per T_servo = {servo_period} s; use at least {} s",
+                    s.get_ref().0,
+                    servo_period / most
+                ),
+            ))
+        }
+        Some(s) => s.get_ref().0,
+        None => model_substep,
+    };
+    Ok(step.min(servo_period))
 }

@@ -15,6 +15,7 @@ mod mpc;
 mod params;
 mod plant;
 pub mod plants;
+pub mod ranges;
 pub(crate) mod raw;
 mod servo;
 mod source;
@@ -656,6 +657,7 @@ fn parse_raw(src: &Source<'_>) -> Result<RawConfig, ConfigError> {
         };
         src.syntax(e.span(), &message)
     })?;
+    ranges::check(src)?;
     serde_path_to_error::deserialize(de).map_err(|e| {
         // `Spanned` wraps values in a private field that would otherwise show in the path.
         let path = e

@@ -143,6 +143,11 @@ impl<'a> Source<'a> {
         self.locate(key).0
     }
 
+    /// The document with its spans (none where the text is not TOML).
+    pub(crate) fn document(&self) -> Option<&DeTable<'a>> {
+        self.doc.as_ref().map(|d| d.get_ref())
+    }
+
     /// Whether the file gives `key` itself.
     pub(crate) fn has(&self, key: &str) -> bool {
         self.locate(key).1

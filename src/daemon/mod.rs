@@ -11,7 +11,9 @@
 
 pub mod bench;
 pub mod latency;
+pub mod link_watch;
 pub mod logger;
+pub mod panics;
 pub mod servo;
 pub mod signals;
 mod start;
@@ -155,8 +157,52 @@ pub fn run_with(
     let feeds = console.as_ref().map(|c| (c.hub.clone(), c.retuned.clone()));
     let mut run = start_threads(cfg, opts, a, (rx, outputs, feeds), shared, &dropped)
         .inspect_err(|_| files.discard_created())?;
-    let start_ns = wait_armed(cfg, &mut run, shared).inspect_err(|_| files.discard_created())?;
-    let internal = supervise(cfg, &mut run, shared, start_ns);
+    let watch = panics::watch(shared);
+    let ctx = Finish {
+        cfg,
+        shared,
+        console: console.as_ref(),
+        dropped: &dropped,
+        settings: json!({
+            "config": cfg.path.display().to_string(),
+            "servo_period_us": cfg.timing.servo_period * 1e6,
+            "sample_period_us": cfg.timing.sample_period() * 1e6,
+            "interval_samples": interval,
+            "preempt_rt": preempt_rt,
+            "mlockall": mlocked,
+        }),
+    };
+    let finished = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        finish(&ctx, &mut run, &mut files)
+    }));
+    let out = finished.unwrap_or_else(|_| Ok(recover(&ctx, &mut run, &mut files)));
+    drop(watch);
+    drop(console);
+    out
+}
+
+/// What the end of a run needs besides its threads.
+struct Finish<'a> {
+    cfg: &'a Config,
+    shared: &'a Arc<StopState>,
+    console: Option<&'a start::ConsoleParts>,
+    dropped: &'a AtomicU64,
+    settings: Value,
+}
+
+/// The run from the servo's word that it armed to its statistics: supervision, the stop,
+/// the statistics document and the console's last word.
+fn finish(
+    ctx: &Finish<'_>,
+    run: &mut Running,
+    files: &mut crate::outputs::Opened,
+) -> Result<RunOutcome, DaemonError> {
+    let (cfg, shared) = (ctx.cfg, ctx.shared);
+    let start_ns = wait_armed(cfg, run, shared).inspect_err(|_| files.discard_created())?;
+    if let Some(at) = start_ns {
+        crate::fault::armed(at);
+    }
+    let internal = supervise(cfg, run, shared, start_ns);
     let _ = sd_notify::notify(&[sd_notify::NotifyState::Stopping]);
     let (reason, summary) = shutdown(&mut run.threads, shared, &run.flags);
     let reason = match (internal, reason) {
@@ -164,19 +210,15 @@ pub fn run_with(
         (_, r) => r,
     };
     let exit_code = exit_code(&reason, shared);
-    let settings = json!({
-        "config": cfg.path.display().to_string(),
-        "servo_period_us": cfg.timing.servo_period * 1e6,
-        "sample_period_us": cfg.timing.sample_period() * 1e6,
-        "interval_samples": interval,
-        "preempt_rt": preempt_rt,
-        "mlockall": mlocked,
-        "rt": run.threads.rt,
-        "exit_code": exit_code as u8,
-    });
-    let dropped = dropped.load(Ordering::Relaxed);
+    let mut settings = ctx.settings.clone();
+    settings["rt"] = Value::Object(run.threads.rt.clone());
+    settings["exit_code"] = json!(exit_code as u8);
+    let dropped = ctx.dropped.load(Ordering::Relaxed);
     let mut stats = stats_document(&mut run.threads, &summary, dropped, settings);
-    if let Some(c) = &console {
+    if let Some(p) = panics::first_panic() {
+        stats["panic"] = json!(p);
+    }
+    if let Some(c) = ctx.console {
         let live = c.hub.stats();
         stats["console"] = live["console"].clone();
         stats["tuning"] = live["tuning"].clone();
@@ -185,7 +227,7 @@ pub fn run_with(
         Some(f) => f.write(&serde_json::to_string_pretty(&stats).unwrap_or_default()),
         None => Ok(()),
     };
-    if let Some(c) = &console {
+    if let Some(c) = ctx.console {
         // The stop is the stream's last event, and /stats serves the final figures while
         // the console lingers: an open page shows why the run ended, not "disconnected".
         c.hub.publish(&stats);
@@ -199,10 +241,9 @@ pub fn run_with(
             .to_string(),
         );
         if let Some(spec) = &cfg.console {
-            std::thread::sleep(std::time::Duration::from_secs_f64(spec.linger));
+            linger(spec.linger, &reason, shared);
         }
     }
-    drop(console);
     written?;
     Ok(RunOutcome {
         reason,
@@ -210,6 +251,51 @@ pub fn run_with(
         stats,
     })
 }
+
+/// The main thread panicked while the run went on (the hook has requested the stop):
+/// the threads are stopped and joined as on any stop, so the servo's safe stop and the
+/// telemetry's flush happen, and a statistics document says what happened.
+fn recover(ctx: &Finish<'_>, run: &mut Running, files: &mut crate::outputs::Opened) -> RunOutcome {
+    ctx.shared.request_internal_stop();
+    let reason = StopReason::Internal("the main thread panicked");
+    let exit_code = ExitCode::Internal;
+    let summary = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        shutdown(&mut run.threads, ctx.shared, &run.flags).1
+    }))
+    .unwrap_or_default();
+    let mut settings = ctx.settings.clone();
+    settings["exit_code"] = json!(exit_code as u8);
+    let dropped = ctx.dropped.load(Ordering::Relaxed);
+    let mut stats = stats_document(&mut run.threads, &summary, dropped, settings);
+    stats["panic"] = json!(panics::first_panic().unwrap_or_else(|| "main thread".into()));
+    if let Some(f) = files.stats.as_mut() {
+        let _ = f.write(&serde_json::to_string_pretty(&stats).unwrap_or_default());
+    }
+    RunOutcome {
+        reason,
+        exit_code,
+        stats,
+    }
+}
+
+/// The console's linger after the stop event, for readers of a finished run. It is never
+/// a reason to hold a stop: a run stopped by a signal lingers only long enough for the
+/// stop event to reach the open pages, and a signal during the linger ends it at once.
+fn linger(seconds: f64, reason: &StopReason, shared: &StopState) {
+    let seconds = match reason {
+        StopReason::Signal(_) => seconds.min(SIGNALLED_LINGER),
+        _ => seconds,
+    };
+    let seen = shared.signals.load(Ordering::Relaxed);
+    let until = std::time::Instant::now() + Duration::from_secs_f64(seconds.clamp(0.0, 3600.0));
+    while std::time::Instant::now() < until && shared.signals.load(Ordering::Relaxed) == seen {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+/// A console's linger after a stop asked for by a signal (s): the streams batch at 50 ms,
+/// so this lets an open page receive the stop event.
+const SIGNALLED_LINGER: f64 = 0.2;
 
 /// Every output, opened before the driver (a bad path must not arm the rig first), and
 /// the console's token, checked then too.
@@ -224,6 +310,22 @@ fn open_outputs(
         miss_log: cfg.daemon.deadline_log.clone(),
         force: opts.force,
     })?;
+    let rows = opts.duration.unwrap_or(UNBOUNDED_RUN_ROOM) / cfg.timing.sample_period();
+    let model = cfg.plant().build();
+    let row = ROW_BYTES_PER_VALUE * (2 * model.state_dim() + 2 * model.input_dim() + 16) as f64;
+    let need = ((rows + 1.0) * row).min(u64::MAX as f64) as u64;
+    let what = match opts.duration {
+        Some(d) => format!("the {} s run's rows", crate::readable::sig(d, 4)),
+        None => format!("a run without a duration's first {UNBOUNDED_RUN_ROOM} s of rows"),
+    };
+    if let Some(t) = files.telemetry.as_mut() {
+        t.ensure_room(need, &what)
+            .inspect_err(|_| files.discard_created())?;
+    }
+    if let Some(m) = files.miss_log.as_mut() {
+        m.ensure_room(MISS_LOG_ROOM, "its first records")
+            .inspect_err(|_| files.discard_created())?;
+    }
     let token = cfg
         .console
         .as_ref()
@@ -234,6 +336,13 @@ fn open_outputs(
         .inspect_err(|_| files.discard_created())?;
     Ok((files, token))
 }
+
+/// A run without a duration must have room for this long of telemetry (s) to start.
+const UNBOUNDED_RUN_ROOM: f64 = 60.0;
+/// Bytes a telemetry value takes at most, with its comma.
+const ROW_BYTES_PER_VALUE: f64 = 24.0;
+/// Room a deadline-miss log needs to start (bytes).
+const MISS_LOG_ROOM: u64 = 64 * 1024;
 
 /// The servo's word that the rig is armed: its start time, or `None` when a stop came
 /// first. A driver that cannot arm stops the threads and is the error.
@@ -277,6 +386,7 @@ fn supervise(
     let mut internal = None;
     while !threads.servo.ended() {
         std::thread::sleep(Duration::from_millis(20));
+        crate::fault::check(crate::fault::Site::Main);
         watchdog.step(heartbeat.as_ref());
         if let (Some(r), Some(start)) = (reconnector.as_mut(), start_ns) {
             r.step(
@@ -333,7 +443,9 @@ fn exit_code(reason: &StopReason, shared: &StopState) -> ExitCode {
     }
     match reason {
         StopReason::Duration | StopReason::Signal(_) => ExitCode::Ok,
-        StopReason::Fault(_) | StopReason::NonFinite => ExitCode::Fault,
+        StopReason::Fault(_) | StopReason::NonFinite | StopReason::SlowLink { .. } => {
+            ExitCode::Fault
+        }
         StopReason::PlanHealth => ExitCode::PlanHealth,
         StopReason::Output => ExitCode::Output,
         StopReason::Stall(_) => ExitCode::Stall,
@@ -352,7 +464,9 @@ fn stats_document(threads: &mut Threads, summary: &Summary, dropped: u64, run: V
         Some(s) => {
             let mut doc = s.to_json(dropped, run);
             doc["control"] = control;
-            doc["log_lines_dropped"] = json!(crate::logging::log_lines_dropped());
+            let (lines, undelivered) = crate::logging::log_lines_dropped(Duration::from_millis(50));
+            doc["log_lines"] = json!(lines);
+            doc["log_lines_dropped"] = json!(undelivered);
             doc
         }
         None => json!({"run": run, "control": control, "error": "logger thread died"}),

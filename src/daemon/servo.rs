@@ -2,7 +2,10 @@
 //! `clock_nanosleep(TIMER_ABSTIME)`) around [`ControlLoop::tick`], overrun detection that
 //! counts the missed cycles and skips ahead, the stop request, and the servo's half of a
 //! reconnect: after a fault it hands the link to the supervisor through a ring and keeps
-//! its period, commanding nothing, until a reopened and armed driver comes back.
+//! its period, commanding nothing, until a reopened and armed driver comes back; and the
+//! board's time watched as it runs ([`LinkWatch`]), which may lengthen the period from a
+//! sample boundary (every `stride` configured periods a tick, each integrating them all)
+//! or stop the run safely.
 //!
 //! Invariant: after start-up nothing here allocates, blocks, logs or does I/O beyond the
 //! driver's own; every exit returns through [`ControlLoop::finish`] (actuator safe).
@@ -12,6 +15,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use evompc_drivers::{Driver, DriverError};
 use rtrb::{Consumer, Producer};
 
+use super::link_watch::{LinkWatch, Verdict};
 use super::signals::{StopState, RUN};
 use crate::clock::{now_ns, sleep_until_ns};
 use crate::control::{Control, ControlLoop};
@@ -42,11 +46,15 @@ pub fn run(
     shared: &StopState,
     heartbeat: &AtomicU64,
     mut reconnect: Option<&mut ReconnectEnds>,
+    watch: &mut LinkWatch,
 ) -> StopReason {
     let period = control.period();
     let period_ns = (period * 1e9).round() as i64;
     let ticks_per_second = ((1.0 / period).round() as u64).max(1);
+    let ratio = control.ratio();
     let mut i: u64 = 0;
+    let mut next_link_report = 0;
+    let mut pending_stride: Option<u64> = None;
     let mut fault_t: Option<f64> = None;
     loop {
         let scheduled = start_ns + i as i64 * period_ns;
@@ -95,14 +103,48 @@ pub fn run(
             Control::Stop(r) => return control.finish(t, r),
         }
         heartbeat.fetch_add(1, Ordering::Relaxed);
-        if i % ticks_per_second == 0 {
+        if i >= next_link_report {
             control.report_link();
+            next_link_report = i + ticks_per_second;
         }
-        if i == last_tick {
+        let times = control.last_times();
+        match watch.observe(times.read_ns + times.write_ns) {
+            Verdict::Fits => {}
+            Verdict::SlowDown { board_s, stride } => {
+                let period_s = period * stride as f64;
+                control.report(Event::Slowed {
+                    t,
+                    board_s,
+                    period_s,
+                });
+                pending_stride = Some(stride);
+            }
+            Verdict::Stop { board_s } => {
+                let period_s = period * watch.stride() as f64;
+                return control.finish(t, StopReason::SlowLink { board_s, period_s });
+            }
+        }
+        if i >= last_tick {
             return control.finish(t, StopReason::Duration);
         }
-        i += 1;
+        i = next_tick(i, watch, &mut pending_stride, ratio).min(last_tick);
     }
+}
+
+/// The tick after `i`: the next on the stride's grid, the stride decided last taking
+/// effect from the next sample boundary (so every sample still opens on its own tick).
+fn next_tick(i: u64, watch: &mut LinkWatch, pending: &mut Option<u64>, ratio: u64) -> u64 {
+    let stride = watch.stride();
+    let next = (i / stride + 1) * stride;
+    if let Some(s) = *pending {
+        let boundary = (i / ratio + 1) * ratio;
+        if next >= boundary {
+            watch.set_stride(s);
+            *pending = None;
+            return boundary;
+        }
+    }
+    next
 }
 
 /// A wake-up `late` ns after tick `i`'s deadline: a whole period or more late skips the

@@ -1,13 +1,14 @@
 //! The daemon's shared stop state and its signal thread: SIGTERM, a first SIGINT, and
 //! SIGQUIT, SIGUSR1 and SIGUSR2 (whose default action would kill the process with the
 //! actuator still driving) request a safe stop; a second SIGINT stops at once; SIGHUP
-//! reopens the deadline-miss log. The handlers are installed before the configuration is read, so a signal at any
-//! moment of start-up is a stop, never the default action.
+//! reopens the deadline-miss log. [`block_stop_signals`] is the first thing the command
+//! line does, so a signal between exec and the signal thread waits, blocked, and is then
+//! a stop, never the default action; only the signal thread takes them.
 //!
 //! Invariant: a stop request reaches the servo (a flag it reads every tick) and the
 //! optimizer (its cancel flag, read before every rollout, and an unpark) at once.
 
-use std::sync::atomic::{AtomicBool, AtomicI32, AtomicU8, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicI32, AtomicU32, AtomicU8, Ordering};
 use std::sync::{Arc, OnceLock};
 use std::thread::{JoinHandle, Thread};
 
@@ -31,6 +32,11 @@ pub struct StopState {
     pub output_failed: AtomicBool,
     /// The signal that asked for the stop (0: none).
     pub signal: AtomicI32,
+    /// Stop signals received so far: a linger ends at the next one.
+    pub signals: AtomicU32,
+    /// A thread panicked (the panic hook's doing): the stop that follows is an internal
+    /// error, whatever else asked for it.
+    pub panicked: AtomicBool,
     optimizer: OnceLock<(Arc<AtomicBool>, Arc<OnceLock<Thread>>)>,
 }
 
@@ -49,9 +55,17 @@ impl StopState {
         self.request_stop();
     }
 
+    /// Requests a safe stop because a thread panicked.
+    pub fn request_internal_stop(&self) {
+        self.panicked.store(true, Ordering::Relaxed);
+        self.request_stop();
+    }
+
     /// Why the servo stops once [`Self::stopping`] says so.
     pub fn stop_reason(&self) -> crate::events::StopReason {
-        if self.output_failed.load(Ordering::Relaxed) {
+        if self.panicked.load(Ordering::Relaxed) {
+            crate::events::StopReason::Internal("a thread panicked")
+        } else if self.output_failed.load(Ordering::Relaxed) {
             crate::events::StopReason::Output
         } else {
             crate::events::StopReason::Signal(signal_name(self.signal.load(Ordering::Relaxed)))
@@ -87,6 +101,7 @@ impl StopState {
             let _ = self
                 .signal
                 .compare_exchange(0, sig, Ordering::Relaxed, Ordering::Relaxed);
+            self.signals.fetch_add(1, Ordering::Relaxed);
         }
         match sig {
             SIGHUP => self.reopen.store(true, Ordering::Relaxed),
@@ -114,6 +129,64 @@ fn signal_name(sig: i32) -> &'static str {
     }
 }
 
+/// The signals that stop the daemon (and SIGHUP, which it handles).
+const HANDLED: [i32; 6] = [
+    libc::SIGTERM,
+    libc::SIGINT,
+    libc::SIGHUP,
+    libc::SIGQUIT,
+    libc::SIGUSR1,
+    libc::SIGUSR2,
+];
+
+fn handled_set() -> libc::sigset_t {
+    // SAFETY: sigemptyset/sigaddset initialise and fill a set on our stack.
+    unsafe {
+        let mut set: libc::sigset_t = std::mem::zeroed();
+        libc::sigemptyset(&mut set);
+        for s in HANDLED {
+            libc::sigaddset(&mut set, s);
+        }
+        set
+    }
+}
+
+/// The calling thread's signal mask from before [`block_stop_signals`].
+#[derive(Debug)]
+pub struct Blocked {
+    old: libc::sigset_t,
+}
+
+impl Blocked {
+    /// Unblocks the stop signals again: one that waited is delivered now, with its usual
+    /// action where nothing handles it (a subcommand other than `run` ends as it always
+    /// did). Unblocked, not put back as found: the binary blocks them once more at load.
+    pub fn restore(self) {
+        let _ = self.old;
+        unblock_stop_signals();
+    }
+}
+
+/// Blocks the stop signals in the calling thread and every thread it starts from now
+/// on: until a [`SignalThread`] takes them, they wait instead of killing the process.
+pub fn block_stop_signals() -> Blocked {
+    let set = handled_set();
+    // SAFETY: pthread_sigmask with a valid set and an out-pointer on our stack.
+    unsafe {
+        let mut old: libc::sigset_t = std::mem::zeroed();
+        libc::pthread_sigmask(libc::SIG_BLOCK, &set, &mut old);
+        Blocked { old }
+    }
+}
+
+fn unblock_stop_signals() {
+    let set = handled_set();
+    // SAFETY: as above.
+    unsafe {
+        libc::pthread_sigmask(libc::SIG_UNBLOCK, &set, std::ptr::null_mut());
+    }
+}
+
 /// The signal thread; [`SignalThread::close`] ends it.
 pub struct SignalThread {
     /// The state the signals act on.
@@ -125,16 +198,16 @@ pub struct SignalThread {
 impl SignalThread {
     /// Installs the handlers and starts the thread.
     pub fn install() -> std::io::Result<Self> {
-        use signal_hook::consts::{SIGHUP, SIGINT, SIGQUIT, SIGTERM, SIGUSR1, SIGUSR2};
-        let mut signals = signal_hook::iterator::Signals::new([
-            SIGTERM, SIGINT, SIGHUP, SIGQUIT, SIGUSR1, SIGUSR2,
-        ])?;
+        let mut signals = signal_hook::iterator::Signals::new(HANDLED)?;
         let handle = signals.handle();
         let shared = Arc::new(StopState::default());
         let s = shared.clone();
         let thread = std::thread::Builder::new()
             .name("evompc-signals".into())
             .spawn(move || {
+                // The one thread that takes them: a signal that waited, blocked, since
+                // exec arrives here now, and the servo is never interrupted by one.
+                unblock_stop_signals();
                 for sig in signals.forever() {
                     s.on_signal(sig);
                 }

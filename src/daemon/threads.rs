@@ -133,6 +133,7 @@ pub(super) fn spawn_servo(
         None => u64::MAX,
     };
     let (prio, cpus) = (cfg.daemon.servo_priority, cfg.daemon.servo_cpu);
+    let mut watch = link_watch(cfg);
     std::thread::Builder::new()
         .name("evompc-servo".into())
         .spawn(move || {
@@ -165,6 +166,7 @@ pub(super) fn spawn_servo(
                 &shared,
                 &heartbeat,
                 reconnect.as_mut(),
+                &mut watch,
             );
             summary(&control, r)
         })
@@ -188,4 +190,16 @@ pub(super) fn collect_rt_reports(
             serde_json::to_value(&report).unwrap_or_default(),
         );
     }
+}
+
+/// The watch over the board's time: a board with a link (not the simulated driver) under
+/// its `slow_link` policy, stretching at most to T_s and to the stall bound.
+fn link_watch(cfg: &Config) -> super::link_watch::LinkWatch {
+    let policy = match cfg.driver.board {
+        evompc_drivers::Board::Sim => evompc_drivers::SlowLink::Run,
+        _ => cfg.driver.slow_link,
+    };
+    let ratio = u64::from(cfg.timing.servo_per_sample);
+    let stall = (cfg.daemon.stall_after / cfg.timing.servo_period).floor() as u64;
+    super::link_watch::LinkWatch::new(policy, cfg.timing.servo_period, ratio, stall.max(1))
 }

@@ -277,6 +277,7 @@ impl OptimizerSide {
                 Ok(s) => s,
                 Err(exit) => return exit,
             };
+            crate::fault::check(crate::fault::Site::Optimizer);
             let s = self.settings;
             if s.fail_after.is_some_and(|t| snap.t >= t) {
                 // The test hook for a dying thread: the supervisor must stop the rig safely.

@@ -70,7 +70,7 @@ fn negative_period() {
         &text,
         7,
         "timing.servo_period",
-        "must be a finite number > 0",
+        "must be a number in [0.0001, 1] s, got -0.001",
     );
 }
 

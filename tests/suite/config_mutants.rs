@@ -267,7 +267,7 @@ fn apply(root: &mut Value, e: &Edit) -> String {
 }
 
 /// Rejected with a position, or a 1 s simulation that ends with finite telemetry.
-fn check(text: &str) -> Result<(), String> {
+pub(crate) fn check(text: &str) -> Result<(), String> {
     let cfg = match Config::parse(text, Path::new("mutant.toml")) {
         Ok(c) => c,
         Err(e @ (ConfigError::Invalid { .. } | ConfigError::Syntax { .. })) => {
@@ -387,6 +387,11 @@ fn mutants_of_the_shipped_configs_are_rejected_with_a_position_or_run() {
 /// The daemon's half: an accepted mutant also runs in real time (on the simulated
 /// driver, half a second) and stops cleanly, never with a panic, a fault or a hang.
 fn check_on_the_daemon(text: &str) -> Result<(), String> {
+    run_on_the_daemon(text, 0.5)
+}
+
+/// [`check_on_the_daemon`] for `seconds`.
+pub(crate) fn run_on_the_daemon(text: &str, seconds: f64) -> Result<(), String> {
     use evompc::daemon::{run, ExitCode};
     let Ok(cfg) = Config::parse(text, Path::new("mutant.toml")) else {
         return Ok(()); // the positions of rejections are the other test's
@@ -397,7 +402,7 @@ fn check_on_the_daemon(text: &str) -> Result<(), String> {
     std::thread::spawn(move || {
         let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(move || {
             let opts = evompc::RunOptions {
-                duration: Some(0.5),
+                duration: Some(seconds),
                 ..Default::default()
             };
             run(&cfg, &opts).map_err(|e| e.to_string())
@@ -405,7 +410,9 @@ fn check_on_the_daemon(text: &str) -> Result<(), String> {
         let _ = tx.send(r);
     });
     match rx.recv_timeout(Duration::from_secs(60)) {
-        Err(_) => Err("accepted, but a 0.5 s daemon run did not end within 60 s".into()),
+        Err(_) => Err(format!(
+            "accepted, but a {seconds} s daemon run did not end within 60 s"
+        )),
         Ok(Err(_)) => Err("accepted, but the daemon panicked".into()),
         Ok(Ok(Err(e))) => Err(format!("accepted, but the daemon refused to start: {e}")),
         // A plan-health stop (exit 5) is the policy the mutant asked for, not a defect.

@@ -70,13 +70,18 @@ fn a_search_with_no_time_or_no_generations_is_refused() {
         "half of T_c",
     );
     let text = replace(&lab, "generations = 1 ", "generations = 0 ");
-    rejected(&text, "generations = 0", "mpc.generations", "at least 1");
+    rejected(
+        &text,
+        "generations = 0",
+        "mpc.generations",
+        "an integer in [1, 1e6]",
+    );
     let text = replace(&lab, "summary_interval = 10.0", "max_generations = 0");
     rejected(
         &text,
         "max_generations",
         "daemon.max_generations",
-        "at least 1",
+        "an integer in [1, 1e9]",
     );
 }
 
@@ -97,13 +102,18 @@ fn references_and_periods_must_be_finite_and_in_range() {
     let text = replace(&lab, "reference = 0.0", "reference = nan");
     rejected(&text, "reference = nan", "mpc.track[0].reference", "finite");
     let text = replace(&lab, "servo_period = 0.001", "servo_period = 1e-9");
-    rejected(&text, "servo_period", "timing.servo_period", "100 µs");
+    rejected(
+        &text,
+        "servo_period",
+        "timing.servo_period",
+        "in [0.0001, 1] s",
+    );
     let text = replace(&lab, "sample_period = 0.04", "sample_period = 1e308");
     rejected(
         &text,
         "sample_period",
         "timing.sample_period",
-        "at most 10 s",
+        "in [0.0001, 10] s",
     );
     let text = replace(&lab, "summary_interval = 10.0", "summary_interval = 1e-9");
     rejected(
@@ -118,7 +128,12 @@ fn references_and_periods_must_be_finite_and_in_range() {
 fn sizes_beyond_the_memory_budget_are_refused() {
     let lab = shipped("beam-lab.toml");
     let text = replace(&lab, "population = 20", "population = 10000000");
-    rejected(&text, "population", "mpc.ea.population", "at most 100000");
+    rejected(
+        &text,
+        "population",
+        "mpc.ea.population",
+        "an integer in [1, 100000]",
+    );
     let text = replace(&lab, "population = 20", "population = 3000");
     let text = replace(&text, "horizon = 32", "horizon = 10000");
     rejected(
@@ -132,10 +147,15 @@ fn sizes_beyond_the_memory_budget_are_refused() {
         &text,
         "horizon = 100000000",
         "mpc.input[0].horizon",
-        "at most 10000",
+        "an integer in [1, 10000]",
     );
     let text = replace(&lab, "interval = 2 ", "interval = 100000 ");
-    rejected(&text, "interval = 100000", "mpc.interval", "at most 64");
+    rejected(
+        &text,
+        "interval = 100000",
+        "mpc.interval",
+        "an integer in [1, 64]",
+    );
 }
 
 #[test]
@@ -174,7 +194,7 @@ fn states_and_latencies_beyond_the_rig_are_refused() {
         "plant.initial.theta",
         "a state the rig can be in",
     );
-    let text = shipped("beam-free.toml") + "\n[driver.sim]\nlatency = 100000.0\n";
+    let text = shipped("beam-free.toml") + "\n[driver.sim]\nlatency = 0.03\n";
     rejected(&text, "latency", "driver.sim.latency", "half of T_servo");
 }
 
@@ -185,5 +205,5 @@ fn a_long_run_is_refused_with_its_bound() {
         "duration = 15.0",
         "duration = 1e9",
     );
-    rejected(&text, "duration", "run.duration", "at most 3600 s");
+    rejected(&text, "duration", "run.duration", "≤ 3600 s");
 }

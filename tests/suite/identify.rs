@@ -239,3 +239,168 @@ fn identify_is_repeatable_and_says_which_parameter_the_outputs_do_not_depend_on(
         id.snippet(&lab)
     );
 }
+
+/// `evompc identify` on `cfg` and `csv` with `args` after them.
+fn identify_cli(cfg: &Path, csv: &Path, args: &[&str]) -> std::process::Output {
+    evompc()
+        .args(["identify", "--config"])
+        .arg(cfg)
+        .arg("--telemetry")
+        .arg(csv)
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn identify_never_writes_over_its_inputs() {
+    let csv = logged_run("identify-alias");
+    let cfg = scratch("identify-alias.toml");
+    std::fs::write(&cfg, free_beam("K1 = 22.0")).unwrap();
+    let (cfg_text, csv_text) = (std::fs::read(&cfg).unwrap(), std::fs::read(&csv).unwrap());
+    let (link, hard) = (
+        scratch("identify-alias-link.csv"),
+        scratch("identify-alias-hard.toml"),
+    );
+    std::os::unix::fs::symlink(&csv, &link).unwrap();
+    std::fs::hard_link(&cfg, &hard).unwrap();
+    for (flag, out) in [
+        ("--out", csv.clone()),
+        ("--out", cfg.clone()),
+        ("--out", link.clone()),
+        ("--plot", hard.clone()),
+    ] {
+        let o = identify_cli(&cfg, &csv, &["--fit", "K1", flag, out.to_str().unwrap()]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{flag} {}: {err}", out.display());
+        assert!(err.contains("would be overwritten"), "{err}");
+        assert_eq!(
+            std::fs::read(&cfg).unwrap(),
+            cfg_text,
+            "the configuration changed"
+        );
+        assert_eq!(
+            std::fs::read(&csv).unwrap(),
+            csv_text,
+            "the telemetry changed"
+        );
+    }
+}
+
+/// `csv` rewritten by `edit` over its lines (the header is line 0).
+fn edited(
+    csv: &Path,
+    name: &str,
+    edit: impl Fn(usize, &str) -> Option<String>,
+) -> std::path::PathBuf {
+    let text = std::fs::read_to_string(csv).unwrap();
+    let out: String = text
+        .lines()
+        .enumerate()
+        .filter_map(|(i, l)| edit(i, l))
+        .map(|l| l + "\n")
+        .collect();
+    let path = scratch(name);
+    std::fs::write(&path, out).unwrap();
+    path
+}
+
+#[test]
+fn identify_refuses_at_once_what_it_cannot_fit_from() {
+    let csv = logged_run("identify-bad-logs");
+    let cfg = scratch("identify-bad-logs.toml");
+    std::fs::write(&cfg, free_beam("K1 = 22.0")).unwrap();
+    let header: Vec<String> = std::fs::read_to_string(&csv)
+        .unwrap()
+        .lines()
+        .next()
+        .unwrap()
+        .split(',')
+        .map(String::from)
+        .collect();
+    let refused = |csv: &Path, args: &[&str], needles: &[&str]| {
+        let started = std::time::Instant::now();
+        let o = identify_cli(&cfg, csv, args);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
+        for n in needles {
+            assert!(err.contains(n), "{args:?}: no {n:?} in {err}");
+        }
+        assert!(
+            started.elapsed() < std::time::Duration::from_secs(10),
+            "{args:?}: not at once"
+        );
+    };
+    refused(&csv, &["--fit", "K1,K1"], &["--fit K1: named twice"]);
+    // A state column missing: refused, with the columns the log has.
+    let phi = header.iter().position(|c| c == "phi").unwrap();
+    let no_phi = edited(&csv, "identify-no-phi.csv", |_, l| {
+        let cells: Vec<&str> = l.split(',').collect();
+        Some(
+            cells
+                .iter()
+                .enumerate()
+                .filter(|(i, _)| *i != phi)
+                .map(|(_, c)| *c)
+                .collect::<Vec<_>>()
+                .join(","),
+        )
+    });
+    refused(
+        &no_phi,
+        &["--fit", "K1"],
+        &["no column phi for the state phi", "theta_dot", "--free phi"],
+    );
+    // One NaN: named by its line and column.
+    let theta = header.iter().position(|c| c == "theta").unwrap();
+    let nan = edited(&csv, "identify-nan.csv", |i, l| {
+        if i != 300 {
+            return Some(l.to_string());
+        }
+        let mut cells: Vec<String> = l.split(',').map(String::from).collect();
+        cells[theta] = "NaN".into();
+        Some(cells.join(","))
+    });
+    refused(&nan, &["--fit", "K1"], &["line 301, column theta", "NaN"]);
+}
+
+#[test]
+fn identify_refuses_a_problem_too_large_for_memory_with_its_size_in_words() {
+    let cfg = scratch("identify-long.toml");
+    std::fs::write(&cfg, free_beam("K1 = 22.0")).unwrap();
+    // 200 000 rows, a window per sample and four free states: a 7 TiB dense Jacobian.
+    let rows: String = (0..200_000)
+        .map(|i| {
+            format!(
+                "{},{},0,0,0,0\n",
+                i as f64 * 0.01,
+                0.1 * (i as f64 * 0.01).cos()
+            )
+        })
+        .collect();
+    let long = scratch("identify-long.csv");
+    std::fs::write(&long, format!("t,theta,phi,theta_dot,phi_dot,u\n{rows}")).unwrap();
+    let started = std::time::Instant::now();
+    let o = identify_cli(
+        &cfg,
+        &long,
+        &[
+            "--fit",
+            "K1",
+            "--window",
+            "1",
+            "--free",
+            "theta,phi,theta_dot,phi_dot",
+        ],
+    );
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("TiB") && err.contains("more than the 2.0 GiB"),
+        "{err}"
+    );
+    assert!(
+        started.elapsed() < std::time::Duration::from_secs(20),
+        "not at once"
+    );
+}

@@ -9,7 +9,9 @@ use std::path::{Path, PathBuf};
 const LAYERS: &[(&str, &[&str])] = &[
     (
         "leaves",
-        &["model", "drivers", "clock", "figure", "readable", "rt"],
+        &[
+            "model", "drivers", "clock", "fault", "figure", "readable", "rt",
+        ],
     ),
     (
         "domain",

@@ -6,6 +6,7 @@
 mod common;
 mod support;
 
+mod after_arming;
 mod bad_input;
 mod batch;
 mod cli;
@@ -21,6 +22,7 @@ mod experiment;
 mod first_order;
 mod gradient;
 mod identify;
+mod key_ranges;
 mod layering;
 mod mpc_closed_loop;
 mod odrive;

@@ -993,3 +993,62 @@ fn identify_recovers_the_beam_from_a_run_through_the_serial_path_and_a_noisy_enc
         );
     }
 }
+
+/// The θ PD of beam-pd.toml at T_servo = 1 ms on a board that answers at once, under
+/// `slow_link = POLICY`, whose replies take 2.5 ms from 1.5 s on, for 6 s.
+fn turns_slow(policy: &str) -> (evompc::daemon::RunOutcome, PathBuf) {
+    let emu = Emulator::start(0.1);
+    let text = beam_pd_text(&emu.path)
+        .replace("servo_period = 0.04 ", "servo_period = 0.001 ")
+        .replace(
+            "kind = \"odrive\"",
+            &format!("kind = \"odrive\"\nslow_link = \"{policy}\""),
+        );
+    let cfg = Config::parse(&text, Path::new("turns-slow.toml")).unwrap();
+    let tel = scratch(&format!("turns-slow-{policy}.csv"));
+    let out = std::thread::scope(|s| {
+        s.spawn(|| {
+            std::thread::sleep(Duration::from_millis(1500));
+            emu.faults.reply_delay_us.store(2500, Ordering::Relaxed);
+        });
+        run(
+            &cfg,
+            &RunOptions {
+                duration: Some(6.0),
+                telemetry: Some(tel.clone()),
+                ..RunOptions::default()
+            },
+        )
+        .unwrap()
+    });
+    (out, tel)
+}
+
+#[test]
+fn a_board_that_turns_slow_mid_run_gets_a_longer_period_from_a_sample_boundary() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let (out, tel) = turns_slow("slow-down");
+    assert_eq!(out.exit_code, ExitCode::Ok, "{:?}", out.reason);
+    let link = &out.stats["link"];
+    assert!(link["slowdowns"].as_u64().unwrap() >= 1, "{link}");
+    // 2.5 ms fits two thirds of 4 ms, the shortest period that divides T_s = 40 ms.
+    let period = link["servo_period_us"].as_f64().unwrap();
+    assert!((4000.0..=10_000.0).contains(&period), "{link}");
+    assert_rows_to_the_end(&rows(&tel), 6.0);
+}
+
+#[test]
+fn a_board_that_turns_slow_mid_run_under_refuse_stops_safely_with_the_figure() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let (out, tel) = turns_slow("refuse");
+    assert_eq!(out.exit_code, ExitCode::Fault, "{:?}", out.reason);
+    let reason = out.stats["stop"]["reason"].as_str().unwrap().to_string();
+    assert!(
+        reason.contains("the board took") && reason.contains("ms to answer"),
+        "{reason}"
+    );
+    assert_eq!(out.stats["stop"]["last_command"][0], 0.0, "{}", out.stats);
+    // Within about a second of the board turning slow, not at the end of the run.
+    let last_t = rows(&tel).last().unwrap()[0];
+    assert!((1.5..4.0).contains(&last_t), "stopped at t = {last_t}");
+}

@@ -91,12 +91,19 @@ pub(super) struct Conn {
     /// Last time the client took bytes (or the connection opened).
     pub(super) progress: Instant,
     pub(super) closed: bool,
+    /// Who it is, for the tuning's rate limit.
+    pub(super) client: super::limit::Client,
 }
 
 impl Conn {
     pub(super) fn new(stream: Stream) -> Self {
         let now = Instant::now();
+        let client = match &stream {
+            Stream::Tcp(s) => s.peer_addr().ok().map(|a| a.ip()),
+            Stream::Unix(_) => None,
+        };
         Conn {
+            client,
             stream,
             phase: Phase::Reading,
             input: Vec::new(),
@@ -208,6 +215,7 @@ pub(super) fn reason(code: u16) -> &'static str {
         409 => "Conflict",
         411 => "Length Required",
         413 => "Content Too Large",
+        429 => "Too Many Requests",
         431 => "Request Header Fields Too Large",
         500 => "Internal Server Error",
         501 => "Not Implemented",

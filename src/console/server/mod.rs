@@ -29,6 +29,7 @@ use super::{ConsoleSpec, Listen};
 use crate::mpc::threaded::Retune;
 
 mod conn;
+mod limit;
 mod routes;
 
 use conn::*;
@@ -68,6 +69,8 @@ struct Context {
     tune_tx: Option<Sender<Retune>>,
     /// Static facts for the page: the configuration's path, the task, the plant.
     about: serde_json::Value,
+    /// `POST /tune` per client.
+    tune_limit: limit::TuneLimit,
 }
 
 /// A running console; dropping it stops the server (streams get what was queued).
@@ -126,6 +129,7 @@ pub fn start(
         token,
         tune_tx,
         about,
+        tune_limit: limit::TuneLimit::default(),
     };
     let theirs = stop.clone();
     let thread = std::thread::Builder::new()
@@ -144,6 +148,7 @@ fn serve(listener: &Listener, ctx: &mut Context, stop: &AtomicBool) {
     let mut conns: HashMap<RawFd, Conn> = HashMap::with_capacity(MAX_CONNECTIONS);
     let mut fds: Vec<libc::pollfd> = Vec::with_capacity(MAX_CONNECTIONS + 1);
     while !stop.load(Ordering::Relaxed) {
+        crate::fault::check(crate::fault::Site::Console);
         fds.clear();
         fds.push(libc::pollfd {
             fd: listener.fd(),

@@ -46,6 +46,13 @@ pub(super) fn answer(
             c.respond(200, "application/toml; charset=utf-8", text.as_bytes());
         }
         ("POST", "/tune") => {
+            if let Err(wait) = ctx.tune_limit.take(c.client, std::time::Instant::now()) {
+                let v = json!({"error": format!(
+                    "too many tunings from this client: at most {} a second (after a burst of {}); try again in {:.1} s",
+                    limit::TUNE_RATE, limit::TUNE_BURST, wait
+                )});
+                return c.json(429, &v);
+            }
             let (code, v) = tune(ctx, auth, body);
             c.json(code, &v);
         }

@@ -18,6 +18,15 @@ pub struct LogFiles {
     pub(super) on_disk: Option<(u64, Option<f64>)>,
 }
 
+impl Drop for LogFiles {
+    fn drop(&mut self) {
+        // A logger that panicked still leaves its queued rows on disk, each whole.
+        if std::thread::panicking() {
+            self.flush();
+        }
+    }
+}
+
 impl LogFiles {
     /// The outputs of a run; `schema` heads the telemetry.
     pub fn new(

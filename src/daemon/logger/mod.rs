@@ -109,6 +109,7 @@ pub fn logger_loop(
         "settings": cfg.settings,
     }));
     while !flags.shared.abort.load(Ordering::Relaxed) {
+        crate::fault::check(crate::fault::Site::Logger);
         if flags.shared.reopen.swap(false, Ordering::Relaxed) {
             out.reopen();
         }
@@ -189,21 +190,27 @@ fn handle(cfg: &LoggerConfig, e: Event, stats: &mut Stats, out: &mut LogFiles) {
             tracing::error!("driver fault at t = {t:.3} s: {cause}; actuator commanded safe; reopening the link");
             out.record(&json!({"t": t, "kind": "driver_fault", "cause": cause.to_string()}));
         }
-        Event::Stall { t, gap_s, stopped } => {
-            stats.stalls += 1;
-            stats.longest_stall_s = stats.longest_stall_s.max(gap_s);
-            let outcome = if stopped {
-                "past [daemon] stall_stop: stopping safely"
-            } else {
-                "nothing integrated across it; the safe command until the plan is realigned"
-            };
-            tracing::error!(
-                "servo stall at t = {t:.3} s: the servo thread was held off for {:.1} ms; {outcome}",
-                gap_s * 1e3
-            );
-            out.record(&json!({"t": t, "kind": "stall", "gap_s": gap_s, "stopped": stopped}));
-        }
+        Event::Stall {
+            t,
+            gap_s,
+            stopped,
+            board_s,
+        } => stall(stats, out, t, (gap_s, board_s), stopped),
         Event::Link(c) => stats.link(c),
+        Event::Slowed {
+            t,
+            board_s,
+            period_s,
+        } => {
+            stats.slowdowns = (stats.slowdowns.0 + 1, Some(period_s));
+            tracing::warn!(
+                "the board took {:.1} ms to answer (mean over the last second), more than the servo period allows: \
+                 from the next sample on T_servo = {:.1} ms, as [driver] slow_link = \"slow-down\" asks",
+                board_s * 1e3,
+                period_s * 1e3
+            );
+            out.record(&json!({"t": t, "kind": "slow_down", "board_s": board_s, "servo_period_s": period_s}));
+        }
         Event::Estimator {
             t,
             fault,
@@ -371,4 +378,35 @@ fn notice(cfg: &LoggerConfig, n: Notice, stats: &mut Stats, out: &mut LogFiles) 
             }));
         }
     }
+}
+
+/// A stall: counted, logged with its cause by one rule (the board when the tick before
+/// the gap spent most of it waiting on the board, else the scheduler: a hog, SIGSTOP, a
+/// VM pause), and recorded.
+fn stall(
+    stats: &mut Stats,
+    out: &mut LogFiles,
+    t: f64,
+    (gap_s, board_s): (f64, f64),
+    stopped: bool,
+) {
+    stats.stalls += 1;
+    stats.longest_stall_s = stats.longest_stall_s.max(gap_s);
+    let outcome = if stopped {
+        "past [daemon] stall_stop: stopping safely"
+    } else {
+        "nothing integrated across it; the safe command until the plan is realigned"
+    };
+    let cause = if board_s >= 0.5 * gap_s {
+        format!(
+            "the board took {:.1} ms to answer (the tick's read and write)",
+            board_s * 1e3
+        )
+    } else {
+        format!("the servo thread was held off for {:.1} ms", gap_s * 1e3)
+    };
+    tracing::error!("servo stall at t = {t:.3} s: {cause}; {outcome}");
+    out.record(
+        &json!({"t": t, "kind": "stall", "gap_s": gap_s, "stopped": stopped, "board_s": board_s}),
+    );
 }

@@ -60,6 +60,8 @@ pub struct Stats {
     /// The current link's counters, and the sum over links replaced by a reconnect.
     pub(super) link: Option<LinkCounters>,
     pub(super) link_before: LinkCounters,
+    /// Servo periods lengthened for a slow board, and the last period (s).
+    pub(super) slowdowns: (u64, Option<f64>),
 }
 
 impl Stats {
@@ -93,6 +95,7 @@ impl Stats {
             output_error: None,
             link: None,
             link_before: LinkCounters::default(),
+            slowdowns: (0, None),
         }
     }
 
@@ -242,6 +245,8 @@ impl Stats {
                 "error_replies": c.error_replies,
                 "resyncs": c.resyncs,
                 "held_cycles": c.held,
+                "slowdowns": self.slowdowns.0,
+                "servo_period_us": self.slowdowns.1.map(|p| p * 1e6),
             })),
             "stalls": {
                 "count": self.stalls,
@@ -281,5 +286,10 @@ pub fn reason_text(r: &StopReason) -> String {
         StopReason::Stall(s) => {
             format!("the servo thread was held off for {s:.3} s, past [daemon] stall_stop")
         }
+        StopReason::SlowLink { board_s, period_s } => format!(
+            "the board took {:.1} ms to answer (mean over the last second), more than a servo period of {:.1} ms allows ([driver] slow_link)",
+            board_s * 1e3,
+            period_s * 1e3
+        ),
     }
 }

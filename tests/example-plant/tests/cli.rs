@@ -417,6 +417,9 @@ fn a_grid_over_the_crane_is_repeatable_by_seed_and_merges_from_shards_to_the_sam
     let err = text(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{err}");
     assert!(err.starts_with("crane: error: mpc.interval=0: "), "{err}");
-    assert!(err.contains("H must be >= 1"), "{err}");
+    assert!(
+        err.contains("must be an integer in [1, 64], got 0"),
+        "{err}"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

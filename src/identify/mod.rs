@@ -4,8 +4,9 @@
 //! The run is cut into windows of a few samples (multiple shooting). Each window starts
 //! from the logged state and is simulated under the logged inputs, held per sample (the
 //! zero-order hold the loop applies), so a model that is unstable or drifts still fits:
-//! no error grows past one window. A state the log lacks is a free initial value of
-//! every window, fitted with the parameters. The residuals are the simulated outputs
+//! no error grows past one window. A state the log lacks must be named by `--free`: it is
+//! then a free initial value of every window, fitted with the parameters ([`guard`] says
+//! what else is refused before the fit). The residuals are the simulated outputs
 //! against the logged ones, each output scaled by its spread over the run.
 //!
 //! The model is built by validating the configuration again with the trial values
@@ -21,6 +22,8 @@ use lm_nalgebra::{storage::Owned, DMatrix, DVector, Dyn};
 use crate::config::plants::Registry;
 use crate::config::{Config, ConfigError, PlantSpec};
 use crate::figure::{Figure, Panel, Series, Stroke};
+
+pub mod guard;
 
 /// Why an identification could not be done.
 #[derive(Debug, thiserror::Error)]
@@ -485,6 +488,7 @@ pub fn identify(
     if req.window < 1 {
         return Err(invalid("--window must be at least 1 sample".into()));
     }
+    guard::once_each(&req.fit)?;
     let default_table = if cfg.model().is_some() {
         "model"
     } else {
@@ -550,6 +554,7 @@ pub fn identify(
         initial.push(v);
     }
     let model = spec.build();
+    guard::log_size(telemetry)?;
     let log = Log::read(telemetry)?;
     let mapped = |name: &str| -> String {
         req.columns
@@ -580,6 +585,15 @@ pub fn identify(
         .iter()
         .map(|s| log.column(&mapped(s)))
         .collect();
+    let found = &log.table.columns;
+    guard::states_present(
+        telemetry,
+        model.state_names(),
+        &states,
+        &req.free,
+        found,
+        mapped,
+    )?;
     let mut inputs = Vec::new();
     for i in model.input_names() {
         let c = mapped(i);
@@ -629,6 +643,25 @@ pub fn identify(
         .filter(|&s| states[s].is_none() || req.free.iter().any(|f| f == names_of[s]))
         .collect();
     let starts: Vec<usize> = (0..log.t.len() - 1).step_by(req.window).collect();
+    let read: Vec<(&str, &[f64])> = std::iter::once(("t", log.t.as_slice()))
+        .chain(
+            model
+                .input_names()
+                .iter()
+                .zip(&inputs)
+                .map(|(n, c)| (*n, c.as_slice())),
+        )
+        .chain(
+            (0..model.state_dim())
+                .filter(|s| !free.contains(s) || outputs.contains(s))
+                .filter_map(|s| Some((names_of[s], states[s].as_deref()?))),
+        )
+        .collect();
+    guard::finite(telemetry, &read)?;
+    guard::problem_size(
+        (log.t.len() - 1) * outputs.len(),
+        names.len() + free.len() * starts.len(),
+    )?;
     let free_guess = free_guess(&log, &states, &free, &starts, &layout);
     let spread: Vec<f64> = outputs
         .iter()
@@ -789,12 +822,13 @@ fn free_guess(
                 .rate_channel(s)
                 .and_then(|c| states[layout.state(c)].as_ref());
             let v = match (&states[s], coordinate) {
-                (Some(c), _) => c[k],
-                (None, Some(q)) => {
+                // An unmeasured state a board logs as NaN is guessed like a missing one.
+                (Some(c), _) if c[k].is_finite() => c[k],
+                (_, Some(q)) => {
                     let (a, b) = (k.saturating_sub(1), (k + 1).min(n - 1));
                     (q[b] - q[a]) / (log.t[b] - log.t[a])
                 }
-                (None, None) => 0.0,
+                (_, None) => 0.0,
             };
             g.push(v);
         }
