@@ -11,6 +11,9 @@ use crate::config::{ConfigError, Params};
 use crate::logging::{flush_logs, init_logging};
 use crate::model::Model;
 
+/// What a subcommand that panicked ends with (exit 4); the panic's own message is above it.
+const INTERNAL: &str = "internal error: the command panicked (a bug: the message above says where)";
+
 /// A program with evompc's whole command line (run, sim, check-config, probe, latency,
 /// bench, experiment, …) over a set of plants: the chapter's, and any a lab registers.
 ///
@@ -91,7 +94,7 @@ impl App {
         // First of all: a stop signal from here on waits for the daemon's signal thread
         // instead of killing a process that may be about to arm a rig.
         let blocked = crate::daemon::signals::block_stop_signals();
-        reserve_standard_fds();
+        let stdout_closed = reserve_standard_fds();
         // A file-size limit (RLIMIT_FSIZE) must fail the write (EFBIG), which the outputs
         // handle, not kill the process with the actuator driving.
         // SAFETY: setting a signal's disposition to SIG_IGN before any thread exists.
@@ -114,7 +117,19 @@ impl App {
             }
         };
         init_logging();
-        let result = run(cli, &self.registry).and_then(|code| {
+        // The daemon writes its answers to files and its log to stderr; every other
+        // subcommand's answer is its standard output.
+        let needs_stdout = !matches!(cli.command, super::args::Command::Run(_));
+        let result = if stdout_closed && needs_stdout {
+            let closed = std::io::Error::new(std::io::ErrorKind::BrokenPipe, "it is closed");
+            Err(anyhow::Error::new(StdoutError(closed)))
+        } else {
+            // A panic is a bug; it still ends with a documented code (4, internal error)
+            // and its message, never Rust's 101.
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run(cli, &self.registry)))
+                .unwrap_or_else(|_| Err(anyhow::anyhow!(INTERNAL)))
+        };
+        let result = result.and_then(|code| {
             use std::io::Write;
             std::io::stdout().flush().map_err(StdoutError)?;
             Ok(code)
@@ -124,6 +139,10 @@ impl App {
             Err(e) if e.downcast_ref::<StdoutError>().is_some() => {
                 errln(&format!("{}: error: {e}", super::program()));
                 ExitCode::from(crate::daemon::ExitCode::Output as u8)
+            }
+            Err(e) if e.to_string() == INTERNAL => {
+                errln(&format!("{}: error: {INTERNAL}", super::program()));
+                ExitCode::from(crate::daemon::ExitCode::Internal as u8)
             }
             Err(e) => {
                 errln(&format!("{}: error: {}", super::program(), report(&e)));

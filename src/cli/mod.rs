@@ -42,17 +42,35 @@ use args::{Cli, Command};
 
 /// A parent may start us with stdin, stdout or stderr closed; the next file we open would
 /// then take that descriptor, and log lines would land in the telemetry. Each closed one
-/// is pointed at /dev/null first.
-fn reserve_standard_fds() {
+/// is pointed at /dev/null first. Whether stdout was closed: a subcommand whose output is
+/// its answer then says it cannot give it, instead of answering into /dev/null.
+fn reserve_standard_fds() -> bool {
+    let mut stdout_closed = STDOUT_CLOSED_AT_LOAD.load(std::sync::atomic::Ordering::Relaxed);
     for fd in 0..3 {
         // SAFETY: F_GETFD only queries the descriptor; open() with a static C string
         // returns the lowest free descriptor, which is `fd` when `fd` is closed.
         unsafe {
             if libc::fcntl(fd, libc::F_GETFD) == -1 {
+                stdout_closed |= fd == 1;
                 libc::open(c"/dev/null".as_ptr(), libc::O_RDWR);
             }
         }
     }
+    stdout_closed
+}
+
+static STDOUT_CLOSED_AT_LOAD: std::sync::atomic::AtomicBool =
+    std::sync::atomic::AtomicBool::new(false);
+
+/// What a binary does before anything else, from a constructor that runs before Rust's
+/// runtime (which points a closed stdout at /dev/null, hiding that it was closed) and
+/// before `main`: blocks the daemon's stop signals, and notes whether stdout was closed.
+/// `evompc`'s own binary calls it; a lab's binary may.
+pub fn at_load() {
+    // SAFETY: F_GETFD only queries the descriptor.
+    let closed = unsafe { libc::fcntl(1, libc::F_GETFD) } == -1;
+    STDOUT_CLOSED_AT_LOAD.store(closed, std::sync::atomic::Ordering::Relaxed);
+    let _ = crate::daemon::signals::block_stop_signals();
 }
 
 /// Standard output could not be written (a closed pipe, a full disk): the subcommand

@@ -12,7 +12,9 @@ use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
-use crate::common::{beam_config, evompc_run, kill, read_rows, scratch};
+use crate::common::{
+    beam_config, evompc_run, kill, nearly_full_pipe, read_rows, scratch, wait_for_first_instruction,
+};
 
 fn stats(path: &Path) -> Value {
     let text = std::fs::read_to_string(path).unwrap_or_default();
@@ -101,17 +103,6 @@ fn a_panic_in_any_thread_after_arming_stops_safely_with_exit_4() {
     }
 }
 
-/// Whether `pid` has SIGTERM blocked (its first instruction has run: the program blocks
-/// the stop signals before anything else).
-fn blocks_sigterm(pid: u32) -> bool {
-    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
-    status
-        .lines()
-        .find_map(|l| l.strip_prefix("SigBlk:"))
-        .and_then(|m| u64::from_str_radix(m.trim(), 16).ok())
-        .is_some_and(|m| m & (1 << (libc::SIGTERM - 1)) != 0)
-}
-
 #[test]
 fn a_sigterm_from_the_programs_first_instruction_on_is_a_clean_stop() {
     // Before the program's first instruction the process is still inside exec and the
@@ -123,14 +114,7 @@ fn a_sigterm_from_the_programs_first_instruction_on_is_a_clean_stop() {
             .stderr(Stdio::null())
             .spawn()
             .unwrap();
-        let t0 = Instant::now();
-        while !blocks_sigterm(child.id()) {
-            if t0.elapsed() > Duration::from_secs(5) {
-                let _ = child.kill();
-                panic!("the stop signals were never blocked");
-            }
-            std::hint::spin_loop();
-        }
+        wait_for_first_instruction(&mut child);
         // From then on, 0 to 5.5 ms later in 0.5 ms steps: clap, the configuration, the
         // threads' start.
         std::thread::sleep(Duration::from_micros(500 * i));
@@ -170,15 +154,7 @@ fn a_signal_ends_the_consoles_linger_at_once() {
     std::thread::sleep(Duration::from_millis(2500));
     assert!(child.try_wait().unwrap().is_none(), "no linger at all");
     assert!(sock.exists(), "the console is not serving its linger");
-    kill(&child, libc::SIGTERM);
-    let sent = Instant::now();
-    let status = wait_within(&mut child, Duration::from_secs(5), "SIGTERM in the linger");
-    assert!(
-        sent.elapsed() < Duration::from_secs(1),
-        "{:?}",
-        sent.elapsed()
-    );
-    assert_eq!(status.code(), Some(0));
+    sigterm_ends_it_at_once(&mut child, "SIGTERM in the linger");
     // Stopped by a SIGTERM: no 30 s linger after it.
     let mut child = evompc_run(&cfg, "30")
         .stdout(Stdio::null())
@@ -186,15 +162,20 @@ fn a_signal_ends_the_consoles_linger_at_once() {
         .spawn()
         .unwrap();
     std::thread::sleep(Duration::from_millis(1500));
-    kill(&child, libc::SIGTERM);
+    sigterm_ends_it_at_once(&mut child, "SIGTERM with a linger");
+}
+
+/// A SIGTERM to `child` ends it with exit 0 within a second.
+fn sigterm_ends_it_at_once(child: &mut std::process::Child, what: &str) {
+    kill(child, libc::SIGTERM);
     let sent = Instant::now();
-    let status = wait_within(&mut child, Duration::from_secs(5), "SIGTERM with a linger");
+    let status = wait_within(child, Duration::from_secs(5), what);
     assert!(
         sent.elapsed() < Duration::from_secs(1),
-        "{:?}",
+        "{what}: {:?}",
         sent.elapsed()
     );
-    assert_eq!(status.code(), Some(0));
+    assert_eq!(status.code(), Some(0), "{what}");
 }
 
 #[test]
@@ -230,29 +211,6 @@ fn a_restart_onto_an_output_that_cannot_take_a_row_fails_before_arming() {
     assert!(err.contains("cannot take a row"), "{err}");
     assert!(!err.contains("armed"), "armed before refusing:\n{err}");
     assert!(!csv.exists(), "the refused run left its telemetry behind");
-}
-
-/// A pipe of one page, all but `room` bytes of it taken by one line of junk, whose read
-/// end the test keeps unread until the daemon exits: a stderr that takes a few lines and
-/// then blocks.
-fn nearly_full_pipe(room: usize) -> (std::os::fd::OwnedFd, std::os::fd::OwnedFd) {
-    use std::os::fd::{AsRawFd, FromRawFd, OwnedFd};
-    let mut fds = [0; 2];
-    // SAFETY: pipe(2) fills two fresh descriptors that we then own; fcntl and write act
-    // on them only.
-    unsafe {
-        assert_eq!(libc::pipe(fds.as_mut_ptr()), 0);
-        let (r, w) = (OwnedFd::from_raw_fd(fds[0]), OwnedFd::from_raw_fd(fds[1]));
-        let size = libc::fcntl(w.as_raw_fd(), libc::F_SETPIPE_SZ, 4096);
-        assert!(size >= 4096, "F_SETPIPE_SZ: {size}");
-        let mut junk = vec![b'x'; size as usize - room];
-        *junk.last_mut().unwrap() = b'\n';
-        assert_eq!(
-            libc::write(w.as_raw_fd(), junk.as_ptr().cast(), junk.len()),
-            junk.len() as isize
-        );
-        (r, w)
-    }
 }
 
 #[test]
@@ -342,4 +300,21 @@ fn a_tuning_flood_is_refused_with_429_past_a_small_rate() {
     let limited = codes.iter().filter(|&&c| c == 429).count();
     assert!(codes[..10].iter().all(|&c| c != 429), "{codes:?}");
     assert!(limited >= 15, "{codes:?}");
+}
+
+#[test]
+fn a_subcommand_whose_stdout_is_closed_says_so_with_exit_6() {
+    let mut c = crate::common::evompc();
+    c.arg("plants").stderr(Stdio::piped());
+    // SAFETY: close(2) of the child's own stdout between fork and exec.
+    unsafe {
+        c.pre_exec(|| {
+            libc::close(1);
+            Ok(())
+        });
+    }
+    let o = c.output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(6), "{err}");
+    assert!(err.contains("cannot write to standard output"), "{err}");
 }

@@ -190,6 +190,7 @@ fn probes(r: &KeyRange) -> Vec<(Value, bool)> {
         (Value::Float(-1e308), false),
     ];
     out.push((v(r.min), !r.above_min));
+    out.push((Value::String("x".into()), false));
     if r.integer {
         out.push((Value::Float(r.min + 0.5), false));
     }
@@ -203,6 +204,14 @@ fn try_probe(r: &KeyRange, value: Value, in_range: bool) -> Option<String> {
     let text = toml::to_string(&t).unwrap();
     let what = format!("{concrete} = {value}");
     match Config::parse(&text, Path::new("probe.toml")) {
+        Err(e @ ConfigError::Invalid { .. }) if value.is_str() => {
+            // A wrong type is refused at a position, by the deserializer's own path or by
+            // the check that reads the key (a name where a number may also stand).
+            let msg = e.to_string();
+            let first = concrete.split('.').next().unwrap_or_default();
+            let named = e.key().is_some_and(|k| k.starts_with(first)) && e.line().is_some();
+            (!named).then(|| format!("{what}: {msg}"))
+        }
         Err(e @ ConfigError::Invalid { .. }) => {
             let msg = e.to_string();
             if !in_range && e.key() != Some(concrete.as_str()) {

@@ -1052,3 +1052,44 @@ fn a_board_that_turns_slow_mid_run_under_refuse_stops_safely_with_the_figure() {
     let last_t = rows(&tel).last().unwrap()[0];
     assert!((1.5..4.0).contains(&last_t), "stopped at t = {last_t}");
 }
+
+#[test]
+fn a_stall_the_board_caused_is_named_as_the_boards() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let emu = Emulator::start(0.1);
+    let log = scratch("board-stall.jsonl");
+    let text = pd_config_text(&emu.path, ANY_LINK).replace(
+        "lock_memory = true\n",
+        &format!(
+            "lock_memory = true\nstall_after = 0.005\ndeadline_log = \"{}\"\n",
+            log.display()
+        ),
+    );
+    let cfg = Config::parse(&text, Path::new("board-stall.toml")).unwrap();
+    let out = std::thread::scope(|s| {
+        s.spawn(|| {
+            std::thread::sleep(Duration::from_millis(1500));
+            // Past the 20 ms timeout: the tick waits that long on the board.
+            emu.faults.late_once_ms.store(50, Ordering::Relaxed);
+        });
+        run(
+            &cfg,
+            &RunOptions {
+                duration: Some(3.0),
+                ..RunOptions::default()
+            },
+        )
+        .unwrap()
+    });
+    assert_eq!(out.exit_code, ExitCode::Ok, "{:?}", out.reason);
+    let stalls: Vec<serde_json::Value> = std::fs::read_to_string(&log)
+        .unwrap()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter(|r| r["kind"] == "stall")
+        .collect();
+    let by_board = stalls
+        .iter()
+        .find(|r| r["board_s"].as_f64().unwrap_or(0.0) >= 0.5 * r["gap_s"].as_f64().unwrap_or(1.0));
+    assert!(by_board.is_some(), "no stall the board made: {stalls:?}");
+}

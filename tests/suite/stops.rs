@@ -1,5 +1,6 @@
 //! Stopping the daemon the way systemd and users do, and what must never block it: 50
-//! SIGTERMs at random moments (from the first milliseconds on, with stdout and stderr
+//! SIGTERMs at random moments (from the first milliseconds after the program's first
+//! instruction on, with stdout and stderr
 //! piped, closed or at /dev/null) all exit 0 with zero torque last and the telemetry
 //! complete; a 5 s sample period still stops within 200 ms; a starved optimizer trips the
 //! plan-health fallback; the servo thread never waits on a futex; two daemons in one
@@ -86,7 +87,11 @@ fn fifty_sigterms_at_random_moments_all_stop_safely_with_exit_0() {
                 }
             }
         }
-        let child = cmd.spawn().unwrap();
+        let mut child = cmd.spawn().unwrap();
+        // From the program's first instruction (docs/daemon.md: a signal inside exec
+        // itself, before any of the program runs, keeps its default action; a loaded
+        // machine can keep a process there for over 10 ms).
+        common::wait_for_first_instruction(&mut child);
         std::thread::sleep(Duration::from_secs_f64(at));
         kill(&child, libc::SIGTERM);
         let out = child.wait_with_output().unwrap();
@@ -333,21 +338,7 @@ fn sigquit_and_sigusr_stop_safely_like_sigterm() {
 /// A pipe of 4 KiB, already full, whose read end nobody reads: what a daemon's stderr is
 /// when the process that started it stopped reading.
 fn full_pipe() -> (std::os::fd::OwnedFd, std::os::fd::OwnedFd) {
-    use std::os::fd::{AsRawFd, FromRawFd, OwnedFd};
-    let mut fds = [0; 2];
-    // SAFETY: pipe(2) fills two fresh descriptors that we then own; fcntl and write act on
-    // them only.
-    unsafe {
-        assert_eq!(libc::pipe(fds.as_mut_ptr()), 0);
-        let (r, w) = (OwnedFd::from_raw_fd(fds[0]), OwnedFd::from_raw_fd(fds[1]));
-        libc::fcntl(w.as_raw_fd(), libc::F_SETPIPE_SZ, 4096);
-        let flags = libc::fcntl(w.as_raw_fd(), libc::F_GETFL);
-        libc::fcntl(w.as_raw_fd(), libc::F_SETFL, flags | libc::O_NONBLOCK);
-        let junk = [b'x'; 512];
-        while libc::write(w.as_raw_fd(), junk.as_ptr().cast(), junk.len()) > 0 {}
-        libc::fcntl(w.as_raw_fd(), libc::F_SETFL, flags);
-        (r, w)
-    }
+    common::nearly_full_pipe(0)
 }
 
 #[test]

@@ -220,3 +220,51 @@ pub fn simulate(text: &str, duration: f64, seed: u64) -> evompc::sim::Outcome {
         })
         .unwrap()
 }
+
+/// A pipe of one page, all but `room` bytes of it taken by one line of junk, whose read
+/// end the test keeps unread until the daemon exits: a stderr that takes a few lines and
+/// then blocks.
+pub fn nearly_full_pipe(room: usize) -> (std::os::fd::OwnedFd, std::os::fd::OwnedFd) {
+    use std::os::fd::{AsRawFd, FromRawFd, OwnedFd};
+    let mut fds = [0; 2];
+    // SAFETY: pipe(2) fills two fresh descriptors that we then own; fcntl and write act
+    // on them only.
+    unsafe {
+        assert_eq!(libc::pipe(fds.as_mut_ptr()), 0);
+        let (r, w) = (OwnedFd::from_raw_fd(fds[0]), OwnedFd::from_raw_fd(fds[1]));
+        let size = libc::fcntl(w.as_raw_fd(), libc::F_SETPIPE_SZ, 4096);
+        assert!(size >= 4096, "F_SETPIPE_SZ: {size}");
+        let mut junk = vec![b'x'; size as usize - room];
+        *junk.last_mut().unwrap() = b'\n';
+        assert_eq!(
+            libc::write(w.as_raw_fd(), junk.as_ptr().cast(), junk.len()),
+            junk.len() as isize
+        );
+        (r, w)
+    }
+}
+
+/// Whether `pid` has SIGTERM blocked (its first instruction has run: the program blocks
+/// the stop signals before anything else).
+pub fn blocks_sigterm(pid: u32) -> bool {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("SigBlk:"))
+        .and_then(|m| u64::from_str_radix(m.trim(), 16).ok())
+        .is_some_and(|m| m & (1 << (libc::SIGTERM - 1)) != 0)
+}
+
+/// Waits until `child` has run its first instruction (it blocks the stop signals there):
+/// before it, the process is still inside exec and the loader, where a signal still has
+/// its default action and nothing of the program has run.
+pub fn wait_for_first_instruction(child: &mut Child) {
+    let t0 = std::time::Instant::now();
+    while !blocks_sigterm(child.id()) {
+        if t0.elapsed() > std::time::Duration::from_secs(5) {
+            let _ = child.kill();
+            panic!("the stop signals were never blocked");
+        }
+        std::hint::spin_loop();
+    }
+}
