@@ -139,13 +139,7 @@ fn run_counted(
     let shared = StopState::default();
     let heartbeat = AtomicU64::new(0);
     let last_tick = (seconds / cfg.timing().servo_period).round() as u64;
-    // The board's time watched as on a real board (the simulated driver's always fits).
-    let mut watch = evompc::daemon::link_watch::LinkWatch::new(
-        evompc::drivers::SlowLink::SlowDown,
-        cfg.timing().servo_period,
-        u64::from(cfg.timing().servo_per_sample),
-        10,
-    );
+    let mut watch = watch_as_on_a_board(&cfg);
     COUNT.with(|n| n.set(0));
     COUNTING.with(|c| c.set(true));
     let reason = servo::run(
@@ -467,4 +461,14 @@ fn the_exact_gradient_does_not_allocate() {
             "{name}: a gradient was computed"
         );
     }
+}
+
+/// The board's time watched as on a real board (the simulated driver's always fits).
+fn watch_as_on_a_board(cfg: &evompc::config::Config) -> evompc::daemon::link_watch::LinkWatch {
+    evompc::daemon::link_watch::LinkWatch::new(
+        evompc::drivers::SlowLink::SlowDown,
+        cfg.timing().servo_period,
+        u64::from(cfg.timing().servo_per_sample),
+        10,
+    )
 }

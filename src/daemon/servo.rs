@@ -107,27 +107,42 @@ pub fn run(
             control.report_link();
             next_link_report = i + ticks_per_second;
         }
-        let times = control.last_times();
-        match watch.observe(times.read_ns + times.write_ns) {
-            Verdict::Fits => {}
-            Verdict::SlowDown { board_s, stride } => {
-                let period_s = period * stride as f64;
-                control.report(Event::Slowed {
-                    t,
-                    board_s,
-                    period_s,
-                });
-                pending_stride = Some(stride);
-            }
-            Verdict::Stop { board_s } => {
-                let period_s = period * watch.stride() as f64;
-                return control.finish(t, StopReason::SlowLink { board_s, period_s });
-            }
+        if let Some(r) = watch_board(control, watch, t, &mut pending_stride) {
+            return control.finish(t, r);
         }
         if i >= last_tick {
             return control.finish(t, StopReason::Duration);
         }
         i = next_tick(i, watch, &mut pending_stride, ratio).min(last_tick);
+    }
+}
+
+/// The board's time of the tick just run, to the watch: a stride it decides is pending
+/// until the next sample boundary; a stop is the reason to finish with.
+fn watch_board(
+    control: &mut ControlLoop<RingSink>,
+    watch: &mut LinkWatch,
+    t: f64,
+    pending: &mut Option<u64>,
+) -> Option<StopReason> {
+    let times = control.last_times();
+    let period = control.period();
+    match watch.observe(times.read_ns + times.write_ns) {
+        Verdict::Fits => None,
+        Verdict::SlowDown { board_s, stride } => {
+            let period_s = period * stride as f64;
+            control.report(Event::Slowed {
+                t,
+                board_s,
+                period_s,
+            });
+            *pending = Some(stride);
+            None
+        }
+        Verdict::Stop { board_s } => {
+            let period_s = period * watch.stride() as f64;
+            Some(StopReason::SlowLink { board_s, period_s })
+        }
     }
 }
 

@@ -142,6 +142,27 @@ fn rate_limit_ramps_and_off_stops_at_once() {
 }
 
 #[test]
+fn after_skipped_cycles_the_rate_limit_allows_the_time_that_passed() {
+    // 10 N·m/s at 1 ms: 0.01 per tick; a tick after 4 ms (three cycles skipped, or a
+    // stride of four on a slow board) may move 0.04, no more.
+    let mut s = Servo::new(
+        &spec(LawSpec::Direct, None, Some(10.0)),
+        0.001,
+        1,
+        ReferenceMode::Hold,
+    );
+    let mut sp = [0.0; MAX_AXES];
+    sp[0] = 1.0;
+    s.set_setpoint(Setpoint::Values(sp));
+    let m = meas([0.0; 2], [0.0; 2]);
+    assert!((s.tick(&m).command.torque[0] - 0.01).abs() < 1e-12);
+    let after = s.tick_after(&m, 4).command.torque[0];
+    assert!((after - 0.05).abs() < 1e-12, "{after}");
+    let next = s.tick(&m).command.torque[0];
+    assert!((next - 0.06).abs() < 1e-12, "{next}");
+}
+
+#[test]
 fn freeze_stops_an_accelerating_reference() {
     let pd = PdSpec {
         channel: 1,

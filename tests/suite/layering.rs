@@ -91,6 +91,59 @@ fn named(line: &str) -> Vec<&str> {
         .collect()
 }
 
+/// The top-level modules a grouped import names (`use crate::{config::Config, mpc::{a, b}}`,
+/// over as many lines as it takes), each with the line its group opens on.
+fn grouped(code: &[(usize, &str)]) -> Vec<(usize, String)> {
+    let text: String = code.iter().map(|(_, l)| format!("{l}\n")).collect();
+    let line_at = |byte: usize| code[text[..byte].matches('\n').count()].0;
+    let mut out = Vec::new();
+    for (i, m) in text.match_indices("crate::{") {
+        if text[..i].ends_with(|c: char| c.is_alphanumeric() || c == '_' || c == '$') {
+            continue;
+        }
+        let body = &text[i + m.len()..];
+        let (mut depth, mut item_start, mut items) = (0usize, 0usize, Vec::new());
+        for (j, c) in body.char_indices() {
+            match c {
+                '{' => depth += 1,
+                '}' if depth == 0 => {
+                    items.push(&body[item_start..j]);
+                    break;
+                }
+                '}' => depth -= 1,
+                ',' if depth == 0 => {
+                    items.push(&body[item_start..j]);
+                    item_start = j + 1;
+                }
+                _ => {}
+            }
+        }
+        for item in items {
+            let item = item.trim();
+            let end = item
+                .find(|c: char| !(c.is_alphanumeric() || c == '_'))
+                .unwrap_or(item.len());
+            if end > 0 {
+                out.push((line_at(i), item[..end].to_string()));
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn a_grouped_import_names_every_module_in_it() {
+    let code = [
+        (3, "use crate::{config::Config, mpc::{a, b},"),
+        (4, "    telemetry};"),
+        (5, "macro_rules! m { () => { $crate::{no} } }"),
+    ];
+    let found = grouped(&code);
+    let names: Vec<&str> = found.iter().map(|(_, m)| m.as_str()).collect();
+    assert_eq!(names, ["config", "mpc", "telemetry"]);
+    assert!(found.iter().all(|(l, _)| *l == 3), "{found:?}");
+}
+
 #[test]
 fn every_module_uses_only_its_own_layer_or_lower_ones_and_there_is_no_circle() {
     let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
@@ -121,8 +174,14 @@ fn every_module_uses_only_its_own_layer_or_lower_ones_and_there_is_no_circle() {
             continue;
         };
         let text = std::fs::read_to_string(file).expect("a source file");
-        for (n, line) in code_lines(&text) {
-            for target in named(line) {
+        let code = code_lines(&text);
+        let uses = code
+            .iter()
+            .flat_map(|(n, line)| named(line).into_iter().map(|t| (*n, t.to_string())))
+            .chain(grouped(&code));
+        for (n, target) in uses {
+            let target = target.as_str();
+            {
                 if target == module || target == "self" || target == "super" {
                     continue;
                 }

@@ -1030,6 +1030,7 @@ fn a_board_that_turns_slow_mid_run_gets_a_longer_period_from_a_sample_boundary()
     let (out, tel) = turns_slow("slow-down");
     assert_eq!(out.exit_code, ExitCode::Ok, "{:?}", out.reason);
     let link = &out.stats["link"];
+    eprintln!("slow-down: link {link}; servo {}", out.stats["servo"]);
     assert!(link["slowdowns"].as_u64().unwrap() >= 1, "{link}");
     // 2.5 ms fits two thirds of 4 ms, the shortest period that divides T_s = 40 ms.
     let period = link["servo_period_us"].as_f64().unwrap();
@@ -1043,6 +1044,7 @@ fn a_board_that_turns_slow_mid_run_under_refuse_stops_safely_with_the_figure() {
     let (out, tel) = turns_slow("refuse");
     assert_eq!(out.exit_code, ExitCode::Fault, "{:?}", out.reason);
     let reason = out.stats["stop"]["reason"].as_str().unwrap().to_string();
+    eprintln!("refuse: {reason} at t = {}", out.stats["stop"]["t"]);
     assert!(
         reason.contains("the board took") && reason.contains("ms to answer"),
         "{reason}"

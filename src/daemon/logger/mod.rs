@@ -201,16 +201,7 @@ fn handle(cfg: &LoggerConfig, e: Event, stats: &mut Stats, out: &mut LogFiles) {
             t,
             board_s,
             period_s,
-        } => {
-            stats.slowdowns = (stats.slowdowns.0 + 1, Some(period_s));
-            tracing::warn!(
-                "the board took {:.1} ms to answer (mean over the last second), more than the servo period allows: \
-                 from the next sample on T_servo = {:.1} ms, as [driver] slow_link = \"slow-down\" asks",
-                board_s * 1e3,
-                period_s * 1e3
-            );
-            out.record(&json!({"t": t, "kind": "slow_down", "board_s": board_s, "servo_period_s": period_s}));
-        }
+        } => slowed(stats, out, t, board_s, period_s),
         Event::Estimator {
             t,
             fault,
@@ -408,5 +399,19 @@ fn stall(
     tracing::error!("servo stall at t = {t:.3} s: {cause}; {outcome}");
     out.record(
         &json!({"t": t, "kind": "stall", "gap_s": gap_s, "stopped": stopped, "board_s": board_s}),
+    );
+}
+
+/// The servo period lengthened for a slow board: counted, logged with the figure, recorded.
+fn slowed(stats: &mut Stats, out: &mut LogFiles, t: f64, board_s: f64, period_s: f64) {
+    stats.slowdowns = (stats.slowdowns.0 + 1, Some(period_s));
+    tracing::warn!(
+        "the board took {:.1} ms to answer (mean over the last second), more than the servo period allows: \
+         from the next sample on T_servo = {:.1} ms, as [driver] slow_link = \"slow-down\" asks",
+        board_s * 1e3,
+        period_s * 1e3
+    );
+    out.record(
+        &json!({"t": t, "kind": "slow_down", "board_s": board_s, "servo_period_s": period_s}),
     );
 }
