@@ -1,7 +1,10 @@
 //! `[daemon]`: priorities, CPUs, the deadline-miss log, stall bounds, the optimizer's
 //! real-time duty, and the plan-health policy, validated into [`DaemonSpec`].
 
-use super::*;
+use super::{
+    raw, Board, ConfigError, ControllerSpec, DriverSpec, LawSpec, PathBuf, RawConfig, RtPolicy,
+    SafeLaw, ServoSpec, Source, Timing,
+};
 
 /// The real-time daemon's settings.
 #[derive(Debug, Clone, PartialEq)]

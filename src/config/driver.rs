@@ -1,6 +1,9 @@
 //! `[driver]`: the simulated driver or a board, validated into [`DriverSpec`].
 
-use super::*;
+use super::{
+    raw, Board, ConfigError, DriverKind, DriverSpec, Layout, Model, PlantSpec, RawConfig, SimSpec,
+    Source, Spanned,
+};
 
 pub(super) fn driver_spec(
     raw: &RawConfig,

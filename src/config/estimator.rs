@@ -5,7 +5,9 @@
 use std::collections::BTreeMap;
 
 use super::raw::{EstimatorKind, EstimatorModel};
-use super::*;
+use super::{
+    raw, BuiltModel, ConfigError, LawSpec, Layout, PlantSpec, RawConfig, ServoSpec, Source, Spanned,
+};
 use crate::servo::estimator::{EkfSpec, EstimatorSpec};
 
 /// Process noise of a rate or an internal state when the file names none (unit²/s): a

@@ -1,7 +1,9 @@
 //! `[plant]` and `[model]`: a kind from the registry, built from its parameters, and the
 //! model's declarations checked for consistency.
 
-use super::*;
+use super::{
+    BuiltModel, ConfigError, Layout, Model, Params, PlantSpec, RawPlant, Registry, Source,
+};
 
 pub(super) fn plant_spec(
     raw: &RawPlant,

@@ -1,7 +1,10 @@
 //! `[servo]`: the inner law, the velocity source and filters, the limits, validated into
 //! [`ServoSpec`].
 
-use super::*;
+use super::{
+    raw, ConfigError, FilterSpec, LawKind, LawSpec, Layout, Model, Params, PdSpec, RawConfig,
+    ServoSpec, Source, Spanned, VelocitySource, MAX_MAGNITUDE,
+};
 
 pub(super) fn servo_spec(
     raw: &RawConfig,

@@ -1,6 +1,6 @@
 //! `[task]`: what the loop regulates or tracks, validated into [`TaskSpec`].
 
-use super::*;
+use super::{ConfigError, Layout, Model, RawConfig, Source, TaskKind, TaskSpec};
 
 pub(super) fn task_spec(
     raw: &RawConfig,

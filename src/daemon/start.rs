@@ -1,7 +1,10 @@
 //! Start-up before the threads: the driver opened and checked against the servo period,
 //! the loop assembled for the threaded planner, the console opened.
 
-use super::*;
+use super::{
+    app, json, Arc, Assembly, AtomicU64, Clock, Config, DaemonError, DriverError, Duration,
+    OptimizerSettings, Overrides, Planning, RingSink,
+};
 
 /// Says once, before arming, what the board's round trip allows. A servo period it
 /// cannot keep is refused, run anyway, or replaced by the shortest period the link allows

@@ -1,7 +1,12 @@
 //! The daemon's threads started: servo, optimizer and logger, each placed (priority, CPUs)
 //! by itself and reporting what it got.
 
-use super::*;
+use super::{
+    logger, now_ns, rt, servo, supervisor, Arc, Assembly, AtomicBool, AtomicU64, Config,
+    ConsoleFeeds, ControlLoop, DaemonError, DriverError, Duration, LoggerConfig, LoggerFlags,
+    OptimizerExit, OptimizerSide, Reconnector, RingSink, RtPolicy, RunOptions, ServoResult,
+    StopReason, StopState, Threads, Watched,
+};
 
 /// A started daemon: its threads and what the supervisor needs.
 pub(super) struct Running {

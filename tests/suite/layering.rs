@@ -131,6 +131,62 @@ fn grouped(code: &[(usize, &str)]) -> Vec<(usize, String)> {
     out
 }
 
+/// The circles of `graph`, each as `a → b → a`: depth-first search for a back edge.
+fn circles(graph: &BTreeMap<String, BTreeSet<String>>) -> Vec<String> {
+    fn visit(
+        m: &str,
+        graph: &BTreeMap<String, BTreeSet<String>>,
+        path: &mut Vec<String>,
+        done: &mut BTreeSet<String>,
+        circles: &mut Vec<String>,
+    ) {
+        if let Some(at) = path.iter().position(|p| p == m) {
+            let mut c = path[at..].to_vec();
+            c.push(m.to_string());
+            circles.push(c.join(" → "));
+            return;
+        }
+        if !done.insert(m.to_string()) {
+            return;
+        }
+        path.push(m.to_string());
+        for next in graph.get(m).into_iter().flatten() {
+            visit(next, graph, path, done, circles);
+        }
+        path.pop();
+    }
+    let (mut done, mut circles) = (BTreeSet::new(), Vec::new());
+    for m in graph.keys() {
+        visit(m, graph, &mut Vec::new(), &mut done, &mut circles);
+    }
+    circles
+}
+
+#[test]
+fn no_module_imports_with_a_glob_outside_its_tests_and_preludes() {
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
+    let mut files = Vec::new();
+    sources(&src, &mut files);
+    let mut globs = Vec::new();
+    for file in files.iter().filter(|f| !f.ends_with("tests.rs")) {
+        let text = std::fs::read_to_string(file).expect("a source file");
+        for (n, line) in code_lines(&text) {
+            let l = line.trim();
+            let an_import = ["use ", "pub use ", "pub(crate) use "]
+                .iter()
+                .any(|p| l.starts_with(p));
+            if an_import && l.ends_with("::*;") && !l.ends_with("prelude::*;") {
+                globs.push(format!("{}:{n}: {l}", file.display()));
+            }
+        }
+    }
+    assert!(
+        globs.is_empty(),
+        "glob imports name nothing a reader can follow:\n{}",
+        globs.join("\n")
+    );
+}
+
 #[test]
 fn a_grouped_import_names_every_module_in_it() {
     let code = [
@@ -205,33 +261,7 @@ fn every_module_uses_only_its_own_layer_or_lower_ones_and_there_is_no_circle() {
             }
         }
     }
-    // A circle inside one layer: depth-first search for a back edge.
-    fn visit(
-        m: &str,
-        graph: &BTreeMap<String, BTreeSet<String>>,
-        path: &mut Vec<String>,
-        done: &mut BTreeSet<String>,
-        circles: &mut Vec<String>,
-    ) {
-        if let Some(at) = path.iter().position(|p| p == m) {
-            let mut c = path[at..].to_vec();
-            c.push(m.to_string());
-            circles.push(c.join(" → "));
-            return;
-        }
-        if !done.insert(m.to_string()) {
-            return;
-        }
-        path.push(m.to_string());
-        for next in graph.get(m).into_iter().flatten() {
-            visit(next, graph, path, done, circles);
-        }
-        path.pop();
-    }
-    let (mut done, mut circles) = (BTreeSet::new(), Vec::new());
-    for m in graph.keys() {
-        visit(m, &graph, &mut Vec::new(), &mut done, &mut circles);
-    }
+    let circles = circles(&graph);
     wrong.extend(circles.into_iter().map(|c| format!("circle: {c}")));
     assert!(
         wrong.is_empty(),

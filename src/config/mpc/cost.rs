@@ -1,6 +1,9 @@
 //! `[[mpc.track]]`, `[[mpc.increment]]` and `[[mpc.penalty]]`, validated into the cost.
 
-use super::*;
+use super::{
+    ConfigError, Cost, Ctx, IncrementTerm, Norm, NormKind, Output, PenaltyTerm, RawReference,
+    Reference, TrackTerm,
+};
 
 pub(super) fn norm(n: NormKind) -> Norm {
     match n {

@@ -1,7 +1,11 @@
 //! `[mpc] optimizer` and its tables (`[mpc.ea]`, `[mpc.grad]`, `[mpc.memetic]`,
 //! `[mpc.mppi]`, `[mpc.cem]`), validated into an `OptimizerSpec`.
 
-use super::*;
+use super::{
+    ConfigError, Ctx, Derivatives, DerivativesKind, EaSettings, GradSettings, MemeticSettings,
+    OptimizerKind, OptimizerSpec, RandomRegion, RandomRegionKind, SamplingKind, SamplingSettings,
+    MAX_REFINED,
+};
 
 /// The optimizer and its settings.
 pub(super) fn optimizer(c: &Ctx<'_>) -> Result<OptimizerSpec, ConfigError> {

@@ -3,7 +3,7 @@
 use serde::Deserialize;
 use toml::Spanned;
 
-use super::*;
+use super::{ExhaustedAction, NonNegative, Positive, RtPolicy, SafeLaw};
 
 /// A SCHED_FIFO priority, 0..=99 (0: normal scheduling).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]

@@ -3,7 +3,7 @@
 use serde::Deserialize;
 use toml::Spanned;
 
-use super::*;
+use super::{Finite, NonNegative, Positive};
 
 /// Which driver.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]

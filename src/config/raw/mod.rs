@@ -145,9 +145,11 @@ mod daemon;
 mod driver;
 mod mpc;
 
-pub use daemon::*;
-pub use driver::*;
-pub use mpc::*;
+pub use daemon::RawDaemon;
+pub use driver::{DriverKind, Fallback, OnFault, RawChannel, RawDriver, RawOdrive, SlowLink};
+pub use mpc::{
+    DerivativesKind, NormKind, OptimizerKind, RandomRegionKind, RawInputRef, RawMpc, RawReference,
+};
 
 /// The whole file.
 #[derive(Debug, Deserialize)]

@@ -6,7 +6,10 @@ use std::collections::BTreeMap;
 use serde::Deserialize;
 use toml::Spanned;
 
-use super::*;
+use super::{
+    FeedbackKind, Finite, HorizonKind, NonNegative, Positive, Probability, RealignSource,
+    SetpointKind,
+};
 
 /// Which optimizer runs in the MPC.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]

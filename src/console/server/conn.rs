@@ -1,7 +1,11 @@
 //! One client connection: the listener and stream kinds, the request read within its
 //! caps (head, body, time), and the response written without blocking.
 
-use super::*;
+use super::routes::answer;
+use super::{
+    Arc, AsRawFd, Context, ErrorKind, Instant, RawFd, Read, Receiver, TcpListener, UnixListener,
+    Write, MAX_BODY, MAX_HEAD,
+};
 
 pub(super) enum Listener {
     Tcp(TcpListener),

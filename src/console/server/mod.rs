@@ -32,8 +32,7 @@ mod conn;
 mod limit;
 mod routes;
 
-use conn::*;
-use routes::*;
+use conn::{discard, read_request, Conn, Listener, Phase};
 
 /// How long a stream gathers messages before it writes them (the page redraws at about
 /// this rate): 20 writes a second per client keep the kernel's share small beside the

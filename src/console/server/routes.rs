@@ -1,7 +1,8 @@
 //! What each request gets: the page and its assets, `/stats`, `/schema`, `/config`,
 //! `POST /tune` and the event stream.
 
-use super::*;
+use super::conn::{Conn, Phase};
+use super::{json, limit, parse_pairs, Context, TrySendError, PAGE, UPLOT_CSS, UPLOT_JS};
 
 pub(super) fn answer(
     c: &mut Conn,

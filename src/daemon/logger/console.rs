@@ -1,7 +1,7 @@
 //! What the logger hands the console's hub: rows as they come, the statistics and timing
 //! windows at their own rates, never waiting.
 
-use super::*;
+use super::{json, us, Duration, Instant, LogFiles, LoggerConfig, Stats};
 
 /// What the console's timing plot shows: the worst wake latency and tick of each window.
 #[derive(Default)]

@@ -1,7 +1,7 @@
 //! The logger's files: telemetry CSV and deadline-miss log, each failing on its own (the
 //! failure kept for the statistics, the run stopped safely) and reopened on SIGHUP.
 
-use super::*;
+use super::{Arc, CsvSink, OutputError, RecordFile, Schema, StopState, Throttle, Value};
 
 /// The logger's files, opened by [`crate::outputs::preflight`], and its warning throttle.
 ///

@@ -1,7 +1,7 @@
 //! The run's statistics as the logger keeps them: timing histograms, counters per kind,
 //! the stop record, the periodic summary line and the stats JSON.
 
-use super::*;
+use super::{json, Histogram, LinkCounters, StopReason, TickTimes, Value};
 
 pub(super) fn hist() -> Histogram<u64> {
     // 1 ns .. 100 s at 3 significant digits.

@@ -1,6 +1,10 @@
 //! `free-pd`: Table 9 rows Free and PD, the full beam free and under the inner PD; Fig. 19.
 
-use super::*;
+use super::{
+    cell, cols, duration_or, mean, mean_errors, over, runs_or, text_label, Cell, Edit, Field,
+    Figure, Panel, Plan, PlanSettings, Results, RunRecord, Series, Stroke, TableSpec, TraceJob,
+    BEAM_FREE, BEAM_PD, NCM,
+};
 
 pub(super) fn free_pd(p: PlanSettings) -> Plan {
     let mut cells = Vec::new();

@@ -9,7 +9,10 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::*;
+use super::{
+    cols, int_label, mean, mean_errors, std, Cell, Config, Field, Figure, Panel, Plan,
+    PlanSettings, Results, RunRecord, Series, Stroke, Table, TableSpec, Value,
+};
 use crate::config::plants::Registry;
 use crate::experiment::ExperimentError;
 

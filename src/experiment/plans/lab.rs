@@ -1,6 +1,10 @@
 //! `lab`: the laboratory plant with bounded and free inputs (Tables 7-8) and its figures.
 
-use super::*;
+use super::{
+    cell, cols, duration_or, int_label, mean, mean_errors, over, realigned_prediction, runs_or,
+    std, text_label, trace_config, Cell, Edit, Field, Figure, Panel, Plan, PlanSettings, Results,
+    RunRecord, Series, Stroke, TableSpec, Trace, TraceJob, BEAM_LAB,
+};
 
 pub(super) const LAB_HS: [u32; 4] = [2, 4, 8, 16];
 

@@ -1,7 +1,11 @@
 //! `mbpc-grid`: the model-based controller over the K × H grid (Tables 4-5), cases A and
 //! B, and its figures.
 
-use super::*;
+use super::{
+    cell, cols, duration_or, int_label, mean, mean_errors, over, runs_or, std, text_label, Cell,
+    Config, Edit, Field, Figure, Panel, Plan, PlanSettings, Results, RunRecord, Series, Stroke,
+    TableSpec, Trace, TraceJob, BEAM_MBPC,
+};
 
 pub(super) const KS: [u32; 6] = [1, 2, 4, 8, 16, 32];
 

@@ -1,6 +1,10 @@
 //! `robot`: the two-link arm tracking the rectangle, Exp 1-3 (Table 12) and its figures.
 
-use super::*;
+use super::{
+    cell, cols, duration_or, int_label, mean, mean_errors, over, runs_or, Cell, Edit, Field,
+    Figure, Panel, Plan, PlanSettings, Results, RunRecord, Series, Stroke, TableSpec, Trace,
+    TraceJob, Value, ROBOT,
+};
 
 pub(super) fn robot_cfg(exp: u32) -> Edit {
     let e = Edit::of(ROBOT);

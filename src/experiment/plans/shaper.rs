@@ -1,7 +1,11 @@
 //! `shaper-beam`: the predictive reference shaper over the inner PD (Table 9) and its
 //! figures.
 
-use super::*;
+use super::{
+    cell, cols, duration_or, int_label, mean, mean_errors, over, runs_or, std, Cell, Edit, Field,
+    Figure, Panel, Plan, PlanSettings, Results, RunRecord, Series, Stroke, TableSpec, Trace,
+    TraceJob, BEAM_PD, BEAM_SHAPER, HS, NCM,
+};
 
 pub(super) fn shaper_cfg(h: u32) -> Edit {
     Edit::of(BEAM_SHAPER).set("mpc.interval", i64::from(h))

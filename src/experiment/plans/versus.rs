@@ -1,7 +1,11 @@
 //! `ea-vs-grad-beam` and `ea-vs-grad-robot`: the EA against the gradient baseline at
 //! equal cycles and at equal rollout budgets (Tables 6 and 13).
 
-use super::*;
+use super::{
+    cell, cols, duration_or, int_label, mbpc, mean, mean_errors, over, robot_cfg, runs_or, std,
+    text_label, Cell, Edit, Field, Figure, Panel, Plan, PlanSettings, Results, RunRecord, Series,
+    Stroke, TableSpec,
+};
 
 pub(super) const CYCLES: [u32; 6] = [1, 2, 4, 8, 16, 32];
 

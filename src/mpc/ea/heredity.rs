@@ -1,7 +1,7 @@
 //! Receding-horizon heredity: the best S' shifted by H genes as hot starts, the committed
 //! genes pinned, and migrants adopted from other islands.
 
-use super::*;
+use super::{Ea, Problem, Start};
 
 impl Ea {
     /// Prepares the population of a new computation interval: the best S' of the last

@@ -2,7 +2,7 @@
 //! crossover, mutation in ±α(k)·Δx, the adaptation of α, evaluation (in batches where the
 //! problem has lanes) and the steady-state merge.
 
-use super::*;
+use super::{Adaptation, Ea, Evaluation, Limits, Problem, RandomRegion, RngExt, Start, LANES};
 
 impl Ea {
     pub(super) fn random_gene(&mut self, block: usize) -> i32 {

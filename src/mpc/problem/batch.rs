@@ -1,7 +1,9 @@
 //! Four candidates at once, one per lane, with the vectorised sin/cos: every built-in
 //! model, one or two inputs, tracked states or derived outputs.
 
-use super::*;
+use super::{
+    decode_increments, Evaluation, Output, Problem, Start, LANES, MAX_LANE_INPUTS, MAX_LANE_OUTPUTS,
+};
 
 impl Problem {
     /// Evaluates `count` (1..=[`LANES`]) consecutive chromosomes of `genes` at once, one

@@ -2,7 +2,7 @@
 //! pass through the cost terms, the RK4 stages, the predicted inner loop and the
 //! accumulation of the increments.
 
-use super::*;
+use super::{norm_slope, Adjoint, Evaluation, Output, Piece, Problem, Start, TrackTerm};
 
 impl Problem {
     /// J of the increments `du_all` (block after block) from `start`, and its gradient

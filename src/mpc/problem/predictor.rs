@@ -1,7 +1,10 @@
 //! The prediction model as the rollout steps it: fixed RK4 sub-steps per sample, on
 //! lanes where the model has them, closed by the predicted inner PD when asked.
 
-use super::*;
+use super::{
+    rk4_step_fixed, rk4_step_lanes, saturate, Builtin, LaneModel, Lanes, Model, PdSpec, Rk4, LANES,
+    MAX_LANE_INPUTS,
+};
 
 /// The inner loop inside the prediction (reference shaper): the PD laws on the model's
 /// own states, sampled at T_s and held, then amplitude and rate saturation.
