@@ -94,8 +94,8 @@ pub(super) fn check(cfg: &Config, src: &Source<'_>) -> Result<(), ConfigError> {
         ControllerSpec::Mpc(m) => check_mpc(m, cfg, src)?,
     }
     check_task(cfg, src)?;
-    check_durations(cfg, src)?;
-    check_daemon(cfg, src)?;
+    // The durations', the daemon's and the simulated driver's own ranges are
+    // `ranges::RANGES`'; what is left here relates them to the periods.
     check_sim_driver(cfg, src)
 }
 
@@ -502,57 +502,6 @@ fn check_mpc_search(m: &MpcSpec, ts: f64, src: &Source<'_>) -> Result<(), Config
     Ok(())
 }
 
-fn check_durations(cfg: &Config, src: &Source<'_>) -> Result<(), ConfigError> {
-    if let Some(d) = cfg.duration.filter(|&d| d > MAX_SIM_DURATION) {
-        return Err(src.key(
-            "run.duration",
-            format!("must be at most {MAX_SIM_DURATION} s of simulated time, got {d} s"),
-        ));
-    }
-    if let Some(d) = cfg.daemon_duration.filter(|&d| d > MAX_RUN_DURATION) {
-        return Err(src.key(
-            "daemon.duration",
-            format!(
-                "must be at most {MAX_RUN_DURATION:e} s (omit it to run until a signal), got {d} s"
-            ),
-        ));
-    }
-    Ok(())
-}
-
-fn check_daemon(cfg: &Config, src: &Source<'_>) -> Result<(), ConfigError> {
-    let d = &cfg.daemon;
-    let (lo, hi) = SUMMARY_INTERVAL;
-    if !(lo..=hi).contains(&d.summary_interval) {
-        return Err(src.key(
-            "daemon.summary_interval",
-            format!("must be in [{lo}, {hi}] s, got {} s", d.summary_interval),
-        ));
-    }
-    if d.max_generations == Some(0) {
-        return Err(src.key(
-            "daemon.max_generations",
-            "must be at least 1 (omit it to search until the deadline)",
-        ));
-    }
-    for (key, v) in [
-        ("daemon.optimizer_delay", d.optimizer_delay),
-        ("daemon.optimizer_delay_after", d.optimizer_delay_after),
-        (
-            "daemon.fail_optimizer_after",
-            d.fail_optimizer_after.unwrap_or(0.0),
-        ),
-    ] {
-        if v > MAX_SIM_DURATION {
-            return Err(src.key(
-                key,
-                format!("must be at most {MAX_SIM_DURATION} s, got {v} s"),
-            ));
-        }
-    }
-    Ok(())
-}
-
 fn check_sim_driver(cfg: &Config, src: &Source<'_>) -> Result<(), ConfigError> {
     let r = &cfg.driver.sim.realism;
     let t = cfg.timing.servo_period;
@@ -564,13 +513,6 @@ fn check_sim_driver(cfg: &Config, src: &Source<'_>) -> Result<(), ConfigError> {
                 r.latency
             ),
         ));
-    }
-    magnitude(src, "driver.sim.noise", r.noise)?;
-    if r.counts_per_turn == Some(0) {
-        return Err(src.key("driver.sim.counts_per_turn", "must be at least 1"));
-    }
-    if let Some(tau) = r.board_velocity_tau {
-        magnitude(src, "driver.sim.board_velocity_tau", tau)?;
     }
     Ok(())
 }

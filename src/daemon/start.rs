@@ -192,38 +192,7 @@ pub(super) fn open_console(
             ack: ack_tx,
         })
     });
-    let plant = cfg.plant.build();
-    let (tracked, unit) = match cfg.task {
-        crate::task::TaskSpec::Regulate { channel, .. } => (
-            vec![plant.state_names()[channel].to_string()],
-            plant
-                .state_units()
-                .get(channel)
-                .copied()
-                .unwrap_or("")
-                .to_string(),
-        ),
-        crate::task::TaskSpec::Rectangle => (vec!["x".into(), "y".into()], "m".into()),
-    };
-    // A run's identity: a page that reconnects to another run starts afresh.
-    let run_id = format!(
-        "{}-{}",
-        std::process::id(),
-        std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| d.as_nanos())
-    );
-    let about = json!({
-        "run": run_id,
-        "config": cfg.path.display().to_string(),
-        "plant": plant.name(),
-        "tracked": tracked,
-        "tracked_unit": unit,
-        "inputs": plant.input_names(),
-        "input_unit": plant.input_units().first().copied().unwrap_or(""),
-        // Each telemetry column's unit, in column order (the CSV's units sidecar).
-        "units": a.schema.units(),
-    });
+    let about = about_the_run(cfg, &a.schema);
     let read_only = token.is_none() || !tunes;
     let server = server::start(
         spec,
@@ -248,4 +217,42 @@ pub(super) fn open_console(
         retuned: ack_rx,
         _server: server,
     }))
+}
+
+/// The static facts an open page shows: the run's identity (a page that reconnects to
+/// another run starts afresh), the configuration, the plant, what is tracked and every
+/// column's unit.
+fn about_the_run(cfg: &Config, schema: &crate::telemetry::Schema) -> serde_json::Value {
+    let plant = cfg.plant.build();
+    let (tracked, unit) = match cfg.task {
+        crate::task::TaskSpec::Regulate { channel, .. } => (
+            vec![plant.state_names()[channel].to_string()],
+            plant
+                .state_units()
+                .get(channel)
+                .copied()
+                .unwrap_or("")
+                .to_string(),
+        ),
+        crate::task::TaskSpec::Rectangle => (vec!["x".into(), "y".into()], "m".into()),
+    };
+    // A run's identity: a page that reconnects to another run starts afresh.
+    let run_id = format!(
+        "{}-{}",
+        std::process::id(),
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos())
+    );
+    json!({
+        "run": run_id,
+        "config": cfg.path.display().to_string(),
+        "plant": plant.name(),
+        "tracked": tracked,
+        "tracked_unit": unit,
+        "inputs": plant.input_names(),
+        "input_unit": plant.input_units().first().copied().unwrap_or(""),
+        // Each telemetry column's unit, in column order (the CSV's units sidecar).
+        "units": schema.units(),
+    })
 }
