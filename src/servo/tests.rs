@@ -121,8 +121,8 @@ fn pd_law_and_saturation() {
     assert_eq!(s.tick(&meas([0.0; 2], [0.0; 2])).command.torque[0], -0.2);
 }
 
-#[test]
-fn rate_limit_ramps_and_off_stops_at_once() {
+/// A servo at 1 ms whose command, limited to 10 per second, ramps towards 1.
+fn ramping() -> (Servo, Measurement) {
     let mut s = Servo::new(
         &spec(LawSpec::Direct, None, Some(10.0)),
         0.001,
@@ -132,7 +132,12 @@ fn rate_limit_ramps_and_off_stops_at_once() {
     let mut sp = [0.0; MAX_AXES];
     sp[0] = 1.0;
     s.set_setpoint(Setpoint::Values(sp));
-    let m = meas([0.0; 2], [0.0; 2]);
+    (s, meas([0.0; 2], [0.0; 2]))
+}
+
+#[test]
+fn rate_limit_ramps_and_off_stops_at_once() {
+    let (mut s, m) = ramping();
     let u: Vec<f64> = (0..5).map(|_| s.tick(&m).command.torque[0]).collect();
     for (k, v) in u.iter().enumerate() {
         assert!((v - 0.01 * (k + 1) as f64).abs() < 1e-12, "{u:?}");
@@ -145,16 +150,7 @@ fn rate_limit_ramps_and_off_stops_at_once() {
 fn after_skipped_cycles_the_rate_limit_allows_the_time_that_passed() {
     // 10 N·m/s at 1 ms: 0.01 per tick; a tick after 4 ms (three cycles skipped, or a
     // stride of four on a slow board) may move 0.04, no more.
-    let mut s = Servo::new(
-        &spec(LawSpec::Direct, None, Some(10.0)),
-        0.001,
-        1,
-        ReferenceMode::Hold,
-    );
-    let mut sp = [0.0; MAX_AXES];
-    sp[0] = 1.0;
-    s.set_setpoint(Setpoint::Values(sp));
-    let m = meas([0.0; 2], [0.0; 2]);
+    let (mut s, m) = ramping();
     assert!((s.tick(&m).command.torque[0] - 0.01).abs() < 1e-12);
     let after = s.tick_after(&m, 4).command.torque[0];
     assert!((after - 0.05).abs() < 1e-12, "{after}");

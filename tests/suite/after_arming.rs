@@ -215,11 +215,7 @@ fn a_restart_onto_an_output_that_cannot_take_a_row_fails_before_arming() {
 
 #[test]
 fn every_log_line_a_full_stderr_did_not_take_is_counted() {
-    let (cfg, _log) = beam_config("lost-lines", "");
-    let text = std::fs::read_to_string(&cfg)
-        .unwrap()
-        .replace("summary_interval = 10.0", "summary_interval = 1.0");
-    std::fs::write(&cfg, text).unwrap();
+    let cfg = crate::common::beam_config_summarising("lost-lines");
     let st = scratch("lost-lines.json");
     let (read_end, write_end) = nearly_full_pipe(300);
     let mut child = evompc_run(&cfg, "3")

@@ -854,20 +854,8 @@ fn one_reply_50ms_late_is_survived_and_never_answers_another_query() {
     let tel = scratch("late-once.csv");
     // A reply 50 ms late, inside the 120 ms the link may be silent here (see DRIVER).
     let cfg = pd_config_with(&emu.path, ANY_LINK);
-    let out = std::thread::scope(|s| {
-        s.spawn(|| {
-            std::thread::sleep(Duration::from_millis(1500));
-            emu.faults.late_once_ms.store(50, Ordering::Relaxed);
-        });
-        run(
-            &cfg,
-            &RunOptions {
-                duration: Some(4.0),
-                telemetry: Some(tel.clone()),
-                ..RunOptions::default()
-            },
-        )
-        .unwrap()
+    let out = run_switching(&cfg, 4.0, Some(&tel), || {
+        emu.faults.late_once_ms.store(50, Ordering::Relaxed)
     });
     assert_eq!(out.exit_code, ExitCode::Ok, "{:?}", out.reason);
     let r = rows(&tel);
@@ -1006,22 +994,35 @@ fn turns_slow(policy: &str) -> (evompc::daemon::RunOutcome, PathBuf) {
         );
     let cfg = Config::parse(&text, Path::new("turns-slow.toml")).unwrap();
     let tel = scratch(&format!("turns-slow-{policy}.csv"));
-    let out = std::thread::scope(|s| {
+    let out = run_switching(&cfg, 6.0, Some(&tel), || {
+        emu.faults.reply_delay_us.store(2500, Ordering::Relaxed)
+    });
+    (out, tel)
+}
+
+/// `cfg` run for `seconds` (telemetry to `tel`), with `switch` thrown 1.5 s in: a fault
+/// that arrives while the rig runs.
+fn run_switching(
+    cfg: &Config,
+    seconds: f64,
+    tel: Option<&Path>,
+    switch: impl FnOnce() + Send,
+) -> evompc::daemon::RunOutcome {
+    std::thread::scope(|s| {
         s.spawn(|| {
             std::thread::sleep(Duration::from_millis(1500));
-            emu.faults.reply_delay_us.store(2500, Ordering::Relaxed);
+            switch();
         });
         run(
-            &cfg,
+            cfg,
             &RunOptions {
-                duration: Some(6.0),
-                telemetry: Some(tel.clone()),
+                duration: Some(seconds),
+                telemetry: tel.map(Path::to_path_buf),
                 ..RunOptions::default()
             },
         )
         .unwrap()
-    });
-    (out, tel)
+    })
 }
 
 #[test]
@@ -1068,20 +1069,9 @@ fn a_stall_the_board_caused_is_named_as_the_boards() {
         ),
     );
     let cfg = Config::parse(&text, Path::new("board-stall.toml")).unwrap();
-    let out = std::thread::scope(|s| {
-        s.spawn(|| {
-            std::thread::sleep(Duration::from_millis(1500));
-            // Past the 20 ms timeout: the tick waits that long on the board.
-            emu.faults.late_once_ms.store(50, Ordering::Relaxed);
-        });
-        run(
-            &cfg,
-            &RunOptions {
-                duration: Some(3.0),
-                ..RunOptions::default()
-            },
-        )
-        .unwrap()
+    // Past the 20 ms timeout: the tick waits that long on the board.
+    let out = run_switching(&cfg, 3.0, None, || {
+        emu.faults.late_once_ms.store(50, Ordering::Relaxed)
     });
     assert_eq!(out.exit_code, ExitCode::Ok, "{:?}", out.reason);
     let stalls: Vec<serde_json::Value> = std::fs::read_to_string(&log)

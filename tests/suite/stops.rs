@@ -344,11 +344,7 @@ fn full_pipe() -> (std::os::fd::OwnedFd, std::os::fd::OwnedFd) {
 #[test]
 fn a_daemon_whose_stderr_is_a_full_pipe_still_stops_within_200_ms() {
     // A summary line every second and the start-up lines: every write would block.
-    let (cfg, _log) = beam_config("fullpipe", "");
-    let text = std::fs::read_to_string(&cfg)
-        .unwrap()
-        .replace("summary_interval = 10.0", "summary_interval = 1.0");
-    std::fs::write(&cfg, text).unwrap();
+    let cfg = common::beam_config_summarising("fullpipe");
     // The same 2 s run with stderr at /dev/null, from spawn to exit: what a duration stop
     // takes with nothing in its way.
     let spawned = Instant::now();

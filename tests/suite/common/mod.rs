@@ -38,6 +38,16 @@ pub fn beam_config(name: &str, daemon_extra: &str) -> (PathBuf, PathBuf) {
     (path, log)
 }
 
+/// [`beam_config`] with a summary line in the log every second.
+pub fn beam_config_summarising(name: &str) -> PathBuf {
+    let (cfg, _log) = beam_config(name, "");
+    let text = std::fs::read_to_string(&cfg)
+        .unwrap()
+        .replace("summary_interval = 10.0", "summary_interval = 1.0");
+    std::fs::write(&cfg, text).unwrap();
+    cfg
+}
+
 /// The text of a shipped configuration, `config/NAME`.
 pub fn shipped(name: &str) -> String {
     std::fs::read_to_string(
