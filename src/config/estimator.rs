@@ -6,7 +6,8 @@ use std::collections::BTreeMap;
 
 use super::raw::{EstimatorKind, EstimatorModel};
 use super::{
-    raw, BuiltModel, ConfigError, LawSpec, Layout, PlantSpec, RawConfig, ServoSpec, Source, Spanned,
+    raw, BuiltModel, ConfigError, LawSpec, Layout, Model, PlantSpec, RawConfig, ServoSpec, Source,
+    Spanned,
 };
 use crate::servo::estimator::{EkfSpec, EstimatorSpec};
 
@@ -39,26 +40,75 @@ pub(super) fn estimator_spec(
     };
     let e = table.get_ref();
     if e.kind == EstimatorKind::Filters {
-        let ekf_only = [
-            ("model", e.model.is_some()),
-            ("substep", e.substep.is_some()),
-            ("process_noise", e.process_noise.is_some()),
-            ("measurement_noise", e.measurement_noise.is_some()),
-            ("initial_variance", e.initial_variance.is_some()),
-            ("gate", e.gate.is_some()),
-            ("gate_ticks", e.gate_ticks.is_some()),
-            ("max_variance", e.max_variance.is_some()),
-            ("holdoff", e.holdoff.is_some()),
-        ];
-        if let Some((key, _)) = ekf_only.iter().find(|(_, given)| *given) {
-            return Err(src.at(
-                table,
-                &format!("estimator.{key}"),
-                "is a setting of the extended Kalman filter; it needs kind = \"ekf\"",
-            ));
-        }
-        return Ok(EstimatorSpec::Filters);
+        return ekf_keys_refused(table, src).map(|()| EstimatorSpec::Filters);
     }
+    let (spec, m, layout) = ekf_model(table, src, plant, model, servo)?;
+    let Noises {
+        process_noise,
+        measurement_noise,
+        initial_variance,
+    } = noises(e, src, m.as_ref(), &layout)?;
+    let substep = substep(e, src, spec.substep, servo_period)?;
+    let holdoff = e
+        .holdoff
+        .as_ref()
+        .map_or(HOLDOFF_DEFAULT, |h| h.get_ref().0);
+    Ok(EstimatorSpec::Ekf(EkfSpec {
+        model: BuiltModel(m),
+        substep,
+        process_noise,
+        measurement_noise,
+        initial_variance,
+        gate: e.gate.as_ref().map_or(GATE_DEFAULT, |g| g.get_ref().0),
+        gate_ticks: e
+            .gate_ticks
+            .as_ref()
+            .map_or(GATE_TICKS_DEFAULT, |g| *g.get_ref()),
+        max_variance: e
+            .max_variance
+            .as_ref()
+            .map_or(MAX_VARIANCE_DEFAULT, |g| g.get_ref().0),
+        holdoff_ticks: (holdoff / servo_period).round().min(f64::from(u32::MAX)) as u32,
+    }))
+}
+
+/// `kind = "filters"` with a setting only the extended Kalman filter reads: refused.
+fn ekf_keys_refused(
+    table: &Spanned<raw::RawEstimator>,
+    src: &Source<'_>,
+) -> Result<(), ConfigError> {
+    let e = table.get_ref();
+    let ekf_only = [
+        ("model", e.model.is_some()),
+        ("substep", e.substep.is_some()),
+        ("process_noise", e.process_noise.is_some()),
+        ("measurement_noise", e.measurement_noise.is_some()),
+        ("initial_variance", e.initial_variance.is_some()),
+        ("gate", e.gate.is_some()),
+        ("gate_ticks", e.gate_ticks.is_some()),
+        ("max_variance", e.max_variance.is_some()),
+        ("holdoff", e.holdoff.is_some()),
+    ];
+    match ekf_only.iter().find(|(_, given)| *given) {
+        Some((key, _)) => Err(src.at(
+            table,
+            &format!("estimator.{key}"),
+            "is a setting of the extended Kalman filter; it needs kind = \"ekf\"",
+        )),
+        None => Ok(()),
+    }
+}
+
+/// The model the EKF runs (`[estimator] model`), built, with its layout: it must measure
+/// what the rig measures and take the rig's commands.
+fn ekf_model<'a>(
+    table: &Spanned<raw::RawEstimator>,
+    src: &Source<'_>,
+    plant: &'a PlantSpec,
+    model: Option<&'a PlantSpec>,
+    servo: &ServoSpec,
+) -> Result<(&'a PlantSpec, Box<dyn Model>, Layout), ConfigError> {
+    let e = table.get_ref();
     let which = e.model.as_ref().map(|m| *m.get_ref()).unwrap_or_default();
     let spec = match which {
         EstimatorModel::Plant => plant,
@@ -95,33 +145,28 @@ pub(super) fn estimator_spec(
             ),
         ));
     }
+    Ok((spec, m, layout))
+}
+
+/// Process noise per state, measurement noise per measured state, initial variance per
+/// state: each the file's where it names the state, else its default.
+struct Noises {
+    process_noise: Vec<f64>,
+    measurement_noise: Vec<f64>,
+    initial_variance: Vec<f64>,
+}
+
+fn noises(
+    e: &raw::RawEstimator,
+    src: &Source<'_>,
+    m: &dyn Model,
+    layout: &Layout,
+) -> Result<Noises, ConfigError> {
     let names = m.state_names();
     let measured_names: Vec<&str> = layout.measured().iter().map(|&s| names[s]).collect();
-    let per_state = |map: &Option<Spanned<BTreeMap<String, f64>>>,
-                     key: &str,
-                     allowed: &[&str],
-                     default: &dyn Fn(usize) -> f64|
-     -> Result<Vec<f64>, ConfigError> {
-        let mut out: Vec<f64> = (0..allowed.len()).map(default).collect();
-        if let Some(map) = map {
-            for (name, v) in map.get_ref() {
-                let i = allowed.iter().position(|n| n == name).ok_or_else(|| {
-                    src.at(
-                        map,
-                        &format!("estimator.{key}.{name}"),
-                        format!(
-                            "unknown state of {}; use one of {}",
-                            m.name(),
-                            allowed.join(", ")
-                        ),
-                    )
-                })?;
-                out[i] = *v;
-            }
-        }
-        Ok(out)
-    };
     let process_noise = per_state(
+        src,
+        m,
         &plain(&e.process_noise, |v| v.0),
         "process_noise",
         names,
@@ -133,39 +178,56 @@ pub(super) fn estimator_spec(
         },
     )?;
     let measurement_noise = per_state(
+        src,
+        m,
         &plain(&e.measurement_noise, |v| v.0),
         "measurement_noise",
         &measured_names,
         &|_| MEASUREMENT_NOISE_DEFAULT,
     )?;
     let initial_variance = per_state(
+        src,
+        m,
         &plain(&e.initial_variance, |v| v.0),
         "initial_variance",
         names,
         &|i| layout.channel_of(i).map_or(1.0, |c| measurement_noise[c]),
     )?;
-    let substep = substep(e, src, spec.substep, servo_period)?;
-    let holdoff = e
-        .holdoff
-        .as_ref()
-        .map_or(HOLDOFF_DEFAULT, |h| h.get_ref().0);
-    Ok(EstimatorSpec::Ekf(EkfSpec {
-        model: BuiltModel(m),
-        substep,
+    Ok(Noises {
         process_noise,
         measurement_noise,
         initial_variance,
-        gate: e.gate.as_ref().map_or(GATE_DEFAULT, |g| g.get_ref().0),
-        gate_ticks: e
-            .gate_ticks
-            .as_ref()
-            .map_or(GATE_TICKS_DEFAULT, |g| *g.get_ref()),
-        max_variance: e
-            .max_variance
-            .as_ref()
-            .map_or(MAX_VARIANCE_DEFAULT, |g| g.get_ref().0),
-        holdoff_ticks: (holdoff / servo_period).round().min(f64::from(u32::MAX)) as u32,
-    }))
+    })
+}
+
+/// A value per name of `allowed`: the table's where it names one, `default(i)` else; a
+/// name that is not one of them is refused at its key.
+fn per_state(
+    src: &Source<'_>,
+    m: &dyn Model,
+    map: &Option<Spanned<BTreeMap<String, f64>>>,
+    key: &str,
+    allowed: &[&str],
+    default: &dyn Fn(usize) -> f64,
+) -> Result<Vec<f64>, ConfigError> {
+    let mut out: Vec<f64> = (0..allowed.len()).map(default).collect();
+    if let Some(map) = map {
+        for (name, v) in map.get_ref() {
+            let i = allowed.iter().position(|n| n == name).ok_or_else(|| {
+                src.at(
+                    map,
+                    &format!("estimator.{key}.{name}"),
+                    format!(
+                        "unknown state of {}; use one of {}",
+                        m.name(),
+                        allowed.join(", ")
+                    ),
+                )
+            })?;
+            out[i] = *v;
+        }
+    }
+    Ok(out)
 }
 
 /// A table of checked numbers as plain ones, keeping its span for errors.

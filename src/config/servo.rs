@@ -3,7 +3,7 @@
 
 use super::{
     raw, ConfigError, FilterSpec, LawKind, LawSpec, Layout, Model, Params, PdSpec, RawConfig,
-    ServoSpec, Source, Spanned, VelocitySource, MAX_MAGNITUDE,
+    ServoSpec, Source, Spanned, VelocitySource,
 };
 
 pub(super) fn servo_spec(
@@ -107,63 +107,78 @@ pub(super) fn law_spec(
                     None => src.error(None, "servo.pd", msg),
                 });
             }
-            let mut loops = Vec::with_capacity(inputs);
-            for (i, pd) in raw.servo.pd.iter().enumerate() {
-                let p = pd.get_ref();
-                let key = format!("servo.pd[{i}].channel");
-                let channel = measured
-                    .iter()
-                    .position(|n| *n == p.channel.get_ref())
-                    .ok_or_else(|| {
-                        let why = if names.contains(&p.channel.get_ref().as_str()) {
-                            "is not measured"
-                        } else {
-                            "is not a state"
-                        };
-                        let candidates = if measured.is_empty() {
-                            "it measures none (a PD needs a measured state: the model's \
-                             is_measured)"
-                                .to_string()
-                        } else {
-                            format!("use one of {}", measured.join(", "))
-                        };
-                        src.error(
-                            Some(p.channel.span()),
-                            &key,
-                            format!(
-                                "\"{}\" {why} of {}; {candidates}",
-                                p.channel.get_ref(),
-                                model.name(),
-                            ),
-                        )
-                    })?;
-                let velocity = p.velocity.map_or(velocity, VelocitySource::from);
-                if layout.rate(channel).is_none()
-                    && velocity == VelocitySource::Measured
-                    && p.kd.0 != 0.0
-                {
-                    // Without a declared rate the driver reports none: the filter stands
-                    // in, which is what "measured" falls back to anyway; say it once here.
-                    src.warn(
-                        &key,
-                        format!(
-                            "{} declares no rate of \"{}\": its derivative is the velocity filter's",
-                            model.name(),
-                            p.channel.get_ref()
-                        ),
-                    );
-                }
-                loops.push(PdSpec {
-                    channel,
-                    kp: p.kp.0,
-                    kd: p.kd.0,
-                    velocity,
-                });
-            }
+            let loops = raw
+                .servo
+                .pd
+                .iter()
+                .enumerate()
+                .map(|(i, pd)| pd_loop(i, pd, src, model, (&layout, &measured), velocity))
+                .collect::<Result<Vec<_>, _>>()?;
             LawSpec::Pd(loops)
         }
     };
     Ok(law)
+}
+
+/// `[[servo.pd]]` number `i`: its channel (a measured state of `model`) and velocity
+/// source; a derivative gain on a channel without a declared rate is said to use the
+/// filter's.
+fn pd_loop(
+    i: usize,
+    pd: &Spanned<raw::RawPd>,
+    src: &Source<'_>,
+    model: &dyn Model,
+    (layout, measured): (&Layout, &[&str]),
+    velocity: VelocitySource,
+) -> Result<PdSpec, ConfigError> {
+    let names = model.state_names();
+    let p = pd.get_ref();
+    let key = format!("servo.pd[{i}].channel");
+    let channel = measured
+        .iter()
+        .position(|n| *n == p.channel.get_ref())
+        .ok_or_else(|| {
+            let why = if names.contains(&p.channel.get_ref().as_str()) {
+                "is not measured"
+            } else {
+                "is not a state"
+            };
+            let candidates = if measured.is_empty() {
+                "it measures none (a PD needs a measured state: the model's \
+                 is_measured)"
+                    .to_string()
+            } else {
+                format!("use one of {}", measured.join(", "))
+            };
+            src.error(
+                Some(p.channel.span()),
+                &key,
+                format!(
+                    "\"{}\" {why} of {}; {candidates}",
+                    p.channel.get_ref(),
+                    model.name(),
+                ),
+            )
+        })?;
+    let velocity = p.velocity.map_or(velocity, VelocitySource::from);
+    if layout.rate(channel).is_none() && velocity == VelocitySource::Measured && p.kd.0 != 0.0 {
+        // Without a declared rate the driver reports none: the filter stands in, which is
+        // what "measured" falls back to anyway; say it once here.
+        src.warn(
+            &key,
+            format!(
+                "{} declares no rate of \"{}\": its derivative is the velocity filter's",
+                model.name(),
+                p.channel.get_ref()
+            ),
+        );
+    }
+    Ok(PdSpec {
+        channel,
+        kp: p.kp.0,
+        kd: p.kd.0,
+        velocity,
+    })
 }
 
 /// The actuator limits of `[servo.limits]`, one entry per input.
@@ -186,31 +201,6 @@ pub(super) fn limits_spec(
 ) -> Result<Limits, ConfigError> {
     let names = model.input_names();
     let n = names.len();
-    let described: Vec<String> = (0..n)
-        .map(|i| match model.input_units().get(i) {
-            Some(u) if !u.is_empty() => format!("{} in {u}", names[i]),
-            _ => names[i].to_string(),
-        })
-        .collect();
-    let per_input = |v: &Option<Spanned<Vec<raw::Positive>>>,
-                     key: &str|
-     -> Result<Vec<Option<f64>>, ConfigError> {
-        match v {
-            None => Ok(vec![None; n]),
-            Some(s) if s.get_ref().len() == n => {
-                Ok(s.get_ref().iter().map(|p| Some(p.0)).collect())
-            }
-            Some(s) => Err(src.at(
-                s,
-                key,
-                format!(
-                    "needs {n} entries (one per actuator: {}), got {}",
-                    described.join(", "),
-                    s.get_ref().len()
-                ),
-            )),
-        }
-    };
     let mut out = Limits {
         min: vec![f64::NEG_INFINITY; n],
         max: vec![f64::INFINITY; n],
@@ -219,7 +209,7 @@ pub(super) fn limits_spec(
     let Some(l) = &raw.servo.limits else {
         return Ok(out);
     };
-    for (i, a) in per_input(&l.torque, "servo.limits.torque")?
+    for (i, a) in per_input(&l.torque, "servo.limits.torque", src, model)?
         .into_iter()
         .enumerate()
     {
@@ -227,7 +217,7 @@ pub(super) fn limits_spec(
             (out.min[i], out.max[i]) = (-a, a);
         }
     }
-    out.rate = per_input(&l.rate, "servo.limits.rate")?;
+    out.rate = per_input(&l.rate, "servo.limits.rate", src, model)?;
     for (name, value) in &l.by_input {
         let key = format!("servo.limits.{name}");
         let Some(i) = names.iter().position(|n| n == name) else {
@@ -246,54 +236,80 @@ pub(super) fn limits_spec(
                 "give the limits either as arrays (torque, rate) or per input, not both",
             ));
         }
-        let Some(table) = value.as_table() else {
-            return Err(src.key(
-                &key,
-                format!(
-                    "must be a table like {name} = {{ amplitude = …, rate = … }} or \
-                     {name} = {{ min = …, max = …, rate = … }}"
-                ),
-            ));
-        };
-        let p = Params::new(src, key.clone(), name, Some(table));
-        let positive = |field: &str| -> Result<Option<f64>, ConfigError> {
-            let v = p.optional(field)?;
-            match v {
-                Some(v) if !(v > 0.0 && v <= MAX_MAGNITUDE) => Err(p.error(
-                    field,
-                    format!("must be > 0 and at most {MAX_MAGNITUDE:e}, got {v}"),
-                )),
-                v => Ok(v),
-            }
-        };
-        let amplitude = positive("amplitude")?;
-        out.rate[i] = positive("rate")?;
-        let (lo, hi) = (p.optional("min")?, p.optional("max")?);
-        for (field, v) in [("min", lo), ("max", hi)] {
-            if v.is_some_and(|v| v.abs() > MAX_MAGNITUDE) {
-                return Err(p.error(field, format!("must be within ±{MAX_MAGNITUDE:e}")));
-            }
-        }
-        match (amplitude, lo, hi) {
-            (Some(_), Some(_), _) | (Some(_), _, Some(_)) => {
-                return Err(p.error(
-                    "amplitude",
-                    "give either amplitude (|u| ≤ amplitude) or min/max, not both",
-                ))
-            }
-            (Some(a), None, None) => (out.min[i], out.max[i]) = (-a, a),
-            (None, lo, hi) => {
-                out.min[i] = lo.unwrap_or(f64::NEG_INFINITY);
-                out.max[i] = hi.unwrap_or(f64::INFINITY);
-                if out.min[i] >= out.max[i] {
-                    return Err(p.error(
-                        "max",
-                        format!("needs min < max, got [{}, {}]", out.min[i], out.max[i]),
-                    ));
-                }
-            }
-        }
-        p.finish()?;
+        (out.min[i], out.max[i], out.rate[i]) = input_limits(src, &key, name, value)?;
     }
     Ok(out)
+}
+
+/// An array of `[servo.limits]`: one bound per actuator, in actuator order.
+fn per_input(
+    v: &Option<Spanned<Vec<raw::Positive>>>,
+    key: &str,
+    src: &Source<'_>,
+    model: &dyn Model,
+) -> Result<Vec<Option<f64>>, ConfigError> {
+    let names = model.input_names();
+    let n = names.len();
+    match v {
+        None => Ok(vec![None; n]),
+        Some(s) if s.get_ref().len() == n => Ok(s.get_ref().iter().map(|p| Some(p.0)).collect()),
+        Some(s) => {
+            let described: Vec<String> = (0..n)
+                .map(|i| match model.input_units().get(i) {
+                    Some(u) if !u.is_empty() => format!("{} in {u}", names[i]),
+                    _ => names[i].to_string(),
+                })
+                .collect();
+            Err(src.at(
+                s,
+                key,
+                format!(
+                    "needs {n} entries (one per actuator: {}), got {}",
+                    described.join(", "),
+                    s.get_ref().len()
+                ),
+            ))
+        }
+    }
+}
+
+/// One input's table, `NAME = { amplitude, rate }` or `{ min, max, rate }`: its lowest
+/// and highest command and its rate bound. Each number's own range is `ranges::RANGES`'.
+fn input_limits(
+    src: &Source<'_>,
+    key: &str,
+    name: &str,
+    value: &toml::Value,
+) -> Result<(f64, f64, Option<f64>), ConfigError> {
+    let Some(table) = value.as_table() else {
+        return Err(src.key(
+            key,
+            format!(
+                "must be a table like {name} = {{ amplitude = …, rate = … }} or \
+                 {name} = {{ min = …, max = …, rate = … }}"
+            ),
+        ));
+    };
+    let p = Params::new(src, key.to_string(), name, Some(table));
+    let amplitude = p.optional("amplitude")?;
+    let rate = p.optional("rate")?;
+    let (lo, hi) = (p.optional("min")?, p.optional("max")?);
+    let (min, max) = match (amplitude, lo, hi) {
+        (Some(_), Some(_), _) | (Some(_), _, Some(_)) => {
+            return Err(p.error(
+                "amplitude",
+                "give either amplitude (|u| ≤ amplitude) or min/max, not both",
+            ))
+        }
+        (Some(a), None, None) => (-a, a),
+        (None, lo, hi) => {
+            let (min, max) = (lo.unwrap_or(f64::NEG_INFINITY), hi.unwrap_or(f64::INFINITY));
+            if min >= max {
+                return Err(p.error("max", format!("needs min < max, got [{min}, {max}]")));
+            }
+            (min, max)
+        }
+    };
+    p.finish()?;
+    Ok((min, max, rate))
 }

@@ -109,28 +109,12 @@ impl Problem {
                 self.pred.outputs_batch(&x, &mut y[..ny]);
             }
             let t = start.t + j as f64 * self.pred.ts;
-            for (k, term) in self.cost.track.iter().enumerate() {
-                let v = match term.output {
-                    Output::State(i) => &x[i],
-                    Output::Derived(i) => &y[i],
-                };
-                let off = start.output_offset.get(k).copied().unwrap_or(0.0);
-                let r = term.reference.at(t);
-                for l in 0..LANES {
-                    let mut e = (v[l] + off) - r;
-                    if term.wrap {
-                        e = evompc_model::wrap_angle(e);
-                    }
-                    track[l] += term.weight * term.norm.apply(e);
-                    err_sum[l] += e.abs();
-                }
-                err_count += 1;
-            }
-            for p in &self.cost.penalties {
-                for l in 0..LANES {
-                    penalty[l] += p.weight * (x[p.state][l].abs() - p.bound).max(0.0);
-                }
-            }
+            err_count += self.sample_cost_lanes(
+                (&x, &y),
+                t,
+                start,
+                (&mut track, &mut err_sum, &mut penalty),
+            );
         }
         for (l, ev) in out.iter_mut().enumerate().take(count) {
             let cost = track[l] + increments[l] + penalty[l];
@@ -147,5 +131,39 @@ impl Problem {
                 },
             };
         }
+    }
+
+    /// One predicted sample's cost on every lane, added in: the tracking terms (and the
+    /// absolute errors, whose count it returns) and the state penalties.
+    #[inline]
+    fn sample_cost_lanes(
+        &self,
+        (x, y): (&[[f64; LANES]; 4], &[[f64; LANES]; MAX_LANE_OUTPUTS]),
+        t: f64,
+        start: &Start,
+        (track, err_sum, penalty): (&mut [f64; LANES], &mut [f64; LANES], &mut [f64; LANES]),
+    ) -> usize {
+        for (k, term) in self.cost.track.iter().enumerate() {
+            let v = match term.output {
+                Output::State(i) => &x[i],
+                Output::Derived(i) => &y[i],
+            };
+            let off = start.output_offset.get(k).copied().unwrap_or(0.0);
+            let r = term.reference.at(t);
+            for l in 0..LANES {
+                let mut e = (v[l] + off) - r;
+                if term.wrap {
+                    e = evompc_model::wrap_angle(e);
+                }
+                track[l] += term.weight * term.norm.apply(e);
+                err_sum[l] += e.abs();
+            }
+        }
+        for p in &self.cost.penalties {
+            for l in 0..LANES {
+                penalty[l] += p.weight * (x[p.state][l].abs() - p.bound).max(0.0);
+            }
+        }
+        self.cost.track.len()
     }
 }
