@@ -151,18 +151,16 @@ fn handled_set() -> libc::sigset_t {
     }
 }
 
-/// The calling thread's signal mask from before [`block_stop_signals`].
+/// The stop signals blocked in the calling thread, until [`Blocked::restore`].
 #[derive(Debug)]
-pub struct Blocked {
-    old: libc::sigset_t,
-}
+#[must_use]
+pub struct Blocked(());
 
 impl Blocked {
     /// Unblocks the stop signals again: one that waited is delivered now, with its usual
     /// action where nothing handles it (a subcommand other than `run` ends as it always
     /// did). Unblocked, not put back as found: the binary blocks them once more at load.
     pub fn restore(self) {
-        let _ = self.old;
         unblock_stop_signals();
     }
 }
@@ -171,12 +169,11 @@ impl Blocked {
 /// on: until a [`SignalThread`] takes them, they wait instead of killing the process.
 pub fn block_stop_signals() -> Blocked {
     let set = handled_set();
-    // SAFETY: pthread_sigmask with a valid set and an out-pointer on our stack.
+    // SAFETY: pthread_sigmask with a valid set; the old mask is not wanted.
     unsafe {
-        let mut old: libc::sigset_t = std::mem::zeroed();
-        libc::pthread_sigmask(libc::SIG_BLOCK, &set, &mut old);
-        Blocked { old }
+        libc::pthread_sigmask(libc::SIG_BLOCK, &set, std::ptr::null_mut());
     }
+    Blocked(())
 }
 
 fn unblock_stop_signals() {
