@@ -52,7 +52,7 @@ pub(super) fn check_link(cfg: &Config, rtt: Duration) -> Result<Option<Config>, 
         }
         SlowLink::SlowDown => {
             let ts = cfg.timing.sample_period();
-            let n = (ts / shortest + 1e-9).floor();
+            let n = room_to_slow((ts / shortest + 1e-9).floor());
             if n < 1.0 {
                 return refuse(format!(
                     "{msg}, longer than T_s = {:.1} ms; refusing to start",
@@ -78,6 +78,21 @@ pub(super) fn check_link(cfg: &Config, rtt: Duration) -> Result<Option<Config>, 
             }
         }
     }
+}
+
+/// The servo periods per sample at start: at most `n`, and a multiple of 2 or 3 where
+/// `n` allows, so the link watch has a longer period that divides T_s to move to if the
+/// board slows further as it runs (a prime count, say 23, would leave it only T_s itself,
+/// beyond the stall bound, and a load spike would stop the run).
+fn room_to_slow(n: f64) -> f64 {
+    if n <= 3.0 {
+        return n;
+    }
+    let mut m = n;
+    while m % 2.0 != 0.0 && m % 3.0 != 0.0 {
+        m -= 1.0;
+    }
+    m
 }
 
 /// Opens the driver and assembles the loop with the threaded planner; returns the loop
@@ -255,4 +270,23 @@ fn about_the_run(cfg: &Config, schema: &crate::telemetry::Schema) -> serde_json:
         // Each telemetry column's unit, in column order (the CSV's units sidecar).
         "units": schema.units(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_start_up_count_leaves_the_watch_a_longer_period_to_go_to() {
+        for (n, want) in [
+            (23.0, 22.0),
+            (25.0, 24.0),
+            (24.0, 24.0),
+            (21.0, 21.0),
+            (5.0, 4.0),
+        ] {
+            assert_eq!(super::room_to_slow(n), want, "{n}");
+        }
+        for n in [0.0, 1.0, 2.0, 3.0] {
+            assert_eq!(super::room_to_slow(n), n);
+        }
+    }
 }

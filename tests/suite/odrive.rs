@@ -985,7 +985,13 @@ fn identify_recovers_the_beam_from_a_run_through_the_serial_path_and_a_noisy_enc
 /// The θ PD of beam-pd.toml at T_servo = 1 ms on a board that answers at once, under
 /// `slow_link = POLICY`, whose replies take 2.5 ms from 1.5 s on, for 6 s.
 fn turns_slow(policy: &str) -> (evompc::daemon::RunOutcome, PathBuf) {
+    turns_slower(policy, 0, 2500)
+}
+
+/// [`turns_slow`] on a board whose replies take `from_us` at start and `to_us` from 1.5 s.
+fn turns_slower(policy: &str, from_us: u32, to_us: u32) -> (evompc::daemon::RunOutcome, PathBuf) {
     let emu = Emulator::start(0.1);
+    emu.faults.reply_delay_us.store(from_us, Ordering::Relaxed);
     let text = beam_pd_text(&emu.path)
         .replace("servo_period = 0.04 ", "servo_period = 0.001 ")
         .replace(
@@ -993,9 +999,9 @@ fn turns_slow(policy: &str) -> (evompc::daemon::RunOutcome, PathBuf) {
             &format!("kind = \"odrive\"\nslow_link = \"{policy}\""),
         );
     let cfg = Config::parse(&text, Path::new("turns-slow.toml")).unwrap();
-    let tel = scratch(&format!("turns-slow-{policy}.csv"));
+    let tel = scratch(&format!("turns-slow-{policy}-{from_us}-{to_us}.csv"));
     let out = run_switching(&cfg, 6.0, Some(&tel), || {
-        emu.faults.reply_delay_us.store(2500, Ordering::Relaxed)
+        emu.faults.reply_delay_us.store(to_us, Ordering::Relaxed)
     });
     (out, tel)
 }
@@ -1036,6 +1042,25 @@ fn a_board_that_turns_slow_mid_run_gets_a_longer_period_from_a_sample_boundary()
     // 2.5 ms fits two thirds of 4 ms, the shortest period that divides T_s = 40 ms.
     let period = link["servo_period_us"].as_f64().unwrap();
     assert!((4000.0..=10_000.0).contains(&period), "{link}");
+    assert_rows_to_the_end(&rows(&tel), 6.0);
+}
+
+#[test]
+fn a_board_slowed_down_at_start_that_slows_further_is_slowed_again_not_stopped() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    // 1 ms replies give T_s/n at start with n a multiple of 2 or 3 (never a prime such as
+    // 23, which no stride under the stall bound divides); 2 ms replies later no longer fit
+    // two thirds of that period, but fit a multiple of it.
+    let (out, tel) = turns_slower("slow-down", 1000, 2000);
+    eprintln!("{}; link {}", out.stats["run"], out.stats["link"]);
+    assert_eq!(out.exit_code, ExitCode::Ok, "{:?}", out.reason);
+    let start_us = out.stats["run"]["servo_period_us"].as_f64().unwrap();
+    let n = (40_000.0 / start_us).round() as u64;
+    assert!(n % 2 == 0 || n % 3 == 0, "T_s/{n} at start");
+    let link = &out.stats["link"];
+    assert!(link["slowdowns"].as_u64().unwrap() >= 1, "{link}");
+    let period = link["servo_period_us"].as_f64().unwrap();
+    assert!(period >= 2.0 * start_us - 1e-6, "{link}");
     assert_rows_to_the_end(&rows(&tel), 6.0);
 }
 
