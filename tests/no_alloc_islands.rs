@@ -30,7 +30,9 @@ static GLOBAL: Counting = Counting(bump);
 #[test]
 fn islands_do_not_allocate_over_a_hundred_generations() {
     for name in ["beam-mbpc.toml", "beam-shaper.toml", "robot-mpc.toml"] {
-        for optimizer in ["ea", "memetic", "mppi", "cem"] {
+        // Every registered optimizer that runs on islands.
+        let optimizers = evompc::mpc::builtin();
+        for optimizer in optimizers.names() {
             let text = std::fs::read_to_string(
                 Path::new(env!("CARGO_MANIFEST_DIR"))
                     .join("config")
@@ -45,7 +47,12 @@ fn islands_do_not_allocate_over_a_hundred_generations() {
                     name != "robot-mpc.toml"
                 ),
             );
-            let cfg = Config::parse(&text, Path::new(name)).unwrap();
+            let cfg = match Config::parse(&text, Path::new(name)) {
+                Ok(cfg) => cfg,
+                // Refused for islands: the registration says the optimizer cannot.
+                Err(e) if e.to_string().contains("islands need") => continue,
+                Err(e) => panic!("{name} {optimizer}: {e}"),
+            };
             let ControllerSpec::Mpc(spec) = cfg.controller() else {
                 panic!("{name} has no MPC");
             };
@@ -67,13 +74,10 @@ fn islands_do_not_allocate_over_a_hundred_generations() {
             COUNTING.store(false, Ordering::Relaxed);
             // Two islands, each 100 generations (rounds, for the samplers), the memetic
             // ones + 2 refinement steps from each of up to 3 starting points.
-            let expected = if optimizer == "memetic" {
-                1000..=1060
-            } else {
-                1000..=1000
-            };
+            // Two islands, each at least 100 cycles (the memetic ones count their
+            // refinement steps besides).
             assert!(
-                expected.contains(&generations),
+                (1000..=if optimizer == "memetic" { 1060 } else { 1000 }).contains(&generations),
                 "{name} {optimizer}: {generations} generations"
             );
             assert_eq!(

@@ -12,7 +12,7 @@ use evompc_model::linear::{fastest_pole, input_jacobian, RK4_STABLE_STEP};
 use super::source::{ConfigError, Source};
 use super::{Config, ControllerSpec, PlantSpec};
 use crate::mpc::planner::MAX_COMMIT;
-use crate::mpc::{HorizonKind, MpcSpec, OptimizerSpec};
+use crate::mpc::{HorizonKind, MpcSpec};
 use crate::servo::LawSpec;
 use crate::task::TaskSpec;
 
@@ -25,8 +25,9 @@ pub const MAX_SAMPLE_PERIOD: f64 = 10.0;
 /// Most RK4 sub-steps per period (plant: per T_servo; model: per T_s).
 pub const MAX_SUBSTEPS: f64 = 1000.0;
 /// Largest magnitude of a physical number (parameters, states, references, bounds,
-/// gains, weights): squares and sums of such numbers stay far from overflow.
-pub const MAX_MAGNITUDE: f64 = 1e6;
+/// gains, weights): squares and sums of such numbers stay far from overflow. The
+/// optimizers' tables share it, and the population's and the levels' limits.
+pub use crate::mpc::registry::{MAX_LEVELS, MAX_MAGNITUDE};
 /// Largest initial angle of a built-in plant (rad): a turn either way.
 pub const MAX_ANGLE: f64 = std::f64::consts::TAU;
 /// Largest initial rate of a built-in plant (rad/s).
@@ -43,12 +44,8 @@ pub const MAX_SIM_DURATION: f64 = 3600.0;
 pub const MAX_RUN_DURATION: f64 = 1e9;
 /// Shortest and longest summary interval (s).
 pub const SUMMARY_INTERVAL: (f64, f64) = (1.0, 86_400.0);
-/// Largest population, N_u, levels L and generation counts.
-pub const MAX_POPULATION: usize = 100_000;
 /// Largest N_u.
 pub const MAX_HORIZON: usize = 10_000;
-/// Largest L.
-pub const MAX_LEVELS: u32 = 1_000_000;
 
 /// Checks every range of `cfg`; errors point at the key in `src`.
 pub(super) fn check(cfg: &Config, src: &Source<'_>) -> Result<(), ConfigError> {
@@ -433,54 +430,18 @@ fn check_mpc_numbers(m: &MpcSpec, src: &Source<'_>) -> Result<(), ConfigError> {
 fn check_mpc_search(m: &MpcSpec, ts: f64, src: &Source<'_>) -> Result<(), ConfigError> {
     let (tc, nu) = (ts * m.interval as f64, m.blocks[0].horizon);
     let inputs = m.blocks.len() as f64;
-    // The memetic optimizer is both halves: each is checked like the optimizer alone.
-    let (ea, grad) = match &m.optimizer {
-        OptimizerSpec::Ea(e) => (Some(e), None),
-        OptimizerSpec::Grad(g) => (None, Some(g)),
-        OptimizerSpec::Memetic(s) => (Some(&s.ea), Some(&s.grad)),
-        OptimizerSpec::Sampling(_) => (None, None),
-    };
-    if let Some(e) = ea {
-        if e.population > MAX_POPULATION {
-            return Err(src.key(
-                "mpc.ea.population",
-                format!("N must be at most {MAX_POPULATION}, got {}", e.population),
-            ));
-        }
-        if let Some(b) = m.blocks.iter().find(|b| e.mutation_range > b.levels) {
-            return Err(src.key(
-                "mpc.ea.mutation_range",
-                format!(
-                    "Δx = {} exceeds the L = {} levels of an input",
-                    e.mutation_range, b.levels
-                ),
-            ));
-        }
-    }
-    if let Some(g) = grad {
-        if g.max_backtracks > 100 {
-            return Err(src.key(
-                "mpc.grad.max_backtracks",
-                format!("must be at most 100, got {}", g.max_backtracks),
-            ));
-        }
-    }
+    let settings = &m.optimizer.settings;
+    settings
+        .check_blocks(&m.blocks)
+        .map_err(|(key, msg)| src.key(&key, msg))?;
     let (candidates, rollout) = (candidates(m), rollout_len(m));
-    // The EA keeps three gene arrays (population, offspring, scratch) of i32 plus costs;
-    // the gradient a handful of f64 vectors of all genes.
     let genes = nu as f64 * inputs;
-    let bytes = ea.map_or(0.0, |e| {
-        e.population as f64 * (3.0 * 4.0 * genes + 6.0 * 8.0)
-    }) + grad.map_or(0.0, |_| 8.0 * 8.0 * genes);
+    let (bytes, key) = settings.memory(genes);
     // Every island has all of it.
     let bytes = bytes * m.threads as f64;
     if bytes > MEMORY_BUDGET {
         return Err(src.key(
-            if ea.is_some() {
-                "mpc.ea.population"
-            } else {
-                "mpc.input[0].horizon"
-            },
+            key,
             format!(
                 "the search would need about {:.0} MiB (population × N_u × inputs genes), over the budget of {:.0} MiB",
                 bytes / 1048576.0,
@@ -517,22 +478,10 @@ fn check_sim_driver(cfg: &Config, src: &Source<'_>) -> Result<(), ConfigError> {
     Ok(())
 }
 
-/// Rollouts per generation (EA) or per gradient step.
+/// Rollouts per cycle of the optimizer (a generation, a step).
 fn candidates(m: &MpcSpec) -> f64 {
-    // Forward differences: one rollout per decision variable, plus the line search.
-    let step = |g: &crate::mpc::grad::GradSettings| {
-        m.blocks[0].horizon as f64 * m.blocks.len() as f64 + 2.0 + f64::from(g.max_backtracks)
-    };
-    match &m.optimizer {
-        OptimizerSpec::Ea(e) => e.population as f64,
-        OptimizerSpec::Grad(g) => step(g),
-        // An upper bound: as if every generation were followed by the refinement's steps.
-        OptimizerSpec::Memetic(s) => {
-            s.ea.population as f64
-                + f64::from(1 + s.refine_best) * f64::from(s.refine_steps) * step(&s.grad)
-        }
-        OptimizerSpec::Sampling(s) => s.samples as f64,
-    }
+    let genes = m.blocks[0].horizon as f64 * m.blocks.len() as f64;
+    m.optimizer.settings.rollouts_per_cycle(genes)
 }
 
 /// Samples one rollout predicts.

@@ -318,7 +318,7 @@ impl Config {
     /// models the registered constructors build.
     pub fn parse_with(text: &str, path: &Path, registry: &Registry) -> Result<Config, ConfigError> {
         let name = path.display().to_string();
-        let src = Source::new(&name, text);
+        let src = Source::new(&name, text).with_optimizers(registry.optimizers());
         let raw = parse_raw(&src)?;
         Self::from_raw(raw, &src, path, registry)
     }

@@ -1,5 +1,6 @@
 //! The plant registry: every model a configuration can name in `[plant] kind` and
-//! `[model] kind`, each with the constructor that builds it from its `[… .params]` table.
+//! `[model] kind`, each with the constructor that builds it from its `[… .params]` table;
+//! with it, the optimizers it may name in `[mpc] optimizer` ([`crate::mpc::registry`]).
 //!
 //! Invariant: the chapter's plants are entries like any other (registered by
 //! [`Registry::builtin`] through the same [`Registry::with`] a user calls), so the
@@ -11,6 +12,8 @@ use std::sync::Arc;
 use evompc_model::{ArmParams, BeamParams, BeamPendulum, BeamReduced, Model, TwoLinkArm};
 
 use super::{ConfigError, Params, Source};
+use crate::mpc::registry::{Key, SettingError, Settings, Tables};
+use crate::mpc::Optimizers;
 
 /// What builds one registered plant from its parameters.
 pub type Constructor =
@@ -28,10 +31,21 @@ pub struct Defaults {
     pub parameters: Parameters,
 }
 
-/// The plants a program knows, by the name a configuration gives in `kind`.
-#[derive(Clone, Default)]
+/// The plants a program knows, by the name a configuration gives in `kind`, and the
+/// optimizers, by the name it gives in `[mpc] optimizer`.
+#[derive(Clone)]
 pub struct Registry {
     entries: Vec<(String, Arc<Constructor>)>,
+    optimizers: Optimizers,
+}
+
+impl Default for Registry {
+    fn default() -> Self {
+        Registry {
+            entries: Vec::new(),
+            optimizers: crate::mpc::builtin(),
+        }
+    }
 }
 
 impl std::fmt::Debug for Registry {
@@ -41,9 +55,26 @@ impl std::fmt::Debug for Registry {
 }
 
 impl Registry {
-    /// No plants at all.
+    /// No plants at all (and the built-in optimizers).
     pub fn empty() -> Self {
         Registry::default()
+    }
+
+    /// Registers the optimizer `name`: the keys of its `[mpc.<name>]` table and the
+    /// reader that turns the tables into its settings (docs/mpc.md, "Your own
+    /// optimizer"). A name registered again replaces the earlier entry.
+    pub fn with_optimizer<S, F>(mut self, name: &str, keys: &'static [Key], read: F) -> Self
+    where
+        S: Settings,
+        F: Fn(&dyn Tables) -> Result<S, SettingError> + Send + Sync + 'static,
+    {
+        self.optimizers = self.optimizers.with(name, keys, read);
+        self
+    }
+
+    /// The optimizers a configuration may name.
+    pub fn optimizers(&self) -> &Optimizers {
+        &self.optimizers
     }
 
     /// The chapter's plants: `beam` (plant 1, eq. 4-5), `beam-reduced` (eq. 6, input

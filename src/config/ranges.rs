@@ -8,23 +8,24 @@
 //! (integer or not) and inside its range, or the file is refused at that value's line
 //! and column with the range in words; docs/configuration.md shows [`markdown`]'s table.
 
+use std::borrow::Cow;
 use std::ops::Range;
 
 use toml::de::{DeTable, DeValue};
 
 use super::bounds::{
-    MAX_ANGLE, MAX_HORIZON, MAX_LEVELS, MAX_MAGNITUDE, MAX_POPULATION, MAX_RUN_DURATION,
-    MAX_SAMPLE_PERIOD, MAX_SERVO_PERIOD, MAX_SIM_DURATION, MIN_SERVO_PERIOD, SUMMARY_INTERVAL,
+    MAX_ANGLE, MAX_HORIZON, MAX_LEVELS, MAX_MAGNITUDE, MAX_RUN_DURATION, MAX_SAMPLE_PERIOD,
+    MAX_SERVO_PERIOD, MAX_SIM_DURATION, MIN_SERVO_PERIOD, SUMMARY_INTERVAL,
 };
 use super::daemon::{MAX_OPTIMIZER_DUTY, MAX_OPTIMIZER_SLICE};
 use super::source::{ConfigError, Source};
 
 /// One key's range. `key` is a dotted path in which `[]` is any element of an array and
 /// `*` any key of a table.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct KeyRange {
     /// The key, e.g. `mpc.input[].horizon`.
-    pub key: &'static str,
+    pub key: Cow<'static, str>,
     /// Least value.
     pub min: f64,
     /// Whether `min` itself is excluded (a period must be > 0).
@@ -45,7 +46,7 @@ const LONG: f64 = MAX_SIM_DURATION;
 
 const fn num(key: &'static str, min: f64, max: f64, unit: &'static str) -> KeyRange {
     KeyRange {
-        key,
+        key: Cow::Borrowed(key),
         min,
         above_min: false,
         max,
@@ -57,7 +58,7 @@ const fn num(key: &'static str, min: f64, max: f64, unit: &'static str) -> KeyRa
 /// A number > 0 and ≤ `max`.
 const fn pos(key: &'static str, max: f64, unit: &'static str) -> KeyRange {
     KeyRange {
-        key,
+        key: Cow::Borrowed(key),
         min: 0.0,
         above_min: true,
         max,
@@ -68,7 +69,7 @@ const fn pos(key: &'static str, max: f64, unit: &'static str) -> KeyRange {
 
 const fn int(key: &'static str, min: f64, max: f64) -> KeyRange {
     KeyRange {
-        key,
+        key: Cow::Borrowed(key),
         min,
         above_min: false,
         max,
@@ -134,35 +135,6 @@ pub const RANGES: &[KeyRange] = &[
     int("mpc.threads", 1.0, 64.0),
     int("mpc.cost_from", 0.0, MAX_HORIZON as f64),
     num("mpc.deadline_margin", 0.0, 64.0 * MAX_SAMPLE_PERIOD, "s"),
-    int("mpc.ea.population", 1.0, MAX_POPULATION as f64),
-    int("mpc.ea.mating_pool", 0.0, MAX_POPULATION as f64),
-    int("mpc.ea.elite", 0.0, MAX_POPULATION as f64),
-    int("mpc.ea.heirs", 0.0, MAX_POPULATION as f64),
-    num("mpc.ea.p_mutation", 0.0, 1.0, ""),
-    num("mpc.ea.p_crossover", 0.0, 1.0, ""),
-    int("mpc.ea.mutation_range", 0.0, MAX_LEVELS as f64),
-    pos("mpc.ea.sigma", M, ""),
-    pos("mpc.grad.fd_step", 1.0, ""),
-    pos("mpc.grad.initial_step", M, ""),
-    num("mpc.grad.shrink", 0.0, 1.0, ""),
-    int("mpc.grad.max_backtracks", 0.0, 1000.0),
-    int("mpc.grad.memory", 0.0, 1000.0),
-    num("mpc.grad.smoothing", 0.0, M, ""),
-    int("mpc.memetic.refine_steps", 0.0, 1e6),
-    num("mpc.memetic.refine_share", 0.0, 1.0, ""),
-    int("mpc.memetic.refine_best", 0.0, MAX_POPULATION as f64),
-    int("mpc.mppi.samples", 1.0, MAX_POPULATION as f64),
-    pos("mpc.mppi.noise", M, ""),
-    num("mpc.mppi.min_noise", 0.0, M, ""),
-    pos("mpc.mppi.temperature", M, ""),
-    int("mpc.mppi.elite", 0.0, MAX_POPULATION as f64),
-    num("mpc.mppi.smoothing", 0.0, M, ""),
-    int("mpc.cem.samples", 1.0, MAX_POPULATION as f64),
-    pos("mpc.cem.noise", M, ""),
-    num("mpc.cem.min_noise", 0.0, M, ""),
-    pos("mpc.cem.temperature", M, ""),
-    int("mpc.cem.elite", 0.0, MAX_POPULATION as f64),
-    num("mpc.cem.smoothing", 0.0, M, ""),
     int("mpc.input[].horizon", 1.0, MAX_HORIZON as f64),
     num("mpc.input[].du[]", -M, M, ""),
     num("mpc.input[].u[]", -M, M, ""),
@@ -236,7 +208,7 @@ impl KeyRange {
         }
     }
 
-    fn holds(&self, v: f64) -> bool {
+    pub(crate) fn holds(&self, v: f64) -> bool {
         let low = if self.above_min {
             v > self.min
         } else {
@@ -247,7 +219,7 @@ impl KeyRange {
 }
 
 /// A number as the file wrote it: `Some((value, is_integer))`, `None` for any other value.
-fn number(v: &DeValue<'_>) -> Option<(f64, bool)> {
+pub(crate) fn number(v: &DeValue<'_>) -> Option<(f64, bool)> {
     match v {
         DeValue::Integer(i) => {
             // Beyond i64 the deserializer refuses it itself; here it only has to be huge.
@@ -259,6 +231,33 @@ fn number(v: &DeValue<'_>) -> Option<(f64, bool)> {
         DeValue::Float(f) => Some((f.as_str().parse().unwrap_or(f64::NAN), false)),
         _ => None,
     }
+}
+
+/// Every numeric key: [`RANGES`], and each of `optimizers`' own (`mpc.<name>.<key>`,
+/// checked where their tables are read) after `[mpc]`'s.
+pub fn all(optimizers: &crate::mpc::Optimizers) -> Vec<KeyRange> {
+    let own = optimizers.iter().flat_map(|o| {
+        o.keys
+            .iter()
+            .filter(|k| {
+                use crate::mpc::registry::Kind;
+                matches!(k.kind, Kind::Number { .. } | Kind::Integer { .. })
+            })
+            .map(move |k| KeyRange {
+                key: Cow::Owned(format!("mpc.{}.{}", o.name, k.name)),
+                ..super::mpc::key_range(k)
+            })
+    });
+    let at = RANGES
+        .iter()
+        .position(|r| r.key.starts_with("mpc.input"))
+        .unwrap_or(RANGES.len());
+    RANGES[..at]
+        .iter()
+        .cloned()
+        .chain(own)
+        .chain(RANGES[at..].iter().cloned())
+        .collect()
 }
 
 /// Checks every key of [`RANGES`] that the file gives.
@@ -359,7 +358,7 @@ fn walk_value(
 /// The reference's table of ranges, one row per key, in [`RANGES`] order.
 pub fn markdown() -> String {
     let mut out = String::from("| key | range |\n|---|---|\n");
-    for r in RANGES {
+    for r in all(&crate::mpc::builtin()) {
         out.push_str(&format!("| `{}` | {} |\n", r.key, r.words()));
     }
     out

@@ -1,6 +1,7 @@
 //! Reading a configuration's text into [`RawConfig`]: a bounded read of a regular file,
 //! TOML syntax errors with their position (a duplicate key named with its table), every
-//! numeric key's range ([`super::ranges`]), then serde's errors at the key they concern.
+//! numeric key's range ([`super::ranges`]) and the optimizers' tables
+//! ([`super::mpc`]), then serde's errors at the key they concern.
 
 use std::path::Path;
 
@@ -76,7 +77,7 @@ fn duplicate_key(text: &str, at: usize) -> String {
 }
 
 pub(super) fn parse_raw(src: &Source<'_>) -> Result<RawConfig, ConfigError> {
-    let de = toml::Deserializer::parse(src.text).map_err(|e| {
+    let mut doc = toml::de::DeTable::parse(src.text).map_err(|e| {
         let message = match (e.message(), e.span()) {
             ("duplicate key", Some(span)) => duplicate_key(src.text, span.start),
             (m, _) => m.to_string(),
@@ -84,6 +85,9 @@ pub(super) fn parse_raw(src: &Source<'_>) -> Result<RawConfig, ConfigError> {
         src.syntax(e.span(), &message)
     })?;
     ranges::check(src)?;
+    // The optimizers' own tables are theirs to read (`mpc::optimizer`), not the schema's.
+    super::mpc::take_tables(src, doc.get_mut())?;
+    let de = toml::Deserializer::from(doc);
     serde_path_to_error::deserialize(de).map_err(|e| {
         // `Spanned` wraps values in a private field that would otherwise show in the path.
         let path = e

@@ -124,6 +124,8 @@ pub(crate) struct Source<'a> {
     doc: Option<Spanned<DeTable<'a>>>,
     /// What validation found questionable but not wrong, each `file:line:col: key …`.
     warnings: std::cell::RefCell<Vec<String>>,
+    /// The optimizers the file may name, each with its `[mpc.<name>]` table.
+    optimizers: crate::mpc::Optimizers,
 }
 
 impl<'a> Source<'a> {
@@ -134,7 +136,19 @@ impl<'a> Source<'a> {
             text,
             doc: DeTable::parse(text).ok(),
             warnings: Default::default(),
+            optimizers: crate::mpc::builtin(),
         }
+    }
+
+    /// The same source with `optimizers` as the ones the file may name.
+    pub(crate) fn with_optimizers(mut self, optimizers: &crate::mpc::Optimizers) -> Self {
+        self.optimizers = optimizers.clone();
+        self
+    }
+
+    /// The optimizers the file may name.
+    pub(crate) fn optimizers(&self) -> &crate::mpc::Optimizers {
+        &self.optimizers
     }
 
     /// The span of the value at `key` (`mpc.input[0].horizon`), or where the file says it

@@ -17,69 +17,16 @@
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 
-use super::ea::Ea;
-use super::memetic::Memetic;
 use super::problem::{Cost, Problem, Start};
-use super::sampling::Sampler;
-use super::search::{Limits, Optimizer, Status};
+use super::search::{Limits, Migrant, Optimizer, Status};
 use crate::rt::{self, Placement};
 
 /// Most islands a configuration may ask for.
 pub const MAX_THREADS: usize = 64;
 
-/// One island's optimizer: an EA, the memetic optimizer around one, or a sampler.
-pub enum Member {
-    /// The EA.
-    Ea(Box<Ea>),
-    /// The memetic optimizer.
-    Memetic(Box<Memetic>),
-    /// A sampling planner (MPPI or CEM).
-    Sampler(Box<Sampler>),
-}
-
-/// What migrates: the best island's best, in the form its kind of island keeps.
-struct Migrant {
-    genes: Vec<i32>,
-    du: Vec<f64>,
-}
-
-impl Member {
-    fn ea(&self) -> Option<&Ea> {
-        match self {
-            Member::Ea(e) => Some(e.as_ref()),
-            Member::Memetic(m) => Some(m.ea()),
-            Member::Sampler(_) => None,
-        }
-    }
-    /// Copies this island's best into `m`.
-    fn emigrate(&self, problem: &Problem, m: &mut Migrant) {
-        match self.ea() {
-            Some(ea) => m.genes.copy_from_slice(ea.best()),
-            None => self.opt_ref().best_increments(problem, &mut m.du),
-        }
-    }
-    fn immigrate(&mut self, m: &Migrant) {
-        match self {
-            Member::Ea(e) => e.immigrate(&m.genes),
-            Member::Memetic(x) => x.ea_mut().immigrate(&m.genes),
-            Member::Sampler(x) => x.immigrate(&m.du),
-        }
-    }
-    fn opt(&mut self) -> &mut dyn Optimizer {
-        match self {
-            Member::Ea(e) => e.as_mut(),
-            Member::Memetic(m) => m.as_mut(),
-            Member::Sampler(x) => x.as_mut(),
-        }
-    }
-    fn opt_ref(&self) -> &dyn Optimizer {
-        match self {
-            Member::Ea(e) => e.as_ref(),
-            Member::Memetic(m) => m.as_ref(),
-            Member::Sampler(x) => x.as_ref(),
-        }
-    }
-}
+/// One island's optimizer: any whose settings allow islands
+/// ([`super::registry::Settings::no_islands`]).
+pub type Member = Box<dyn Optimizer>;
 
 enum Command {
     /// The worker has not run yet (its thread's start-up allocates).
@@ -160,7 +107,7 @@ fn work(shared: &(Mutex<Job>, Condvar)) {
                     limits,
                     ..
                 } = &mut *j;
-                let s = member.opt().solve(problem, start, limits);
+                let s = member.solve(problem, start, limits);
                 j.status = Some(s);
             }
             Command::Place(like, cpu) => j.placed = Some(rt::place_current_thread(&like, cpu)),
@@ -276,26 +223,24 @@ impl Optimizer for Islands {
                 }
             }
         }
-        self.home
-            .opt()
-            .start_interval(problem, start, shift, pinned);
+        self.home.start_interval(problem, start, shift, pinned);
         for w in &self.workers {
             let mut j = w.idle();
             let Job {
                 member, problem, ..
             } = &mut *j;
-            member.opt().start_interval(problem, start, shift, pinned);
+            member.start_interval(problem, start, shift, pinned);
         }
     }
 
     fn pin(&mut self, problem: &Problem, start: &Start, committed_du: &[f64]) {
-        self.home.opt().pin(problem, start, committed_du);
+        self.home.pin(problem, start, committed_du);
         for w in &self.workers {
             let mut j = w.idle();
             let Job {
                 member, problem, ..
             } = &mut *j;
-            member.opt().pin(problem, start, committed_du);
+            member.pin(problem, start, committed_du);
         }
     }
 
@@ -317,7 +262,7 @@ impl Optimizer for Islands {
         }
         let mut home_limits = limits.clone();
         home_limits.max_rollouts = self.budgets[0];
-        let mut best = self.home.opt().solve(problem, start, &home_limits);
+        let mut best = self.home.solve(problem, start, &home_limits);
         let (mut at, mut generations, mut rollouts, mut hit) =
             (0, best.generations, best.rollouts, best.deadline_hit);
         for (i, w) in self.workers.iter().enumerate() {
@@ -343,21 +288,21 @@ impl Optimizer for Islands {
         match self.best {
             Some(b) if b > 0 => {
                 let j = self.workers[b - 1].idle();
-                j.member.opt_ref().best_increments(&j.problem, out);
+                j.member.best_increments(&j.problem, out);
             }
-            _ => self.home.opt_ref().best_increments(problem, out),
+            _ => self.home.best_increments(problem, out),
         }
     }
 
     fn retune(&mut self, cost: &Cost, sigma: Option<f64>) {
-        self.home.opt().retune(cost, sigma);
+        self.home.retune(cost, sigma);
         for w in &self.workers {
             let mut j = w.idle();
             let Job {
                 member, problem, ..
             } = &mut *j;
             problem.set_cost(cost);
-            member.opt().retune(cost, sigma);
+            member.retune(cost, sigma);
         }
     }
 
@@ -401,7 +346,7 @@ impl Drop for Islands {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::mpc::ea::EaSettings;
+    use crate::mpc::ea::{Ea, EaSettings};
     use crate::mpc::problem::fixture;
 
     fn problem() -> Problem {
@@ -422,7 +367,7 @@ mod tests {
         let p = problem();
         let s = EaSettings::chapter(Some(0.02));
         let members = (0..n)
-            .map(|i| Member::Ea(Box::new(Ea::new(&p, s, seed + i as u64).unwrap())))
+            .map(|i| Box::new(Ea::new(&p, s, seed + i as u64).unwrap()) as Member)
             .collect();
         let problems = (1..n).map(|_| problem()).collect();
         Islands::new(members, problems, &start(0.0)).unwrap()
@@ -479,17 +424,15 @@ mod tests {
         isl.start_interval(&p, &start(0.01), 1, 0);
         let g = p.genes();
         let heirs = EaSettings::chapter(None).heirs;
+        let ea = |m: &Member| -> Vec<i32> {
+            let any = m.as_any().unwrap();
+            any.downcast_ref::<Ea>().unwrap().population().to_vec()
+        };
         let row = |i: usize, r: usize| -> Vec<i32> {
             let pop = if i == 0 {
-                isl.home.ea().unwrap().population().to_vec()
+                ea(&isl.home)
             } else {
-                isl.workers[i - 1]
-                    .idle()
-                    .member
-                    .ea()
-                    .unwrap()
-                    .population()
-                    .to_vec()
+                ea(&isl.workers[i - 1].idle().member)
             };
             pop[r * g..(r + 1) * g].to_vec()
         };

@@ -15,8 +15,9 @@ use std::time::Instant;
 
 use super::ea::{Ea, EaSettings};
 use super::grad::{Grad, GradSettings};
-use super::problem::{Cost, Problem, Start};
-use super::search::{Limits, Optimizer, Status};
+use super::problem::{Cost, InputBlock, Problem, ProblemError, Start};
+use super::registry::{Key, SettingError, Settings, Tables};
+use super::search::{Limits, Migrant, Optimizer, Status};
 
 /// Most EA candidates one search refines.
 pub const MAX_REFINED: u32 = 8;
@@ -49,6 +50,80 @@ impl MemeticSettings {
             refine_share: 0.25,
             refine_best: 2,
         }
+    }
+}
+
+/// `[mpc.memetic]`'s keys (the halves read `[mpc.ea]` and `[mpc.grad]`).
+pub const KEYS: &[Key] = &[
+    Key::integer("refine_steps", 0.0, 1e6),
+    Key::number("refine_share", 0.0, 1.0),
+    Key::integer("refine_best", 0.0, super::registry::MAX_POPULATION as f64),
+];
+
+impl MemeticSettings {
+    /// `[mpc.memetic]`, `[mpc.ea]` and `[mpc.grad]` over the defaults.
+    pub fn read(tables: &dyn Tables) -> Result<Self, SettingError> {
+        let mut m = MemeticSettings::new(EaSettings::read(tables)?, GradSettings::read(tables)?);
+        let t = tables.table("memetic");
+        m.refine_steps = t
+            .number("refine_steps")
+            .map_or(m.refine_steps, |v| v as u32);
+        m.refine_share = t.number("refine_share").unwrap_or(m.refine_share);
+        m.refine_best = t.number("refine_best").map_or(m.refine_best, |v| v as u32);
+        if m.refine_steps == 0 {
+            return Err(t.error(
+                "refine_steps",
+                "must be at least 1: with none the memetic optimizer is the EA".into(),
+            ));
+        }
+        if m.refine_best == 0 || m.refine_best > MAX_REFINED {
+            return Err(t.error(
+                "refine_best",
+                format!("must be 1..={MAX_REFINED}: the EA candidates refined besides the gradient's heir"),
+            ));
+        }
+        if !(m.refine_share > 0.0 && m.refine_share < 1.0) {
+            return Err(t.error(
+                "refine_share",
+                "must be more than 0 and less than 1: the EA and the refinement both need a share"
+                    .into(),
+            ));
+        }
+        Ok(m)
+    }
+}
+
+impl Settings for MemeticSettings {
+    fn build(&self, problem: &Problem, seed: u64) -> Result<Box<dyn Optimizer>, ProblemError> {
+        Ok(Box::new(
+            Memetic::new(problem, *self, seed).map_err(ProblemError)?,
+        ))
+    }
+    /// An upper bound: as if every generation were followed by the refinement's steps.
+    fn rollouts_per_cycle(&self, genes: f64) -> f64 {
+        self.ea.population as f64
+            + f64::from(1 + self.refine_best)
+                * f64::from(self.refine_steps)
+                * self.grad.step_rollouts(genes)
+    }
+    fn memory(&self, genes: f64) -> (f64, &'static str) {
+        let (ea, key) = self.ea.memory(genes);
+        (ea + self.grad.memory(genes).0, key)
+    }
+    fn check_blocks(&self, blocks: &[InputBlock]) -> Result<(), (String, String)> {
+        self.ea.check_levels(blocks)
+    }
+    fn sigma(&self) -> Option<f64> {
+        self.ea.sigma
+    }
+    fn set_sigma(&mut self, sigma: Option<f64>) {
+        self.ea.sigma = sigma;
+    }
+    fn boxed_clone(&self) -> Box<dyn Settings> {
+        Box::new(*self)
+    }
+    fn as_any(&self) -> &dyn std::any::Any {
+        self
     }
 }
 
@@ -220,5 +295,12 @@ impl Optimizer for Memetic {
 
     fn best_increments(&self, _problem: &Problem, out: &mut [f64]) {
         out.copy_from_slice(&self.best);
+    }
+    // Islands of the memetic optimizer migrate through its EA half.
+    fn emigrate(&self, problem: &Problem, m: &mut Migrant) {
+        Optimizer::emigrate(&self.ea, problem, m);
+    }
+    fn immigrate(&mut self, m: &Migrant) {
+        self.ea.immigrate(&m.genes);
     }
 }

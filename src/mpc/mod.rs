@@ -1,7 +1,8 @@
 //! The evolutionary MPC: the problem ([`problem`]), the chapter's EA ([`ea`]), the
 //! gradient baseline ([`grad`]), one interval's planning ([`planner`]) and the
 //! receding-horizon controller with intermittent feedback that runs it in the loop
-//! ([`receding`]); here, the validated settings ([`MpcSpec`]) and the search [`Limits`].
+//! ([`receding`]); here, the validated settings ([`MpcSpec`]), the search [`Limits`] and
+//! the built-in optimizers' registrations ([`builtin`], the [`registry`]'s entries).
 //! The search itself ([`search`]: limits, status, the optimizer trait) is a leaf that the
 //! optimizers and planners import; this module only gathers the validated settings.
 
@@ -12,6 +13,7 @@ pub mod memetic;
 pub mod planner;
 pub mod problem;
 pub mod receding;
+pub mod registry;
 pub mod sampling;
 pub mod search;
 pub mod threaded;
@@ -20,22 +22,23 @@ use evompc_model::Model;
 
 pub use crate::outer::SafeLaw;
 
-use ea::EaSettings;
-use grad::GradSettings;
 use problem::{Cost, InnerPrediction, InputBlock};
+pub use registry::{OptimizerSpec, Optimizers};
 pub use search::{Limits, Optimizer, Status};
 
-/// Which optimizer, with its settings.
-#[derive(Debug, Clone, PartialEq)]
-pub enum OptimizerSpec {
-    /// The EA.
-    Ea(EaSettings),
-    /// The gradient baseline.
-    Grad(GradSettings),
-    /// The EA, then gradient steps from its best candidates.
-    Memetic(memetic::MemeticSettings),
-    /// A sampling planner: MPPI or CEM.
-    Sampling(sampling::SamplingSettings),
+/// The built-in optimizers, one registration each: the chapter's EA, the gradient
+/// baseline, the memetic optimizer, and the sampling planners MPPI and CEM.
+pub fn builtin() -> Optimizers {
+    use ea::EaSettings;
+    use grad::GradSettings;
+    use memetic::MemeticSettings;
+    use sampling::SamplingSettings;
+    Optimizers::empty()
+        .with("ea", ea::KEYS, EaSettings::read)
+        .with("grad", grad::KEYS, GradSettings::read)
+        .with("memetic", memetic::KEYS, MemeticSettings::read)
+        .with("mppi", sampling::MPPI_KEYS, SamplingSettings::read_mppi)
+        .with("cem", sampling::CEM_KEYS, SamplingSettings::read_cem)
 }
 
 /// A validated `[mpc]`.

@@ -8,14 +8,10 @@
 
 use evompc_drivers::{Measurement, MAX_AXES};
 
-use super::ea::Ea;
-use super::grad::Grad;
-use super::islands::{Islands, Member};
-use super::memetic::Memetic;
+use super::islands::Islands;
 use super::problem::{Output, Problem, ProblemError, Start};
-use super::sampling::Sampler;
 use super::search::{Limits, Optimizer, Status};
-use super::{FeedbackKind, HorizonKind, MpcSpec, OptimizerSpec, RealignSource};
+use super::{FeedbackKind, HorizonKind, MpcSpec, RealignSource};
 use crate::servo::{Servo, VelocitySource};
 
 /// Absolute setpoints for consecutive samples from `start` on.
@@ -146,50 +142,28 @@ fn configured(
     seed: u64,
     ts: f64,
 ) -> Result<Box<dyn Optimizer>, ProblemError> {
-    Ok(match (&spec.optimizer, spec.threads) {
-        (OptimizerSpec::Ea(s), 1) => Box::new(Ea::new(problem, *s, seed).map_err(ProblemError)?),
-        (OptimizerSpec::Grad(s), 1) => Box::new(Grad::new(problem, *s)),
-        (OptimizerSpec::Memetic(s), 1) => {
-            Box::new(Memetic::new(problem, *s, seed).map_err(ProblemError)?)
-        }
-        (OptimizerSpec::Sampling(s), 1) => {
-            Box::new(Sampler::new(problem, *s, seed).map_err(ProblemError)?)
-        }
-        (o, threads) => {
-            let members = (0..threads)
-                .map(|i| island(o, problem, island_seed(seed, i)))
-                .collect::<Result<Vec<_>, _>>()?;
-            let problems = (1..threads)
-                .map(|_| spec.problem(ts))
-                .collect::<Result<Vec<_>, _>>()?;
-            Box::new(Islands::new(members, problems, start).map_err(ProblemError)?)
-        }
-    })
+    let settings = &spec.optimizer.settings;
+    if spec.threads == 1 {
+        return settings.build(problem, seed);
+    }
+    if let Some(why) = settings.no_islands() {
+        return Err(ProblemError(format!(
+            "islands need a randomised optimizer: {why}"
+        )));
+    }
+    let members = (0..spec.threads)
+        .map(|i| settings.build(problem, island_seed(seed, i)))
+        .collect::<Result<Vec<_>, _>>()?;
+    let problems = (1..spec.threads)
+        .map(|_| spec.problem(ts))
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok(Box::new(
+        Islands::new(members, problems, start).map_err(ProblemError)?,
+    ))
 }
 
 /// Builds an optimizer for a problem (see [`Planner::with_optimizer`]).
 pub type OptimizerFactory = Box<dyn FnOnce(&Problem) -> Box<dyn Optimizer> + Send>;
-
-fn island(o: &OptimizerSpec, problem: &Problem, seed: u64) -> Result<Member, ProblemError> {
-    Ok(match o {
-        OptimizerSpec::Ea(e) => {
-            Member::Ea(Box::new(Ea::new(problem, *e, seed).map_err(ProblemError)?))
-        }
-        OptimizerSpec::Memetic(m) => Member::Memetic(Box::new(
-            Memetic::new(problem, *m, seed).map_err(ProblemError)?,
-        )),
-        OptimizerSpec::Sampling(s) => Member::Sampler(Box::new(
-            Sampler::new(problem, *s, seed).map_err(ProblemError)?,
-        )),
-        OptimizerSpec::Grad(_) => {
-            return Err(ProblemError(
-                "islands need an evolutionary optimizer: the gradient baseline is \
-                 deterministic, every island would find the same point"
-                    .into(),
-            ))
-        }
-    })
-}
 
 /// Island `i`'s seed: island 0 keeps the run's, so one island is the plain optimizer.
 fn island_seed(seed: u64, i: usize) -> u64 {
@@ -308,16 +282,8 @@ impl Planner {
         // computed with it, and the optimizer thread moves them by the difference.
         self.spec.cost.clone_from(&spec.cost);
         self.problem.set_cost(&spec.cost);
-        let sigma = match &spec.optimizer {
-            super::OptimizerSpec::Ea(s) => s.sigma,
-            super::OptimizerSpec::Memetic(m) => m.ea.sigma,
-            super::OptimizerSpec::Grad(_) | super::OptimizerSpec::Sampling(_) => None,
-        };
-        match &mut self.spec.optimizer {
-            super::OptimizerSpec::Ea(s) => s.sigma = sigma,
-            super::OptimizerSpec::Memetic(m) => m.ea.sigma = sigma,
-            super::OptimizerSpec::Grad(_) | super::OptimizerSpec::Sampling(_) => {}
-        }
+        let sigma = spec.optimizer.settings.sigma();
+        self.spec.optimizer.settings.set_sigma(sigma);
         self.opt.retune(&spec.cost, sigma);
     }
 

@@ -17,8 +17,9 @@ use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
 use rand_pcg::Pcg64Mcg;
 
-use super::problem::{Evaluation, Problem, Start};
-use super::search::{Limits, Optimizer, Status};
+use super::problem::{Evaluation, Problem, ProblemError, Start};
+use super::registry::{Key, SettingError, Settings, Table, Tables, MAX_MAGNITUDE, MAX_POPULATION};
+use super::search::{Limits, Migrant, Optimizer, Status};
 
 /// Most samples per round.
 pub const MAX_SAMPLES: usize = 1024;
@@ -112,6 +113,94 @@ impl SamplingSettings {
             }
             _ => Ok(()),
         }
+    }
+}
+
+/// `[mpc.mppi]`'s keys.
+pub const MPPI_KEYS: &[Key] = &[
+    Key::integer("samples", 1.0, MAX_POPULATION as f64),
+    Key::positive("noise", MAX_MAGNITUDE),
+    Key::number("min_noise", 0.0, MAX_MAGNITUDE),
+    Key::positive("temperature", MAX_MAGNITUDE),
+];
+
+/// `[mpc.cem]`'s keys.
+pub const CEM_KEYS: &[Key] = &[
+    Key::integer("samples", 1.0, MAX_POPULATION as f64),
+    Key::positive("noise", MAX_MAGNITUDE),
+    Key::number("min_noise", 0.0, MAX_MAGNITUDE),
+    Key::integer("elite", 0.0, MAX_POPULATION as f64),
+    Key::number("smoothing", 0.0, MAX_MAGNITUDE),
+];
+
+impl SamplingSettings {
+    /// `[mpc.mppi]` over the defaults.
+    pub fn read_mppi(tables: &dyn Tables) -> Result<Self, SettingError> {
+        Self::read(tables, "mppi", SamplingSettings::mppi())
+    }
+
+    /// `[mpc.cem]` over the defaults.
+    pub fn read_cem(tables: &dyn Tables) -> Result<Self, SettingError> {
+        Self::read(tables, "cem", SamplingSettings::cem())
+    }
+
+    /// `[mpc.<name>]` over `d`; the other planner's table is refused while this one runs.
+    fn read(tables: &dyn Tables, name: &str, d: Self) -> Result<Self, SettingError> {
+        let other = if name == "mppi" { "cem" } else { "mppi" };
+        if tables.selected() == name && tables.table(other).given() {
+            return Err(tables.table(other).error(
+                "",
+                format!("is read only with optimizer = \"{other}\"; this file runs \"{name}\""),
+            ));
+        }
+        let t = tables.table(name);
+        let kind = match d.kind {
+            SamplingKind::Mppi { temperature } => SamplingKind::Mppi {
+                temperature: t.number("temperature").unwrap_or(temperature),
+            },
+            SamplingKind::Cem { elite, smoothing } => SamplingKind::Cem {
+                elite: t.count("elite").unwrap_or(elite),
+                smoothing: t.number("smoothing").unwrap_or(smoothing),
+            },
+        };
+        let s = SamplingSettings {
+            kind,
+            samples: t.count("samples").unwrap_or(d.samples),
+            noise: t.number("noise").unwrap_or(d.noise),
+            min_noise: t.number("min_noise").unwrap_or(d.min_noise),
+        };
+        s.check_field().map_err(|(field, msg)| at(t, field, msg))?;
+        Ok(s)
+    }
+}
+
+/// An error at `field` where the file gives it, else at the table.
+fn at(t: &dyn Table, field: &str, msg: String) -> SettingError {
+    t.error(if t.has(field) { field } else { "" }, msg)
+}
+
+impl Settings for SamplingSettings {
+    fn build(&self, problem: &Problem, seed: u64) -> Result<Box<dyn Optimizer>, ProblemError> {
+        Ok(Box::new(
+            Sampler::new(problem, *self, seed).map_err(ProblemError)?,
+        ))
+    }
+    fn rollouts_per_cycle(&self, _genes: f64) -> f64 {
+        self.samples as f64
+    }
+    /// A round's samples and a handful of vectors of all genes.
+    fn memory(&self, genes: f64) -> (f64, &'static str) {
+        let key = match self.kind {
+            SamplingKind::Mppi { .. } => "mpc.mppi.samples",
+            SamplingKind::Cem { .. } => "mpc.cem.samples",
+        };
+        ((self.samples as f64 + 8.0) * 8.0 * genes, key)
+    }
+    fn boxed_clone(&self) -> Box<dyn Settings> {
+        Box::new(*self)
+    }
+    fn as_any(&self) -> &dyn std::any::Any {
+        self
     }
 }
 
@@ -417,6 +506,9 @@ impl Optimizer for Sampler {
 
     fn best_increments(&self, _problem: &Problem, out: &mut [f64]) {
         out.copy_from_slice(&self.best);
+    }
+    fn immigrate(&mut self, m: &Migrant) {
+        Sampler::immigrate(self, &m.du);
     }
 }
 

@@ -211,4 +211,25 @@ pub trait Optimizer: Send {
     /// intervals (the operator's console). Nothing is allocated: the terms keep their
     /// shape.
     fn retune(&mut self, _cost: &Cost, _sigma: Option<f64>) {}
+    /// Islands: copies this optimizer's best into `m` (as increments, and as genes where
+    /// it keeps them on a grid, so that another island of its kind takes them exactly).
+    fn emigrate(&self, problem: &Problem, m: &mut Migrant) {
+        self.best_increments(problem, &mut m.du);
+    }
+    /// Islands: takes the best of all islands as one more heir of the next interval.
+    /// An optimizer whose settings allow islands implements it.
+    fn immigrate(&mut self, _m: &Migrant) {}
+    /// The concrete optimizer, for a test that inspects it.
+    fn as_any(&self) -> Option<&dyn std::any::Any> {
+        None
+    }
+}
+
+/// What migrates between islands: the best island's best, allocated once.
+#[derive(Debug, Clone, Default)]
+pub struct Migrant {
+    /// As genes, for an optimizer on a grid (the EA's integers).
+    pub genes: Vec<i32>,
+    /// As increments Δu, block after block.
+    pub du: Vec<f64>,
 }

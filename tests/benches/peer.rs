@@ -35,14 +35,14 @@ use std::time::Instant;
 use criterion::Criterion;
 use evompc::config::{Config, ControllerSpec};
 use evompc::figure::{Figure, Panel, Series, Stroke};
-use evompc::mpc::ea::Ea;
+use evompc::mpc::ea::{Ea, EaSettings};
 use evompc::mpc::grad::{Derivatives, Grad, GradSettings};
 use evompc::mpc::islands::{Islands, Member};
 use evompc::mpc::memetic::Memetic;
 use evompc::mpc::planner::{OptimizerFactory, Planner, Schedule, Snapshot};
 use evompc::mpc::problem::{Problem, Start};
 use evompc::mpc::sampling::{Sampler, SamplingSettings};
-use evompc::mpc::{Limits, MpcSpec, Optimizer, OptimizerSpec, Status};
+use evompc::mpc::{Limits, MpcSpec, Optimizer, Status};
 use evompc::sim::Simulation;
 use evompc::RunOptions;
 
@@ -193,7 +193,7 @@ fn build(
     problem: &Problem,
     (seed, panoc): (u64, PanocSetup),
 ) -> Box<dyn Optimizer> {
-    let OptimizerSpec::Ea(ea) = spec.optimizer else {
+    let Some(&ea) = spec.optimizer.get::<EaSettings>() else {
         panic!("the peer benchmark's configs run the EA")
     };
     let memetic = evompc::mpc::memetic::MemeticSettings::new(ea, Default::default());
@@ -216,14 +216,12 @@ fn build(
             let members = (0..2)
                 .map(|i| match method {
                     Method::Islands => {
-                        Member::Ea(Box::new(Ea::new(problem, ea, seed + i).expect("ea")))
+                        Box::new(Ea::new(problem, ea, seed + i).expect("ea")) as Member
                     }
-                    Method::MppiIslands => Member::Sampler(Box::new(
+                    Method::MppiIslands => Box::new(
                         Sampler::new(problem, SamplingSettings::mppi(), seed + i).expect("mppi"),
-                    )),
-                    _ => Member::Memetic(Box::new(
-                        Memetic::new(problem, memetic, seed + i).expect("memetic"),
-                    )),
+                    ),
+                    _ => Box::new(Memetic::new(problem, memetic, seed + i).expect("memetic")),
                 })
                 .collect();
             let n = spec.model.state_dim();

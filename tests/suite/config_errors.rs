@@ -222,16 +222,13 @@ fn reconnect_needs_a_board() {
 #[test]
 fn the_adaptation_law_is_a_checked_word() {
     use evompc::config::ControllerSpec;
-    use evompc::mpc::ea::Adaptation;
-    use evompc::mpc::OptimizerSpec;
+    use evompc::mpc::ea::{Adaptation, EaSettings};
     let adaptation = |text: &str| {
         let ControllerSpec::Mpc(spec) = parse(text).unwrap().controller().clone() else {
             panic!("the lab job is an MPC")
         };
-        let OptimizerSpec::Ea(ea) = spec.optimizer else {
-            panic!("the lab job runs the EA")
-        };
-        ea.adaptation
+        let ea = spec.optimizer.get::<EaSettings>();
+        ea.expect("the lab job runs the EA").adaptation
     };
     let lab = lab_job();
     assert_eq!(adaptation(&lab), Adaptation::Cost);

@@ -9,8 +9,14 @@ use evompc::config::{Config, ControllerSpec};
 use evompc::mpc::planner::{Planner, Schedule, Snapshot};
 use evompc::mpc::Limits;
 
-/// The optimizers every test here runs.
-const OPTIMIZERS: [&str; 5] = ["ea", "grad", "memetic", "mppi", "cem"];
+/// The optimizers every test here runs: every registered one.
+fn optimizers() -> Vec<String> {
+    evompc::mpc::builtin()
+        .names()
+        .into_iter()
+        .map(String::from)
+        .collect()
+}
 
 fn planner_with(name: &str, optimizer: &str) -> (Planner, Snapshot) {
     planner_on(name, optimizer, true)
@@ -46,8 +52,9 @@ fn planner_on(name: &str, optimizer: &str, batched: bool) -> (Planner, Snapshot)
 fn deadline_is_overrun_by_at_most_about_one_batch() {
     for (name, opt) in ["beam-mbpc.toml", "beam-shaper.toml", "robot-mpc.toml"]
         .into_iter()
-        .flat_map(|n| OPTIMIZERS.map(|o| (n, o)))
+        .flat_map(|n| optimizers().into_iter().map(move |o| (n, o)))
     {
+        let opt = opt.as_str();
         let (mut p, mut snap) = planner_with(name, opt);
         let mut out = Schedule::with_capacity(p.plan_len(), 4);
         // Time one rollout's worth: a full interval with a known count of rollouts.
@@ -93,7 +100,8 @@ fn every_optimizer_honours_its_rollout_budget() {
         ("robot-mpc.toml", false),
     ];
     for (name, batched) in paths {
-        for opt in OPTIMIZERS {
+        for opt in optimizers() {
+            let opt = opt.as_str();
             let (mut p, mut snap) = planner_on(name, opt, batched);
             let mut out = Schedule::with_capacity(p.plan_len(), 4);
             for (k, budget) in [(0u64, 1u32), (1, 2), (2, 37), (3, 101), (4, 400)] {

@@ -7,7 +7,7 @@ use std::collections::BTreeSet;
 use std::path::Path;
 use std::sync::Mutex;
 
-use evompc::config::ranges::{markdown, KeyRange, RANGES};
+use evompc::config::ranges::{self, markdown, KeyRange};
 use evompc::config::{Config, ConfigError};
 use toml::{Table, Value};
 
@@ -50,7 +50,9 @@ fn base_for(key: &str) -> Table {
         _ => "beam.toml",
     };
     let mut t: Table = shipped(file).parse().unwrap();
-    let optimizer = ["grad", "memetic", "mppi", "cem"]
+    let optimizers = evompc::mpc::builtin();
+    let optimizer = optimizers
+        .names()
         .into_iter()
         .find(|o| key.starts_with(&format!("mpc.{o}.")));
     if let Some(o) = optimizer {
@@ -199,8 +201,8 @@ fn probes(r: &KeyRange) -> Vec<(Value, bool)> {
 
 /// What went wrong with one probe, if anything.
 fn try_probe(r: &KeyRange, value: Value, in_range: bool) -> Option<String> {
-    let mut t = base_for(r.key);
-    let concrete = set(&mut t, r.key, value.clone());
+    let mut t = base_for(&r.key);
+    let concrete = set(&mut t, &r.key, value.clone());
     let text = toml::to_string(&t).unwrap();
     let what = format!("{concrete} = {value}");
     match Config::parse(&text, Path::new("probe.toml")) {
@@ -243,7 +245,9 @@ fn try_probe(r: &KeyRange, value: Value, in_range: bool) -> Option<String> {
 
 #[test]
 fn every_key_at_and_beyond_its_bounds_is_refused_by_name_or_runs() {
-    let cases: Vec<(&KeyRange, Value, bool)> = RANGES
+    let _loads_both_cores = crate::common::latency_lock();
+    let all = ranges::all(&evompc::mpc::builtin());
+    let cases: Vec<(&KeyRange, Value, bool)> = all
         .iter()
         .flat_map(|r| probes(r).into_iter().map(move |(v, ok)| (r, v, ok)))
         .collect();
@@ -331,7 +335,8 @@ fn wants_a_number(base: &Table, key: &str) -> bool {
 
 #[test]
 fn every_numeric_key_of_the_schema_has_a_range() {
-    let known: BTreeSet<&str> = RANGES.iter().map(|r| r.key).collect();
+    let all = ranges::all(&evompc::mpc::builtin());
+    let known: BTreeSet<&str> = all.iter().map(|r| r.key.as_ref()).collect();
     // The tables of the schema, each probed in a configuration that has it.
     let tables = [
         "plant",
@@ -345,11 +350,6 @@ fn every_numeric_key_of_the_schema_has_a_range() {
         "task",
         "run",
         "mpc",
-        "mpc.ea",
-        "mpc.grad",
-        "mpc.memetic",
-        "mpc.mppi",
-        "mpc.cem",
         "mpc.input[]",
         "mpc.track[]",
         "mpc.increment[]",
@@ -362,8 +362,18 @@ fn every_numeric_key_of_the_schema_has_a_range() {
         "driver.odrive.coordinate[]",
         "console",
     ];
+    // And every registered optimizer's table.
+    let optimizers: Vec<String> = evompc::mpc::builtin()
+        .names()
+        .iter()
+        .map(|n| format!("mpc.{n}"))
+        .collect();
     let mut missing = Vec::new();
-    for table in tables {
+    for table in tables
+        .iter()
+        .copied()
+        .chain(optimizers.iter().map(String::as_str))
+    {
         let base = base_for(&format!("{table}.x"));
         let fields = fields_of(&base, table);
         assert!(

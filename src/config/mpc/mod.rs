@@ -5,20 +5,13 @@
 use evompc_model::{Layout, Model};
 use toml::Spanned;
 
-use super::raw::{
-    self, DerivativesKind, HorizonKind, NormKind, OptimizerKind, RandomRegionKind, RawConfig,
-    RawMpc, RawReference, SetpointKind,
-};
+use super::raw::{self, HorizonKind, NormKind, RawConfig, RawMpc, RawReference, SetpointKind};
 use super::source::{ConfigError, Source};
-use crate::mpc::ea::{EaSettings, RandomRegion};
-use crate::mpc::grad::{Derivatives, GradSettings};
 use crate::mpc::islands::MAX_THREADS;
-use crate::mpc::memetic::{MemeticSettings, MAX_REFINED};
 use crate::mpc::problem::{
     Cost, IncrementTerm, InnerPrediction, InputBlock, Norm, Output, PenaltyTerm, Reference,
     TrackTerm,
 };
-use crate::mpc::sampling::{SamplingKind, SamplingSettings};
 use crate::mpc::{MpcSpec, OptimizerSpec, RealignSource};
 use crate::servo::estimator::EstimatorSpec;
 use crate::servo::{LawSpec, ServoSpec, VelocitySource};
@@ -28,6 +21,7 @@ mod optimizer;
 
 use cost::cost;
 use optimizer::optimizer;
+pub(crate) use optimizer::{key_range, take_tables};
 
 /// What every part of `[mpc]` is validated against.
 struct Ctx<'a> {
@@ -127,13 +121,11 @@ fn threads(c: &Ctx<'_>, optimizer: &OptimizerSpec) -> Result<usize, ConfigError>
             .src
             .at(t, "mpc.threads", format!("must be in 1..={MAX_THREADS}")));
     }
-    if n > 1 && matches!(optimizer, OptimizerSpec::Grad(_)) {
+    if let Some(why) = optimizer.settings.no_islands().filter(|_| n > 1) {
         return Err(c.src.at(
             t,
             "mpc.threads",
-            "islands need a randomised optimizer (ea, memetic, mppi or cem): the \
-             gradient optimizer is deterministic, so every island would find the \
-             same point",
+            format!("islands need a randomised optimizer: {why}"),
         ));
     }
     Ok(n)

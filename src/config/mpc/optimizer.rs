@@ -1,188 +1,287 @@
-//! `[mpc] optimizer` and its tables (`[mpc.ea]`, `[mpc.grad]`, `[mpc.memetic]`,
-//! `[mpc.mppi]`, `[mpc.cem]`), validated into an `OptimizerSpec`.
+//! `[mpc] optimizer` and the optimizers' tables (`[mpc.<name>]`), for any registered
+//! optimizer ([`crate::mpc::registry`]): the tables taken out of the document before
+//! serde reads it, every key the file gives checked against its registration (known,
+//! of its kind, in its range, at its line), and the named optimizer's reader run over
+//! them into an [`OptimizerSpec`].
+//!
+//! Invariant: a key in an optimizer's table is one its registration declares, with a
+//! value of its kind and range, whether or not that optimizer runs, or the file is
+//! refused at that key; the reader's own checks come out positioned the same way.
 
-use super::{
-    ConfigError, Ctx, Derivatives, DerivativesKind, EaSettings, GradSettings, MemeticSettings,
-    OptimizerKind, OptimizerSpec, RandomRegion, RandomRegionKind, SamplingKind, SamplingSettings,
-    MAX_REFINED,
-};
+use toml::de::{DeTable, DeValue};
 
-/// The optimizer and its settings.
+use super::{ConfigError, Ctx, OptimizerSpec};
+use crate::config::ranges::KeyRange;
+use crate::config::source::Source;
+use crate::mpc::registry::{Key, Kind, Optimizers, SettingError, Table, Tables};
+
+/// The optimizer the file names (the EA where it names none), its settings read.
 pub(super) fn optimizer(c: &Ctx<'_>) -> Result<OptimizerSpec, ConfigError> {
-    Ok(match c.mpc.optimizer {
-        OptimizerKind::Ea => OptimizerSpec::Ea(ea_settings(c)?),
-        OptimizerKind::Grad => OptimizerSpec::Grad(grad_settings(c)?),
-        OptimizerKind::Memetic => {
-            let mut m = MemeticSettings::new(ea_settings(c)?, grad_settings(c)?);
-            if let Some(r) = &c.mpc.memetic {
-                if let Some(v) = r.refine_steps {
-                    m.refine_steps = v;
-                }
-                if let Some(v) = r.refine_share {
-                    m.refine_share = v.0;
-                }
-                if let Some(v) = r.refine_best {
-                    m.refine_best = v;
-                }
-            }
-            if m.refine_steps == 0 {
-                return Err(c.src.key(
-                    "mpc.memetic.refine_steps",
-                    "must be at least 1: with none the memetic optimizer is the EA",
-                ));
-            }
-            if m.refine_best == 0 || m.refine_best > MAX_REFINED {
-                return Err(c.src.key(
-                    "mpc.memetic.refine_best",
-                    format!("must be 1..={MAX_REFINED}: the EA candidates refined besides the gradient's heir"),
-                ));
-            }
-            if !(m.refine_share > 0.0 && m.refine_share < 1.0) {
-                return Err(c.src.key(
-                    "mpc.memetic.refine_share",
-                    "must be more than 0 and less than 1: the EA and the refinement both need a share",
-                ));
-            }
-            OptimizerSpec::Memetic(m)
-        }
-        OptimizerKind::Mppi => OptimizerSpec::Sampling(sampling_settings(c, "mppi")?),
-        OptimizerKind::Cem => OptimizerSpec::Sampling(sampling_settings(c, "cem")?),
+    let src = c.src;
+    let name = c
+        .mpc
+        .optimizer
+        .as_ref()
+        .map_or("ea", |n| n.get_ref().as_str());
+    let Some(entry) = src.optimizers().get(name) else {
+        return Err(src.key(
+            "mpc.optimizer",
+            format!(
+                "unknown optimizer `{}`: the registered ones are {}",
+                ConfigError::quote(name),
+                src.optimizers().names().join(", ")
+            ),
+        ));
+    };
+    let tables = DocTables::new(src, name);
+    let settings = (entry.read)(&tables).map_err(|e| positioned(src, name, e))?;
+    Ok(OptimizerSpec {
+        name: name.to_string(),
+        settings,
     })
 }
 
-/// `[mpc.mppi]` or `[mpc.cem]` over the defaults; a key the other planner reads is
-/// refused by name.
-pub(super) fn sampling_settings(c: &Ctx<'_>, table: &str) -> Result<SamplingSettings, ConfigError> {
-    let mppi = table == "mppi";
-    let (mut s, raw, other) = if mppi {
-        (SamplingSettings::mppi(), &c.mpc.mppi, "cem")
-    } else {
-        (SamplingSettings::cem(), &c.mpc.cem, "mppi")
+/// A reader's error as the configuration's: the tables here make only [`ConfigError`]s.
+fn positioned(src: &Source<'_>, name: &str, e: SettingError) -> ConfigError {
+    match e.0.downcast::<ConfigError>() {
+        Ok(c) => *c,
+        Err(other) => src.key(&format!("mpc.{name}"), other.to_string()),
+    }
+}
+
+/// Takes every registered optimizer's table out of `[mpc]` (serde's schema does not
+/// know them), checking each against its registration first.
+pub(crate) fn take_tables(src: &Source<'_>, doc: &mut DeTable<'_>) -> Result<(), ConfigError> {
+    let Some(DeValue::Table(mpc)) = doc.get_mut("mpc").map(|v| v.get_mut()) else {
+        return Ok(());
     };
-    let other_raw = if mppi { &c.mpc.cem } else { &c.mpc.mppi };
-    if other_raw.is_some() {
-        return Err(c.src.at(
-            c.span,
-            &format!("mpc.{other}"),
-            format!("is read only with optimizer = \"{other}\"; this file runs \"{table}\""),
-        ));
-    }
-    if let Some(r) = raw {
-        let wrong = if mppi {
-            [
-                ("elite", r.elite.is_some()),
-                ("smoothing", r.smoothing.is_some()),
-            ]
-        } else {
-            [("temperature", r.temperature.is_some()), ("", false)]
+    for entry in src.optimizers().iter() {
+        let Some(table) = mpc.get(entry.name.as_str()) else {
+            continue;
         };
-        if let Some((k, _)) = wrong.iter().find(|(_, set)| *set) {
-            return Err(c.src.key(
-                &format!("mpc.{table}.{k}"),
-                format!("is a setting of the other sampling planner, not of {table}"),
+        let key = format!("mpc.{}", entry.name);
+        let DeValue::Table(t) = table.get_ref() else {
+            return Err(src.error(
+                Some(table.span()),
+                &key,
+                format!("must be a table, got {}", table.get_ref().type_str()),
             ));
-        }
-        if let Some(v) = r.samples {
-            s.samples = v as usize;
-        }
-        if let Some(v) = r.noise {
-            s.noise = v.0;
-        }
-        if let Some(v) = r.min_noise {
-            s.min_noise = v.0;
-        }
-        s.kind = match s.kind {
-            SamplingKind::Mppi { temperature } => SamplingKind::Mppi {
-                temperature: r.temperature.map_or(temperature, |v| v.0),
-            },
-            SamplingKind::Cem { elite, smoothing } => SamplingKind::Cem {
-                elite: r.elite.map_or(elite, |v| v as usize),
-                smoothing: r.smoothing.map_or(smoothing, |v| v.0),
-            },
         };
+        check_table(src, &key, t, entry.keys)?;
+        mpc.remove(entry.name.as_str());
     }
-    s.check_field().map_err(|(field, msg)| {
-        let key = format!("mpc.{table}.{field}");
-        if c.src.has(&key) {
-            c.src.key(&key, msg)
-        } else {
-            c.src.at(c.span, &format!("mpc.{table}"), msg)
-        }
-    })?;
-    Ok(s)
+    Ok(())
 }
 
-/// `[mpc.ea]` over the chapter's defaults.
-pub(super) fn ea_settings(c: &Ctx<'_>) -> Result<EaSettings, ConfigError> {
-    let (src, mpc, mpc_s) = (c.src, c.mpc, c.span);
-    let mut s = EaSettings::chapter(None);
-    if let Some(e) = &mpc.ea {
-        let set = |dst: &mut usize, v: Option<u32>| {
-            if let Some(v) = v {
-                *dst = v as usize;
+/// Every key of `t` (the table at `prefix`) against `keys`.
+fn check_table(
+    src: &Source<'_>,
+    prefix: &str,
+    t: &DeTable<'_>,
+    keys: &[Key],
+) -> Result<(), ConfigError> {
+    for (k, v) in t.iter() {
+        let name: &str = k.get_ref();
+        let full = format!("{prefix}.{name}");
+        let Some(key) = keys.iter().find(|key| key.name == name) else {
+            let known: Vec<&str> = keys.iter().map(|k| k.name).collect();
+            return Err(src.error(
+                Some(k.span()),
+                &full,
+                format!(
+                    "unknown field `{}`, expected {}",
+                    ConfigError::quote(name),
+                    expected(&known)
+                ),
+            ));
+        };
+        check_value(key, v.get_ref())
+            .map_err(|message| src.error(Some(v.span()), &full, message))?;
+    }
+    Ok(())
+}
+
+/// Why `v` is not a value of `key`, if it is not.
+fn check_value(key: &Key, v: &DeValue<'_>) -> Result<(), String> {
+    match key.kind {
+        Kind::Number { .. } | Kind::Integer { .. } => {
+            let range = key_range(key);
+            let Some((value, is_integer)) = number(v) else {
+                return Err(format!("must be {}, got {}", range.words(), v.type_str()));
+            };
+            if range.holds(value) && (is_integer || !range.integer) {
+                return Ok(());
             }
-        };
-        set(&mut s.population, e.population);
-        set(&mut s.mating_pool, e.mating_pool);
-        set(&mut s.elite, e.elite);
-        set(&mut s.heirs, e.heirs);
-        if let Some(p) = e.p_mutation {
-            s.p_mutation = p.0;
+            let finite = if value.is_finite() { "" } else { "finite: " };
+            Err(format!(
+                "must be {finite}{}, got {}",
+                range.words(),
+                ConfigError::quote(&shown(v))
+            ))
         }
-        if let Some(p) = e.p_crossover {
-            s.p_crossover = p.0;
-        }
-        if let Some(d) = e.mutation_range {
-            s.mutation_range = d;
-        }
-        s.sigma = e.sigma.map(|v| v.0);
-        s.random_region = match e.random_region {
-            RandomRegionKind::Adaptive => RandomRegion::Adaptive,
-            RandomRegionKind::Full => RandomRegion::Full,
-        };
-        s.adaptation = e.adaptation.into();
+        Kind::Choice(words) => match v.as_str() {
+            Some(w) if words.contains(&w) => Ok(()),
+            Some(w) => Err(format!(
+                "unknown variant `{}`, expected {}",
+                ConfigError::quote(w),
+                expected(words)
+            )),
+            None => Err(format!(
+                "invalid type: {}, expected {}",
+                v.type_str(),
+                expected(words)
+            )),
+        },
+        Kind::Flag => match v.as_bool() {
+            Some(_) => Ok(()),
+            None => Err(format!("must be true or false, got {}", v.type_str())),
+        },
     }
-    s.check_field().map_err(|(field, msg)| {
-        // At the key at fault where the file gives it (a default that no longer fits,
-        // e.g. elite against a smaller population, is blamed on the table).
-        let key = format!("mpc.ea.{field}");
-        if src.has(&key) {
-            src.key(&key, msg)
-        } else {
-            src.at(mpc_s, "mpc.ea", msg)
-        }
-    })?;
-    Ok(s)
 }
 
-/// `[mpc.grad]` over the defaults.
-pub(super) fn grad_settings(c: &Ctx<'_>) -> Result<GradSettings, ConfigError> {
-    let mpc = c.mpc;
-    let mut g = GradSettings::default();
-    if let Some(r) = &mpc.grad {
-        if let Some(v) = r.fd_step {
-            g.fd_step = v.0;
-        }
-        if let Some(v) = r.initial_step {
-            g.initial_step = v.0;
-        }
-        if let Some(v) = r.shrink {
-            g.shrink = v.0;
-        }
-        if let Some(v) = r.max_backtracks {
-            g.max_backtracks = v;
-        }
-        if let Some(v) = r.memory {
-            g.memory = v;
-        }
-        if let Some(v) = r.smoothing {
-            g.smoothing = v.0;
-        }
-        g.derivatives = match r.derivatives {
-            DerivativesKind::Auto => Derivatives::Auto,
-            DerivativesKind::Differences => Derivatives::Differences,
-        };
+/// serde's words for what was expected: `` `a` ``, `` `a` or `b` ``, `` one of `a`, `b`, `c` ``.
+fn expected(words: &[&str]) -> String {
+    let quoted: Vec<String> = words.iter().map(|w| format!("`{w}`")).collect();
+    match quoted.as_slice() {
+        [one] => one.clone(),
+        [a, b] => format!("{a} or {b}"),
+        _ => format!("one of {}", quoted.join(", ")),
     }
-    g.check().map_err(|m| c.src.key("mpc.grad.memory", m))?;
-    Ok(g)
+}
+
+/// A numeric key's range in the words and checks of [`crate::config::ranges`].
+pub(crate) fn key_range(key: &Key) -> KeyRange {
+    match key.kind {
+        Kind::Number {
+            min,
+            above_min,
+            max,
+            unit,
+        } => KeyRange {
+            key: key.name.into(),
+            min,
+            above_min,
+            max,
+            integer: false,
+            unit,
+        },
+        Kind::Integer { min, max } => KeyRange {
+            key: key.name.into(),
+            min,
+            above_min: false,
+            max,
+            integer: true,
+            unit: "",
+        },
+        Kind::Choice(_) | Kind::Flag => KeyRange {
+            key: key.name.into(),
+            min: f64::NAN,
+            above_min: false,
+            max: f64::NAN,
+            integer: false,
+            unit: "",
+        },
+    }
+}
+
+/// A number as the file wrote it, and whether it was an integer.
+fn number(v: &DeValue<'_>) -> Option<(f64, bool)> {
+    crate::config::ranges::number(v)
+}
+
+fn shown(v: &DeValue<'_>) -> String {
+    match v {
+        DeValue::Integer(i) => i.to_string(),
+        DeValue::Float(f) => f.as_str().to_string(),
+        _ => String::new(),
+    }
+}
+
+/// The optimizer tables of the file's `[mpc]`, read from its spanned document.
+struct DocTables<'s> {
+    selected: &'s str,
+    views: Vec<View<'s>>,
+    none: View<'s>,
+}
+
+impl<'s> DocTables<'s> {
+    fn new(src: &'s Source<'s>, selected: &'s str) -> Self {
+        let mpc = src
+            .document()
+            .and_then(|d| d.get("mpc"))
+            .and_then(|m| m.get_ref().as_table());
+        let views = src
+            .optimizers()
+            .iter()
+            .map(|e| View {
+                src,
+                prefix: format!("mpc.{}", e.name),
+                table: mpc
+                    .and_then(|m| m.get(e.name.as_str()))
+                    .and_then(|t| t.get_ref().as_table()),
+            })
+            .collect();
+        let none = View {
+            src,
+            prefix: "mpc".into(),
+            table: None,
+        };
+        DocTables {
+            selected,
+            views,
+            none,
+        }
+    }
+}
+
+impl Tables for DocTables<'_> {
+    fn selected(&self) -> &str {
+        self.selected
+    }
+    fn table(&self, name: &str) -> &dyn Table {
+        let registered = |o: &Optimizers| o.iter().position(|e| e.name == name);
+        match registered(self.none.src.optimizers()) {
+            Some(i) => &self.views[i],
+            None => &self.none,
+        }
+    }
+}
+
+/// One optimizer's table, as the file gives it.
+struct View<'s> {
+    src: &'s Source<'s>,
+    prefix: String,
+    table: Option<&'s DeTable<'s>>,
+}
+
+impl View<'_> {
+    fn value(&self, key: &str) -> Option<&DeValue<'_>> {
+        self.table.and_then(|t| t.get(key)).map(|v| v.get_ref())
+    }
+}
+
+impl Table for View<'_> {
+    fn given(&self) -> bool {
+        self.table.is_some()
+    }
+    fn has(&self, key: &str) -> bool {
+        self.value(key).is_some()
+    }
+    fn number(&self, key: &str) -> Option<f64> {
+        self.value(key).and_then(number).map(|(v, _)| v)
+    }
+    fn word(&self, key: &str) -> Option<&str> {
+        self.value(key).and_then(DeValue::as_str)
+    }
+    fn flag(&self, key: &str) -> Option<bool> {
+        self.value(key).and_then(DeValue::as_bool)
+    }
+    fn error(&self, key: &str, message: String) -> SettingError {
+        let at = if key.is_empty() {
+            self.prefix.clone()
+        } else {
+            format!("{}.{key}", self.prefix)
+        };
+        SettingError(Box::new(self.src.key(&at, message)))
+    }
 }

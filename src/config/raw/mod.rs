@@ -95,10 +95,6 @@ spelled!(
     }
 );
 spelled!(
-    /// `[mpc.ea] adaptation`.
-    AdaptationKind => crate::mpc::ea::Adaptation { Error, Cost } default Error
-);
-spelled!(
     /// `[daemon] optimizer_policy`.
     RtPolicy => crate::rt::RtPolicy { Fifo, Rr } default Fifo
 );
@@ -133,10 +129,6 @@ checked_f64!(
     NonNegative, |v| v >= 0.0, "a finite number >= 0"
 );
 checked_f64!(
-    /// A probability in [0, 1].
-    Probability, |v| (0.0..=1.0).contains(&v), "in [0, 1]"
-);
-checked_f64!(
     /// Any finite number.
     Finite, |_| true, "finite"
 );
@@ -147,9 +139,7 @@ mod mpc;
 
 pub use daemon::RawDaemon;
 pub use driver::{DriverKind, Fallback, OnFault, RawChannel, RawDriver, RawOdrive, SlowLink};
-pub use mpc::{
-    DerivativesKind, NormKind, OptimizerKind, RandomRegionKind, RawInputRef, RawMpc, RawReference,
-};
+pub use mpc::{NormKind, RawInputRef, RawMpc, RawReference};
 
 /// The whole file.
 #[derive(Debug, Deserialize)]

@@ -14,7 +14,7 @@ use rand_pcg::Pcg64Mcg;
 use evompc_model::lanes::LANES;
 
 use super::problem::{Cost, Evaluation, Problem, Start};
-use super::search::{Limits, Optimizer, Status};
+use super::search::{Limits, Migrant, Optimizer, Status};
 
 mod heredity;
 mod operators;
@@ -23,7 +23,7 @@ mod settings;
 mod tests;
 
 use operators::{batch_size, evaluate};
-pub use settings::{Adaptation, EaSettings, RandomRegion};
+pub use settings::{Adaptation, EaSettings, RandomRegion, KEYS};
 
 /// The EA and its cache.
 #[derive(Debug, Clone)]
@@ -221,5 +221,14 @@ impl Optimizer for Ea {
     }
     fn best_increments(&self, problem: &Problem, out: &mut [f64]) {
         self.increments_of(problem, 0, out);
+    }
+    fn emigrate(&self, _problem: &Problem, m: &mut Migrant) {
+        m.genes.copy_from_slice(self.best());
+    }
+    fn immigrate(&mut self, m: &Migrant) {
+        Ea::immigrate(self, &m.genes);
+    }
+    fn as_any(&self) -> Option<&dyn std::any::Any> {
+        Some(self)
     }
 }

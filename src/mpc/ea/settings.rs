@@ -1,5 +1,13 @@
 //! The EA's settings: Table 2's N, D, S, S', p_m, p_c, Δx, σ, the random region of the
-//! heirs' tails and what α adapts to, with the checks a file's values go through.
+//! heirs' tails and what α adapts to, with the checks a file's values go through; and its
+//! registration's parts: the keys of `[mpc.ea]`, their reader, what the program asks of
+//! the settings.
+
+use crate::mpc::problem::{InputBlock, Problem, ProblemError};
+use crate::mpc::registry::{
+    Key, SettingError, Settings, Tables, MAX_LEVELS, MAX_MAGNITUDE, MAX_POPULATION,
+};
+use crate::mpc::search::Optimizer;
 
 /// Where the random chromosomes of each interval are drawn.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -109,5 +117,101 @@ impl EaSettings {
             }
         }
         Ok(())
+    }
+}
+
+/// `[mpc.ea]`'s keys; Table 2's values where the file leaves one out.
+pub const KEYS: &[Key] = &[
+    Key::integer("population", 1.0, MAX_POPULATION as f64),
+    Key::integer("mating_pool", 0.0, MAX_POPULATION as f64),
+    Key::integer("elite", 0.0, MAX_POPULATION as f64),
+    Key::integer("heirs", 0.0, MAX_POPULATION as f64),
+    Key::number("p_mutation", 0.0, 1.0),
+    Key::number("p_crossover", 0.0, 1.0),
+    Key::integer("mutation_range", 0.0, MAX_LEVELS as f64),
+    Key::positive("sigma", MAX_MAGNITUDE),
+    Key::choice("random_region", &["adaptive", "full"]),
+    Key::choice("adaptation", &["error", "cost"]),
+];
+
+impl EaSettings {
+    /// `[mpc.ea]` over Table 2's settings.
+    pub fn read(tables: &dyn Tables) -> Result<Self, SettingError> {
+        let t = tables.table("ea");
+        let d = EaSettings::chapter(None);
+        let s = EaSettings {
+            population: t.count("population").unwrap_or(d.population),
+            mating_pool: t.count("mating_pool").unwrap_or(d.mating_pool),
+            elite: t.count("elite").unwrap_or(d.elite),
+            heirs: t.count("heirs").unwrap_or(d.heirs),
+            p_mutation: t.number("p_mutation").unwrap_or(d.p_mutation),
+            p_crossover: t.number("p_crossover").unwrap_or(d.p_crossover),
+            mutation_range: t
+                .number("mutation_range")
+                .map_or(d.mutation_range, |v| v as u32),
+            sigma: t.number("sigma"),
+            random_region: match t.word("random_region") {
+                Some("full") => RandomRegion::Full,
+                _ => RandomRegion::Adaptive,
+            },
+            adaptation: match t.word("adaptation") {
+                Some("cost") => Adaptation::Cost,
+                _ => Adaptation::Error,
+            },
+        };
+        // At the key at fault where the file gives it (a default that no longer fits,
+        // e.g. elite against a smaller population, is blamed on the table).
+        s.check_field()
+            .map_err(|(field, msg)| t.error(if t.has(field) { field } else { "" }, msg))?;
+        Ok(s)
+    }
+
+    /// Bytes of a search of `genes` genes: three gene arrays (population, offspring,
+    /// scratch) of i32, plus costs.
+    pub fn memory_bytes(&self, genes: f64) -> f64 {
+        self.population as f64 * (3.0 * 4.0 * genes + 6.0 * 8.0)
+    }
+
+    /// Δx against the L levels of each block.
+    pub fn check_levels(&self, blocks: &[InputBlock]) -> Result<(), (String, String)> {
+        match blocks.iter().find(|b| self.mutation_range > b.levels) {
+            Some(b) => Err((
+                "mpc.ea.mutation_range".into(),
+                format!(
+                    "Δx = {} exceeds the L = {} levels of an input",
+                    self.mutation_range, b.levels
+                ),
+            )),
+            None => Ok(()),
+        }
+    }
+}
+
+impl Settings for EaSettings {
+    fn build(&self, problem: &Problem, seed: u64) -> Result<Box<dyn Optimizer>, ProblemError> {
+        Ok(Box::new(
+            super::Ea::new(problem, *self, seed).map_err(ProblemError)?,
+        ))
+    }
+    fn rollouts_per_cycle(&self, _genes: f64) -> f64 {
+        self.population as f64
+    }
+    fn memory(&self, genes: f64) -> (f64, &'static str) {
+        (self.memory_bytes(genes), "mpc.ea.population")
+    }
+    fn check_blocks(&self, blocks: &[InputBlock]) -> Result<(), (String, String)> {
+        self.check_levels(blocks)
+    }
+    fn sigma(&self) -> Option<f64> {
+        self.sigma
+    }
+    fn set_sigma(&mut self, sigma: Option<f64>) {
+        self.sigma = sigma;
+    }
+    fn boxed_clone(&self) -> Box<dyn Settings> {
+        Box::new(*self)
+    }
+    fn as_any(&self) -> &dyn std::any::Any {
+        self
     }
 }

@@ -25,67 +25,9 @@ use super::search::{Limits, Optimizer, Status};
 /// time by `cargo bench --bench optimizer -- gradient_vs_rollout`.
 pub const GRADIENT_ROLLOUTS: u32 = 3;
 
-/// Longest nonmonotone memory.
-const MAX_MEMORY: usize = 16;
+mod settings;
 
-/// How the derivatives are taken.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub enum Derivatives {
-    /// Exact (reverse mode) where the model provides its vector–Jacobian product,
-    /// forward differences otherwise.
-    #[default]
-    Auto,
-    /// Forward differences always (for comparison with the exact gradient).
-    Differences,
-}
-
-/// Step-size and difference settings.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct GradSettings {
-    /// Forward-difference step, as a fraction of each block's increment range.
-    pub fd_step: f64,
-    /// First trial step of an interval, as a fraction of the increment range along the
-    /// normalised (max-norm) descent direction; later steps are spectral.
-    pub initial_step: f64,
-    /// Step shrink factor per backtrack.
-    pub shrink: f64,
-    /// Backtracks per cycle.
-    pub max_backtracks: u32,
-    /// Armijo sufficient-decrease constant.
-    pub armijo: f64,
-    /// Steps of memory of the nonmonotone acceptance (1: monotone).
-    pub memory: u32,
-    /// Exact or differenced derivatives.
-    pub derivatives: Derivatives,
-    /// The exact gradient's rounding of the tracking terms' |e|, as a fraction of Ē*
-    /// ([`Problem::gradient_smoothed`]; 0: the plain subgradient).
-    pub smoothing: f64,
-}
-
-impl Default for GradSettings {
-    fn default() -> Self {
-        GradSettings {
-            fd_step: 1e-4,
-            initial_step: 0.5,
-            shrink: 0.5,
-            max_backtracks: 8,
-            armijo: 1e-4,
-            memory: 5,
-            derivatives: Derivatives::Auto,
-            smoothing: 0.5,
-        }
-    }
-}
-
-impl GradSettings {
-    /// Whether the settings are usable.
-    pub fn check(&self) -> Result<(), String> {
-        if self.memory == 0 || self.memory as usize > MAX_MEMORY {
-            return Err(format!("memory must be 1..={MAX_MEMORY}"));
-        }
-        Ok(())
-    }
-}
+pub use settings::{Derivatives, GradSettings, KEYS, MAX_MEMORY};
 
 /// The optimizer's state.
 #[derive(Debug, Clone)]
