@@ -178,46 +178,7 @@ impl Summary {
         let k = |name: &str| kinds.get(name).copied().unwrap_or(0);
         let mut out = Vec::new();
         if phases["wake"] > 0 {
-            // Only what the run did not already ask for; what it did ask for, it may not
-            // have been granted (the stats JSON's `rt` says).
-            let set = &self.settings;
-            let mut todo = Vec::new();
-            let mut done = Vec::new();
-            match set["servo_priority"].as_u64() {
-                Some(p) if p > 0 => done.push(format!("servo_priority = {p}")),
-                _ => todo
-                    .push("give it [daemon] servo_priority (SCHED_FIFO, CAP_SYS_NICE)".to_string()),
-            }
-            match set["servo_cpu"].as_u64() {
-                Some(c) => done.push(format!("servo_cpu = {c}")),
-                None => todo.push(
-                    "pin it with servo_cpu to a CPU the optimizer does not use (optimizer_cpus)"
-                        .to_string(),
-                ),
-            }
-            match set["lock_memory"].as_bool() {
-                Some(true) => done.push("lock_memory = true".to_string()),
-                _ => todo.push("set lock_memory = true".to_string()),
-            }
-            todo.push(
-                "on a busy machine use a PREEMPT_RT kernel or a longer [timing] servo_period"
-                    .to_string(),
-            );
-            let already = if done.is_empty() {
-                String::new()
-            } else {
-                format!(
-                    " The run already asked for {}: check that it was granted (the stats \
-                     JSON's rt).",
-                    done.join(", ")
-                )
-            };
-            out.push(format!(
-                "{} overrun(s) woke late with a short tick: the servo thread was not scheduled \
-                 on time.{already} Then: {}.",
-                phases["wake"],
-                todo.join("; ")
-            ));
+            out.push(self.wake_advice(phases["wake"]));
         }
         if phases["read"] + phases["write"] > 0 {
             out.push(format!(
@@ -235,26 +196,7 @@ impl Summary {
             ));
         }
         if k("late_plan") > 0 {
-            let gens: Vec<u64> = self
-                .misses
-                .iter()
-                .filter(|m| m.kind == "late_plan")
-                .filter_map(|m| m.generations)
-                .collect();
-            let median = {
-                let mut g = gens.clone();
-                g.sort_unstable();
-                g.get(g.len() / 2).copied()
-            };
-            out.push(format!(
-                "{} plan(s) arrived after their deadline{}: raise [mpc] deadline_margin (the \
-                 hand-over slack), cap [daemon] max_generations, or give the optimizer its own \
-                 CPU (optimizer_cpus) and a real-time optimizer_priority.",
-                k("late_plan"),
-                median
-                    .map(|g| format!(" (median {g} generations)"))
-                    .unwrap_or_default()
-            ));
+            out.push(self.late_plan_advice(k("late_plan")));
         }
         if k("optimizer_busy") > 0 {
             out.push(format!(
@@ -272,6 +214,69 @@ impl Summary {
             ));
         }
         out
+    }
+
+    /// For `n` overruns that woke late: what the run did not already ask for; what it did
+    /// ask for, it may not have been granted (the stats JSON's `rt` says).
+    fn wake_advice(&self, n: u64) -> String {
+        let set = &self.settings;
+        let mut todo = Vec::new();
+        let mut done = Vec::new();
+        match set["servo_priority"].as_u64() {
+            Some(p) if p > 0 => done.push(format!("servo_priority = {p}")),
+            _ => {
+                todo.push("give it [daemon] servo_priority (SCHED_FIFO, CAP_SYS_NICE)".to_string())
+            }
+        }
+        match set["servo_cpu"].as_u64() {
+            Some(c) => done.push(format!("servo_cpu = {c}")),
+            None => todo.push(
+                "pin it with servo_cpu to a CPU the optimizer does not use (optimizer_cpus)"
+                    .to_string(),
+            ),
+        }
+        match set["lock_memory"].as_bool() {
+            Some(true) => done.push("lock_memory = true".to_string()),
+            _ => todo.push("set lock_memory = true".to_string()),
+        }
+        todo.push(
+            "on a busy machine use a PREEMPT_RT kernel or a longer [timing] servo_period"
+                .to_string(),
+        );
+        let already = if done.is_empty() {
+            String::new()
+        } else {
+            format!(
+                " The run already asked for {}: check that it was granted (the stats \
+                 JSON's rt).",
+                done.join(", ")
+            )
+        };
+        format!(
+            "{n} overrun(s) woke late with a short tick: the servo thread was not scheduled \
+             on time.{already} Then: {}.",
+            todo.join("; ")
+        )
+    }
+
+    /// For `n` late plans, with the median generations they ran.
+    fn late_plan_advice(&self, n: u64) -> String {
+        let mut gens: Vec<u64> = self
+            .misses
+            .iter()
+            .filter(|m| m.kind == "late_plan")
+            .filter_map(|m| m.generations)
+            .collect();
+        gens.sort_unstable();
+        let median = gens.get(gens.len() / 2).copied();
+        format!(
+            "{n} plan(s) arrived after their deadline{}: raise [mpc] deadline_margin (the \
+             hand-over slack), cap [daemon] max_generations, or give the optimizer its own \
+             CPU (optimizer_cpus) and a real-time optimizer_priority.",
+            median
+                .map(|g| format!(" (median {g} generations)"))
+                .unwrap_or_default()
+        )
     }
 
     /// The summary as text.

@@ -14,6 +14,7 @@
 //! one exception is `ts_over_tr`, a measured CPU time.
 
 mod plans;
+mod progress;
 pub mod report;
 mod runner;
 
@@ -22,7 +23,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 pub use plans::grid::{GridDef, NAME as GRID};
-pub use runner::{Bar, Lines, Progress, RunReport};
+pub use progress::{Bar, Lines, Progress, RunReport};
 
 /// Why an experiment could not run or merge.
 #[derive(Debug, thiserror::Error)]

@@ -5,7 +5,7 @@
 use evompc_model::{Layout, Model};
 use toml::Spanned;
 
-use super::raw::{self, HorizonKind, NormKind, RawConfig, RawMpc, RawReference, SetpointKind};
+use super::raw::{self, NormKind, RawConfig, RawMpc, RawReference, SetpointKind};
 use super::source::{ConfigError, Source};
 use crate::mpc::islands::MAX_THREADS;
 use crate::mpc::problem::{
@@ -13,12 +13,13 @@ use crate::mpc::problem::{
     TrackTerm,
 };
 use crate::mpc::{MpcSpec, OptimizerSpec, RealignSource};
-use crate::servo::estimator::EstimatorSpec;
-use crate::servo::{LawSpec, ServoSpec, VelocitySource};
+use crate::servo::{LawSpec, ServoSpec};
 
+mod blocks;
 mod cost;
 mod optimizer;
 
+use blocks::{blocks, realign};
 use cost::cost;
 use optimizer::optimizer;
 pub(crate) use optimizer::{key_range, take_tables};
@@ -147,103 +148,6 @@ fn batch(c: &Ctx<'_>) -> Result<bool, ConfigError> {
     }
 }
 
-/// `[[mpc.input]]`: one decision block per model input.
-fn blocks(c: &Ctx<'_>, interval: u32, servo: &ServoSpec) -> Result<Vec<InputBlock>, ConfigError> {
-    let (src, mpc, mpc_s, m) = (c.src, c.mpc, c.span, c.model);
-    if mpc.input.len() != m.input_dim() {
-        return Err(src.at(
-            mpc_s,
-            "mpc.input",
-            format!(
-                "needs one [[mpc.input]] per model input ({} for {}: {}), got {}",
-                m.input_dim(),
-                m.name(),
-                m.input_names().join(", "),
-                mpc.input.len()
-            ),
-        ));
-    }
-    let mut blocks = Vec::new();
-    for (i, inp) in mpc.input.iter().enumerate() {
-        let r = inp.get_ref();
-        let key = format!("mpc.input[{i}]");
-        if let Some(name) = r.name.as_deref().filter(|n| *n != m.input_names()[i]) {
-            return Err(src.at(
-                inp,
-                &format!("{key}.name"),
-                format!(
-                    "block {i} is {}'s input \"{}\", not \"{}\" (blocks follow the model's inputs: {})",
-                    m.name(),
-                    m.input_names()[i],
-                    super::ConfigError::quote(name),
-                    m.input_names().join(", ")
-                ),
-            ));
-        }
-        let (du_min, du_max) = (r.du[0].0, r.du[1].0);
-        if du_min >= du_max {
-            return Err(src.at(inp, &format!("{key}.du"), "needs ΔU⁻ < ΔU⁺"));
-        }
-        let u_bounds = match &r.u {
-            Some([lo, hi]) if lo.0 < hi.0 => Some((lo.0, hi.0)),
-            Some(_) => return Err(src.at(inp, &format!("{key}.u"), "needs U⁻ < U⁺")),
-            // With the plan as the command itself, the servo's limits are the thresholds
-            // the plan must respect: a one-sided input (a pump) is never planned below 0.
-            None if matches!(servo.law, LawSpec::Direct) => {
-                let (lo, hi) = (servo.u_min[i], servo.u_max[i]);
-                (lo.is_finite() || hi.is_finite()).then(|| {
-                    (
-                        if lo.is_finite() {
-                            lo
-                        } else {
-                            -crate::config::MAX_MAGNITUDE
-                        },
-                        if hi.is_finite() {
-                            hi
-                        } else {
-                            crate::config::MAX_MAGNITUDE
-                        },
-                    )
-                })
-            }
-            None => None,
-        };
-        let levels = r.levels.unwrap_or(4000);
-        if levels < 2 {
-            return Err(src.at(inp, &format!("{key}.levels"), "L must be >= 2"));
-        }
-        if r.horizon == 0 {
-            return Err(src.at(inp, &format!("{key}.horizon"), "N_u must be >= 1"));
-        }
-        if blocks
-            .first()
-            .is_some_and(|b: &InputBlock| b.horizon != r.horizon as usize)
-        {
-            return Err(src.at(
-                inp,
-                &format!("{key}.horizon"),
-                "every input needs the same N_u (Note 2)",
-            ));
-        }
-        blocks.push(InputBlock {
-            horizon: r.horizon as usize,
-            du_min,
-            du_max,
-            u_bounds,
-            levels,
-        });
-    }
-    let horizon_len = blocks[0].horizon;
-    if mpc.horizon == HorizonKind::Pinned && horizon_len <= interval as usize {
-        return Err(src.at(
-            mpc_s,
-            "mpc.horizon",
-            format!("\"pinned\" needs N_u > H (N_u = {horizon_len}, H = {interval})"),
-        ));
-    }
-    Ok(blocks)
-}
-
 /// `predict_inner`: the servo's PD loops inside the prediction (the reference shaper).
 fn inner(c: &Ctx<'_>, servo: &ServoSpec, ts: f64) -> Result<Option<InnerPrediction>, ConfigError> {
     let (src, mpc, mpc_s, m) = (c.src, c.mpc, c.span, c.model);
@@ -301,149 +205,4 @@ fn inner(c: &Ctx<'_>, servo: &ServoSpec, ts: f64) -> Result<Option<InnerPredicti
         None
     };
     Ok(inner)
-}
-
-/// `realign`: where each model state comes from at an interval boundary. A measured
-/// state comes from its channel, a declared rate from that channel's rate, any other
-/// state from the estimator's state of the same name or, without one, from the model's
-/// own prediction (the parallel model carried from interval to interval).
-fn realign(c: &Ctx<'_>, servo: &ServoSpec) -> Result<Vec<RealignSource>, ConfigError> {
-    let (src, mpc, m) = (c.src, c.mpc, c.model);
-    let names = m.state_names();
-    let layout = c.layout;
-    let pd_loops = match &servo.law {
-        LawSpec::Pd(l) => Some(l),
-        LawSpec::Direct => None,
-    };
-    // The estimator's state of the same name, where there is an estimator with states.
-    let estimated = |s: usize| -> Option<usize> {
-        match &servo.estimator {
-            EstimatorSpec::Filters => None,
-            EstimatorSpec::Ekf(e) => e.model.0.state_names().iter().position(|n| *n == names[s]),
-        }
-    };
-    let measured = |s: usize| layout.channel_of(s).is_some();
-    let is_rate = |s: usize| layout.rate_channel(s).is_some();
-    let by_estimator = |s: usize| match estimated(s) {
-        Some(i) => RealignSource::Estimator(i),
-        None if measured(s) => RealignSource::Measured,
-        None if is_rate(s) => RealignSource::Filter,
-        None => RealignSource::Predicted,
-    };
-    let mut realign: Vec<RealignSource> = (0..names.len())
-        .map(|s| {
-            if measured(s) {
-                RealignSource::Measured
-            } else if is_rate(s) {
-                match servo.velocity {
-                    VelocitySource::Measured => RealignSource::Measured,
-                    VelocitySource::Filter => RealignSource::Filter,
-                    VelocitySource::Estimator => by_estimator(s),
-                }
-            } else {
-                match estimated(s) {
-                    Some(i) => RealignSource::Estimator(i),
-                    None => RealignSource::Predicted,
-                }
-            }
-        })
-        .collect();
-    if let Some(map) = &mpc.realign {
-        for (name, source) in map.get_ref() {
-            let key = format!("mpc.realign.{name}");
-            let s = names.iter().position(|n| n == name).ok_or_else(|| {
-                src.at(
-                    map,
-                    &key,
-                    format!("unknown state; {} has {}", m.name(), names.join(", ")),
-                )
-            })?;
-            let internal = !measured(s) && !is_rate(s);
-            let source = match source {
-                raw::RealignSource::Measured
-                | raw::RealignSource::Filter
-                | raw::RealignSource::Reference
-                    if internal =>
-                {
-                    let what = match estimated(s) {
-                        Some(_) => "use \"estimator\"",
-                        None => "it can only be estimated: [estimator] kind = \"ekf\" with it",
-                    };
-                    return Err(src.at(
-                        map,
-                        &key,
-                        format!(
-                            "{} neither measures \"{name}\" nor declares it a measured state's \
-                             rate; {what}",
-                            m.name()
-                        ),
-                    ));
-                }
-                raw::RealignSource::Measured => RealignSource::Measured,
-                raw::RealignSource::Filter => RealignSource::Filter,
-                raw::RealignSource::Reference => RealignSource::Reference,
-                raw::RealignSource::Estimator => match (&servo.estimator, estimated(s)) {
-                    (EstimatorSpec::Ekf(e), None) => {
-                        return Err(src.at(
-                            map,
-                            &key,
-                            format!(
-                                "the estimator's model {} has no state \"{name}\"; it has {}",
-                                e.model.0.name(),
-                                e.model.0.state_names().join(", ")
-                            ),
-                        ))
-                    }
-                    (EstimatorSpec::Filters, _) if internal => {
-                        return Err(src.at(
-                            map,
-                            &key,
-                            format!(
-                                "\"{name}\" is not measured: \"estimator\" needs [estimator] \
-                                 kind = \"ekf\""
-                            ),
-                        ))
-                    }
-                    _ => by_estimator(s),
-                },
-            };
-            if source == RealignSource::Filter && measured(s) {
-                return Err(src.at(
-                    map,
-                    &key,
-                    "\"filter\" gives rates; a measured state is \"measured\" or \"reference\"",
-                ));
-            }
-            if source == RealignSource::Reference {
-                let coord = layout.channel_of(s).or(layout.rate_channel(s));
-                let has = pd_loops.is_some_and(|l| l.iter().any(|p| Some(p.channel) == coord));
-                if !has {
-                    return Err(src.at(
-                        map,
-                        &key,
-                        "\"reference\" needs a [[servo.pd]] loop on this state",
-                    ));
-                }
-            }
-            realign[s] = source;
-        }
-    }
-    let realigns =
-        crate::mpc::FeedbackKind::from(mpc.feedback) == crate::mpc::FeedbackKind::Realign;
-    if realigns
-        && realign
-            .iter()
-            .all(|r| matches!(r, RealignSource::Predicted))
-    {
-        src.warn(
-            "model.kind",
-            format!(
-                "the prediction model {} measures no state and nothing estimates one: the MPC is \
-                 never realigned and runs open loop on its own prediction (declare is_measured, \
-                 or add [estimator] kind = \"ekf\")",
-                m.name()
-            ),
-        );
-    }
-    Ok(realign)
 }

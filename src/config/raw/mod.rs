@@ -139,7 +139,7 @@ mod mpc;
 
 pub use daemon::RawDaemon;
 pub use driver::{DriverKind, Fallback, OnFault, RawChannel, RawDriver, RawOdrive, SlowLink};
-pub use mpc::{NormKind, RawInputRef, RawMpc, RawReference};
+pub use mpc::{NormKind, RawInput, RawInputRef, RawMpc, RawReference};
 
 /// The whole file.
 #[derive(Debug, Deserialize)]
