@@ -245,7 +245,6 @@ fn try_probe(r: &KeyRange, value: Value, in_range: bool) -> Option<String> {
 
 #[test]
 fn every_key_at_and_beyond_its_bounds_is_refused_by_name_or_runs() {
-    let _loads_both_cores = crate::common::latency_lock();
     let all = ranges::all(&evompc::mpc::builtin());
     let cases: Vec<(&KeyRange, Value, bool)> = all
         .iter()
@@ -254,15 +253,21 @@ fn every_key_at_and_beyond_its_bounds_is_refused_by_name_or_runs() {
     let next = Mutex::new(cases.into_iter());
     let failures = Mutex::new(Vec::new());
     // Two at a time: each daemon run is a second of wall time, mostly asleep, and the
-    // suite's timing tests run beside this one.
+    // suite's timing tests run beside this one. At nice 19 (inherited by the runs each
+    // worker starts), so that this background load is never what a latency test
+    // measures.
     std::thread::scope(|s| {
         for _ in 0..2 {
-            s.spawn(|| loop {
-                let Some((r, v, ok)) = next.lock().unwrap().next() else {
-                    return;
-                };
-                if let Some(f) = try_probe(r, v, ok) {
-                    failures.lock().unwrap().push(f);
+            s.spawn(|| {
+                // SAFETY: sets this thread's own nice value; no memory is involved.
+                unsafe { libc::setpriority(libc::PRIO_PROCESS, libc::gettid() as u32, 19) };
+                loop {
+                    let Some((r, v, ok)) = next.lock().unwrap().next() else {
+                        return;
+                    };
+                    if let Some(f) = try_probe(r, v, ok) {
+                        failures.lock().unwrap().push(f);
+                    }
                 }
             });
         }

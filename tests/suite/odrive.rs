@@ -932,9 +932,6 @@ fn a_port_that_is_not_a_serial_device_says_so() {
 fn identify_recovers_the_beam_from_a_run_through_the_serial_path_and_a_noisy_encoder() {
     use evompc::identify::{identify, IdentifyRequest};
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    // Cycles held on a late reply under the suite's own load are a model error the
-    // standard errors do not count: not beside the key ranges' probe.
-    let _quiet = common::latency_lock();
     let emu = Emulator::start(0.1);
     // 0.2 mrad of noise on both encoders, then 8192 counts per turn.
     emu.faults.noise_urad.store(200, Ordering::Relaxed);

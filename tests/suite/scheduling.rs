@@ -103,7 +103,6 @@ fn p99(sorted: &[f64]) -> f64 {
 
 #[test]
 fn a_normal_priority_process_answers_within_5_ms_beside_the_default_job() {
-    let _quiet = crate::common::latency_lock();
     let mut echo = Echo::start();
     // The host's own latency first, so that a noisy machine is not blamed on the daemon.
     let alone = echo.round_trips(1.5);

@@ -5,17 +5,6 @@
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output};
 
-/// Held by a test whose result depends on timing (another process's latency, a fit
-/// through the real-time serial path) and by the tests that load both cores for
-/// minutes (the key ranges' probe), so that the one never measures the other: the
-/// suite's own load is not the daemon's.
-pub static LATENCY: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-/// [`LATENCY`], whatever a panicking holder left.
-pub fn latency_lock() -> std::sync::MutexGuard<'static, ()> {
-    LATENCY.lock().unwrap_or_else(|e| e.into_inner())
-}
-
 /// A fresh path in the test's scratch directory: whatever an earlier run left there is
 /// removed (outputs are never overwritten without --force).
 pub fn scratch(name: &str) -> PathBuf {
