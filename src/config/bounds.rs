@@ -428,15 +428,13 @@ fn check_mpc_numbers(m: &MpcSpec, src: &Source<'_>) -> Result<(), ConfigError> {
 /// The optimizer's settings against the blocks, and the search's memory and work
 /// against their budgets.
 fn check_mpc_search(m: &MpcSpec, ts: f64, src: &Source<'_>) -> Result<(), ConfigError> {
-    let (tc, nu) = (ts * m.interval as f64, m.blocks[0].horizon);
-    let inputs = m.blocks.len() as f64;
+    let tc = ts * m.interval as f64;
     let settings = &m.optimizer.settings;
     settings
         .check_blocks(&m.blocks)
         .map_err(|(key, msg)| src.key(&key, msg))?;
     let (candidates, rollout) = (candidates(m), rollout_len(m));
-    let genes = nu as f64 * inputs;
-    let (bytes, key) = settings.memory(genes);
+    let (bytes, key) = settings.memory(genes(m));
     // Every island has all of it.
     let bytes = bytes * m.threads as f64;
     if bytes > MEMORY_BUDGET {
@@ -480,8 +478,12 @@ fn check_sim_driver(cfg: &Config, src: &Source<'_>) -> Result<(), ConfigError> {
 
 /// Rollouts per cycle of the optimizer (a generation, a step).
 fn candidates(m: &MpcSpec) -> f64 {
-    let genes = m.blocks[0].horizon as f64 * m.blocks.len() as f64;
-    m.optimizer.settings.rollouts_per_cycle(genes)
+    m.optimizer.settings.rollouts_per_cycle(genes(m))
+}
+
+/// Decision variables: N_u samples of every input.
+fn genes(m: &MpcSpec) -> f64 {
+    m.blocks[0].horizon as f64 * m.blocks.len() as f64
 }
 
 /// Samples one rollout predicts.

@@ -208,7 +208,27 @@ impl KeyRange {
         }
     }
 
-    pub(crate) fn holds(&self, v: f64) -> bool {
+    /// What `v` is against this range: `None` for a value that is not a number, else
+    /// accepted, or refused with the range in words and the value as the file wrote it.
+    pub(crate) fn refusal(&self, v: &DeValue<'_>) -> Option<Result<(), String>> {
+        let (value, is_integer) = number(v)?;
+        if self.holds(value) && (is_integer || !self.integer) {
+            return Some(Ok(()));
+        }
+        let shown = match v {
+            DeValue::Integer(i) => i.to_string(),
+            DeValue::Float(f) => f.as_str().to_string(),
+            _ => String::new(),
+        };
+        let finite = if value.is_finite() { "" } else { "finite: " };
+        Some(Err(format!(
+            "must be {finite}{}, got {}",
+            self.words(),
+            ConfigError::quote(&shown)
+        )))
+    }
+
+    fn holds(&self, v: f64) -> bool {
         let low = if self.above_min {
             v > self.min
         } else {
@@ -237,16 +257,12 @@ pub(crate) fn number(v: &DeValue<'_>) -> Option<(f64, bool)> {
 /// checked where their tables are read) after `[mpc]`'s.
 pub fn all(optimizers: &crate::mpc::Optimizers) -> Vec<KeyRange> {
     let own = optimizers.iter().flat_map(|o| {
-        o.keys
-            .iter()
-            .filter(|k| {
-                use crate::mpc::registry::Kind;
-                matches!(k.kind, Kind::Number { .. } | Kind::Integer { .. })
-            })
-            .map(move |k| KeyRange {
+        o.keys.iter().filter_map(move |k| {
+            Some(KeyRange {
                 key: Cow::Owned(format!("mpc.{}.{}", o.name, k.name)),
-                ..super::mpc::key_range(k)
+                ..super::mpc::key_range(k)?
             })
+        })
     });
     let at = RANGES
         .iter()
@@ -268,27 +284,11 @@ pub(super) fn check(src: &Source<'_>) -> Result<(), ConfigError> {
     for r in RANGES {
         let parts: Vec<&str> = r.key.split('.').collect();
         walk_table(doc, &parts, String::new(), &mut |key, span, v| {
-            let Some((value, is_integer)) = number(v) else {
-                return Ok(()); // a wrong type: the deserializer names it
-            };
-            if r.holds(value) && (is_integer || !r.integer) {
-                return Ok(());
+            // A wrong type (`None`): the deserializer names it.
+            match r.refusal(v) {
+                Some(Err(message)) => Err(src.error(Some(span), &key, message)),
+                _ => Ok(()),
             }
-            let shown = match v {
-                DeValue::Integer(i) => i.to_string(),
-                DeValue::Float(f) => f.as_str().to_string(),
-                _ => String::new(),
-            };
-            let finite = if value.is_finite() { "" } else { "finite: " };
-            Err(src.error(
-                Some(span),
-                &key,
-                format!(
-                    "must be {finite}{}, got {}",
-                    r.words(),
-                    ConfigError::quote(&shown)
-                ),
-            ))
         })?;
     }
     Ok(())

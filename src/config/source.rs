@@ -125,8 +125,12 @@ pub(crate) struct Source<'a> {
     /// What validation found questionable but not wrong, each `file:line:col: key …`.
     warnings: std::cell::RefCell<Vec<String>>,
     /// The optimizers the file may name, each with its `[mpc.<name>]` table.
-    optimizers: crate::mpc::Optimizers,
+    optimizers: &'a crate::mpc::Optimizers,
 }
+
+/// The built-in optimizers, registered once for every source that names no others.
+static BUILTIN: std::sync::LazyLock<crate::mpc::Optimizers> =
+    std::sync::LazyLock::new(crate::mpc::builtin);
 
 impl<'a> Source<'a> {
     /// `text` named `name`; the document is parsed here once more, for its spans.
@@ -136,19 +140,19 @@ impl<'a> Source<'a> {
             text,
             doc: DeTable::parse(text).ok(),
             warnings: Default::default(),
-            optimizers: crate::mpc::builtin(),
+            optimizers: &BUILTIN,
         }
     }
 
     /// The same source with `optimizers` as the ones the file may name.
-    pub(crate) fn with_optimizers(mut self, optimizers: &crate::mpc::Optimizers) -> Self {
-        self.optimizers = optimizers.clone();
+    pub(crate) fn with_optimizers(mut self, optimizers: &'a crate::mpc::Optimizers) -> Self {
+        self.optimizers = optimizers;
         self
     }
 
     /// The optimizers the file may name.
-    pub(crate) fn optimizers(&self) -> &crate::mpc::Optimizers {
-        &self.optimizers
+    pub(crate) fn optimizers(&self) -> &'a crate::mpc::Optimizers {
+        self.optimizers
     }
 
     /// The span of the value at `key` (`mpc.input[0].horizon`), or where the file says it

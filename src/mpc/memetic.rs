@@ -154,15 +154,6 @@ impl Memetic {
         })
     }
 
-    /// The EA half (its best chromosome holds the refinement when that was better).
-    pub fn ea(&self) -> &Ea {
-        &self.ea
-    }
-    /// The EA half, for migration.
-    pub fn ea_mut(&mut self) -> &mut Ea {
-        &mut self.ea
-    }
-
     /// Up to `refine_best` distinct rows of the EA's population, best first.
     fn starting_rows(&self) -> ([usize; MAX_REFINED as usize], usize) {
         let (pop, g) = (self.ea.population(), self.ea.genes());

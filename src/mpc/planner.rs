@@ -146,10 +146,8 @@ fn configured(
     if spec.threads == 1 {
         return settings.build(problem, seed);
     }
-    if let Some(why) = settings.no_islands() {
-        return Err(ProblemError(format!(
-            "islands need a randomised optimizer: {why}"
-        )));
+    if let Some(why) = spec.optimizer.islands_refused() {
+        return Err(ProblemError(why));
     }
     let members = (0..spec.threads)
         .map(|i| settings.build(problem, island_seed(seed, i)))

@@ -190,6 +190,12 @@ impl OptimizerSpec {
     pub fn get<T: 'static>(&self) -> Option<&T> {
         self.settings.as_any().downcast_ref()
     }
+
+    /// Why this optimizer cannot run on islands, in words, or `None` when it can.
+    pub fn islands_refused(&self) -> Option<String> {
+        let why = self.settings.no_islands()?;
+        Some(format!("islands need a randomised optimizer: {why}"))
+    }
 }
 
 /// Reads an optimizer's settings from the tables of `[mpc]`.

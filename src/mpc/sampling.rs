@@ -271,13 +271,6 @@ impl Sampler {
         &self.s
     }
 
-    /// Receives another island's best increments: at the next interval they are shifted
-    /// like this planner's own and evaluated in its first round.
-    pub fn immigrate(&mut self, du: &[f64]) {
-        self.immigrant.copy_from_slice(du);
-        self.has_immigrant = true;
-    }
-
     /// Fills row `i` of the round: the nominal (row 0), the immigrant (row 1 of the
     /// first round, if any), or the mean's free samples perturbed by the spread;
     /// projected.
@@ -507,8 +500,11 @@ impl Optimizer for Sampler {
     fn best_increments(&self, _problem: &Problem, out: &mut [f64]) {
         out.copy_from_slice(&self.best);
     }
+    /// Another island's best increments: at the next interval they are shifted like this
+    /// planner's own and evaluated in its first round.
     fn immigrate(&mut self, m: &Migrant) {
-        Sampler::immigrate(self, &m.du);
+        self.immigrant.copy_from_slice(&m.du);
+        self.has_immigrant = true;
     }
 }
 

@@ -122,12 +122,8 @@ fn threads(c: &Ctx<'_>, optimizer: &OptimizerSpec) -> Result<usize, ConfigError>
             .src
             .at(t, "mpc.threads", format!("must be in 1..={MAX_THREADS}")));
     }
-    if let Some(why) = optimizer.settings.no_islands().filter(|_| n > 1) {
-        return Err(c.src.at(
-            t,
-            "mpc.threads",
-            format!("islands need a randomised optimizer: {why}"),
-        ));
+    if let Some(why) = optimizer.islands_refused().filter(|_| n > 1) {
+        return Err(c.src.at(t, "mpc.threads", why));
     }
     Ok(n)
 }

@@ -11,7 +11,7 @@
 use toml::de::{DeTable, DeValue};
 
 use super::{ConfigError, Ctx, OptimizerSpec};
-use crate::config::ranges::KeyRange;
+use crate::config::ranges::{number, KeyRange};
 use crate::config::source::Source;
 use crate::mpc::registry::{Key, Kind, Optimizers, SettingError, Table, Tables};
 
@@ -103,22 +103,12 @@ fn check_table(
 
 /// Why `v` is not a value of `key`, if it is not.
 fn check_value(key: &Key, v: &DeValue<'_>) -> Result<(), String> {
+    if let Some(range) = key_range(key) {
+        return range
+            .refusal(v)
+            .unwrap_or_else(|| Err(format!("must be {}, got {}", range.words(), v.type_str())));
+    }
     match key.kind {
-        Kind::Number { .. } | Kind::Integer { .. } => {
-            let range = key_range(key);
-            let Some((value, is_integer)) = number(v) else {
-                return Err(format!("must be {}, got {}", range.words(), v.type_str()));
-            };
-            if range.holds(value) && (is_integer || !range.integer) {
-                return Ok(());
-            }
-            let finite = if value.is_finite() { "" } else { "finite: " };
-            Err(format!(
-                "must be {finite}{}, got {}",
-                range.words(),
-                ConfigError::quote(&shown(v))
-            ))
-        }
         Kind::Choice(words) => match v.as_str() {
             Some(w) if words.contains(&w) => Ok(()),
             Some(w) => Err(format!(
@@ -136,6 +126,7 @@ fn check_value(key: &Key, v: &DeValue<'_>) -> Result<(), String> {
             Some(_) => Ok(()),
             None => Err(format!("must be true or false, got {}", v.type_str())),
         },
+        Kind::Number { .. } | Kind::Integer { .. } => Ok(()),
     }
 }
 
@@ -149,52 +140,27 @@ fn expected(words: &[&str]) -> String {
     }
 }
 
-/// A numeric key's range in the words and checks of [`crate::config::ranges`].
-pub(crate) fn key_range(key: &Key) -> KeyRange {
-    match key.kind {
+/// A numeric key's range in the words and checks of [`crate::config::ranges`] (`None`
+/// for a word or a switch).
+pub(crate) fn key_range(key: &Key) -> Option<KeyRange> {
+    let (min, above_min, max, integer, unit) = match key.kind {
         Kind::Number {
             min,
             above_min,
             max,
             unit,
-        } => KeyRange {
-            key: key.name.into(),
-            min,
-            above_min,
-            max,
-            integer: false,
-            unit,
-        },
-        Kind::Integer { min, max } => KeyRange {
-            key: key.name.into(),
-            min,
-            above_min: false,
-            max,
-            integer: true,
-            unit: "",
-        },
-        Kind::Choice(_) | Kind::Flag => KeyRange {
-            key: key.name.into(),
-            min: f64::NAN,
-            above_min: false,
-            max: f64::NAN,
-            integer: false,
-            unit: "",
-        },
-    }
-}
-
-/// A number as the file wrote it, and whether it was an integer.
-fn number(v: &DeValue<'_>) -> Option<(f64, bool)> {
-    crate::config::ranges::number(v)
-}
-
-fn shown(v: &DeValue<'_>) -> String {
-    match v {
-        DeValue::Integer(i) => i.to_string(),
-        DeValue::Float(f) => f.as_str().to_string(),
-        _ => String::new(),
-    }
+        } => (min, above_min, max, false, unit),
+        Kind::Integer { min, max } => (min, false, max, true, ""),
+        Kind::Choice(_) | Kind::Flag => return None,
+    };
+    Some(KeyRange {
+        key: key.name.into(),
+        min,
+        above_min,
+        max,
+        integer,
+        unit,
+    })
 }
 
 /// The optimizer tables of the file's `[mpc]`, read from its spanned document.
